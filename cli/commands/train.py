@@ -1,0 +1,14 @@
+"""`emp train`: not built yet."""
+
+from __future__ import annotations
+
+import typer
+
+from emp_data.errors import NotBuiltError
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("train", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+    def train() -> None:
+        """Not built yet."""
+        raise NotBuiltError("'emp train' is not built yet")

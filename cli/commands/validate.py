@@ -1,0 +1,14 @@
+"""`emp validate`: not built yet."""
+
+from __future__ import annotations
+
+import typer
+
+from emp_data.errors import NotBuiltError
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("validate", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+    def validate() -> None:
+        """Not built yet."""
+        raise NotBuiltError("'emp validate' is not built yet")

@@ -1,0 +1,91 @@
+"""Shared console, debug state, progress bars and the one-line error policy of the CLI."""
+
+from __future__ import annotations
+
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import click
+import typer
+from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TaskProgressColumn,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+
+from emp_data.errors import EmpError
+
+console = Console()
+err_console = Console(stderr=True)
+
+
+@dataclass
+class CliState:
+    debug: bool = False
+
+
+state = CliState()
+
+
+def progress(unit: str = "scenes") -> Progress:
+    """A rich progress bar with a rate column in `unit`/s; transient on non-terminals is fine."""
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TaskProgressColumn(),
+        TextColumn("{task.fields[rate]}"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=err_console,
+    )
+
+
+def rate_text(done: float, seconds: float, unit: str) -> str:
+    return f"{done / seconds:,.0f} {unit}/s" if seconds > 0 else ""
+
+
+def fail(message: str, code: int = 1) -> None:
+    err_console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    raise SystemExit(code)
+
+
+def run_guarded(fn: Callable[[], object]) -> int:
+    """Run the click app; turn every failure into one readable line (traceback only under --debug)."""
+    try:
+        result = fn()
+        return int(result) if isinstance(result, int) else 0
+    except SystemExit as e:
+        return int(e.code) if isinstance(e.code, int) else (0 if e.code is None else 1)
+    except typer.Exit as e:
+        return e.exit_code
+    except click.exceptions.Abort:
+        err_console.print("aborted")
+        return 130
+    except click.ClickException as e:
+        e.show()
+        return e.exit_code
+    except KeyboardInterrupt:
+        err_console.print("interrupted")
+        return 130
+    except EmpError as e:
+        if state.debug:
+            err_console.print(traceback.format_exc(), highlight=False, markup=False)
+        err_console.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True)
+        return e.exit_code
+    except Exception as e:  # a bug or an unexpected environment problem: still one line
+        if state.debug:
+            err_console.print(traceback.format_exc(), highlight=False, markup=False)
+        else:
+            err_console.print(
+                f"[bold red]error:[/] {type(e).__name__}: {e} (run with --debug for the traceback)",
+                highlight=False,
+                soft_wrap=True,
+            )
+        return 1
