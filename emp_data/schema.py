@@ -198,18 +198,18 @@ TABLES: dict[str, dict[str, Column]] = {
     ),
 }
 
-# Default elements per chunk for each table; a training batch of 32 random scenes touches
-# about one chunk per column per scene at these sizes (an AV2 scene has ~5k states, ~3k points).
+# Elements per chunk for each table, close to one AV2 scene's rows (~60 agents, ~6k states, ~120
+# lanes, ~4k points): a random scene then decodes about one chunk per column and little it does not use.
 CHUNK_ELEMENTS: dict[str, int] = {
     "scenes": 4096,
-    "timestamps": 16384,
-    "agents": 4096,
-    "states": 16384,
-    "lanes": 4096,
-    "lane_points": 16384,
-    "lane_links": 16384,
-    "polygons": 4096,
-    "polygon_points": 16384,
+    "timestamps": 1024,
+    "agents": 256,
+    "states": 8192,
+    "lanes": 256,
+    "lane_points": 4096,
+    "lane_links": 512,
+    "polygons": 256,
+    "polygon_points": 4096,
 }
 CHUNKS_PER_SHARD = 64
 

@@ -1,0 +1,782 @@
+"""ScenarioStore: the zarr v3 scenario store, its atomic resumable writer and its fast reader.
+
+Writing. `StoreWriter` appends scenes into numbered *parts* inside a hidden partial folder next to
+the final path (``.<name>.partial/``). A part is written to a temporary file and renamed, so after a
+crash the folder holds only whole parts: re-running with ``resume=True`` keeps them and reports how
+many scenes are durable. `commit()` streams the parts into the zarr group in one pass (shard-aligned
+writes, so the bytes do not depend on how the work was split or interrupted), computes the content
+hash and renames the group into place. A lock file keeps two writers off the same path.
+
+Reading. A local store is read through `ChunkReader`, which decodes zarr v3 sharded chunks itself
+(shard index + blosc) with an LRU cache of decoded chunks: zarr-python's per-call overhead is ~1.7 ms,
+too slow for reading 32 random scenes per training step. Remote (fsspec URL) stores use zarr's API.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+from collections import OrderedDict
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+from numcodecs import blosc
+
+from emp_data.columnar import MAP_TABLES, build_map, concat_columns, flatten_scenes
+from emp_data.errors import StoreError
+from emp_data.scene import Columns, MapData, Scene, gather_ranges
+from emp_data.schema import (
+    CHUNK_ELEMENTS,
+    CHUNKS_PER_SHARD,
+    SCHEMA_NAME,
+    SCHEMA_VERSION,
+    TABLES,
+    check_schema_version,
+)
+from emp_data.strings import decode_strings, encode_strings, strings_to_arrow
+
+REQUIRED_ATTRS = ("frame", "hz", "history_steps", "future_steps", "source", "lineage")
+PART_SCENES = 512  # scenes per part file: the unit of resume
+
+
+def is_url(path: str | os.PathLike) -> bool:
+    return "://" in str(path)
+
+
+def _partial_dir(final: Path) -> Path:
+    return final.parent / f".{final.name}.partial"
+
+
+def _lock_path(final: Path) -> Path:
+    return final.parent / f".{final.name}.lock"
+
+
+def default_attrs() -> dict[str, Any]:
+    from emp_data.schema import CODE_TABLES
+
+    return {
+        "schema": SCHEMA_NAME,
+        "schema_version": SCHEMA_VERSION,
+        "units": {"length": "m", "angle": "rad", "time": "s", "speed": "m/s"},
+        "code_tables": CODE_TABLES,
+    }
+
+
+class StoreWriter:
+    """Append scenes, then `commit()`; see the module doc for the crash and resume guarantees."""
+
+    def __init__(
+        self, path: str | os.PathLike, attrs: dict[str, Any], *, overwrite: bool = False, resume: bool = False
+    ) -> None:
+        if is_url(path):
+            raise StoreError(f"{path}: writing to URLs is not supported; write locally and upload the folder")
+        missing = [k for k in REQUIRED_ATTRS if k not in attrs]
+        if missing:
+            raise StoreError(f"{path}: store attributes miss {', '.join(missing)}")
+        self.final = Path(path).absolute()
+        self.attrs = {**default_attrs(), **attrs}
+        self.overwrite = overwrite
+        self.final.parent.mkdir(parents=True, exist_ok=True)
+        if self.final.exists() and not overwrite:
+            raise StoreError(f"{self.final}: already exists (pass --overwrite to replace it)")
+        self._lock_file = self._acquire_lock()
+        self.partial = _partial_dir(self.final)
+        self.parts_dir = self.partial / "parts"
+        self._config_file = self.partial / "writer.json"
+        self._pending: list[Scene] = []
+        self._map_rows: dict[int, tuple[int, int, int, int]] = {}
+        self._map_keepalive: list[MapData] = []
+        self.base = {name: 0 for name in TABLES}
+        self._parts = 0
+        self._closed = False
+        if self.partial.exists() and resume and self._resumable():
+            self._load_progress()
+        else:
+            if self.partial.exists():
+                shutil.rmtree(self.partial)
+            self.parts_dir.mkdir(parents=True)
+            self._config_file.write_text(json.dumps(self._fingerprint(), sort_keys=True))
+
+    # --- locking and resume -------------------------------------------------------------------
+    def _acquire_lock(self):
+        lock = _lock_path(self.final)
+        f = open(lock, "a+")  # noqa: SIM115 - held open for the writer's lifetime
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as err:
+            f.close()
+            raise StoreError(f"{self.final}: another process is writing this store (lock {lock})") from err
+        return f
+
+    def _fingerprint(self) -> dict[str, Any]:
+        return {"attrs": self.attrs, "part_scenes": PART_SCENES}
+
+    def _resumable(self) -> bool:
+        try:
+            previous = json.loads(self._config_file.read_text())
+        except (OSError, ValueError):
+            return False
+        return previous == json.loads(json.dumps(self._fingerprint(), sort_keys=True))
+
+    def _load_progress(self) -> None:
+        for tmp in self.parts_dir.glob("*.tmp*"):
+            tmp.unlink()
+        for part in sorted(self.parts_dir.glob("part-*.npz")):
+            with np.load(part, allow_pickle=False) as z:
+                for table in TABLES:
+                    first = next(iter(TABLES[table]))
+                    key = f"{table}/{first}/offsets" if TABLES[table][first].is_string else f"{table}/{first}"
+                    n = len(z[key]) - (1 if TABLES[table][first].is_string else 0)
+                    self.base[table] += n
+            self._parts += 1
+
+    @property
+    def scenes_written(self) -> int:
+        """Scenes durably written (whole parts) plus those buffered in this process."""
+        return self.base["scenes"] + len(self._pending)
+
+    # --- writing ------------------------------------------------------------------------------
+    def append(self, scenes: Sequence[Scene]) -> None:
+        """Buffer scenes; a part is flushed only at an append boundary once PART_SCENES are pending.
+
+        Append all scenes of one shared map in a single call: maps are deduplicated within a process,
+        so splitting them across a crash would store the map twice after a resume.
+        """
+        if self._closed:
+            raise StoreError(f"{self.final}: writer already closed")
+        self._pending.extend(scenes)
+        if len(self._pending) >= PART_SCENES:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self._pending:
+            return
+        parts = flatten_scenes(self._pending, self.base, self._map_rows)
+        self._map_keepalive.extend(s.map for s in self._pending)
+        arrays: dict[str, np.ndarray] = {}
+        for table, cols_list in parts.items():
+            cols = concat_columns(cols_list, table)
+            for name, column in TABLES[table].items():
+                if column.is_string:
+                    data, offsets = encode_strings(cols[name])
+                    arrays[f"{table}/{name}/data"] = data
+                    arrays[f"{table}/{name}/offsets"] = offsets
+                else:
+                    arrays[f"{table}/{name}"] = cols[name]
+        target = self.parts_dir / f"part-{self._parts:06d}.npz"
+        tmp = target.with_suffix(f".tmp{os.getpid()}")
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+        self._parts += 1
+        self._pending = []
+
+    def commit(self) -> ScenarioStore:
+        self._flush()
+        staging = self.partial / "store.zarr"
+        if staging.exists():
+            shutil.rmtree(staging)
+        try:
+            content_hash = _write_zarr(staging, sorted(self.parts_dir.glob("part-*.npz")), self.attrs)
+        except OSError as err:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise StoreError(f"{self.final}: could not write the store: {err}") from err
+        _replace_dir(staging, self.final)
+        shutil.rmtree(self.partial, ignore_errors=True)
+        self._release()
+        store = ScenarioStore(self.final)
+        assert store.attrs["lineage"].get("content_hash") == content_hash
+        return store
+
+    def abort(self) -> None:
+        shutil.rmtree(self.partial, ignore_errors=True)
+        self._release()
+
+    def _release(self) -> None:
+        if not self._closed:
+            self._closed = True
+            fcntl.flock(self._lock_file.fileno(), fcntl.LOCK_UN)
+            self._lock_file.close()
+
+    def __enter__(self) -> StoreWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self._closed:
+            return
+        if exc_type is None:
+            self.commit()
+        else:
+            # keep whole parts for a resume, drop what was only buffered
+            self._pending = []
+            self._release()
+
+
+def _replace_dir(new: Path, final: Path) -> None:
+    """Move `new` to `final`; an existing `final` is swapped out, so readers see old or new, never a mix."""
+    if final.exists():
+        old = final.parent / f".{final.name}.old-{os.getpid()}"
+        os.rename(final, old)
+        os.rename(new, final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.rename(new, final)
+    _fsync_dir(final.parent)
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _array_names() -> list[tuple[str, str, str, np.dtype]]:
+    """(table, column, zarr path, dtype) of every array in schema order."""
+    out = []
+    for table, cols in TABLES.items():
+        for name, col in cols.items():
+            if col.is_string:
+                out.append((table, name, f"{table}/{name}/data", np.dtype(np.uint8)))
+                out.append((table, name, f"{table}/{name}/offsets", np.dtype(np.int64)))
+            else:
+                out.append((table, name, f"{table}/{name}", np.dtype(col.dtype)))
+    return out
+
+
+def _chunk_for(table: str, path: str) -> int:
+    # string bytes are ~10x longer than their rows; keep their chunks proportionally larger
+    base = CHUNK_ELEMENTS[table]
+    return base * 16 if path.endswith("/data") else base
+
+
+# lz4 with byte shuffle: ~2.7x on trajectories, 2 GB/s to compress and 4 GB/s to decode, where
+# zstd-3 gains 7 % in size but is 10x slower to write and 3x slower to read (measured on AV2 columns).
+BLOSC = {"cname": "lz4", "clevel": 5, "shuffle": "shuffle"}
+
+
+def _encode_shard(block: np.ndarray, chunk: int, per_shard: int) -> bytes:
+    """One zarr v3 `sharding_indexed` shard: blosc chunks, then the (offset, nbytes) index and its crc32c.
+
+    Written here rather than through zarr-python, whose per-call machinery costs ~15x the compression
+    itself; a test reads every store back through zarr's own API to prove the bytes are standard.
+    """
+    import google_crc32c
+
+    index = np.full((per_shard, 2), _MISSING, dtype="<u8")
+    pieces: list[bytes] = []
+    offset = 0
+    for k in range(per_shard):
+        part = block[k * chunk : (k + 1) * chunk]
+        if len(part) == 0:
+            break
+        if len(part) < chunk:  # edge chunks are stored at full shape, padded with the fill value
+            part = np.concatenate([part, np.zeros(chunk - len(part), dtype=block.dtype)])
+        raw = np.ascontiguousarray(part).astype(part.dtype.newbyteorder("<"), copy=False)
+        enc = blosc.compress(raw, BLOSC["cname"].encode(), BLOSC["clevel"], blosc.SHUFFLE)
+        index[k] = (offset, len(enc))
+        pieces.append(enc)
+        offset += len(enc)
+    index_bytes = index.tobytes()
+    crc = np.array([google_crc32c.value(index_bytes)], dtype="<u4").tobytes()
+    return b"".join(pieces) + index_bytes + crc
+
+
+class _ShardWriter:
+    """Writes consecutive shard-aligned blocks of one array as shard files."""
+
+    def __init__(self, shard_dir: Path, chunk: int, step: int) -> None:
+        self.dir, self.chunk, self.step = shard_dir, chunk, step
+        self.written = 0
+        shard_dir.mkdir(parents=True, exist_ok=True)
+
+    def write(self, block: np.ndarray) -> None:
+        for start in range(0, len(block), self.step):
+            data = _encode_shard(block[start : start + self.step], self.chunk, CHUNKS_PER_SHARD)
+            (self.dir / str((self.written + start) // self.step)).write_bytes(data)
+        self.written += len(block)
+
+
+def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any]) -> str:
+    import zarr
+    from zarr.codecs import BloscCodec
+
+    hasher = hashlib.blake2b(digest_size=16)
+    root = zarr.open_group(str(target), mode="w", zarr_format=3)
+    lengths: dict[str, int] = {}
+    opened = [np.load(p, allow_pickle=False) for p in parts]
+    try:
+        for table, _name, path, dtype in _array_names():
+            is_offsets = path.endswith("/offsets")
+            chunk = _chunk_for(table, path)
+            step = chunk * CHUNKS_PER_SHARD
+            out = _ShardWriter(target / path / "c", chunk, step)
+            hasher.update(path.encode())
+            buffer: list[np.ndarray] = []
+            buffered = 0
+            shift = 0
+            for k, z in enumerate(opened):
+                a = z[path]
+                if is_offsets:
+                    # parts store 0-based offsets with n+1 entries: chain them into one
+                    a = a if k == 0 else a[1:] + shift
+                    if len(a):
+                        shift = int(a[-1])
+                a = np.ascontiguousarray(a.astype(dtype, copy=False))
+                hasher.update(a.tobytes())
+                buffer.append(a)
+                buffered += len(a)
+                if buffered >= step:
+                    joined = np.concatenate(buffer)
+                    cut = (len(joined) // step) * step
+                    out.write(joined[:cut])
+                    buffer, buffered = [joined[cut:]], len(joined) - cut
+            if is_offsets and out.written == 0 and buffered == 0:
+                buffer, buffered = [np.zeros(1, dtype=np.int64)], 1
+                hasher.update(buffer[0].tobytes())
+            if buffered:
+                out.write(np.concatenate(buffer))
+            written = out.written
+            root.create_array(
+                path,
+                shape=(written,),
+                dtype=dtype,
+                chunks=(chunk,),
+                shards=(step,),
+                compressors=[BloscCodec(cname=BLOSC["cname"], clevel=BLOSC["clevel"], shuffle=BLOSC["shuffle"])],
+                fill_value=0,
+            )
+            if not path.endswith("/data"):
+                lengths[table] = written - 1 if is_offsets else written
+    finally:
+        for z in opened:
+            z.close()
+    final_attrs = json.loads(json.dumps(attrs))
+    final_attrs["counts"] = {t: lengths.get(t, 0) for t in TABLES}
+    lineage = dict(final_attrs.get("lineage") or {})
+    lineage.pop("content_hash", None)
+    final_attrs["lineage"] = lineage
+    hasher.update(json.dumps(final_attrs, sort_keys=True).encode())
+    content_hash = hasher.hexdigest()
+    final_attrs["lineage"]["content_hash"] = content_hash
+    root.attrs.update(final_attrs)
+    return content_hash
+
+
+# ------------------------------------------------------------------------------------------------
+# Reading
+
+
+_MISSING = np.iinfo(np.uint64).max
+
+
+class ChunkReader:
+    """Rows of one zarr v3 1-D array, decoding sharded blosc chunks directly with an LRU cache."""
+
+    def __init__(self, array_dir: Path, cache: ChunkCache) -> None:
+        meta = json.loads((array_dir / "zarr.json").read_text())
+        self.dir = array_dir
+        self.length = int(meta["shape"][0])
+        self.dtype = _zarr_dtype(meta["data_type"])
+        codecs = meta["codecs"]
+        if len(codecs) != 1 or codecs[0]["name"] != "sharding_indexed":
+            raise StoreError(f"{array_dir}: unsupported codec layout {codecs}")
+        conf = codecs[0]["configuration"]
+        self.chunk = int(conf["chunk_shape"][0])
+        self.shard = int(meta["chunk_grid"]["configuration"]["chunk_shape"][0])
+        self.per_shard = self.shard // self.chunk
+        inner = conf["codecs"]
+        if inner[0]["name"] != "bytes" or conf.get("index_location", "end") != "end":
+            raise StoreError(f"{array_dir}: unsupported inner codecs {inner}")
+        self.compressed = any(c["name"] == "blosc" for c in inner)
+        self.fill = meta.get("fill_value", 0)
+        self.cache = cache
+        self._indexes: dict[int, np.ndarray] = {}
+        sep = meta.get("chunk_key_encoding", {}).get("configuration", {}).get("separator", "/")
+        prefix = os.path.join(str(array_dir), "c") + ("/" if sep == "/" else ".")
+        self._key = lambda i: prefix + str(i)
+        self._fds: dict[int, int] = {}
+
+    def _fd(self, shard: int) -> int | None:
+        fd = self._fds.get(shard)
+        if fd is None:
+            try:
+                fd = os.open(self._key(shard), os.O_RDONLY)
+            except FileNotFoundError:
+                return None
+            self._fds[shard] = fd
+        return fd
+
+    def close(self) -> None:
+        for fd in self._fds.values():
+            os.close(fd)
+        self._fds = {}
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def _shard_index(self, shard: int) -> np.ndarray | None:
+        idx = self._indexes.get(shard)
+        if idx is None:
+            fd = self._fd(shard)
+            if fd is None:
+                return None
+            size = self.per_shard * 16 + 4  # (offset, nbytes) uint64 pairs + crc32c
+            end = os.fstat(fd).st_size
+            if end < size:
+                raise StoreError(f"{self._key(shard)}: shard file is truncated")
+            raw = os.pread(fd, size, end - size)
+            idx = np.frombuffer(raw[:-4], dtype="<u8").reshape(self.per_shard, 2)
+            self._indexes[shard] = idx
+        return idx
+
+    def _chunk(self, k: int) -> np.ndarray:
+        key = (id(self), k)
+        hit = self.cache.get(key)
+        if hit is not None:
+            return hit
+        shard, within = divmod(k, self.per_shard)
+        idx = self._shard_index(shard)
+        if idx is None or idx[within, 0] == _MISSING:
+            out = np.full(self.chunk, self.fill, dtype=self.dtype)
+        else:
+            offset, nbytes = int(idx[within, 0]), int(idx[within, 1])
+            raw = os.pread(self._fds[shard], nbytes, offset)
+            if len(raw) != nbytes:
+                raise StoreError(f"{self._key(shard)}: shard file is truncated")
+            if self.compressed:
+                raw = blosc.decompress(raw)
+            out = np.frombuffer(raw, dtype=self.dtype)
+        self.cache.put(key, out)
+        return out
+
+    def read(self, start: int, stop: int) -> np.ndarray:
+        if start < 0 or stop > self.length or start > stop:
+            raise StoreError(f"{self.dir}: rows {start}:{stop} outside the array of {self.length} rows")
+        if start == stop:
+            return np.empty(0, dtype=self.dtype)
+        first, last = start // self.chunk, (stop - 1) // self.chunk
+        if first == last:
+            base = first * self.chunk
+            return self._chunk(first)[start - base : stop - base]
+        pieces = [self._chunk(k) for k in range(first, last + 1)]
+        joined = np.concatenate(pieces)
+        base = first * self.chunk
+        return joined[start - base : stop - base]
+
+    def take(self, rows: np.ndarray) -> np.ndarray:
+        """Rows at arbitrary indices (sorted or not), chunk by chunk."""
+        rows = np.asarray(rows, dtype=np.int64)
+        out = np.empty(len(rows), dtype=self.dtype)
+        if len(rows) == 0:
+            return out
+        if rows.min() < 0 or rows.max() >= self.length:
+            raise StoreError(f"{self.dir}: row index outside the array of {self.length} rows")
+        chunks = rows // self.chunk
+        for k in np.unique(chunks):
+            sel = chunks == k
+            out[sel] = self._chunk(int(k))[rows[sel] - k * self.chunk]
+        return out
+
+
+class ZarrReader:
+    """Fallback for remote stores: zarr-python's own API."""
+
+    def __init__(self, array) -> None:
+        self.array = array
+        self.length = int(array.shape[0])
+        self.dtype = array.dtype
+
+    def read(self, start: int, stop: int) -> np.ndarray:
+        if start < 0 or stop > self.length or start > stop:
+            raise StoreError(f"rows {start}:{stop} outside the array of {self.length} rows")
+        return np.asarray(self.array[start:stop])
+
+    def take(self, rows: np.ndarray) -> np.ndarray:
+        return np.asarray(self.array.get_coordinate_selection(np.asarray(rows, dtype=np.int64)))
+
+
+def _zarr_dtype(name: str) -> np.dtype:
+    return np.dtype({"bool": "bool"}.get(name, name))
+
+
+class ChunkCache:
+    """LRU of decoded chunks, bounded in bytes (shared by all columns of a store)."""
+
+    def __init__(self, max_bytes: int = 256 << 20) -> None:
+        self.max_bytes = max_bytes
+        self.bytes = 0
+        self._items: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
+
+    def get(self, key):
+        item = self._items.get(key)
+        if item is not None:
+            self._items.move_to_end(key)
+        return item
+
+    def put(self, key, value: np.ndarray) -> None:
+        self._items[key] = value
+        self.bytes += value.nbytes
+        while self.bytes > self.max_bytes and len(self._items) > 1:
+            _, old = self._items.popitem(last=False)
+            self.bytes -= old.nbytes
+
+
+class ScenarioStore:
+    """A schema-v1 store opened for reading. Scenes by index, tables as Arrow / polars."""
+
+    def __init__(self, path: str | os.PathLike, cache_bytes: int = 256 << 20) -> None:
+        self.path = str(path) if is_url(path) else str(Path(path).absolute())
+        self._cache = ChunkCache(cache_bytes)
+        self._readers: dict[str, Any] = {}
+        self._num_rows: dict[str, int] = {}
+        self._pid = os.getpid()
+        self._open()
+
+    def _open(self) -> None:
+        import zarr
+
+        where = self.path
+        if not is_url(where) and not (Path(where) / "zarr.json").exists():
+            raise StoreError(f"{where}: no scenario store here (missing zarr.json)")
+        try:
+            self._group = zarr.open_group(where, mode="r", zarr_format=3)
+            attrs = dict(self._group.attrs)
+        except Exception as err:  # zarr raises many kinds for a damaged store
+            raise StoreError(f"{where}: cannot open the store: {err}") from err
+        check_schema_version(attrs, where)
+        self.attrs: dict[str, Any] = attrs
+        self._local = not is_url(where)
+        self.scene_table = self._read_table_full("scenes")
+        self._check_ranges()
+
+    def _reader(self, path: str):
+        if os.getpid() != self._pid:  # forked into a DataLoader worker: own file handles and cache
+            self._pid = os.getpid()
+            self._readers = {}
+            self._cache = ChunkCache(self._cache.max_bytes)
+        r = self._readers.get(path)
+        if r is None:
+            try:
+                if self._local:
+                    r = ChunkReader(Path(self.path) / path, self._cache)
+                else:
+                    r = ZarrReader(self._group[path])
+            except (OSError, KeyError, ValueError) as err:
+                raise StoreError(f"{self.path}: array {path} is missing or unreadable: {err}") from err
+            self._readers[path] = r
+        return r
+
+    def num_rows(self, table: str) -> int:
+        n = self._num_rows.get(table)
+        if n is None:
+            n = self._num_rows[table] = self._count_rows(table)
+        return n
+
+    def _count_rows(self, table: str) -> int:
+        first_name, first = next(iter(TABLES[table].items()))
+        if first.is_string:
+            return self._reader(f"{table}/{first_name}/offsets").length - 1
+        return self._reader(f"{table}/{first_name}").length
+
+    def _check_ranges(self) -> None:
+        """Refuse a store whose ranges point outside its tables before anything is allocated for them."""
+        from emp_data.columnar import REFERENCES
+
+        counts = {t: self.num_rows(t) for t in ("agents", "timestamps", "lanes", "polygons")}
+        s = self.scene_table
+        count_col = {"agent_start": "agent_count", "lane_start": "lane_count", "polygon_start": "polygon_count"}
+        for (table, col), target in REFERENCES.items():
+            if table != "scenes":
+                continue
+            start = s[col].astype(np.int64)
+            n = s[count_col[col]].astype(np.int64) if col in count_col else s["num_steps"].astype(np.int64)
+            bad = (start < 0) | (n < 0) | (start + n > counts[target])
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                raise StoreError(
+                    f"{self.path}: scene {i} ({s['scene_id'][i]}) claims {target} rows "
+                    f"{int(start[i])}..{int(start[i] + n[i])} but the table has {counts[target]}"
+                )
+
+    def __len__(self) -> int:
+        return len(self.scene_table["scene_id"])
+
+    def __repr__(self) -> str:
+        return f"ScenarioStore({self.path!r}, scenes={len(self)})"
+
+    # --- columns ------------------------------------------------------------------------------
+    def column(self, table: str, column: str, start: int | None = None, stop: int | None = None) -> np.ndarray:
+        col = TABLES[table][column]
+        n = self.num_rows(table)
+        start = 0 if start is None else start
+        stop = n if stop is None else stop
+        if col.is_string:
+            offsets = self._reader(f"{table}/{column}/offsets").read(start, stop + 1)
+            data = self._reader(f"{table}/{column}/data").read(int(offsets[0]), int(offsets[-1]))
+            return decode_strings(data, offsets)
+        return self._reader(f"{table}/{column}").read(start, stop)
+
+    def arrow_column(self, table: str, column: str, start: int | None = None, stop: int | None = None):
+        col = TABLES[table][column]
+        n = self.num_rows(table)
+        start = 0 if start is None else start
+        stop = n if stop is None else stop
+        if col.is_string:
+            offsets = self._reader(f"{table}/{column}/offsets").read(start, stop + 1)
+            data = self._reader(f"{table}/{column}/data").read(int(offsets[0]), int(offsets[-1]))
+            return strings_to_arrow(data, offsets)
+        return pa.array(self._reader(f"{table}/{column}").read(start, stop))
+
+    def _read_table_full(self, table: str) -> Columns:
+        return {name: self.column(table, name) for name in TABLES[table]}
+
+    def table(
+        self, name: str, columns: Sequence[str] | None = None, start: int | None = None, stop: int | None = None
+    ) -> pa.Table:
+        cols = list(columns) if columns is not None else list(TABLES[name])
+        return pa.table({c: self.arrow_column(name, c, start, stop) for c in cols})
+
+    def iter_record_batches(
+        self, name: str, columns: Sequence[str] | None = None, rows_per_batch: int = 1 << 20
+    ) -> Iterator[pa.RecordBatch]:
+        """A table in chunks, so a consumer (duckdb) never needs it whole in memory."""
+        n = self.num_rows(name)
+        for start in range(0, max(n, 1), rows_per_batch):
+            t = self.table(name, columns, start, min(start + rows_per_batch, n))
+            yield from t.to_batches()
+
+    def polars(self, name: str, columns: Sequence[str] | None = None) -> pl.DataFrame:
+        return pl.from_arrow(self.table(name, columns))
+
+    # --- scenes -------------------------------------------------------------------------------
+    def __getitem__(self, i: int) -> Scene:
+        n = len(self)
+        if i < 0:
+            i += n
+        if not 0 <= i < n:
+            raise IndexError(f"scene {i} out of range for a store of {n} scenes")
+        return self._read_scene(int(i))
+
+    def scenes(self, indices: Sequence[int]) -> list[Scene]:
+        maps: dict[tuple[int, int], MapData] = {}
+        return [self._read_scene(int(i), maps) for i in indices]
+
+    def iter_scenes(self, batch_size: int = 256) -> Iterator[Scene]:
+        maps: dict[tuple[int, int], MapData] = {}
+        for start in range(0, len(self), batch_size):
+            for i in range(start, min(start + batch_size, len(self))):
+                yield self._read_scene(i, maps)
+            if len(maps) > 64:
+                maps.clear()
+
+    def _rows(self, table: str, start: int, stop: int) -> Columns:
+        return {name: self.column(table, name, start, stop) for name in TABLES[table]}
+
+    def _read_scene(self, i: int, maps: dict | None = None) -> Scene:
+        s = self.scene_table
+        a0, na = int(s["agent_start"][i]), int(s["agent_count"][i])
+        agents = self._rows("agents", a0, a0 + na)
+        starts = agents["state_start"].astype(np.int64)
+        counts = agents["step_count"].astype(np.int64)
+        s0 = int(starts[0]) if na else 0
+        s1 = int(starts[-1] + counts[-1]) if na else 0
+        n_states = self.num_rows("states")
+        if na and (s0 < 0 or s1 > n_states or (np.diff(starts) != counts[:-1]).any()):
+            raise StoreError(f"{self.path}: scene {i} has agent state ranges that are not contiguous/in range")
+        states = self._rows("states", s0, s1)
+        agents["state_start"] = starts - s0
+        t0, nt = int(s["step_start"][i]), int(s["num_steps"][i])
+        timestamps = self.column("timestamps", "timestamp_ns", t0, t0 + nt)
+        map_key = (int(s["lane_start"][i]), int(s["polygon_start"][i]))
+        m = maps.get(map_key) if maps is not None else None
+        if m is None:
+            m = self._read_map(i)
+            if maps is not None:
+                maps[map_key] = m
+        return Scene(
+            scene_id=str(s["scene_id"][i]),
+            num_steps=nt,
+            hz=float(s["hz"][i]),
+            agents=agents,
+            states=states,
+            timestamps_ns=timestamps,
+            map=m,
+            log_id=str(s["log_id"][i]),
+            city=str(s["city"][i]),
+            split=str(s["split"][i]),
+            current_step=int(s["current_step"][i]),
+            focal_agent=int(s["focal_agent"][i]),
+            has_future=bool(s["has_future"][i]),
+            origin=(float(s["origin_x"][i]), float(s["origin_y"][i]), float(s["origin_heading"][i])),
+        )
+
+    def _read_map(self, i: int) -> MapData:
+        s = self.scene_table
+        l0, nl = int(s["lane_start"][i]), int(s["lane_count"][i])
+        p0, npoly = int(s["polygon_start"][i]), int(s["polygon_count"][i])
+        lanes = self._rows("lanes", l0, l0 + nl)
+        polygons = self._rows("polygons", p0, p0 + npoly)
+        base = {"lanes": l0, "polygons": p0}
+        tables: dict[str, Columns] = {"lanes": lanes, "polygons": polygons}
+        lane_polylines = ("centerline", "left", "right")
+        base["lane_points"], tables["lane_points"] = self._span(lanes, lane_polylines, "lane_points")
+        base["lane_links"], tables["lane_links"] = self._span(lanes, ("link",), "lane_links")
+        base["polygon_points"], tables["polygon_points"] = self._span(polygons, ("point",), "polygon_points")
+        for t in MAP_TABLES:
+            base.setdefault(t, 0)
+        return build_map(tables, base)
+
+    def _span(self, rows: Columns, prefixes: tuple[str, ...], table: str) -> tuple[int, Columns]:
+        """The contiguous block of `table` that the rows' (prefix_start, prefix_count) ranges cover."""
+        starts = np.concatenate([rows[f"{p}_start"].astype(np.int64) for p in prefixes])
+        ends = starts + np.concatenate([rows[f"{p}_count"].astype(np.int64) for p in prefixes])
+        nonempty = ends > starts
+        if not nonempty.any():
+            return 0, {name: self.column(table, name, 0, 0) for name in TABLES[table]}
+        lo, hi = int(starts[nonempty].min()), int(ends[nonempty].max())
+        if hi - lo > 4 * int((ends - starts).sum()) + 1024:
+            # Ranges far apart (a hand-edited store): gather exactly the rows needed
+            rows_needed = gather_ranges(starts[nonempty], (ends - starts)[nonempty])
+            raise StoreError(f"{self.path}: map rows of {table} are scattered ({len(rows_needed)} rows)")
+        return lo, {name: self.column(table, name, lo, hi) for name in TABLES[table]}
+
+    # --- info ---------------------------------------------------------------------------------
+    def size_on_disk(self) -> int:
+        if is_url(self.path):
+            return -1
+        return sum(f.stat().st_size for f in Path(self.path).rglob("*") if f.is_file())
+
+    def code_table(self, name: str) -> dict[str, int]:
+        return dict(self.attrs.get("code_tables", {}).get(name, {}))
+
+
+def open_store(path_or_name: str | os.PathLike) -> ScenarioStore:
+    """Open a store by path, fsspec URL, or registered dataset name (several shards read as one)."""
+    from emp_data.registry import resolve_paths
+
+    paths = resolve_paths(str(path_or_name))
+    if len(paths) == 1:
+        return ScenarioStore(paths[0])
+    from emp_data.multistore import MultiStore
+
+    return MultiStore([ScenarioStore(p) for p in paths])
+
+
+__all__ = ["StoreWriter", "ScenarioStore", "open_store", "default_attrs"]
