@@ -37,6 +37,7 @@ MAP_PROPERTY_KEYS = (
     "predecessors",
     "left_neighbours",
     "right_neighbours",
+    "neighbours",
     "is_intersection",
 )
 
@@ -129,6 +130,7 @@ class MapMapping:
     predecessors: str | None = None
     left_neighbours: str | None = None
     right_neighbours: str | None = None
+    neighbours: str | None = None  # neighbours without a side: left / right found from the geometry
     is_intersection: str | None = None
     coordinates: str | None = None  # None: like the tracks (lonlat when they are lat/lon)
 

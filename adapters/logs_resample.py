@@ -165,25 +165,37 @@ def heading_from_motion(
 
 
 def row_motion(rows: TrackRows, brk: np.ndarray, min_speed: float) -> tuple[np.ndarray, ...]:
-    """(heading, vx, vy) at each input row, from the source or derived from motion."""
+    """(heading, vx, vy) at each input row: from the source where it has them (rows where a source
+    column is NaN fall back too), else derived from motion."""
     starts, _ = track_bounds(rows.track, rows.n_tracks)
-    derived = None
-    if rows.vx is None or rows.heading is None:
-        if rows.vx is not None:
-            derived = (rows.vx, rows.vy)
-        else:
-            derived = (derivative(rows.t, rows.x, brk), derivative(rows.t, rows.y, brk))
-    if rows.heading is not None:
+
+    def complete(a: np.ndarray | None) -> bool:
+        return a is not None and bool(np.isfinite(a).all())
+
+    motion: tuple[np.ndarray, np.ndarray] | None = None
+    if not (complete(rows.heading) and (complete(rows.vx) or complete(rows.speed))):
+        motion = (derivative(rows.t, rows.x, brk), derivative(rows.t, rows.y, brk))
+        if rows.vx is not None:  # a given velocity is better than finite differences where present
+            motion = (_fill(rows.vx, motion[0]), _fill(rows.vy, motion[1]))
+
+    if complete(rows.heading):
         heading = rows.heading
     else:
-        heading = heading_from_motion(derived[0], derived[1], rows.track, starts, min_speed)
+        derived = heading_from_motion(motion[0], motion[1], rows.track, starts, min_speed)
+        heading = derived if rows.heading is None else _fill(rows.heading, derived)
     if rows.vx is not None:
-        vx, vy = rows.vx, rows.vy
+        vx, vy = (rows.vx, rows.vy) if motion is None else motion
     elif rows.speed is not None:
         vx, vy = rows.speed * np.cos(heading), rows.speed * np.sin(heading)
+        if motion is not None:
+            vx, vy = _fill(vx, motion[0]), _fill(vy, motion[1])
     else:
-        vx, vy = derived
+        vx, vy = motion
     return heading, vx, vy
+
+
+def _fill(a: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    return np.where(np.isfinite(a), a, fallback)
 
 
 def _search(rows: TrackRows, starts: np.ndarray, span: np.ndarray, g: np.ndarray, g_track: np.ndarray):

@@ -1,0 +1,79 @@
+"""One fleet log -> one schema-v1 scene (global frame, variable length, no focal agent).
+
+`convert_log` is what a worker process runs: read the log's rows, resample them, build the scene's
+agent and state columns directly in the schema's ragged layout (a dense [agents, steps] array of a long
+log would be mostly empty), and return the scene without its map: the parent attaches the one shared
+MapData object, so the store keeps a single copy of the map.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from adapters.logs_geo import Projection
+from adapters.logs_mapping import Mapping
+from adapters.logs_read import Issues, LogRows, LogTask, load_log
+from adapters.logs_resample import Resampled, resample
+from emp_data.scene import Scene, agent_summaries, as_string_array
+from emp_data.schema import TrackCategory
+
+
+@dataclass
+class LogResult:
+    scene: Scene | None  # None when the log has no usable rows (reported in `issues`)
+    issues: Issues
+    input_rows: int
+    tracks: int
+    files: tuple[str, ...]
+
+
+def scene_from_rows(log: LogRows, res: Resampled, mapping: Mapping) -> Scene:
+    n = log.rows.n_tracks
+    nan = np.full(n, np.nan, dtype=np.float32)
+    agents = {
+        "track_id": as_string_array(log.track_ids),
+        "object_type": log.object_type.astype(np.int8),
+        # an un-windowed log has no focal or scored agents yet; `emp window` assigns them
+        "category": np.full(n, int(TrackCategory.UNSCORED), dtype=np.int8),
+        "first_step": res.first_step,
+        "step_count": res.step_count,
+        "state_start": res.state_start,
+        "length": nan.copy() if log.length is None else log.length,
+        "width": nan.copy() if log.width is None else log.width,
+    }
+    states = {"x": res.x, "y": res.y, "heading": res.heading, "vx": res.vx, "vy": res.vy, "valid": res.valid}
+    agents.update(agent_summaries(agents, states))
+    return Scene(
+        scene_id=log.log_id,
+        num_steps=len(res.timestamps_ns),
+        hz=float(mapping.resample.hz),
+        agents=agents,
+        states=states,
+        timestamps_ns=res.timestamps_ns,
+        log_id=log.log_id,
+        city=mapping.scene.city,
+        split=mapping.scene.split,
+        current_step=-1,
+        focal_agent=-1,
+        has_future=True,
+    )
+
+
+def convert_log(task: LogTask, mapping: Mapping, projection: Projection | None, strict: bool) -> LogResult:
+    """Read, check, resample and build one log's scene (run in a worker process)."""
+    issues = Issues(strict=strict)
+    files = tuple(str(p.file) for p in task.pieces)
+    log = load_log(task, mapping, projection, issues)
+    if log.rows.n_tracks == 0:
+        issues.problem(files[0], f"log {task.log_id!r}: no usable rows; no scene written")
+        return LogResult(None, issues, task.rows, 0, files)
+    rs = mapping.resample
+    res = resample(log.rows, rs.hz, rs.max_gap, rs.heading_min_speed)
+    issues.count("steps invalid inside a track (gaps, jumps)", res.gap_steps)
+    empty = int((res.step_count == 0).sum())
+    if empty:
+        # kept as agents with no states, so the track is visible rather than silently gone
+        issues.count(f"tracks too short for one {rs.hz:g} Hz step (kept with no states)", empty)
+    return LogResult(scene_from_rows(log, res, mapping), issues, task.rows, log.rows.n_tracks, files)
