@@ -17,6 +17,9 @@ SCHEMA_NAME = "emp-scenario"
 SCHEMA_VERSION = "1.0"
 SCHEMA_MAJOR = 1
 
+# Root attributes every store carries (the writer refuses to create a store without them).
+REQUIRED_ATTRS = ("frame", "hz", "history_steps", "future_steps", "source", "lineage")
+
 
 class ObjectType(IntEnum):
     """Canonical object types; the first ten are AV2's, in AV2's order (the published code's codes)."""

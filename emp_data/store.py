@@ -35,6 +35,7 @@ from emp_data.scene import Columns, MapData, Scene, gather_ranges
 from emp_data.schema import (
     CHUNK_ELEMENTS,
     CHUNKS_PER_SHARD,
+    REQUIRED_ATTRS,
     SCHEMA_NAME,
     SCHEMA_VERSION,
     TABLES,
@@ -42,7 +43,6 @@ from emp_data.schema import (
 )
 from emp_data.strings import decode_strings, encode_strings, strings_to_arrow
 
-REQUIRED_ATTRS = ("frame", "hz", "history_steps", "future_steps", "source", "lineage")
 PART_SCENES = 512  # scenes per part file: the unit of resume
 
 
@@ -409,6 +409,19 @@ class ChunkReader:
         prefix = os.path.join(str(array_dir), "c") + ("/" if sep == "/" else ".")
         self._key = lambda i: prefix + str(i)
         self._fds: dict[int, int] = {}
+        self._check_claimed_length()
+
+    def _check_claimed_length(self) -> None:
+        """Refuse metadata that claims more rows than the shard files can hold, before allocating."""
+        if self.length == 0:
+            return
+        shard_dir = self.dir / "c"
+        present = [int(p.name) for p in shard_dir.iterdir() if p.name.isdigit()] if shard_dir.is_dir() else []
+        capacity = (max(present) + 1) * self.shard if present else 0
+        if self.length > capacity:
+            raise StoreError(
+                f"{self.dir}: metadata claims {self.length:,} rows but the data files hold at most {capacity:,}"
+            )
 
     def _fd(self, shard: int) -> int | None:
         fd = self._fds.get(shard)
