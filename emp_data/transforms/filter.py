@@ -1,0 +1,238 @@
+"""Keep the agents and lanes that matter around the focal agent: `emp filter`.
+
+Rules, applied in this order to every scene (each counts what it removed; the focal agent is never
+removed by any rule, since a scenario without its focal agent is meaningless):
+
+1. `types`: agents whose object type is not listed.
+2. `require_current`: agents without a valid state at the current step (the published extractor
+   keeps only tracks observed at step 49).
+3. `radius`: agents whose position at the current step is farther than `radius` metres (L2) from
+   the focal agent's.
+4. `min_history_steps`: agents with fewer valid states than this at steps 0..current_step.
+5. `lane_radius` (lanes and polygons): a lane is kept when ANY of its points (centre line, left or
+   right boundary) lies inside the region around the focal agent's position at the current step.
+   `lane_shape="box"` (default) is the published rule: the square |dx'|, |dy'| <= lane_radius in the
+   focal frame (x' along the focal heading); `"circle"` is the L2 disc. Polygons use the same test.
+6. `max_lane_distance`: agents whose position at the current step is farther than this from every
+   kept lane's centre line (distance to the polyline's segments; the published code measures to 20
+   resampled centre-line points, so it can only be larger by half a sample spacing). Skipped, and
+   counted, for a scene that has no lanes left (a log without a map keeps its agents).
+
+A filtered scene gets its own subset map (links re-resolved; links to removed lanes become dangling,
+target -1, keeping their target_id). When nothing of the map is removed the scene keeps the same
+MapData object, so scenes that shared a map still share it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from emp_data.errors import ConfigError, InputError
+from emp_data.scene import Scene, gather_ranges
+from emp_data.schema import ObjectType
+from emp_data.transforms.select import (
+    lane_point_parts,
+    polygon_point_rows,
+    state_rows_at,
+    subset_map,
+    take_agents,
+)
+
+AGENT_RULES = ("types", "not_observed_at_current", "radius", "min_history", "off_lane")
+LANE_SHAPES = ("box", "circle")
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    radius: float | None = 150.0
+    lane_radius: float | None = 150.0
+    lane_shape: str = "box"
+    types: tuple[int, ...] | None = None
+    min_history_steps: int = 0
+    max_lane_distance: float | None = 5.0
+    require_current: bool = True
+
+    def check(self) -> None:
+        for name in ("radius", "lane_radius", "max_lane_distance"):
+            v = getattr(self, name)
+            if v is not None and not v >= 0:
+                raise ConfigError(f"--{name.replace('_', '-')} must be >= 0, got {v}")
+        if self.lane_shape not in LANE_SHAPES:
+            raise ConfigError(f"--lane-shape must be one of {', '.join(LANE_SHAPES)}, got {self.lane_shape!r}")
+        if self.min_history_steps < 0:
+            raise ConfigError("--min-history-steps must be >= 0")
+
+    def as_dict(self) -> dict:
+        d = asdict(self)
+        if self.types is not None:
+            d["types"] = [ObjectType(t).name.lower() for t in self.types]
+        return d
+
+
+@dataclass
+class FilterReport:
+    scenes: int = 0
+    agents_in: int = 0
+    agents_out: int = 0
+    agents_removed: dict[str, int] = field(default_factory=lambda: dict.fromkeys(AGENT_RULES, 0))
+    lanes_in: int = 0
+    lanes_out: int = 0
+    lanes_removed: int = 0
+    polygons_removed: int = 0
+    off_lane_skipped_no_lanes: int = 0  # scenes where rule 6 could not apply
+
+    def add(self, other: FilterReport) -> None:
+        for k in ("scenes", "agents_in", "agents_out", "lanes_in", "lanes_out", "lanes_removed",
+                  "polygons_removed", "off_lane_skipped_no_lanes"):
+            setattr(self, k, getattr(self, k) + getattr(other, k))
+        for k, v in other.agents_removed.items():
+            self.agents_removed[k] = self.agents_removed.get(k, 0) + v
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def _focal_pose(scene: Scene) -> tuple[float, float, float]:
+    if scene.focal_agent < 0 or scene.current_step < 0:
+        raise InputError(
+            f"scene {scene.scene_id}: no focal agent / current step to filter around; run 'emp window' first"
+        )
+    ok, rows = state_rows_at(scene, scene.current_step)
+    f = scene.focal_agent
+    if not ok[f]:
+        raise InputError(f"scene {scene.scene_id}: the focal agent has no valid state at the current step")
+    r = rows[f]
+    return float(scene.states["x"][r]), float(scene.states["y"][r]), float(scene.states["heading"][r])
+
+
+def lanes_in_region(scene: Scene, cx: float, cy: float, heading: float, radius: float, shape: str) -> np.ndarray:
+    """Mask over the scene's lanes: any point inside the region (see the module docstring)."""
+    m = scene.map
+    rows, owner = lane_point_parts(m)
+    inside = _inside(m.lane_points["x"][rows], m.lane_points["y"][rows], cx, cy, heading, radius, shape)
+    return np.bincount(owner[inside], minlength=m.num_lanes) > 0
+
+
+def polygons_in_region(scene: Scene, cx: float, cy: float, heading: float, radius: float, shape: str) -> np.ndarray:
+    m = scene.map
+    rows, owner = polygon_point_rows(m)
+    inside = _inside(m.polygon_points["x"][rows], m.polygon_points["y"][rows], cx, cy, heading, radius, shape)
+    return np.bincount(owner[inside], minlength=len(m.polygons["polygon_id"])) > 0
+
+
+def _inside(x, y, cx, cy, heading, radius, shape) -> np.ndarray:
+    dx, dy = x - cx, y - cy
+    if shape == "circle":
+        return dx * dx + dy * dy <= radius * radius
+    c, s = np.cos(heading), np.sin(heading)
+    return (np.abs(c * dx + s * dy) <= radius) & (np.abs(-s * dx + c * dy) <= radius)
+
+
+def distance_to_centerlines(scene: Scene, lanes: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+    """Distance from each point to the nearest centre-line segment of the given lanes (inf if none)."""
+    m = scene.map
+    counts = m.lanes["centerline_count"][lanes].astype(np.int64)
+    starts = m.lanes["centerline_start"][lanes].astype(np.int64)
+    rows = gather_ranges(starts, counts)
+    if len(rows) == 0 or len(px) == 0:
+        return np.full(len(px), np.inf)
+    owner = np.repeat(np.arange(len(lanes)), counts)
+    same = owner[1:] == owner[:-1]
+    a = rows[:-1][same]
+    b = rows[1:][same]
+    single = rows[np.isin(owner, np.flatnonzero(counts == 1))]  # one-point lanes: a zero-length segment
+    a = np.concatenate([a, single])
+    b = np.concatenate([b, single])
+    ax, ay = m.lane_points["x"][a], m.lane_points["y"][a]
+    ex, ey = m.lane_points["x"][b] - ax, m.lane_points["y"][b] - ay
+    len2 = ex * ex + ey * ey
+    out = np.full(len(px), np.inf)
+    # Chunk agents so the (agents x segments) matrix stays around 4M entries.
+    step = max(1, 4_000_000 // max(len(a), 1))
+    for i in range(0, len(px), step):
+        qx = px[i : i + step, None] - ax[None, :]
+        qy = py[i : i + step, None] - ay[None, :]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            t = np.where(len2 > 0, (qx * ex + qy * ey) / np.where(len2 > 0, len2, 1.0), 0.0)
+        t = np.clip(t, 0.0, 1.0)
+        d2 = (qx - t * ex) ** 2 + (qy - t * ey) ** 2
+        out[i : i + step] = np.sqrt(d2.min(axis=1))
+    return out
+
+
+def filter_scene(scene: Scene, config: FilterConfig, report: FilterReport | None = None) -> Scene:
+    """The scene with only the agents, lanes and polygons the rules keep (see the module docstring)."""
+    config.check()
+    report = report if report is not None else FilterReport()
+    cx, cy, ch = _focal_pose(scene)
+    n = scene.num_agents
+    focal = scene.focal_agent
+    keep = np.ones(n, dtype=bool)
+    removed = dict.fromkeys(AGENT_RULES, 0)
+
+    def apply(rule: str, ok: np.ndarray) -> None:
+        ok = ok.copy()
+        ok[focal] = True
+        removed[rule] += int((keep & ~ok).sum())
+        keep[:] &= ok
+
+    if config.types is not None:
+        apply("types", np.isin(scene.agents["object_type"], np.asarray(config.types, dtype=np.int8)))
+    at_current, rows = state_rows_at(scene, scene.current_step)
+    if config.require_current:
+        apply("not_observed_at_current", at_current)
+    px = np.full(n, np.nan)
+    py = np.full(n, np.nan)
+    px[at_current] = scene.states["x"][rows[at_current]]
+    py[at_current] = scene.states["y"][rows[at_current]]
+    if config.radius is not None:
+        # agents unseen at the current step have no distance: this rule leaves them to rule 2
+        d2 = (px - cx) ** 2 + (py - cy) ** 2
+        apply("radius", ~(d2 > config.radius**2))
+    if config.min_history_steps > 0:
+        apply("min_history", _history_valid_steps(scene) >= config.min_history_steps)
+
+    m = scene.map
+    lane_keep = np.ones(m.num_lanes, dtype=bool)
+    poly_keep = np.ones(len(m.polygons["polygon_id"]), dtype=bool)
+    if config.lane_radius is not None:
+        lane_keep = lanes_in_region(scene, cx, cy, ch, config.lane_radius, config.lane_shape)
+        poly_keep = polygons_in_region(scene, cx, cy, ch, config.lane_radius, config.lane_shape)
+    kept_lanes = np.flatnonzero(lane_keep)
+    if config.max_lane_distance is not None:
+        if len(kept_lanes) == 0:
+            report.off_lane_skipped_no_lanes += 1
+        else:
+            cand = np.flatnonzero(keep & at_current)
+            d = distance_to_centerlines(scene, kept_lanes, px[cand], py[cand])
+            ok = np.ones(n, dtype=bool)
+            ok[cand] = d <= config.max_lane_distance
+            apply("off_lane", ok)
+
+    new_map = m
+    if not (lane_keep.all() and poly_keep.all()):
+        new_map = subset_map(m, kept_lanes, np.flatnonzero(poly_keep))
+    out = take_agents(scene, np.flatnonzero(keep), map=new_map)
+
+    report.scenes += 1
+    report.agents_in += n
+    report.agents_out += out.num_agents
+    for k, v in removed.items():
+        report.agents_removed[k] += v
+    report.lanes_in += m.num_lanes
+    report.lanes_out += len(kept_lanes)
+    report.lanes_removed += m.num_lanes - len(kept_lanes)
+    report.polygons_removed += int((~poly_keep).sum())
+    return out
+
+
+def _history_valid_steps(scene: Scene) -> np.ndarray:
+    """Valid states of each agent at steps 0..current_step."""
+    first = scene.agents["first_step"].astype(np.int64)
+    count = scene.agents["step_count"].astype(np.int64)
+    start = scene.agents["state_start"].astype(np.int64)
+    upto = np.clip(scene.current_step - first + 1, 0, count)  # rows at or before the current step
+    csum = np.concatenate([[0], np.cumsum(scene.states["valid"], dtype=np.int64)])
+    return csum[start + upto] - csum[start]
