@@ -28,9 +28,7 @@ class Projection:
 
     @staticmethod
     def local(lat: float, lon: float) -> Projection:
-        crs = (
-            f"+proj=tmerc +lat_0={lat:.7f} +lon_0={lon:.7f} +k=1 +x_0=0 +y_0=0 +ellps=WGS84 +units=m +no_defs"
-        )
+        crs = f"+proj=tmerc +lat_0={lat:.7f} +lon_0={lon:.7f} +k=1 +x_0=0 +y_0=0 +ellps=WGS84 +units=m +no_defs"
         return Projection(crs, lat, lon)
 
     @staticmethod
@@ -40,9 +38,7 @@ class Projection:
             try:
                 crs = CRS.from_user_input(cfg.crs)
             except CRSError as err:
-                raise ConfigError(
-                    f"{where}: [projection] crs {cfg.crs!r} is not a CRS pyproj knows ({err})"
-                ) from err
+                raise ConfigError(f"{where}: [projection] crs {cfg.crs!r} is not a CRS pyproj knows ({err})") from err
             units = {ax.unit_name for ax in crs.axis_info}
             if not crs.is_projected or not units <= {"metre", "meter"}:
                 raise ConfigError(f"{where}: [projection] crs {cfg.crs!r} must be a projected CRS in metres")

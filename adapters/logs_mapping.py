@@ -228,8 +228,7 @@ class _Section:
         if self.data:
             key = next(iter(self.data))
             raise ConfigError(
-                f"{self.where(key)}: unknown key; known keys: {', '.join(self.known)}"
-                + _did_you_mean(key, self.known)
+                f"{self.where(key)}: unknown key; known keys: {', '.join(self.known)}" + _did_you_mean(key, self.known)
             )
 
 
@@ -302,9 +301,7 @@ def _tracks(path: str, data: Any) -> TracksMapping:
     sec = _Section(path, "tracks", data)
     log_id = sec.take("log_id", (str,))
     track_id = sec.take("track_id", (str,))
-    ts = _column_spec(
-        sec, "timestamp", TIME_UNITS, "s", extra=[("format", lambda s: s.take("format", (str,)))]
-    )
+    ts = _column_spec(sec, "timestamp", TIME_UNITS, "s", extra=[("format", lambda s: s.take("format", (str,)))])
     lengths = list(METRES_PER_UNIT)
     specs = {k: _column_spec(sec, k, lengths, "m") for k in ("x", "y", "z", "length", "width")}
     lat = sec.take("lat", (str,))
@@ -333,9 +330,7 @@ def _tracks(path: str, data: Any) -> TracksMapping:
     if has_ll and (lat is None or lon is None):
         raise ConfigError(f"{path}: [tracks] lat and lon must both be given")
     if not has_xy and not has_ll:
-        raise ConfigError(
-            f"{path}: [tracks] positions are required: x and y (metres) or lat and lon (degrees)"
-        )
+        raise ConfigError(f"{path}: [tracks] positions are required: x and y (metres) or lat and lon (degrees)")
     if (speeds["vx"] is None) != (speeds["vy"] is None):
         raise ConfigError(f"{path}: [tracks] vx and vy must both be given")
     if speeds["speed"] is not None and speeds["vx"] is not None:
@@ -439,8 +434,7 @@ def parse_mapping(data: dict[str, Any], path: str = "<mapping>") -> Mapping:
     for key in data:
         if key not in SECTIONS:
             raise ConfigError(
-                f"{path}: unknown section [{key}]; known sections: {', '.join(SECTIONS)}"
-                + _did_you_mean(key, SECTIONS)
+                f"{path}: unknown section [{key}]; known sections: {', '.join(SECTIONS)}" + _did_you_mean(key, SECTIONS)
             )
     if "tracks" not in data:
         raise ConfigError(f"{path}: a [tracks] section is required")

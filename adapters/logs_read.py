@@ -180,9 +180,7 @@ def plan_logs(files: list[Path], mapping: Mapping, issues: Issues) -> tuple[list
             groups = list(df.iter_rows())
         for log, lo, hi, n in groups:
             if log is None:
-                issues.problem(
-                    path, f"{n} rows (first: row {lo}) have no log id in column {tm.log_id!r}; dropped"
-                )
+                issues.problem(path, f"{n} rows (first: row {lo}) have no log id in column {tm.log_id!r}; dropped")
                 issues.count("rows dropped: no log id", n)
                 continue
             piece = Piece(path, int(lo), int(n)) if hi - lo + 1 == n else Piece(path, 0, -1)
@@ -306,9 +304,7 @@ class LogRows:
     input_rows: int
 
 
-def _drop_bad(
-    df: pl.DataFrame, mask: pl.Expr, file: Path, what: str, issues: Issues, key: str
-) -> pl.DataFrame:
+def _drop_bad(df: pl.DataFrame, mask: pl.Expr, file: Path, what: str, issues: Issues, key: str) -> pl.DataFrame:
     bad = df.select(mask.alias("m"))["m"].fill_null(True)
     n = int(bad.sum())
     if n == 0:
@@ -319,7 +315,7 @@ def _drop_bad(
     return df.filter(~bad)
 
 
-def _check_rows(df: pl.DataFrame, file: Path, mapping: Mapping, issues: Issues) -> pl.DataFrame:
+def check_rows(df: pl.DataFrame, file: Path, mapping: Mapping, issues: Issues) -> pl.DataFrame:
     tm = mapping.tracks
     ts = tm.timestamp
     null_t = df["t"].is_null()
@@ -368,7 +364,7 @@ def _check_rows(df: pl.DataFrame, file: Path, mapping: Mapping, issues: Issues) 
     return df
 
 
-def _label_codes(labels: pl.Series, table: ValueTable | None, issues: Issues) -> np.ndarray:
+def label_codes(labels: pl.Series, table: ValueTable | None, issues: Issues) -> np.ndarray:
     """ObjectType code per row: the mapping's value table, then canonical names, else the default;
     every label that falls to the default is counted."""
     if table is None:
@@ -390,9 +386,7 @@ def _label_codes(labels: pl.Series, table: ValueTable | None, issues: Issues) ->
     for u, n in vc.iter_rows():
         key = None if u is None else u.strip().lower()
         if key not in lookup and key not in canonical:
-            issues.count(
-                f"rows with unmapped type label {'<missing>' if u is None else repr(u)} -> {table.default}", n
-            )
+            issues.count(f"rows with unmapped type label {'<missing>' if u is None else repr(u)} -> {table.default}", n)
     codes = labels.replace_strict(
         {k: v for k, v in code_of.items() if k is not None}, default=default, return_dtype=pl.Int8
     )
@@ -412,7 +406,7 @@ def load_log(task: LogTask, mapping: Mapping, projection: Projection | None, iss
     file_of_piece = [p.file for p in task.pieces]
     checked = []
     for df, file in zip(frames, file_of_piece, strict=True):
-        df = _check_rows(df, file, mapping, issues)
+        df = check_rows(df, file, mapping, issues)
         checked.append(df.with_columns(pl.lit(len(checked), dtype=pl.Int32).alias("__piece")))
     df = pl.concat(checked) if len(checked) > 1 else checked[0]
     del frames, checked
@@ -466,7 +460,7 @@ def load_log(task: LogTask, mapping: Mapping, projection: Projection | None, iss
             if missing.any():
                 issues.count(f"rows with no {name} (derived from motion)", int(missing.sum()))
 
-    codes = _label_codes(df["label"], tm.object_type, issues) if "label" in df.columns else None
+    codes = label_codes(df["label"], tm.object_type, issues) if "label" in df.columns else None
     if codes is None:
         object_type = np.full(n_tracks, int(ObjectType.UNKNOWN), dtype=np.int8)
     else:

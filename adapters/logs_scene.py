@@ -22,6 +22,7 @@ from emp_data.schema import TrackCategory
 
 @dataclass
 class LogResult:
+    log_id: str
     scene: Scene | None  # None when the log has no usable rows (reported in `issues`)
     issues: Issues
     input_rows: int
@@ -68,7 +69,7 @@ def convert_log(task: LogTask, mapping: Mapping, projection: Projection | None, 
     log = load_log(task, mapping, projection, issues)
     if log.rows.n_tracks == 0:
         issues.problem(files[0], f"log {task.log_id!r}: no usable rows; no scene written")
-        return LogResult(None, issues, task.rows, 0, files)
+        return LogResult(task.log_id, None, issues, task.rows, 0, files)
     rs = mapping.resample
     res = resample(log.rows, rs.hz, rs.max_gap, rs.heading_min_speed)
     issues.count("steps invalid inside a track (gaps, jumps)", res.gap_steps)
@@ -76,4 +77,4 @@ def convert_log(task: LogTask, mapping: Mapping, projection: Projection | None, 
     if empty:
         # kept as agents with no states, so the track is visible rather than silently gone
         issues.count(f"tracks too short for one {rs.hz:g} Hz step (kept with no states)", empty)
-    return LogResult(scene_from_rows(log, res, mapping), issues, task.rows, log.rows.n_tracks, files)
+    return LogResult(task.log_id, scene_from_rows(log, res, mapping), issues, task.rows, log.rows.n_tracks, files)

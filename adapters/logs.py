@@ -1,0 +1,202 @@
+"""`emp import logs`: the user's fleet logs, in their own columns and units, into a scenario store.
+
+Pipeline: parse the mapping (logs_mapping) -> find the logs in the files (logs_read.plan_logs) -> read
+the optional lanes GeoJSON once (logs_map) -> convert each log in a worker process (logs_scene:
+read, check, resample, build the scene) -> write the scenes in log order through StoreWriter, all
+sharing one MapData object so the map is stored once. Each log is read on its own (a contiguous row
+range of a Parquet file reads only its row groups), so memory follows the largest log, not the input.
+
+The plug-in entry point (`emp.adapters`: logs = "adapters.logs:ADAPTER") adds `emp import logs`.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from collections import deque
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import typer
+
+from adapters.base import Adapter, ImportReport
+from adapters.logs_geo import Projection
+from adapters.logs_map import load_lanes
+from adapters.logs_mapping import Mapping, load_mapping
+from adapters.logs_read import Issues, LogTask, expand_tracks, plan_logs
+from adapters.logs_scene import LogResult, convert_log
+from emp_data.errors import InputError
+from emp_data.lineage import make_lineage
+from emp_data.scene import MapData
+from emp_data.store import ScenarioStore, StoreWriter
+
+SOURCE = "logs"
+
+
+@dataclass
+class LogsPlan:
+    """Everything decided before the conversion starts (cheap: one pass over the log-id columns)."""
+
+    mapping: Mapping
+    files: list[Path]
+    tasks: list[LogTask]
+    projection: Projection | None
+    issues: Issues
+
+    @property
+    def rows(self) -> int:
+        return sum(t.rows for t in self.tasks)
+
+
+def plan_import(tracks: str, mapping_path: str | Path, strict: bool = False) -> LogsPlan:
+    mapping = load_mapping(mapping_path)
+    files = expand_tracks(str(tracks))
+    issues = Issues(strict=strict)
+    tasks, centre = plan_logs(files, mapping, issues)
+    if not tasks:
+        reasons = "; ".join(f"{f}: {r}" for f, r in issues.problems[:3])
+        raise InputError(f"{tracks}: no logs to import" + (f" ({reasons})" if reasons else ""))
+    projection = None
+    if mapping.tracks.geographic:
+        if centre is None and mapping.projection.origin is None and mapping.projection.crs is None:
+            raise InputError(
+                f"{tracks}: no valid lat/lon values in columns {mapping.tracks.lat!r}/{mapping.tracks.lon!r}"
+            )
+        projection = Projection.from_config(mapping.projection, centre, mapping.path)
+    return LogsPlan(mapping, files, tasks, projection, issues)
+
+
+def store_attrs(plan: LogsPlan, tracks: str, map_path: str | Path | None, strict: bool) -> dict:
+    m = plan.mapping
+    config = {
+        "tracks": str(tracks),
+        "mapping": m.to_dict(),
+        "mapping_file": m.path,
+        "map": None if map_path is None else str(map_path),
+        "strict": strict,
+    }
+    return {
+        "frame": "global",
+        "hz": float(m.resample.hz),
+        "history_steps": None,
+        "future_steps": None,
+        "source": SOURCE,
+        "lineage": make_lineage([str(tracks)], "emp import logs", config),
+        "projection": None if plan.projection is None else plan.projection.to_attrs(),
+        "resample": {"hz": m.resample.hz, "max_gap_s": m.resample.max_gap, "method": "linear; heading on the circle"},
+    }
+
+
+@contextmanager
+def _worker_env(workers: int) -> Iterator[None]:
+    """Polars in each worker gets its share of the cores (read when the spawned worker imports it)."""
+    key = "POLARS_MAX_THREADS"
+    old = os.environ.get(key)
+    if old is None:
+        os.environ[key] = str(max(1, (os.cpu_count() or 1) // workers))
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(key, None)
+
+
+def _results(plan: LogsPlan, strict: bool, workers: int) -> Iterator[LogResult]:
+    """Converted logs in plan order; at most 2 per worker in flight, so memory stays bounded."""
+    args = (plan.mapping, plan.projection, strict)
+    if workers <= 1:
+        for task in plan.tasks:
+            yield convert_log(task, *args)
+        return
+    with _worker_env(workers), ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        pending: deque[Future] = deque()
+        todo = iter(plan.tasks)
+        try:
+            for task in todo:
+                pending.append(pool.submit(convert_log, task, *args))
+                if len(pending) >= 2 * workers:
+                    break
+            while pending:
+                result = pending.popleft().result()
+                nxt = next(todo, None)
+                if nxt is not None:
+                    pending.append(pool.submit(convert_log, nxt, *args))
+                yield result
+        finally:
+            for f in pending:
+                f.cancel()
+
+
+def import_logs(
+    tracks: str,
+    mapping_path: str | Path,
+    out: str | Path,
+    *,
+    map_path: str | Path | None = None,
+    strict: bool = False,
+    workers: int = 1,
+    overwrite: bool = False,
+    on_progress: Callable[[int, int], None] | None = None,
+) -> tuple[ScenarioStore, ImportReport]:
+    """Import fleet logs into a new store at `out`; returns it and the run's report.
+
+    `on_progress(rows_done, rows_total)` is called after each log (the CLI draws its progress bar).
+    """
+    report = ImportReport(strict=strict)
+    plan = plan_import(tracks, mapping_path, strict)
+    _merge(report, plan.issues, "")
+    shared_map = MapData()
+    if map_path is not None:
+        map_issues = Issues(strict=strict)
+        shared_map = load_lanes(map_path, plan.mapping, plan.projection, map_issues)
+        _merge(report, map_issues, "")
+        report.count("lanes", shared_map.num_lanes)
+    total = plan.rows
+    done = 0
+    writer = StoreWriter(out, store_attrs(plan, tracks, map_path, strict), overwrite=overwrite)
+    try:
+        for result in _results(plan, strict, workers):
+            _merge(report, result.issues, result.log_id)
+            done += result.input_rows
+            report.count("input rows", result.input_rows)
+            if result.scene is not None:
+                result.scene.map = shared_map
+                writer.append([result.scene])
+                report.scenes_written += 1
+                report.count("tracks", result.tracks)
+                report.count("states", len(result.scene.states["valid"]))
+            if on_progress is not None:
+                on_progress(done, total)
+        if report.scenes_written == 0:
+            raise InputError(f"{tracks}: no log had usable rows; nothing to write (see the problems above)")
+        store = writer.commit()
+    except BaseException:
+        writer.abort()
+        raise
+    return store, report
+
+
+def _merge(report: ImportReport, issues: Issues, scene_id: str) -> None:
+    for file, reason in issues.problems:
+        report.add_problem(scene_id, file, reason)
+    for key, n in issues.counts.items():
+        report.count(key, n)
+    for note in issues.notes:
+        report.count(note, 1)
+
+
+def _register(import_app: typer.Typer) -> None:
+    # the command lives with the CLI; the adapter only points at it, like a plug-in would
+    from cli.commands.import_logs import register
+
+    register(import_app)
+
+
+ADAPTER = Adapter(
+    name="logs",
+    help="Your fleet logs (Parquet / CSV / Arrow / NDJSON + a TOML column mapping) into a scenario store.",
+    register=_register,
+)
