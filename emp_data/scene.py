@@ -158,7 +158,10 @@ def _stack_points(polylines: Sequence[np.ndarray]) -> np.ndarray:
         return np.zeros((0, 3))
     padded = []
     for p in polylines:
-        p = np.asarray(p, dtype=np.float64).reshape(len(p), -1)
+        p = np.asarray(p, dtype=np.float64)
+        if len(p) == 0:
+            continue
+        p = p.reshape(len(p), -1)
         if p.shape[1] == 2:
             p = np.concatenate([p, np.zeros((len(p), 1))], axis=1)
         padded.append(p[:, :3])

@@ -13,6 +13,8 @@ from enum import IntEnum
 
 import numpy as np
 
+from emp_data.errors import StoreError
+
 SCHEMA_NAME = "emp-scenario"
 SCHEMA_VERSION = "1.0"
 SCHEMA_MAJOR = 1
@@ -227,14 +229,14 @@ def check_schema_version(attrs: dict, where: str) -> None:
     """Refuse stores of another schema or of a newer major version, with a clear message."""
     name = attrs.get("schema")
     if name != SCHEMA_NAME:
-        raise ValueError(f"{where}: not an EMP scenario store (schema attribute is {name!r})")
+        raise StoreError(f"{where}: not an EMP scenario store (schema attribute is {name!r})")
     version = str(attrs.get("schema_version", ""))
     try:
         major = int(version.split(".")[0])
     except ValueError as err:
-        raise ValueError(f"{where}: unreadable schema_version {version!r}") from err
+        raise StoreError(f"{where}: unreadable schema_version {version!r}") from err
     if major > SCHEMA_MAJOR:
-        raise ValueError(
+        raise StoreError(
             f"{where}: store has schema version {version}, newer than this toolkit's {SCHEMA_VERSION}; "
             "upgrade emp-toolkit to read it"
         )

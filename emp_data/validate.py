@@ -73,6 +73,8 @@ def validate_store(path: str) -> ValidationReport:
         _check_tables(store, c)
     except EmpError as err:
         c.violations.append(Violation("arrays readable", 1, str(err)))
+    except (IndexError, ValueError) as err:  # ranges so broken that a later check cannot even index
+        c.violations.append(Violation("store internally consistent", 1, f"{type(err).__name__}: {err}"))
     return ValidationReport(store.path, len(store), c.violations, c.checks)
 
 
@@ -202,7 +204,7 @@ def _check_agents(store, c: _Collector, s, rows, scene) -> None:
     # focal agent valid at the current step
     focal = s["focal_agent"].astype(np.int64)
     cur = s["current_step"].astype(np.int64)
-    has = (focal >= 0) & (cur >= 0)
+    has = (focal >= 0) & (cur >= 0) & (focal < s["agent_count"].astype(np.int64))
     focal_rows = s["agent_start"].astype(np.int64)[has] + focal[has]
     if len(focal_rows):
         f_first, f_steps = first[focal_rows], steps[focal_rows]

@@ -10,6 +10,9 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
+# wide, colourless terminal for CLI output assertions (rich reads these when consoles are created)
+os.environ.setdefault("COLUMNS", "200")
+os.environ.setdefault("NO_COLOR", "1")
 AV2_SAMPLE_ID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
 
 
@@ -78,12 +81,8 @@ def make_scene(seed: int, n_agents: int = 12, n_steps: int = 30, n_lanes: int = 
         1_600_000_000_000_000_000 + np.arange(n_steps) * 100_000_000,
         10.0,
         map=lane_map,
-        log_id=f"log-{seed % 3}",
-        city="PIT",
-        split="train",
-        current_step=fields.pop("current_step", n_steps // 2),
-        focal_agent=0,
-        **fields,
+        **{"log_id": f"log-{seed % 3}", "city": "PIT", "split": "train", "current_step": n_steps // 2,
+           "focal_agent": 0, **fields},
     )
 
 

@@ -1,0 +1,217 @@
+"""ScenarioStore round trips, atomicity under SIGKILL, resume, locking and zarr compatibility."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+import zarr
+from conftest import REPO, make_scene, store_attrs
+
+from emp_data.errors import StoreError
+from emp_data.scene import MapData, Scene
+from emp_data.store import PART_SCENES, ScenarioStore, StoreWriter
+
+
+def assert_scene_equal(a: Scene, b: Scene) -> None:
+    for field in ("scene_id", "num_steps", "hz", "log_id", "city", "split", "current_step", "focal_agent",
+                  "has_future", "origin"):
+        assert getattr(a, field) == getattr(b, field), field
+    np.testing.assert_array_equal(a.timestamps_ns, b.timestamps_ns)
+    for table in ("agents", "states"):
+        for name, col in getattr(a, table).items():
+            np.testing.assert_array_equal(col, getattr(b, table)[name], err_msg=f"{table}.{name}")
+    for table in ("lanes", "lane_points", "lane_links", "polygons", "polygon_points"):
+        for name, col in getattr(a.map, table).items():
+            np.testing.assert_array_equal(col, getattr(b.map, table)[name], err_msg=f"{table}.{name}")
+
+
+def write(path, scenes, **kw):
+    with StoreWriter(path, store_attrs(), **kw) as w:
+        w.append(scenes)
+    return ScenarioStore(path)
+
+
+def test_round_trip_varied_scenes(tmp_path):
+    from emp_data.schema import PolygonKind
+
+    polys = [("da-1", int(PolygonKind.DRIVABLE_AREA), np.array([[0, 0], [10, 0], [10, 10.0]])),
+             ("pc-1", int(PolygonKind.PEDESTRIAN_CROSSING), np.array([[1, 1, 0.5], [2, 2, 0.5]]))]
+    with_polys = make_scene(7, map=MapData.from_lanes(["a", "b"], [np.zeros((3, 2)), np.ones((4, 3))], [0, 1],
+                                                      [False, True], polygons=polys))
+    one_agent = make_scene(1, n_agents=1, n_lanes=0)
+    many = make_scene(2, n_agents=300, n_steps=110, n_lanes=150)
+    no_lanes = make_scene(3, n_lanes=0)
+    empty = Scene.from_dense("empty", [], np.zeros(0), np.zeros(0), np.zeros((0, 5, 2)), np.zeros((0, 5)),
+                             np.zeros((0, 5, 2)), np.zeros((0, 5), bool), np.arange(5), 10.0)
+    unicode = make_scene(5, log_id="Fahrt-ÄÖÜ-日本", city="Zürich")
+    unicode.agents["track_id"][1] = "ü" * 300
+    scenes = [with_polys, one_agent, many, no_lanes, empty, unicode]
+    store = write(tmp_path / "s", scenes)
+    assert len(store) == len(scenes)
+    for i, s in enumerate(scenes):
+        assert_scene_equal(store[i], s)
+    assert store.attrs["counts"]["agents"] == sum(s.num_agents for s in scenes)
+    # batch read equals single reads
+    for got, want in zip(store.scenes([5, 0, 2]), [unicode, with_polys, many], strict=True):
+        assert_scene_equal(got, want)
+    # iteration
+    assert [s.scene_id for s in store.iter_scenes(batch_size=2)] == [s.scene_id for s in scenes]
+
+
+def test_shared_map_written_once(tmp_path):
+    log_map = make_scene(9).map
+    windows = [make_scene(i, map=log_map) for i in range(5)]
+    store = write(tmp_path / "s", windows)
+    assert store.num_rows("lanes") == log_map.num_lanes
+    assert len(set(store.scene_table["lane_start"])) == 1
+    assert_scene_equal(store[3], windows[3])
+
+
+def test_tables_as_arrow_and_polars_without_full_copy(tmp_path):
+    scenes = [make_scene(i) for i in range(20)]
+    store = write(tmp_path / "s", scenes)
+    agents = store.polars("agents")
+    assert agents.height == sum(s.num_agents for s in scenes)
+    assert agents["track_id"].to_list()[: scenes[0].num_agents] == list(scenes[0].agents["track_id"])
+    batches = list(store.iter_record_batches("states", ["x", "valid"], rows_per_batch=1000))
+    assert sum(b.num_rows for b in batches) == store.num_rows("states")
+    assert max(b.num_rows for b in batches) <= 1000
+
+
+def test_zarr_api_reads_the_same_bytes(tmp_path):
+    """The shards are written by our own encoder; zarr-python must read them as standard zarr v3."""
+    scenes = [make_scene(i, n_agents=40, n_steps=110) for i in range(30)]
+    store = write(tmp_path / "s", scenes)
+    group = zarr.open_group(str(tmp_path / "s"), mode="r")
+    for path in ("states/x", "states/valid", "agents/track_id/offsets", "lanes/lane_type", "lane_points/z"):
+        np.testing.assert_array_equal(np.asarray(group[path][:]), store._reader(path).read(0, group[path].shape[0]))
+    assert dict(group.attrs)["schema"] == "emp-scenario"
+
+
+def test_same_input_gives_byte_identical_store(tmp_path):
+    scenes = [make_scene(i) for i in range(PART_SCENES + 10)]
+    a = write(tmp_path / "a", scenes)
+    with StoreWriter(tmp_path / "b", store_attrs()) as w:  # different batching, same content
+        for k in range(0, len(scenes), 7):
+            w.append(scenes[k : k + 7])
+    b = ScenarioStore(tmp_path / "b")
+    assert a.attrs["lineage"]["content_hash"] == b.attrs["lineage"]["content_hash"]
+    files_a = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
+    files_b = sorted(p.relative_to(tmp_path / "b") for p in (tmp_path / "b").rglob("*") if p.is_file())
+    assert files_a == files_b
+    for f in files_a:
+        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
+
+
+def test_changed_attrs_change_the_hash(tmp_path):
+    scenes = [make_scene(i) for i in range(3)]
+    a = write(tmp_path / "a", scenes)
+    with StoreWriter(tmp_path / "b", store_attrs(lineage={"config": {"radius": 100}})) as w:
+        w.append(scenes)
+    assert ScenarioStore(tmp_path / "b").attrs["lineage"]["content_hash"] != a.attrs["lineage"]["content_hash"]
+
+
+def test_existing_store_is_not_overwritten_without_permission(tmp_path):
+    write(tmp_path / "s", [make_scene(1)])
+    with pytest.raises(StoreError, match="already exists"):
+        StoreWriter(tmp_path / "s", store_attrs())
+    store = write(tmp_path / "s", [make_scene(2), make_scene(3)], overwrite=True)
+    assert len(store) == 2
+
+
+def test_second_writer_on_same_path_is_locked_out(tmp_path):
+    w = StoreWriter(tmp_path / "s", store_attrs())
+    with pytest.raises(StoreError, match="another process is writing"):
+        StoreWriter(tmp_path / "s", store_attrs())
+    w.append([make_scene(1)])
+    w.commit()
+    assert len(ScenarioStore(tmp_path / "s")) == 1
+
+
+def test_newer_major_version_is_refused(tmp_path):
+    write(tmp_path / "s", [make_scene(1)])
+    group = zarr.open_group(str(tmp_path / "s"), mode="r+")
+    group.attrs["schema_version"] = "2.0"
+    with pytest.raises(StoreError, match="newer than this toolkit"):
+        ScenarioStore(tmp_path / "s")
+
+
+KILL_WRITER = textwrap.dedent(
+    """
+    import sys, time
+    sys.path.insert(0, {tests!r})
+    from conftest import make_scene, store_attrs
+    from emp_data.store import StoreWriter
+    w = StoreWriter({path!r}, store_attrs(), overwrite=True, resume=True)
+    done = w.scenes_written
+    print("resumed", done, flush=True)
+    for i in range(done, {n}):
+        w.append([make_scene(i)])
+        if i == {slow_after}:
+            print("slow", flush=True)
+            time.sleep(60)
+    w.commit()
+    print("committed", flush=True)
+    """
+)
+
+
+def _run_writer(path, n, slow_after):
+    code = KILL_WRITER.format(tests=str(REPO / "tests"), path=str(path), n=n, slow_after=slow_after)
+    return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=REPO)
+
+
+def _wait_for(proc, word, timeout=120):
+    deadline = time.time() + timeout
+    lines = []
+    while time.time() < deadline:
+        line = proc.stdout.readline()
+        lines.append(line)
+        if line.startswith(word):
+            return lines
+        if not line and proc.poll() is not None:
+            break
+    raise AssertionError(f"writer never printed {word!r}: {lines}")
+
+
+def test_sigkill_leaves_no_half_store_and_old_store_untouched(tmp_path):
+    final = tmp_path / "s"
+    old = write(final, [make_scene(100), make_scene(101)])
+    old_hash = old.attrs["lineage"]["content_hash"]
+    n = PART_SCENES + 40
+    proc = _run_writer(final, n, slow_after=PART_SCENES + 20)  # one whole part is durable when it sleeps
+    _wait_for(proc, "slow")
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    # the final path still holds the earlier store, intact
+    again = ScenarioStore(final)
+    assert again.attrs["lineage"]["content_hash"] == old_hash and len(again) == 2
+    # resume: the whole part is kept, the rest is redone; result equals an uninterrupted write
+    proc = _run_writer(final, n, slow_after=-1)
+    lines = _wait_for(proc, "committed")
+    proc.wait()
+    assert f"resumed {PART_SCENES}" in "".join(lines)
+    resumed = ScenarioStore(final)
+    reference = write(tmp_path / "ref", [make_scene(i) for i in range(n)])
+    assert resumed.attrs["counts"] == reference.attrs["counts"]
+    for i in (0, PART_SCENES - 1, PART_SCENES, n - 1):
+        assert_scene_equal(resumed[i], reference[i])
+    # byte-identical data arrays (attrs differ only in nothing: same attrs were used)
+    assert resumed.attrs["lineage"]["content_hash"] == reference.attrs["lineage"]["content_hash"]
+    assert not any(p.name.startswith(".s.partial") for p in tmp_path.iterdir())
+
+
+def test_sigkill_before_any_store_leaves_nothing_at_final_path(tmp_path):
+    final = tmp_path / "fresh"
+    proc = _run_writer(final, 5, slow_after=2)
+    _wait_for(proc, "slow")
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not final.exists()
