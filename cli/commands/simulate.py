@@ -1,14 +1,85 @@
-"""`emp simulate`: not built yet."""
+"""`emp simulate`: a simulated fleet log (Eclipse SUMO) in exactly the format `emp import logs` takes."""
 
 from __future__ import annotations
 
-import typer
+import time
+from pathlib import Path
 
-from emp_data.errors import NotBuiltError
+import typer
+from rich.table import Table
+
+from cli.console import console, progress, rate_text
+from emp_data.errors import ConfigError
+
+HELP = (
+    "Simulate a fleet log with Eclipse SUMO: cars, vans, trucks, buses, motorbikes, cyclists and "
+    "pedestrians with SUMO's driver models on a generated or real road network, recorded as floating "
+    "car data at --hz.\n\n"
+    "Writes DIR/tracks.parquet, DIR/lanes.geojson, DIR/mapping.toml and DIR/meta.json: exactly what "
+    "`emp import logs` takes. The same --seed gives byte-identical files; other seeds (and the networks "
+    "they generate) give other roads. Real city networks that SUMO ships: emp simulate --list-networks\n\n"
+    "Example:\n\n"
+    "    emp simulate --out sim/grid3 --network grid --minutes 5 --seed 3\n\n"
+    "    emp import logs --tracks sim/grid3/tracks.parquet --mapping sim/grid3/mapping.toml "
+    "--map sim/grid3/lanes.geojson --out stores/grid3"
+)
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("simulate", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-    def simulate() -> None:
-        """Not built yet."""
-        raise NotBuiltError("'emp simulate' is not built yet")
+    @app.command("simulate", help=HELP)
+    def simulate_command(
+        out: Path = typer.Option(None, "--out", "-o", help="Output folder (created).", show_default=False),
+        network: str = typer.Option(
+            "grid", "--network", "-n",
+            help="grid | spider | random (generated from the seed), a shipped network's name "
+            "(--list-networks) or a path to a .net.xml(.gz) file.",
+        ),
+        minutes: float = typer.Option(5.0, "--minutes", "-m", help="Simulated minutes to record."),
+        seed: int = typer.Option(0, "--seed", "-s", help="Random seed (network, demand and SUMO)."),
+        hz: float = typer.Option(10.0, "--hz", help="Recording rate; SUMO's step is 1/hz."),
+        log_minutes: float = typer.Option(5.0, "--log-minutes", help="Cut the recording into logs of this length."),
+        warmup: float = typer.Option(60.0, "--warmup", help="Unrecorded seconds that fill the empty network first."),
+        density: float = typer.Option(1.0, "--density", help="Traffic demand factor (1 = moderate city traffic)."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace a simulation already in --out."),
+        list_networks: bool = typer.Option(False, "--list-networks", help="List the networks and exit."),
+    ) -> None:
+        from adapters.sumo import check_options, simulate
+        from adapters.sumo_env import find_sumo
+        from adapters.sumo_networks import GENERATORS, available_networks, check_network_name
+
+        if list_networks:
+            install = find_sumo()
+            table = Table(title=f"networks for emp simulate (SUMO at {install.home})")
+            table.add_column("name")
+            table.add_column("kind")
+            table.add_column("description")
+            for name in GENERATORS:
+                table.add_row(name, "generated", "netgenerate, layout and size drawn from --seed")
+            for shipped, present in available_networks(install):
+                table.add_row(shipped.name, "real (OSM)" if present else "missing", shipped.description)
+            console.print(table)
+            return
+        if out is None:
+            raise ConfigError("--out DIR is required (the folder the simulated fleet log goes to)")
+        # Bad options fail here, in one line, before any progress bar is drawn.
+        check_options(minutes, seed, hz, log_minutes, warmup, density)
+        check_network_name(network)
+        find_sumo()
+
+        with progress("sim s") as bar:
+            task = bar.add_task("network", total=1, rate="")
+            sim_started: list[float] = []
+
+            def report(stage: str, done: float, total: float) -> None:
+                if stage == "simulate":
+                    if not sim_started:
+                        sim_started.append(time.perf_counter())
+                    elapsed = time.perf_counter() - sim_started[0]
+                    bar.update(task, description="simulate", completed=round(done), total=round(total),
+                               rate=rate_text(done, elapsed, "sim s"))
+                else:
+                    bar.update(task, description=stage, completed=done, total=total)
+
+            result = simulate(out, network, minutes, seed, hz, report, log_minutes=log_minutes,
+                              warmup_s=warmup, density=density, overwrite=overwrite)
+        console.print(result.summary(), highlight=False, soft_wrap=True)

@@ -1,0 +1,431 @@
+"""`emp simulate`: a realistic simulated fleet log from Eclipse SUMO, the toolkit's embedded default data.
+
+One call generates (or picks) a road network, draws seeded traffic (cars, vans, trucks, buses,
+motorbikes, cyclists, pedestrians with SUMO's driver and pedestrian models), runs `sumo` with floating
+car data (FCD) at the target rate, and writes exactly what `emp import logs` takes:
+
+    DIR/tracks.parquet   one row per (log, time, object): log, t_ms, object_id, x, y, angle, speed,
+                         class, length, width -- in the conventions of the FCD: compass degrees, m/s,
+                         and integer millisecond timestamps like a fleet logger's
+    DIR/lanes.geojson    lane centre lines with successors, predecessors, neighbours, junction flag
+    DIR/mapping.toml     the mapping of those columns and labels to the schema (issue-4 format)
+    DIR/meta.json        network, seed, durations, counts, SUMO version
+    DIR/sumo/            the network (if generated), routes, sumo config and log, to rerun in sumo-gui
+
+The same seed gives byte-identical tracks.parquet, lanes.geojson and mapping.toml.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import shutil
+import subprocess
+import time
+import xml.etree.ElementTree as ET
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+from adapters.sumo_demand import AGENT_TYPES, CLASS_VALUES, draw_trips, write_routes
+from adapters.sumo_env import SumoInstall, find_sumo, import_sumolib
+from adapters.sumo_lanes import LANE_TYPE_VALUES, write_lanes_geojson
+from adapters.sumo_mapping import write_mapping
+from adapters.sumo_networks import (
+    ResolvedNetwork,
+    add_walking_areas,
+    check_network_name,
+    needs_walking_areas,
+    resolve_network,
+)
+from emp_data.errors import ConfigError, InputError
+
+# Timestamps are logger-style epoch milliseconds; the recording starts on a Monday morning (UTC).
+EPOCH_MS = 1_717_401_600_000  # 2024-06-03T08:00:00Z
+
+TRACK_COLUMNS = ("log", "t_ms", "object_id", "x", "y", "angle", "speed", "class", "length", "width")
+OUTPUT_FILES = ("tracks.parquet", "lanes.geojson", "mapping.toml", "meta.json")
+
+# progress(stage, done, total): stage is "network", "demand", "simulate" (done/total in simulated
+# seconds) or "write".
+ProgressFn = Callable[[str, float, float], None]
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    out_dir: Path
+    tracks: Path
+    lanes: Path
+    mapping: Path
+    meta: Path
+    network: str
+    logs: list[str]
+    rows: int
+    objects: dict[str, int]  # class label -> distinct objects
+    lane_count: int
+    simulated_s: float  # recorded seconds (the warm-up is not recorded)
+    elapsed_s: float
+    sumo_s: float  # of which the sumo run
+
+    def summary(self) -> str:
+        per_class = ", ".join(f"{k} {v:,}" for k, v in sorted(self.objects.items(), key=lambda kv: -kv[1]))
+        factor = self.simulated_s / self.elapsed_s if self.elapsed_s > 0 else float("inf")
+        return (
+            f"simulated {self.simulated_s / 60:g} min on {self.network} in {self.elapsed_s:.1f} s "
+            f"({factor:.0f}x real time): {self.rows:,} rows in {len(self.logs)} log(s), "
+            f"{sum(self.objects.values()):,} objects ({per_class}), {self.lane_count:,} lanes -> {self.out_dir}"
+        )
+
+
+def check_options(minutes: float, seed: int, hz: float, log_minutes: float, warmup_s: float, density: float) -> None:
+    if not (minutes > 0 and math.isfinite(minutes)):
+        raise ConfigError(f"--minutes must be a positive number of simulated minutes, got {minutes}")
+    if not 0 <= seed < 2**31:
+        raise ConfigError(f"--seed must be in [0, 2^31), got {seed}")
+    step_ms = 1000.0 / hz if hz > 0 else float("nan")
+    if not (hz > 0 and step_ms >= 1 and abs(step_ms - round(step_ms)) < 1e-9):
+        raise ConfigError(f"--hz must give a whole number of milliseconds per step (1, 2, 5, 10, 20 ...), got {hz}")
+    if not log_minutes > 0:
+        raise ConfigError(f"--log-minutes must be positive, got {log_minutes}")
+    if not warmup_s >= 0:
+        raise ConfigError(f"--warmup must be zero or more seconds, got {warmup_s}")
+    if not density > 0:
+        raise ConfigError(f"--density must be positive, got {density}")
+
+
+def simulate(
+    out_dir: Path,
+    network: str = "grid",
+    minutes: float = 5.0,
+    seed: int = 0,
+    hz: float = 10.0,
+    progress: ProgressFn | None = None,
+    *,
+    log_minutes: float = 5.0,
+    warmup_s: float = 60.0,
+    density: float = 1.0,
+    overwrite: bool = False,
+    fcd_format: str = "parquet",
+) -> SimulationResult:
+    """Simulate `minutes` of traffic on `network` and write the fleet log into `out_dir`.
+
+    network: "grid" | "spider" | "random" (netgenerate, sizes drawn from the seed), a shipped real
+    network's name (see adapters.sumo_networks.SHIPPED_NETWORKS) or a path to a .net.xml(.gz) file.
+    The first `warmup_s` seconds fill the empty network and are not recorded; the recording is cut into
+    logs of `log_minutes`. fcd_format "xml" reads SUMO's XML FCD instead of its Parquet FCD (for SUMO
+    builds without Parquet support).
+    """
+    check_options(minutes, seed, hz, log_minutes, warmup_s, density)
+    check_network_name(network)
+    if fcd_format not in ("parquet", "xml"):
+        raise ConfigError(f"fcd_format must be 'parquet' or 'xml', got {fcd_format!r}")
+    report = progress or (lambda stage, done, total: None)
+    started = time.perf_counter()
+    install = find_sumo()
+    sumolib = import_sumolib(install)
+    out_dir = Path(out_dir)
+    existing = [name for name in OUTPUT_FILES if (out_dir / name).exists()]
+    if existing and not overwrite:
+        raise ConfigError(f"{out_dir} already holds a simulation ({existing[0]}); pass --overwrite to replace it")
+    work = out_dir / "sumo"
+    if work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True)
+
+    report("network", 0, 1)
+    net_info = resolve_network(network, seed, work, install)
+    net = _read_net(sumolib, net_info.path)
+    if needs_walking_areas(net):
+        net_info = add_walking_areas(net_info, work, install)
+        net = _read_net(sumolib, net_info.path)
+    report("network", 1, 1)
+
+    step_s = round(1.0 / hz, 3)
+    total_s = warmup_s + minutes * 60.0
+    report("demand", 0, 1)
+    rng = np.random.default_rng([seed, 0x64656D])  # the demand's own stream (the network has another)
+    trips, demand = draw_trips(net, total_s, step_s, rng, density)
+    if not trips:
+        raise InputError(f"network {net_info.path}: no edge allows any road user to start a trip")
+    routes = work / "routes.rou.xml"
+    write_routes(routes, trips)
+    report("demand", 1, 1)
+
+    fcd_path = work / f"fcd.{fcd_format}"
+    config = _write_sumo_config(work, net_info, routes, fcd_path, total_s, step_s, seed)
+    sumo_started = time.perf_counter()
+    _run_sumo(install, config, work / "sumo.log", total_s, lambda done: report("simulate", done, total_s))
+    sumo_s = time.perf_counter() - sumo_started
+
+    report("write", 0, 1)
+    fcd = _read_fcd(fcd_path)
+    base = net_info.name if net_info.kind == "generated" else f"{net_info.name}-s{seed}"
+    tracks = fcd_to_tracks(fcd, base, warmup_s, minutes * 60.0, log_minutes * 60.0, hz)
+    lanes_summary = write_lanes_geojson(net, _tmp(out_dir / "lanes.geojson"), net_info.name)
+    tracks.write_parquet(_tmp(out_dir / "tracks.parquet"), compression="zstd", statistics=True)
+    write_mapping(_tmp(out_dir / "mapping.toml"), hz=hz, class_values=CLASS_VALUES, lane_type_values=LANE_TYPE_VALUES)
+    objects = _objects_per_class(tracks)
+    logs = tracks.get_column("log").unique(maintain_order=True).to_list()
+    meta = {
+        "tool": "emp simulate",
+        "network": {
+            "name": net_info.name,
+            "kind": net_info.kind,
+            "description": net_info.description,
+            "file": _relative(net_info.path, out_dir),
+            "netgenerate_args": net_info.netgenerate_args,
+            "converted_from": net_info.converted_from,
+        },
+        "seed": seed,
+        "minutes": minutes,
+        "hz": hz,
+        "warmup_s": warmup_s,
+        "log_minutes": log_minutes,
+        "density": density,
+        "sumo_version": install.version,
+        "rows": tracks.height,
+        "objects": objects,
+        "logs": _log_table(tracks),
+        "trips": demand.trips,
+        "usable_km": demand.usable_km,
+        "groups_without_room": demand.skipped_groups,
+        "sumo_statistics": _sumo_statistics(work / "stats.xml"),
+        "lanes": {
+            "features": lanes_summary.lanes,
+            "by_type": lanes_summary.by_type,
+            "in_junction": lanes_summary.in_junction,
+            "walkingareas_omitted": lanes_summary.walkingareas_omitted,
+            "links_to_omitted": lanes_summary.links_to_omitted,
+            "bbox": list(lanes_summary.bbox),
+        },
+        "columns": {
+            "log": "log id (network, seed and a running number per log_minutes of recording)",
+            "t_ms": "timestamp, integer milliseconds since the Unix epoch",
+            "object_id": "SUMO vehicle / person id, unique within the simulation",
+            "x": "m, SUMO network frame (east)",
+            "y": "m, SUMO network frame (north)",
+            "angle": "heading in degrees, compass convention (0 = north, clockwise), as SUMO's FCD",
+            "speed": "m/s",
+            "class": "object class label; mapping.toml maps it to the canonical object types",
+            "length": "m, of the object's vehicle type",
+            "width": "m, of the object's vehicle type",
+        },
+    }
+    _tmp(out_dir / "meta.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
+    for name in OUTPUT_FILES:  # all four appear together: an interrupted run leaves no mixed set
+        os.replace(_tmp(out_dir / name), out_dir / name)
+    fcd_path.unlink(missing_ok=True)  # the raw FCD is large and fully contained in tracks.parquet
+    report("write", 1, 1)
+    return SimulationResult(
+        out_dir=out_dir,
+        tracks=out_dir / "tracks.parquet",
+        lanes=out_dir / "lanes.geojson",
+        mapping=out_dir / "mapping.toml",
+        meta=out_dir / "meta.json",
+        network=net_info.name,
+        logs=logs,
+        rows=tracks.height,
+        objects=objects,
+        lane_count=lanes_summary.lanes,
+        simulated_s=minutes * 60.0,
+        elapsed_s=time.perf_counter() - started,
+        sumo_s=sumo_s,
+    )
+
+
+def _read_net(sumolib: object, path: Path) -> object:
+    try:
+        return sumolib.net.readNet(str(path), withInternal=True, withPedestrianConnections=True)
+    except Exception as err:  # sumolib raises bare SAX / KeyError exceptions on broken files
+        raise InputError(f"network file {path}: not a readable SUMO network ({err})") from err
+
+
+def _relative(path: Path, out_dir: Path) -> str:
+    try:
+        return path.resolve().relative_to(out_dir.resolve()).as_posix()
+    except ValueError:
+        return str(path)
+
+
+def _tmp(path: Path) -> Path:
+    return path.with_name(path.name + ".partial")
+
+
+def _write_sumo_config(
+    work: Path, net: ResolvedNetwork, routes: Path, fcd: Path, total_s: float, step_s: float, seed: int
+) -> Path:
+    """A .sumocfg next to the inputs, so `sumo-gui -c DIR/sumo/run.sumocfg` replays the run."""
+    options = {
+        "net-file": net.path.name if net.path.parent.resolve() == work.resolve() else str(net.path),
+        "route-files": routes.name,
+        "begin": "0",
+        "end": f"{total_s:g}",
+        "step-length": f"{step_s:g}",
+        "seed": str(seed),
+        "fcd-output": fcd.name,
+        "fcd-output.attributes": "id,x,y,angle,speed,type",
+        "statistic-output": "stats.xml",
+        "pedestrian.model": "striping",
+        # Smooth lane changes (a fleet log never sees a car jump sideways by a lane width in 0.1 s).
+        "lanechange.duration": "2",
+        # Objects must never jump: stuck or colliding vehicles leave the scene instead of teleporting.
+        "time-to-teleport": "120",
+        "time-to-teleport.remove": "true",
+        "collision.action": "remove",
+        "max-depart-delay": "30",
+        "ignore-route-errors": "true",
+        "xml-validation": "never",
+        "step-log.period": str(max(1, round(1.0 / step_s))),  # one progress line per simulated second
+        "threads": "1",
+    }
+    body = "\n".join(f'    <{k} value="{v}"/>' for k, v in options.items())
+    path = work / "run.sumocfg"
+    path.write_text(f"<configuration>\n{body}\n</configuration>\n", encoding="utf-8")
+    return path
+
+
+_STEP = re.compile(rb"Step #(\d+(?:\.\d+)?)")
+
+
+def _run_sumo(install: SumoInstall, config: Path, log: Path, total_s: float, on_step: Callable[[float], None]) -> None:
+    """Run sumo, turning its step log (one line per simulated second) into progress calls."""
+    cmd = [str(install.binary("sumo")), "-c", config.name, "--log", log.name]
+    env = {**os.environ, "SUMO_HOME": str(install.home)}
+    proc = subprocess.Popen(cmd, cwd=config.parent, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
+    assert proc.stdout is not None
+    tail = b""
+    try:
+        while True:
+            chunk = proc.stdout.read1(65536)
+            if not chunk:
+                break
+            tail = (tail + chunk)[-4096:]
+            steps = _STEP.findall(chunk)
+            if steps:
+                on_step(min(float(steps[-1]), total_s))
+    finally:
+        code = proc.wait()
+    if code != 0:
+        errors = (
+            [line for line in log.read_text(errors="replace").splitlines() if line.startswith("Error")]
+            if log.exists()
+            else []
+        )
+        last = errors[-1] if errors else tail.decode(errors="replace").strip().splitlines()[-1:] or ["?"]
+        raise InputError(f"sumo failed (exit {code}, see {log}): {last if isinstance(last, str) else last[0]}")
+    on_step(total_s)
+
+
+def _read_fcd(path: Path) -> pl.DataFrame:
+    """SUMO's FCD as columns time, id, x, y, angle, speed, type (vehicles and persons together)."""
+    if path.suffix == ".parquet":
+        raw = pl.read_parquet(path)
+        # SUMO names columns element_attribute (vehicle_x, person_x ...): coalesce per attribute.
+        time_col = next(c for c in raw.columns if c.endswith("_time"))
+        cols = {"time": pl.col(time_col).cast(pl.Float64)}
+        for attr in ("id", "x", "y", "angle", "speed", "type"):
+            names = [c for c in raw.columns if c.endswith(f"_{attr}") and c != time_col]
+            if not names:
+                raise InputError(f"{path}: SUMO's FCD has no '{attr}' column (columns: {raw.columns})")
+            cols[attr] = pl.coalesce([pl.col(n) for n in names])
+        return raw.select(**cols).drop_nulls("id")
+    rows: dict[str, list] = {k: [] for k in ("time", "id", "x", "y", "angle", "speed", "type")}
+    now = 0.0
+    for _, elem in ET.iterparse(path, events=("start",)):
+        if elem.tag == "timestep":
+            now = float(elem.get("time", "0"))
+        elif elem.tag in ("vehicle", "person"):
+            rows["time"].append(now)
+            rows["id"].append(elem.get("id"))
+            for attr in ("x", "y", "angle", "speed"):
+                rows[attr].append(float(elem.get(attr, "nan")))
+            rows["type"].append(elem.get("type"))
+    return pl.DataFrame(
+        rows,
+        schema={
+            "time": pl.Float64,
+            "id": pl.String,
+            "x": pl.Float64,
+            "y": pl.Float64,
+            "angle": pl.Float64,
+            "speed": pl.Float64,
+            "type": pl.String,
+        },
+    )
+
+
+def _type_table() -> pl.DataFrame:
+    types = list(AGENT_TYPES.values())
+    return pl.DataFrame(
+        {
+            "type": [t.type_id for t in types],
+            "class": [t.label for t in types],
+            "length": [t.length for t in types],
+            "width": [t.width for t in types],
+        },
+        schema={"type": pl.String, "class": pl.String, "length": pl.Float32, "width": pl.Float32},
+    )
+
+
+def fcd_to_tracks(
+    fcd: pl.DataFrame, log_base: str, warmup_s: float, record_s: float, log_s: float, hz: float
+) -> pl.DataFrame:
+    """Cut the recorded window out of the FCD, split it into logs and write the logger's conventions."""
+    step_ms = round(1000.0 / hz)
+    # Integer steps since the start of the recording: exact, whatever float noise the times carry.
+    step = ((pl.col("time") - warmup_s) * hz).round().cast(pl.Int64)
+    log_steps = max(1, round(log_s * hz))
+    record_steps = round(record_s * hz)
+    framed = (
+        fcd.with_columns(step=step)
+        .filter((pl.col("step") >= 0) & (pl.col("step") < record_steps))
+        .join(_type_table(), on="type", how="left")
+    )
+    unknown = framed.filter(pl.col("class").is_null()).get_column("type").unique().to_list()
+    if unknown:  # only our own vTypes are ever loaded, so this is a bug, not bad input
+        raise InputError(f"SUMO's FCD names vehicle types this simulation did not define: {unknown[:5]}")
+    return framed.select(
+        log=pl.format("{}-{}", pl.lit(log_base), (pl.col("step") // log_steps).cast(pl.String).str.zfill(3)),
+        t_ms=pl.lit(EPOCH_MS, pl.Int64) + pl.col("step") * step_ms,
+        object_id=pl.col("id"),
+        x=pl.col("x").round(3),
+        y=pl.col("y").round(3),
+        angle=pl.col("angle").round(2).cast(pl.Float32),
+        speed=pl.col("speed").round(3).cast(pl.Float32),
+        **{"class": pl.col("class")},
+        length=pl.col("length"),
+        width=pl.col("width"),
+    ).sort("log", "t_ms", "object_id")
+
+
+def _objects_per_class(tracks: pl.DataFrame) -> dict[str, int]:
+    counts = tracks.group_by("class").agg(pl.col("object_id").n_unique()).sort("class")
+    return dict(zip(counts.get_column("class").to_list(), counts.get_column("object_id").to_list(), strict=True))
+
+
+def _log_table(tracks: pl.DataFrame) -> list[dict]:
+    table = (
+        tracks.group_by("log", maintain_order=True)
+        .agg(
+            start_ms=pl.col("t_ms").min(),
+            end_ms=pl.col("t_ms").max(),
+            rows=pl.len(),
+            objects=pl.col("object_id").n_unique(),
+        )
+        .sort("log")
+    )
+    return table.to_dicts()
+
+
+def _sumo_statistics(path: Path) -> dict[str, dict[str, str]]:
+    """SUMO's end-of-run counts (inserted, teleports, collisions ...), without its wall-clock timings."""
+    if not path.exists():
+        return {}
+    root = ET.parse(path).getroot()
+    keep = ("vehicles", "teleports", "safety", "persons", "personTeleports")
+    return {child.tag: dict(child.attrib) for child in root if child.tag in keep}
