@@ -11,10 +11,11 @@ import sys
 
 import typer
 
-from cli.console import err_console, run_guarded, state
+from cli.console import GuardedGroup, run_guarded, state
 
 app = typer.Typer(
     name="emp",
+    cls=GuardedGroup,
     help=(
         "EMP toolkit: import AV1 / AV2 / your fleet logs into one scenario store, shape it, query it in "
         "SQL, and train, evaluate and export the EMP motion-prediction model on it.\n\n"

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import click
 import typer
+from typer.core import TyperGroup
 from rich.console import Console
 from rich.progress import (
     BarColumn,
@@ -54,6 +55,15 @@ def rate_text(done: float, seconds: float, unit: str) -> str:
 def fail(message: str, code: int = 1) -> None:
     err_console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
     raise SystemExit(code)
+
+
+class GuardedGroup(TyperGroup):
+    """The root command group: every failure below it becomes one readable line and an exit code."""
+
+    def invoke(self, ctx: click.Context):
+        code = run_guarded(lambda: super(GuardedGroup, self).invoke(ctx))
+        if code:
+            raise SystemExit(code)
 
 
 def run_guarded(fn: Callable[[], object]) -> int:
