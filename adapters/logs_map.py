@@ -41,6 +41,18 @@ def _ids(value: Any, where: str) -> list[str]:
     raise InputError(f"{where}: expected a lane id or a list of lane ids, got {type(value).__name__}")
 
 
+def _points(coords: Any, where: str) -> np.ndarray:
+    """(n, 2) or (n, 3) float array; positions mixing 2-D and 3-D get z = 0 where it is missing."""
+    try:
+        return np.asarray(coords, dtype=np.float64)
+    except (ValueError, TypeError):
+        pass
+    try:
+        return np.asarray([[*c[:3], *([0.0] * (3 - len(c[:3])))] for c in coords], dtype=np.float64)
+    except (ValueError, TypeError) as err:
+        raise InputError(f"{where}: coordinates are not lists of numbers") from err
+
+
 def _flag(value: Any, where: str) -> bool:
     if value is None:
         return False
@@ -98,7 +110,7 @@ def load_lanes(path: str | Path, mapping: Mapping, projection: Projection | None
         if fid is None:
             key = f"property {mm.lane_id!r}" if mm.lane_id else "an 'id' (or set [map] lane_id)"
             raise InputError(f"{where}: lane has no {key}")
-        pts = np.asarray(geom.get("coordinates") or [], dtype=np.float64)
+        pts = _points(geom.get("coordinates") or [], where)
         if pts.ndim != 2 or pts.shape[0] < 2 or pts.shape[1] not in (2, 3) or not np.isfinite(pts).all():
             raise InputError(f"{where}: a lane centre line needs at least 2 finite [x, y] or [x, y, z] points")
         if lonlat:

@@ -351,7 +351,7 @@ def _tracks(path: str, data: Any) -> TracksMapping:
         lon=lon,
         log_id=log_id,
         z=length("z"),
-        heading=None if heading is None else HeadingSpec(heading[0], heading[1], heading[2]["convention"]),
+        heading=None if heading is None else HeadingSpec(heading[0], heading[1], heading[2].get("convention", "enu")),
         speed=speed("speed"),
         vx=speed("vx"),
         vy=speed("vy"),

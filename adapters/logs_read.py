@@ -224,7 +224,9 @@ def _time_expr(mapping: Mapping, dtype: pl.DataType) -> pl.Expr:
     factor = NS_PER_UNIT.get(spec.unit, 1)
     if dtype.is_integer():
         return c.cast(pl.Int64) * factor
-    return (c.cast(pl.Float64).fill_nan(None) * factor).round(0).cast(pl.Int64)
+    # float64 epoch seconds resolve ~0.2 us; rounding float times to the microsecond keeps a log sampled on
+    # round times (0.05 s, 0.10 s ...) exactly on the grid instead of 100 ns off it
+    return (c.cast(pl.Float64).fill_nan(None) * (factor / 1000)).round(0).cast(pl.Int64) * 1000
 
 
 def _float(column: str, scale: float = 1.0) -> pl.Expr:
