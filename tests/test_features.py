@@ -16,10 +16,6 @@ from emp_model.dataset import collate
 from emp_model.features import batch_features, combined_type, resample_polylines, scene_features
 from emp_model.metrics import scenario_metrics
 
-SHARED = Path(__file__).parents[1].parent / "shared"
-AV2_SAMPLE = SHARED / "data" / "av2" / "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
-needs_av2_sample = pytest.mark.skipif(not AV2_SAMPLE.is_dir(), reason=f"real AV2 sample not found at {AV2_SAMPLE}")
-
 H, F = 50, 60
 T = H + F
 DT = 0.1
@@ -266,12 +262,11 @@ def test_resampling_handles_degenerate_polylines_without_nan() -> None:
 # --- the real AV2 sample ------------------------------------------------------------------------
 
 
-@needs_av2_sample
-def test_lane_resampling_matches_av2_compute_midpoint_line_on_the_real_map() -> None:
+def test_lane_resampling_matches_av2_compute_midpoint_line_on_the_real_map(av2_sample_dir: Path) -> None:
     from av2.geometry.interpolate import compute_midpoint_line
     from av2.map.map_api import ArgoverseStaticMap
 
-    am = ArgoverseStaticMap.from_json(next(AV2_SAMPLE.glob("log_map_archive_*.json")))
+    am = ArgoverseStaticMap.from_json(next(av2_sample_dir.glob("log_map_archive_*.json")))
     segs = list(am.vector_lane_segments.values())
     lefts = [s.left_lane_boundary.xyz for s in segs]
     rights = [s.right_lane_boundary.xyz for s in segs]
@@ -369,17 +364,16 @@ def published_reference(scenario_dir: Path) -> dict:
     }
 
 
-@needs_av2_sample
-def test_real_sample_features_match_the_published_extractor_computed_with_av2() -> None:
+def test_real_sample_features_match_the_published_extractor_computed_with_av2(av2_sample_dir: Path) -> None:
     from adapters.av2_map import read_av2_map
     from adapters.av2_scenario import read_av2_scenario
     from emp_data.transforms.filter import FilterConfig, filter_scene
     from emp_data.transforms.normalize import normalize_scene
 
-    map_data, _ = read_av2_map(next(AV2_SAMPLE.glob("log_map_archive_*.json")))
-    scene = read_av2_scenario(next(AV2_SAMPLE.glob("scenario_*.parquet")), map_data)
+    map_data, _ = read_av2_map(next(av2_sample_dir.glob("log_map_archive_*.json")))
+    scene = read_av2_scenario(next(av2_sample_dir.glob("scenario_*.parquet")), map_data)
     f = scene_features(normalize_scene(filter_scene(scene, FilterConfig())))
-    ref = published_reference(AV2_SAMPLE)
+    ref = published_reference(av2_sample_dir)
 
     assert f["track_id"] == ref["focal"] == f["agent_ids"][0]
     assert set(f["agent_ids"]) == set(ref["agents"])
