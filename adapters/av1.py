@@ -1,0 +1,231 @@
+"""Argoverse 1 forecasting adapter: `emp import av1 SRC --map-dir DIR --out STORE`.
+
+Reads every `<seq>.csv` under SRC (train/val/test_obs at any depth), derives velocity and heading from
+positions (av1_kinematics.py), and gives each scene the lanes of its city within `--radius` metres of
+the focal agent's last observed position, looked up in a grid index built once per city from the
+vector-map XML (av1_map.py). The city maps are parsed once in the parent and shared with forked
+workers. docs/adapters.md has the field map.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+from pathlib import Path
+
+import typer
+
+from adapters.av1_kinematics import MIN_SPEED
+from adapters.av1_map import CityMap, find_city_maps, read_vector_map
+from adapters.av1_scenario import AV1_HZ, AV1_OBS_STEPS, AV1_RADIUS_M, attach_map, read_av1_csv
+from adapters.av_import import Item, dedupe, inputs_digest, parse_shard, run_import, select_shard
+from adapters.base import Adapter, ImportReport
+from emp_data.errors import ConfigError, InputError
+from emp_data.lineage import make_lineage
+from emp_data.scene import Scene
+from emp_data.store import ScenarioStore
+
+AV1_FUTURE_STEPS = 30
+SPLIT_NAMES = {"train": "train", "val": "val", "test": "test", "test_obs": "test", "sample": "sample",
+               "forecasting_sample": "sample"}
+ADAPTER_VERSION = 1
+
+_CITY_MAPS: dict[str, CityMap] = {}
+_MAP_DIR = ""
+
+
+def _set_city_maps(maps: dict[str, CityMap], map_dir: str) -> None:
+    global _CITY_MAPS, _MAP_DIR
+    _CITY_MAPS, _MAP_DIR = maps, map_dir
+
+
+def infer_split(path: Path, src: Path) -> str:
+    parts = (src.name, *path.relative_to(src).parts[:-1]) if path.is_relative_to(src) else ()
+    for part in reversed(parts):
+        if part in SPLIT_NAMES:
+            return SPLIT_NAMES[part]
+    return ""
+
+
+def find_av1_inputs(src: Path, split: str = "") -> list[Item]:
+    src = Path(src)
+    if not src.exists():
+        raise InputError(f"{src}: no such folder")
+    items: list[Item] = []
+    walk = [(str(src.parent), [], [src.name])] if src.is_file() else os.walk(src)
+    for root, dirs, files in walk:
+        dirs.sort()
+        for name in files:
+            if name.endswith(".csv"):
+                path = Path(root) / name
+                items.append(Item(path.stem, str(path), (split or infer_split(path, src),)))
+    return items
+
+
+def load_city_maps(map_dir: Path, log=print) -> dict[str, CityMap]:
+    files = find_city_maps(Path(map_dir))
+    if not files:
+        raise InputError(
+            f"{map_dir}: no AV1 vector maps (pruned_argoverse_<CITY>_<ID>_vector_map.xml) here or in map_files/"
+        )
+    maps = {}
+    for city, path in files.items():
+        t0 = time.perf_counter()
+        maps[city] = read_vector_map(path, city)
+        log(f"map {city}: {maps[city].num_lanes:,} lanes from {path.name} in {time.perf_counter() - t0:.1f} s")
+    return maps
+
+
+def convert_av1(item: Item, radius: float = AV1_RADIUS_M, min_speed: float = MIN_SPEED) -> tuple[Scene, dict]:
+    (split,) = item.args[:1]
+    seq = read_av1_csv(Path(item.file), split=split, min_speed=min_speed)
+    city_map = _CITY_MAPS.get(seq.city)
+    if city_map is None:
+        raise InputError(
+            f"missing map file for city {seq.city!r}: no pruned_argoverse_{seq.city}_*_vector_map.xml in "
+            f"{_MAP_DIR} (cities there: {', '.join(sorted(_CITY_MAPS)) or 'none'})"
+        )
+    scene, dangling = attach_map(seq, city_map, radius)
+    counters = {"dangling lane links": dangling, "lanes": scene.map.num_lanes}
+    if seq.underivable_steps:
+        counters["states with underivable velocity/heading (stored as 0)"] = seq.underivable_steps
+    return scene, counters
+
+
+class _Convert:
+    """Picklable converter carrying the radius and speed options."""
+
+    def __init__(self, radius: float, min_speed: float) -> None:
+        self.radius, self.min_speed = radius, min_speed
+
+    def __call__(self, item: Item) -> tuple[Scene, dict]:
+        return convert_av1(item, self.radius, self.min_speed)
+
+
+def _map_fingerprint(map_dir: Path) -> list[dict]:
+    out = []
+    for city, path in sorted(find_city_maps(map_dir).items()):
+        h = hashlib.blake2b(path.read_bytes(), digest_size=16).hexdigest()
+        out.append({"city": city, "file": path.name, "blake2b": h})
+    return out
+
+
+def import_av1(
+    src: Path,
+    map_dir: Path,
+    out: Path,
+    *,
+    split: str = "",
+    radius: float = AV1_RADIUS_M,
+    min_speed: float = MIN_SPEED,
+    workers: int = 1,
+    shard: str | None = None,
+    strict: bool = False,
+    overwrite: bool = False,
+    resume: bool = True,
+    progress=None,
+    log=print,
+    city_maps: dict[str, CityMap] | None = None,
+) -> tuple[ScenarioStore | None, ImportReport]:
+    """Import an AV1 forecasting folder; the status table is written next to the store whatever happens."""
+    if radius <= 0:
+        raise ConfigError(f"--radius {radius}: must be positive")
+    report = ImportReport(strict=strict)
+    store = None
+    try:
+        found = find_av1_inputs(Path(src), split)
+        if not found:
+            raise InputError(f"{src}: no AV1 forecasting CSVs (*.csv) found at any depth")
+        shard_spec = parse_shard(shard)
+        items = select_shard(dedupe(found, report), shard_spec)
+        maps = city_maps if city_maps is not None else load_city_maps(Path(map_dir), log)
+        all_test = all(it.args[0] == "test" for it in items) and bool(items)
+        config = {
+            "src": str(Path(src).absolute()),
+            "map_dir": str(Path(map_dir).absolute()),
+            "maps": _map_fingerprint(Path(map_dir)),
+            "split": split,
+            "radius_m": radius,
+            "heading_min_speed": min_speed,
+            "shard": f"{shard_spec[0]}/{shard_spec[1]}" if shard_spec else None,
+            "inputs": len(items),
+            "inputs_digest": inputs_digest(items),
+            "adapter_version": ADAPTER_VERSION,
+        }
+        attrs = {
+            "frame": "global",
+            "hz": AV1_HZ,
+            "history_steps": AV1_OBS_STEPS,
+            "future_steps": 0 if all_test else AV1_FUTURE_STEPS,
+            "source": "av1",
+            "radius_m": radius,
+            "motion": {
+                "velocity": "derived: 3-point non-uniform central difference of positions, one-sided at "
+                "ends and gaps",
+                "heading": f"derived: atan2(vy, vx) where speed >= {min_speed} m/s, else nearest moving step",
+                "underivable": "isolated steps and never-moving tracks: stored as 0, counted at import",
+            },
+            "lineage": make_lineage([str(Path(src).absolute())], "emp import av1", config),
+        }
+        store = run_import(
+            items,
+            _Convert(radius, min_speed),
+            out=Path(out),
+            attrs=attrs,
+            report=report,
+            workers=workers,
+            resume=resume,
+            overwrite=overwrite,
+            init=_set_city_maps,
+            initargs=(maps, str(map_dir)),
+            progress=progress,
+            log=log,
+        )
+    finally:
+        if Path(out).parent.exists():
+            report.write(out)
+    return store, report
+
+
+def _register(app: typer.Typer) -> None:
+    @app.command("av1")
+    def av1_command(
+        src: Path = typer.Argument(..., help="Folder holding AV1 forecasting CSVs (any depth)."),
+        map_dir: Path = typer.Option(..., "--map-dir", help="Folder with the AV1 map_files/ (vector-map XML)."),
+        out: Path = typer.Option(..., "--out", "-o", help="Store to write (a folder)."),
+        split: str = typer.Option("", "--split", help="Split name to record; default: the enclosing "
+                                  "train/val/test_obs folder name."),
+        radius: float = typer.Option(AV1_RADIUS_M, "--radius", help="Keep lanes within this many metres "
+                                     "of the focal agent."),
+        workers: int = typer.Option(1, "--workers", "-j", help="Worker processes (output identical for any N)."),
+        shard: str = typer.Option(None, "--shard", help="Import only the K-th of N disjoint parts, e.g. 2/8."),
+        strict: bool = typer.Option(False, "--strict", help="Stop at the first bad sequence."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store."),
+        resume: bool = typer.Option(True, "--resume/--no-resume", help="Finish an interrupted import "
+                                    "(default) or start over."),
+    ) -> None:
+        """Import Argoverse 1 forecasting CSVs with their city's vector map into a store.
+
+        AGENT becomes the focal agent, AV the ego (track id "AV"), OTHERS keep their partial tracks;
+        velocity and heading are derived from positions; each scene gets the lanes within --radius m
+        of the focal agent. Bad sequences are listed in STORE.status.csv; the rest is imported.
+
+        Example: emp import av1 ~/data/av1/train --map-dir ~/data/av1/map_files --out av1-train -j 4
+        """
+        from cli.console import console, err_console
+        from cli.console import progress as make_progress
+
+        with make_progress() as bar:
+            store, report = import_av1(
+                src, map_dir, out, split=split, radius=radius, workers=workers, shard=shard,
+                strict=strict, overwrite=overwrite, resume=resume, progress=bar, log=err_console.print,
+            )
+        report.print_summary(console, out, store.size_on_disk() if store is not None else None)
+
+
+ADAPTER = Adapter(
+    name="av1",
+    help="Argoverse 1 forecasting (CSV sequences + city vector-map XML).",
+    register=_register,
+)

@@ -1,0 +1,169 @@
+"""Argoverse 2 motion-forecasting adapter: `emp import av2 SRC --out STORE`.
+
+Finds `<id>/scenario_<id>.parquet` + `<id>/log_map_archive_<id>.json` at any depth under SRC (as the
+dataset ships train/val/test), converts each pair with the direct readers in av2_scenario.py and
+av2_map.py (no av2 import on the hot path; tests prove equality with av2's own loaders), and writes a
+global-frame store through the shared import loop (av_import.py). docs/adapters.md has the field map.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import typer
+
+from adapters.av2_map import read_av2_map
+from adapters.av2_scenario import AV2_HZ, AV2_OBS_STEPS, read_av2_scenario
+from adapters.av_import import Item, dedupe, inputs_digest, parse_shard, run_import, select_shard
+from adapters.base import Adapter, ImportReport
+from emp_data.errors import InputError
+from emp_data.lineage import make_lineage
+from emp_data.scene import Scene
+from emp_data.store import ScenarioStore
+
+AV2_FUTURE_STEPS = 60
+SPLIT_NAMES = {"train", "val", "test"}
+ADAPTER_VERSION = 1  # bump when the conversion changes: it is part of the lineage (and resume check)
+
+
+def infer_split(path: Path, src: Path) -> str:
+    """The nearest enclosing folder named train / val / test (SRC itself included), else ''."""
+    for part in reversed((src.name, *path.relative_to(src).parts[:-1]) if path.is_relative_to(src) else ()):
+        if part in SPLIT_NAMES:
+            return part
+    return ""
+
+
+def find_av2_inputs(src: Path, split: str = "") -> list[Item]:
+    """Every scenario parquet under `src` (any depth) with its map path and split, unsorted."""
+    src = Path(src)
+    if not src.exists():
+        raise InputError(f"{src}: no such folder")
+    items: list[Item] = []
+    walk = [(str(src.parent), [], [src.name])] if src.is_file() else os.walk(src)
+    for root, dirs, files in walk:
+        dirs.sort()
+        for name in files:
+            if not (name.startswith("scenario_") and name.endswith(".parquet")):
+                continue
+            sid = name[len("scenario_") : -len(".parquet")]
+            parquet = Path(root) / name
+            map_path = parquet.parent / f"log_map_archive_{sid}.json"
+            items.append(Item(sid, str(parquet), (str(map_path), split or infer_split(parquet, src))))
+    return items
+
+
+def convert_av2(item: Item) -> tuple[Scene, dict[str, int]]:
+    """One AV2 scenario + its map -> Scene (InputError on bad input)."""
+    map_path, split = item.args
+    map_data, stats = read_av2_map(Path(map_path))
+    scene = read_av2_scenario(Path(item.file), map_data, split=split)
+    counters = {"dangling lane links": stats.dangling_links, "lanes": stats.lanes}
+    if stats.computed_centerlines:
+        counters["lanes without JSON centerline (midpoint computed)"] = stats.computed_centerlines
+    if scene.scene_id != item.scene_id:
+        counters["scenario_id column differs from file name"] = 1
+    return scene, counters
+
+
+def av2_attrs(src: Path, items: list[Item], shard: tuple[int, int] | None, split: str) -> dict:
+    all_test = bool(items) and all(it.args[1] == "test" for it in items)
+    config = {
+        "src": str(Path(src).absolute()),
+        "split": split,
+        "shard": f"{shard[0]}/{shard[1]}" if shard else None,
+        "inputs": len(items),
+        "inputs_digest": inputs_digest(items),
+        "adapter_version": ADAPTER_VERSION,
+    }
+    return {
+        "frame": "global",
+        "hz": AV2_HZ,
+        "history_steps": AV2_OBS_STEPS,
+        "future_steps": 0 if all_test else AV2_FUTURE_STEPS,
+        "source": "av2",
+        "lineage": make_lineage([str(Path(src).absolute())], "emp import av2", config),
+    }
+
+
+def import_av2(
+    src: Path,
+    out: Path,
+    *,
+    split: str = "",
+    workers: int = 1,
+    shard: str | None = None,
+    strict: bool = False,
+    overwrite: bool = False,
+    resume: bool = True,
+    progress=None,
+    log=print,
+) -> tuple[ScenarioStore | None, ImportReport]:
+    """Import an AV2 folder into a store; the status table is written next to it whatever happens."""
+    report = ImportReport(strict=strict)
+    store = None
+    try:
+        found = find_av2_inputs(Path(src), split)
+        if not found:
+            raise InputError(f"{src}: no AV2 scenarios (scenario_<id>.parquet) found at any depth")
+        shard_spec = parse_shard(shard)
+        items = select_shard(dedupe(found, report), shard_spec)
+        store = run_import(
+            items,
+            convert_av2,
+            out=Path(out),
+            attrs=av2_attrs(Path(src), items, shard_spec, split),
+            report=report,
+            workers=workers,
+            resume=resume,
+            overwrite=overwrite,
+            progress=progress,
+            log=log,
+        )
+    finally:
+        if Path(out).parent.exists():
+            report.write(out)
+    return store, report
+
+
+def _register(app: typer.Typer) -> None:
+    @app.command("av2")
+    def av2_command(
+        src: Path = typer.Argument(..., help="Folder holding AV2 scenario folders (any depth: train/val/test)."),
+        out: Path = typer.Option(..., "--out", "-o", help="Store to write (a folder)."),
+        split: str = typer.Option("", "--split", help="Split name to record; default: the enclosing "
+                                  "train/val/test folder name."),
+        workers: int = typer.Option(1, "--workers", "-j", help="Worker processes (output identical for any N)."),
+        shard: str = typer.Option(None, "--shard", help="Import only the K-th of N disjoint parts, e.g. 2/8."),
+        strict: bool = typer.Option(False, "--strict", help="Stop at the first bad scenario."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store."),
+        resume: bool = typer.Option(True, "--resume/--no-resume", help="Finish an interrupted import "
+                                    "(default) or start over."),
+    ) -> None:
+        """Import Argoverse 2 motion-forecasting scenarios (parquet + map JSON) into a store.
+
+        Every track and state is kept with its type and category, exact timestamps, the focal agent
+        and current step 49, and the map's lanes (centerline, boundaries, links), drivable areas and
+        crossings. Bad scenarios are listed in STORE.status.csv; the rest is imported.
+
+        Example: emp import av2 ~/data/av2/train --out av2-train --workers 4
+
+        Example (4 machines): emp import av2 train --out av2-train-2 --shard 2/4
+        """
+        from cli.console import console, err_console
+        from cli.console import progress as make_progress
+
+        with make_progress() as bar:
+            store, report = import_av2(
+                src, out, split=split, workers=workers, shard=shard, strict=strict,
+                overwrite=overwrite, resume=resume, progress=bar, log=err_console.print,
+            )
+        report.print_summary(console, out, store.size_on_disk() if store is not None else None)
+
+
+ADAPTER = Adapter(
+    name="av2",
+    help="Argoverse 2 motion forecasting (scenario parquet + map JSON).",
+    register=_register,
+)
