@@ -1,0 +1,273 @@
+"""The EMP model (Prutsch, Bischof, Possegger): EMP-M (MLP decoder) and EMP-D (DETR-like decoder).
+
+One file a reader can hold in mind: `EMPConfig` says what is built, `EMP.forward(batch)` reads the
+collated batch dict of docs/model.md and returns y_hat [B,K,F,2], pi [B,K], y_hat_others [B,N-1,F,2].
+The defaults reproduce the published code (github a-pru/emp); every deviation is an option, off by
+default, listed in docs/model.md with its reason.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import asdict, dataclass, fields
+
+import torch
+from torch import Tensor, nn
+
+from .layers import AttnMask, Block, LaneEncoder, MLPHead, PointwiseLinear
+
+DECODERS = ("mlp", "detr")
+
+
+@dataclass
+class EMPConfig:
+    """What EMP builds. Defaults = the published EMP-M on AV2 (use decoder="detr" for EMP-D)."""
+
+    dim: int = 128
+    encoder_depth: int = 4  # temporal agent encoder and scene encoder, as published
+    num_heads: int = 8
+    mlp_ratio: float = 4.0
+    drop_path: float = 0.2  # linspace(0, drop_path, depth) per block
+    decoder: str = "mlp"  # "mlp" = EMP-M, "detr" = EMP-D
+    decoder_depth: int = 3  # EMP-D cross-attention layers
+    num_modes: int = 6
+    history_steps: int = 50  # H: read from the store (AV2 50, AV1 20, or a user window)
+    future_steps: int = 60  # F
+    # --- deviation options (all off = the published model) ---
+    decoder_residual_from_input: bool = False  # EMP-D: residual from the raw query, not LN(query)
+    lane_bn_real_only: bool = False  # lane BatchNorm statistics over real lanes only, not batch padding
+    normalized_time: bool = False  # time feature t/(H-1) in [0,1] instead of the raw step index
+    autocast_bf16: bool = False  # run forward under CPU/CUDA bf16 autocast (outputs returned in fp32)
+
+    def __post_init__(self) -> None:
+        if self.decoder not in DECODERS:
+            raise ValueError(f"EMPConfig.decoder must be one of {DECODERS}, got {self.decoder!r}")
+        for name in ("dim", "encoder_depth", "num_heads", "num_modes", "history_steps", "future_steps"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"EMPConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.dim % self.num_heads:
+            raise ValueError(f"EMPConfig.dim {self.dim} is not divisible by num_heads {self.num_heads}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> EMPConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown EMPConfig keys: {', '.join(unknown)}")
+        return cls(**d)
+
+
+def _drop_path_rates(rate: float, depth: int) -> list[float]:
+    return [float(r) for r in torch.linspace(0, rate, depth)]
+
+
+class MLPDecoder(nn.Module):
+    """EMP-M: learned mode embeddings (orthogonal init) added to the focal token, then two MLPs."""
+
+    def __init__(self, cfg: EMPConfig) -> None:
+        super().__init__()
+        d, k, f = cfg.dim, cfg.num_modes, cfg.future_steps
+        self.mode_embed = nn.Embedding(k, d)
+        self.loc = MLPHead(d, 256, d, f * 2)
+        self.pi = MLPHead(d, 256, d, 1)
+        self.future_steps = f
+
+    def forward(
+        self, x_agent: Tensor, lanes: Tensor, lane_mask: AttnMask | None, agent_mask: AttnMask | None
+    ) -> tuple[Tensor, Tensor]:
+        q = x_agent[:, None] + self.mode_embed.weight[None]  # [B,K,D]
+        y_hat = self.loc(q).view(q.shape[0], q.shape[1], self.future_steps, 2)
+        return y_hat, self.pi(q).squeeze(-1)
+
+
+class DETRDecoder(nn.Module):
+    """EMP-D: K learned queries; per layer cross-attention to the focal token, then to the lane tokens."""
+
+    def __init__(self, cfg: EMPConfig) -> None:
+        super().__init__()
+        d, k, f = cfg.dim, cfg.num_modes, cfg.future_steps
+        self.query_embed = nn.Parameter(torch.empty(k, d))
+        rates = _drop_path_rates(cfg.drop_path, cfg.decoder_depth)
+        blk = dict(
+            num_heads=cfg.num_heads,
+            mlp_ratio=cfg.mlp_ratio,
+            cross_attn=True,
+            residual_from_input=cfg.decoder_residual_from_input,
+        )
+        self.agent_blocks = nn.ModuleList(Block(d, drop_path=r, **blk) for r in rates)
+        self.lane_blocks = nn.ModuleList(Block(d, drop_path=r, **blk) for r in rates)
+        self.loc = MLPHead(d, 2 * d, f * 2)
+        self.pi = MLPHead(d, 2 * d, 1)
+        self.future_steps = f
+
+    def forward(
+        self, x_agent: Tensor, lanes: Tensor, lane_mask: AttnMask | None, agent_mask: AttnMask | None
+    ) -> tuple[Tensor, Tensor]:
+        b = x_agent.shape[0]
+        q = self.query_embed[None].expand(b, -1, -1)
+        focal = x_agent[:, None]  # [B,1,D]: key/value length 1
+        for agent_blk, lane_blk in zip(self.agent_blocks, self.lane_blocks, strict=True):
+            q = agent_blk(q, agent_mask, kv=focal)
+            if lanes.shape[1]:
+                q = lane_blk(q, lane_mask, kv=lanes)
+            else:  # no lane tokens at all in this batch: every row attends to nothing (zero context)
+                empty = torch.ones(b, dtype=torch.bool, device=q.device)
+                q = lane_blk(q, AttnMask(None, empty), kv=q.new_zeros(b, 1, q.shape[-1]))
+        y_hat = self.loc(q).view(b, q.shape[1], self.future_steps, 2)
+        return y_hat, self.pi(q).squeeze(-1)
+
+
+class EMP(nn.Module):
+    """EMP: temporal agent encoder + PointNet lane encoder -> scene encoder -> EMP-M or EMP-D decoder."""
+
+    def __init__(self, cfg: EMPConfig | None = None) -> None:
+        super().__init__()
+        cfg = cfg or EMPConfig()
+        self.cfg = cfg
+        d = cfg.dim
+        rates = _drop_path_rates(cfg.drop_path, cfg.encoder_depth)
+        blk = dict(num_heads=cfg.num_heads, mlp_ratio=cfg.mlp_ratio)
+        self.h_proj = nn.Linear(5, d)
+        self.h_embed = nn.ModuleList(Block(d, drop_path=r, **blk) for r in rates)
+        self.lane_embed = LaneEncoder(3, d)
+        self.pos_embed = nn.Sequential(nn.Linear(4, d), nn.GELU(), nn.Linear(d, d))
+        self.blocks = nn.ModuleList(Block(d, drop_path=r, **blk) for r in rates)
+        self.norm = nn.LayerNorm(d)
+        self.actor_type_embed = nn.Parameter(torch.empty(4, d))
+        self.lane_type_embed = nn.Parameter(torch.empty(1, 1, d))
+        self.dense_predictor = MLPHead(d, 256, cfg.future_steps * 2)
+        self.decoder = MLPDecoder(cfg) if cfg.decoder == "mlp" else DETRDecoder(cfg)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """The published initialisation: xavier_uniform on every nn.Linear (bias 0), LayerNorm (1, 0),
+        type embeddings and EMP-D queries normal(0, 0.02), EMP-M mode embeddings orthogonal. The lane
+        encoder's 1x1 convolutions and MHA's in_proj keep PyTorch's own init, as in the published code."""
+        for m in self.modules():
+            if isinstance(m, PointwiseLinear):
+                m.reset_parameters()
+            elif isinstance(m, nn.Linear):
+                nn.init.xavier_uniform_(m.weight)
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
+            elif isinstance(m, nn.LayerNorm):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+        nn.init.normal_(self.actor_type_embed, std=0.02)
+        nn.init.normal_(self.lane_type_embed, std=0.02)
+        if isinstance(self.decoder, MLPDecoder):
+            nn.init.orthogonal_(self.decoder.mode_embed.weight)
+        else:
+            nn.init.normal_(self.decoder.query_embed, std=0.02)
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    # --- encoders -------------------------------------------------------------------------------------
+    def encode_agents(self, batch: dict) -> Tensor:
+        """Temporal encoder over the observed agents only; returns [B, N, D] (zeros for the others)."""
+        x = batch["x"]
+        b, n, h, _ = x.shape
+        hist_pad = batch["x_padding_mask"][:, :, :h].reshape(b * n, h)
+        # Encode an agent iff it has an observed history step. In published data this is exactly the
+        # non-padding agents (every kept agent is observed at the current step); an agent with no
+        # observed history would give an all-masked attention row (NaN) there and a zero token here.
+        idx = (~hist_pad.all(-1)).nonzero().squeeze(1)
+        out = x.new_zeros(b * n, self.cfg.dim)
+        if idx.numel() == 0:
+            return out.view(b, n, -1)
+        pad = hist_pad.index_select(0, idx)
+        t = torch.arange(h, dtype=x.dtype, device=x.device)
+        if self.cfg.normalized_time:
+            t = t / max(h - 1, 1)
+        feat = torch.cat(
+            [
+                x.reshape(b * n, h, 2).index_select(0, idx),
+                batch["x_velocity_diff"].reshape(b * n, h, 1).index_select(0, idx),
+                (~pad).unsqueeze(-1).to(x.dtype),
+                t.view(1, h, 1).expand(idx.numel(), h, 1),
+            ],
+            dim=-1,
+        )
+        z = self.h_proj(feat)
+        mask = AttnMask.from_key_padding(pad, z.dtype)
+        for blk in self.h_embed:
+            z = blk(z, mask)
+        return out.index_copy(0, idx, z.amax(dim=1).to(out.dtype)).view(b, n, -1)
+
+    def encode_lanes(self, batch: dict) -> Tensor:
+        """PointNet lane tokens [B, M, D]. In training all B*M lanes pass the encoder so that BatchNorm's
+        batch statistics include the batch-padding lanes, as published; in eval mode (or with
+        lane_bn_real_only) only real lanes are encoded, which gives the real lanes the same tokens."""
+        pos = batch["lane_positions"]
+        b, m, p, _ = pos.shape
+        out = pos.new_zeros(b * m, self.cfg.dim)
+        if b * m == 0:
+            return out.view(b, m, -1)
+        lane_pad = batch["lane_padding_mask"]
+        feat = torch.cat(
+            [pos - batch["lane_centers"][:, :, None], (~lane_pad).unsqueeze(-1).to(pos.dtype)], dim=-1
+        ).view(b * m, p, 3)
+        if self.training and not self.cfg.lane_bn_real_only:
+            return self.lane_embed(feat).view(b, m, -1)
+        idx = (~batch["lane_key_padding_mask"].reshape(-1)).nonzero().squeeze(1)
+        if idx.numel() == 0:
+            return out.view(b, m, -1)
+        z = self.lane_embed(feat.index_select(0, idx))
+        return out.index_copy(0, idx, z.to(out.dtype)).view(b, m, -1)
+
+    # --- forward --------------------------------------------------------------------------------------
+    def forward(self, batch: dict) -> dict:
+        x = batch["x"]
+        h = x.shape[2]
+        if h != self.cfg.history_steps:
+            raise ValueError(
+                f"batch has {h} history steps but the model was built for history_steps={self.cfg.history_steps}"
+            )
+        f_total = batch["x_padding_mask"].shape[2]
+        if f_total - h != self.cfg.future_steps:
+            raise ValueError(
+                f"batch has {f_total - h} future steps but the model was built for future_steps={self.cfg.future_steps}"
+            )
+        ctx = (
+            torch.autocast(x.device.type, dtype=torch.bfloat16) if self.cfg.autocast_bf16 else contextlib.nullcontext()
+        )
+        with ctx:
+            out = self._forward(batch)
+        if self.cfg.autocast_bf16:
+            out = {k: v.float() for k, v in out.items()}
+        return out
+
+    def _forward(self, batch: dict) -> dict:
+        x = batch["x"]
+        b, n, h, _ = x.shape
+        x_agent = self.encode_agents(batch) + self.actor_type_embed[batch["x_attr"][..., 2].long()]
+        x_lane = self.encode_lanes(batch) + self.lane_type_embed
+        m = x_lane.shape[1]
+
+        angles = batch["x_angles"][:, :, h - 1]
+        lane_angles = batch["lane_angles"]
+        pos_feat = torch.cat(
+            [
+                torch.cat([batch["x_centers"], angles.cos()[..., None], angles.sin()[..., None]], -1),
+                torch.cat([batch["lane_centers"], lane_angles.cos()[..., None], lane_angles.sin()[..., None]], -1),
+            ],
+            dim=1,
+        )
+        tokens = torch.cat([x_agent, x_lane], dim=1) + self.pos_embed(pos_feat)
+        key_pad = torch.cat([batch["x_key_padding_mask"], batch["lane_key_padding_mask"]], dim=1)
+        mask = AttnMask.from_key_padding(key_pad, tokens.dtype)
+        for blk in self.blocks:
+            tokens = blk(tokens, mask)
+        tokens = self.norm(tokens)
+
+        x_focal = tokens[:, 0]
+        f = self.cfg.future_steps
+        y_hat_others = self.dense_predictor(tokens[:, 1:n]).view(b, n - 1, f, 2)
+        lane_mask = AttnMask.from_key_padding(batch["lane_key_padding_mask"], tokens.dtype) if m else None
+        agent_mask = AttnMask.from_key_padding(batch["x_key_padding_mask"][:, :1], tokens.dtype)
+        y_hat, pi = self.decoder(x_focal, tokens[:, n:], lane_mask, agent_mask)
+        return {"y_hat": y_hat, "pi": pi, "y_hat_others": y_hat_others}
