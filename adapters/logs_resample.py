@@ -118,8 +118,9 @@ def break_after(rows: TrackRows, max_gap_ns: float) -> np.ndarray:
 def derivative(t: np.ndarray, f: np.ndarray, brk: np.ndarray) -> np.ndarray:
     """df/dt at each row from its neighbours inside the same joined run (see `break_after`).
 
-    Three-point non-uniform central difference where both neighbours are usable (exact for quadratics),
-    one-sided where only one is, 0 for an isolated row.
+    Three-point non-uniform differences, exact for quadratics (constant acceleration): central where both
+    neighbours are usable, one-sided over the next two (previous two) rows at the ends of a run, two-point
+    where a run has only two rows, 0 for an isolated row.
     """
     n = len(t)
     out = np.zeros(n)
@@ -142,7 +143,21 @@ def derivative(t: np.ndarray, f: np.ndarray, brk: np.ndarray) -> np.ndarray:
         both = has_next & has_prev
         # weighted mean of the two slopes, weights = the other side's spacing
         central = (s_prev * h_next + s_next * h_prev) / (h_prev + h_next)
-    out = np.where(both, central, np.where(has_next, s_next, np.where(has_prev, s_prev, 0.0)))
+        # at a run's start: slope to the next row, corrected by the change of slope over the row after it
+        has_next2 = has_next & np.r_[has_next[1:], False]
+        s_next2 = np.r_[s_next[1:], 0.0]
+        h_next2 = np.r_[h_next[1:], 0.0]
+        start = s_next - h_next * (s_next2 - s_next) / (h_next + h_next2)
+        has_prev2 = has_prev & np.r_[False, has_prev[:-1]]
+        s_prev2 = np.r_[0.0, s_prev[:-1]]
+        h_prev2 = np.r_[0.0, h_prev[:-1]]
+        end = s_prev + h_prev * (s_prev - s_prev2) / (h_prev + h_prev2)
+    one_sided = np.where(
+        has_next,
+        np.where(has_next2, start, s_next),
+        np.where(has_prev, np.where(has_prev2, end, s_prev), 0.0),
+    )
+    out = np.where(both, central, one_sided)
     return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
 
 
