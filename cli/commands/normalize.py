@@ -1,14 +1,50 @@
-"""`emp normalize`: not built yet."""
+"""`emp normalize`: put every scenario in its focal agent's frame, keeping the inverse transform."""
 
 from __future__ import annotations
 
 import typer
 
-from emp_data.errors import NotBuiltError
+from cli.commands.window import NAME_HELP, run_shaping
+from cli.console import console
+from emp_data.errors import ConfigError
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("normalize", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-    def normalize() -> None:
-        """Not built yet."""
-        raise NotBuiltError("'emp normalize' is not built yet")
+    @app.command("normalize")
+    def normalize(
+        src: str = typer.Argument(..., help="Source store (windowed: every scene has a focal agent)."),
+        out: str = typer.Option(..., "--out", "-o", help="Output store path."),
+        frame: str = typer.Option("focal", help="Target frame; 'focal' is the only one."),
+        name: str = typer.Option(None, help=NAME_HELP),
+        overwrite: bool = typer.Option(False, help="Replace an existing output store."),
+    ) -> None:
+        """Rotate and translate every scene into the focal agent's frame at the current step.
+
+        The origin is the focal agent's position, +x its heading; headings are wrapped, velocities
+        and lane points rotated. Each scene keeps origin_x / origin_y / origin_heading, the frame's
+        pose in the global frame, so predictions map back exactly. A store already in the focal frame
+        is left alone (nothing is written).
+
+        Example: emp normalize fleet-filtered --out fleet-normalized --name fleet-train
+        """
+        from emp_data.store import open_store
+        from emp_data.transforms.normalize import normalize_scene
+
+        if frame != "focal":
+            raise ConfigError(f"--frame {frame!r}: only 'focal' is supported")
+        store = open_store(src)
+        if store.attrs.get("frame") == "focal":
+            console.print(
+                f"{store.path} is already in the focal frame (attrs frame = 'focal'): nothing to do, "
+                f"nothing written", highlight=False,
+            )
+            return
+
+        def transform(scenes):
+            for scene in scenes:
+                yield normalize_scene(scene)
+
+        run_shaping(
+            src, out, command="normalize", config={"frame": frame}, transform=transform,
+            attrs={"frame": "focal"}, name=name, overwrite=overwrite,
+        )

@@ -1,14 +1,148 @@
-"""`emp window`: not built yet."""
+"""`emp window`: cut long scenes (fleet logs, simulations) into fixed-length scenarios.
+
+Also home of `run_shaping`, the progress-bar wrapper that window, filter and normalize share.
+"""
 
 from __future__ import annotations
 
-import typer
+import time
+from typing import Any
 
-from emp_data.errors import NotBuiltError
+import typer
+from rich.table import Table
+
+from cli.console import console, err_console, progress, rate_text
+from emp_data.errors import ConfigError
+
+
+def parse_types(text: str | None, option: str) -> tuple[int, ...] | None:
+    """'vehicle,bus' -> ObjectType codes (a clear error names the option and the known types)."""
+    from emp_data.schema import ObjectType
+
+    if text is None or not text.strip():
+        return None
+    try:
+        return tuple(int(ObjectType.parse(t)) for t in text.split(",") if t.strip())
+    except ValueError as err:
+        raise ConfigError(f"{option}: {err}") from err
+
+
+def run_shaping(
+    src: str, out: str, *, command: str, config: dict[str, Any], transform, attrs: dict[str, Any],
+    name: str | None, overwrite: bool, unit: str = "scenarios",
+):
+    """Run one shaping command with a progress bar (inputs done, outputs written per second)."""
+    from emp_data.store import open_store
+    from emp_data.transforms.driver import run_transform
+
+    store = open_store(src)
+    t0 = time.perf_counter()
+    with progress(unit) as bar:
+        task = bar.add_task(f"emp {command}", total=len(store), rate="")
+
+        def on_progress(done: int, written: int) -> None:
+            bar.update(task, completed=done, rate=f"{written:,} {unit} | " + rate_text(
+                written, time.perf_counter() - t0, unit))
+
+        result = run_transform(
+            store, out, command=command, config=config, transform=transform, attrs=attrs,
+            name=name, overwrite=overwrite, on_progress=on_progress,
+        )
+    seconds = time.perf_counter() - t0
+    console.print(
+        f"[green]wrote[/] {result.path}: {len(result):,} {unit} from {len(store):,} scenes in {seconds:.1f} s "
+        f"({rate_text(len(result), seconds, unit) or '-'}); content hash "
+        f"{result.attrs['lineage']['content_hash']}" + (f"; registered as [bold]{name}[/]" if name else ""),
+        highlight=False,
+    )
+    return result
+
+
+def summary_table(title: str, rows: list[tuple[str, Any]]) -> Table:
+    t = Table(title=title, title_justify="left")
+    t.add_column("")
+    t.add_column("count", justify="right")
+    for k, v in rows:
+        t.add_row(k, f"{v:,}" if isinstance(v, int) else str(v))
+    return t
+
+
+NAME_HELP = "Register the output under this dataset name (like 'emp datasets add')."
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("window", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-    def window() -> None:
-        """Not built yet."""
-        raise NotBuiltError("'emp window' is not built yet")
+    @app.command("window")
+    def window(
+        src: str = typer.Argument(..., help="Source store path or registered name (e.g. an imported fleet log)."),
+        out: str = typer.Option(..., "--out", "-o", help="Output store path."),
+        history: float = typer.Option(5.0, help="History seconds, the current step included (AV2: 5)."),
+        future: float = typer.Option(6.0, help="Future seconds after the current step (AV2: 6)."),
+        stride: float = typer.Option(1.0, help="Seconds between window starts."),
+        hz: float = typer.Option(
+            10.0, help="Target rate: exact decimation where the rates divide, interpolation otherwise; "
+            "0 keeps each scene's own rate."
+        ),
+        focal: str = typer.Option(
+            "auto", help="Focal policy: given (the source's focal, AV2/AV1), moving (logs), or auto "
+            "(given when a scene has a focal agent, else moving)."
+        ),
+        focal_types: str = typer.Option(
+            "vehicle,pedestrian,motorcyclist,cyclist,bus,truck", help="Object types a 'moving' focal may have."
+        ),
+        min_motion: float = typer.Option(2.0, help="Metres a 'moving' focal must move between the window's ends."),
+        max_focal_per_window: int = typer.Option(
+            0, help="At most this many focal agents per window, most moving first (0: no limit)."
+        ),
+        scored: bool = typer.Option(
+            False, "--scored/--no-scored", help="Mark other agents of the focal types valid over the window SCORED."
+        ),
+        name: str = typer.Option(None, help=NAME_HELP),
+        overwrite: bool = typer.Option(False, help="Replace an existing output store."),
+    ) -> None:
+        """Cut long scenes into scenarios of history + future seconds, one per (window, focal agent).
+
+        Windows never span a gap in a log's timeline and never mix logs; windows without an eligible
+        focal agent are counted, not written. All windows of a log share one stored map.
+
+        Example: emp window fleet-logs --out fleet-scenarios --history 5 --future 6 --stride 1 --hz 10
+        """
+        from emp_data.schema import ObjectType
+        from emp_data.transforms.window import WindowConfig, WindowReport, window_scenes
+
+        types = parse_types(focal_types, "--focal-types")
+        cfg = WindowConfig(
+            history_s=history, future_s=future, stride_s=stride, hz=hz or None, focal=focal,
+            focal_types=types if types is not None else tuple(int(t) for t in ObjectType),
+            min_motion=min_motion, max_focal_per_window=max_focal_per_window or None, scored=scored,
+        )
+        cfg.check()
+        report = WindowReport()
+        attrs: dict[str, Any] = {}
+        if cfg.hz:
+            h, f, _ = cfg.steps(cfg.hz)
+            attrs.update(hz=float(cfg.hz), history_steps=h, future_steps=f)
+        else:
+            from emp_data.store import open_store
+
+            src_hz = open_store(src).attrs.get("hz")
+            if not src_hz:
+                raise ConfigError(f"{src}: the store has no single rate (attrs hz); give --hz")
+            h, f, _ = cfg.steps(float(src_hz))
+            attrs.update(history_steps=h, future_steps=f)
+        run_shaping(
+            src, out, command="window", config=cfg.as_dict(),
+            transform=lambda scenes: window_scenes(scenes, cfg, report), attrs=attrs, name=name,
+            overwrite=overwrite,
+        )
+        console.print(summary_table("windows", [
+            ("input scenes", report.scenes_in),
+            ("gap-free segments", report.segments),
+            ("gaps in timelines", report.gaps),
+            ("segments shorter than a window", report.short_segments),
+            ("windows", report.windows),
+            ("windows without an eligible focal agent (not written)", report.windows_without_focal),
+            ("scenarios written", report.scenarios),
+        ] + [(f"  focal policy {k}", v) for k, v in sorted(report.per_policy.items())]))
+        if report.scenarios == 0:
+            err_console.print("[yellow]warning:[/] no window had an eligible focal agent; the store is empty")
+

@@ -1,0 +1,313 @@
+"""duckdb views over a scenario store: `emp query` and `emp stats` run SQL on these.
+
+Every table of the store is a view of the same name (scenes, agents, states, lanes, lane_points,
+lane_links, timestamps, polygons, polygon_points), with the schema's columns plus a few derived ones
+that make joins possible without knowing the (start, count) layout:
+
+    scenes.scene_index                      row number of the scene
+    agents.agent_index, agents.scene_index  global agent row, the scene it belongs to
+    states.agent_index, .scene_index, .step the agent row, its scene, and the scene step of the state
+    timestamps.scene_index, timestamps.step
+    lanes.lane_index, lane_links.lane_index, lane_points.lane_index, lane_points.part
+                                            ('centerline' | 'left' | 'right')
+    polygons.polygon_index, polygon_points.polygon_index
+
+Views are streamed from the store in chunk-aligned record batches, a fresh stream per scan (so a
+table may appear several times in one query). Before a query runs, its plan (EXPLAIN) tells which
+columns the scans project; only those are read from zarr, the rest of each batch is null and never
+looked at. Nothing is materialised whole unless the query itself needs it.
+
+Safety: after the views are registered, duckdb's external access is disabled and its configuration
+locked, so SQL cannot read or write files (COPY ... TO, read_csv, ATTACH, INSTALL all fail). Results
+are written by the toolkit (`write_parquet`), never by SQL.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Iterator
+from typing import Any
+
+import duckdb
+import numpy as np
+import pyarrow as pa
+
+from emp_data.errors import InputError
+from emp_data.schema import CHUNK_ELEMENTS, CHUNKS_PER_SHARD, TABLES
+
+REFERENCES = {
+    ("scenes", "agent_start"): "agents",
+    ("scenes", "step_start"): "timestamps",
+    ("scenes", "lane_start"): "lanes",
+    ("scenes", "polygon_start"): "polygons",
+    ("agents", "state_start"): "states",
+    ("lanes", "centerline_start"): "lane_points",
+    ("lanes", "left_start"): "lane_points",
+    ("lanes", "right_start"): "lane_points",
+    ("lanes", "link_start"): "lane_links",
+    ("polygons", "point_start"): "polygon_points",
+}
+
+DERIVED: dict[str, dict[str, pa.DataType]] = {
+    "scenes": {"scene_index": pa.int64()},
+    "agents": {"agent_index": pa.int64(), "scene_index": pa.int64()},
+    "states": {"agent_index": pa.int64(), "scene_index": pa.int64(), "step": pa.int32()},
+    "timestamps": {"scene_index": pa.int64(), "step": pa.int32()},
+    "lanes": {"lane_index": pa.int64()},
+    "lane_links": {"lane_index": pa.int64()},
+    "lane_points": {"lane_index": pa.int64(), "part": pa.string()},
+    "polygons": {"polygon_index": pa.int64()},
+    "polygon_points": {"polygon_index": pa.int64()},
+}
+VIEWS = tuple(TABLES)
+LANE_PARTS = ("centerline", "left", "right")
+
+
+def _arrow_type(dtype: str) -> pa.DataType:
+    return pa.large_string() if dtype == "str" else pa.from_numpy_dtype(np.dtype(dtype))
+
+
+def table_schema(table: str) -> pa.Schema:
+    fields = [pa.field(n, _arrow_type(c.dtype)) for n, c in TABLES[table].items()]
+    fields += [pa.field(n, t) for n, t in DERIVED[table].items()]
+    return pa.schema(fields)
+
+
+def shards_of(store: Any) -> list[Any]:
+    return list(getattr(store, "shards", [store]))
+
+
+class _Owners:
+    """Row -> owning row lookups for one shard (agent of a state, scene of an agent, ...), loaded
+    lazily and kept: they are small next to the tables they index."""
+
+    def __init__(self, shard: Any) -> None:
+        self.shard = shard
+        self._cache: dict[str, Any] = {}
+
+    def _col(self, table: str, col: str) -> np.ndarray:
+        key = f"{table}.{col}"
+        if key not in self._cache:
+            self._cache[key] = np.asarray(self.shard.column(table, col), dtype=np.int64)
+        return self._cache[key]
+
+    def owner(self, starts: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        # the last range starting at or before the row: empty ranges share a start and are skipped
+        return np.searchsorted(starts, rows, side="right") - 1
+
+    def scene_of_agent(self, rows: np.ndarray) -> np.ndarray:
+        return self.owner(self.shard.scene_table["agent_start"].astype(np.int64), rows)
+
+    def agent_of_state(self, rows: np.ndarray) -> np.ndarray:
+        return self.owner(self._col("agents", "state_start"), rows)
+
+    def lane_parts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(start, lane, part) of every non-empty lane polyline, sorted by start."""
+        if "lane_parts" not in self._cache:
+            starts, lanes, parts = [], [], []
+            for k, p in enumerate(LANE_PARTS):
+                s = self._col("lanes", f"{p}_start")
+                c = self._col("lanes", f"{p}_count")
+                nz = np.flatnonzero(c > 0)
+                starts.append(s[nz])
+                lanes.append(nz)
+                parts.append(np.full(len(nz), k, dtype=np.int8))
+            s, ln, pt = np.concatenate(starts), np.concatenate(lanes), np.concatenate(parts)
+            order = np.argsort(s, kind="stable")
+            self._cache["lane_parts"] = (s[order], ln[order], pt[order])
+        return self._cache["lane_parts"]
+
+
+class LazyTable:
+    """One store table as an Arrow stream factory (the PyCapsule stream protocol duckdb scans)."""
+
+    def __init__(self, store: Any, table: str, owners: list[_Owners]) -> None:
+        self.store = store
+        self.table = table
+        self.schema = table_schema(table)
+        self.owners = owners
+        self.needed: set[str] | None = None  # None: every column
+        self.batch_rows = CHUNK_ELEMENTS[table] * CHUNKS_PER_SHARD  # one zarr shard per batch
+
+    def __arrow_c_stream__(self, requested_schema: Any = None) -> Any:
+        reader = pa.RecordBatchReader.from_batches(self.schema, self._batches(self.needed))
+        return reader.__arrow_c_stream__(requested_schema)
+
+    def _batches(self, needed: set[str] | None) -> Iterator[pa.RecordBatch]:
+        base = {t: 0 for t in TABLES}
+        for shard, owners in zip(shards_of(self.store), self.owners, strict=True):
+            n = shard.num_rows(self.table)
+            for start in range(0, n, self.batch_rows):
+                stop = min(start + self.batch_rows, n)
+                yield self._batch(shard, owners, start, stop, base, needed)
+            for t in TABLES:
+                base[t] += shard.num_rows(t)
+
+    def _batch(self, shard, owners: _Owners, start: int, stop: int, base: dict[str, int], needed) -> pa.RecordBatch:
+        n = stop - start
+        arrays = []
+        rows = None
+        for f in self.schema:
+            name = f.name
+            if needed is not None and name not in needed:
+                arrays.append(pa.nulls(n, f.type))
+                continue
+            if name in TABLES[self.table]:
+                if TABLES[self.table][name].is_string:
+                    arrays.append(shard.arrow_column(self.table, name, start, stop))
+                    continue
+                a = shard.column(self.table, name, start, stop)
+                target = REFERENCES.get((self.table, name))
+                if target and base[target]:
+                    a = a.astype(np.int64) + base[target]
+                arrays.append(pa.array(a, type=f.type))
+                continue
+            if rows is None:
+                rows = np.arange(start, stop, dtype=np.int64)
+            arrays.append(pa.array(self._derived(name, owners, rows, base), type=f.type))
+        return pa.RecordBatch.from_arrays(arrays, schema=self.schema)
+
+    def _derived(self, name: str, owners: _Owners, rows: np.ndarray, base: dict[str, int]) -> Any:
+        t = self.table
+        if t == "scenes":
+            return rows + base["scenes"]
+        if t == "agents":
+            return rows + base["agents"] if name == "agent_index" else owners.scene_of_agent(rows) + base["scenes"]
+        if t == "states":
+            agent = owners.agent_of_state(rows)
+            if name == "agent_index":
+                return agent + base["agents"]
+            if name == "scene_index":
+                return owners.scene_of_agent(agent) + base["scenes"]
+            first = owners._col("agents", "first_step")[agent]
+            return (first + rows - owners._col("agents", "state_start")[agent]).astype(np.int32)
+        if t == "timestamps":
+            starts = owners.shard.scene_table["step_start"].astype(np.int64)
+            scene = owners.owner(starts, rows)
+            return scene + base["scenes"] if name == "scene_index" else (rows - starts[scene]).astype(np.int32)
+        if t in ("lanes", "polygons"):
+            return rows + base[t]
+        if t == "lane_links":
+            return owners.owner(owners._col("lanes", "link_start"), rows) + base["lanes"]
+        if t == "lane_points":
+            s, lane, part = owners.lane_parts()
+            k = owners.owner(s, rows)
+            if name == "lane_index":
+                return lane[k] + base["lanes"]
+            return np.asarray(LANE_PARTS, dtype=object)[part[k]]
+        if t == "polygon_points":
+            return owners.owner(owners._col("polygons", "point_start"), rows) + base["polygons"]
+        raise KeyError(name)
+
+
+def one_line(err: Exception) -> str:
+    """duckdb's message on one line (it spreads context and a caret over several)."""
+    lines = [ln.strip() for ln in str(err).splitlines()]
+    return " ".join(ln for ln in lines if ln and set(ln) != {"^"})
+
+
+class StoreSQL:
+    """A duckdb connection with the store's tables as views; `sql()` runs one query safely.
+
+    Run every query through `sql()` (or `arrow()` / `batches()`): it sets the columns each view
+    streams for that query, so the connection itself is kept private.
+    """
+
+    def __init__(self, store: Any, *, threads: int | None = None) -> None:
+        self.store = store
+        owners = [_Owners(s) for s in shards_of(store)]
+        self._con = duckdb.connect(":memory:")
+        if threads:
+            self._con.execute(f"SET threads={int(threads)}")
+        self.tables: dict[str, LazyTable] = {}
+        for name in VIEWS:
+            lazy = LazyTable(store, name, owners)
+            self.tables[name] = lazy
+            self._con.register(name, lazy)
+        for setting in (
+            "SET autoinstall_known_extensions=false",
+            "SET autoload_known_extensions=false",
+            "SET enable_external_access=false",
+            "SET lock_configuration=true",
+        ):
+            self._con.execute(setting)
+
+    def _plan_columns(self, query: str) -> set[str] | None:
+        """Column names the plan's Arrow scans touch (projections and pushed filters), or None
+        when the plan cannot be had (then every column is read)."""
+        try:
+            rows = self._con.execute(f"EXPLAIN (FORMAT json) {query}").fetchall()
+        except duckdb.Error:
+            return None
+        words: set[str] = set()
+        saw_scan = False
+
+        def walk(node: Any) -> None:
+            nonlocal saw_scan
+            if isinstance(node, dict):
+                info = node.get("extra_info") or {}
+                if "ARROW" in str(node.get("name", "")).upper() or "ARROW" in str(info.get("Function", "")).upper():
+                    saw_scan = True
+                    words.update(re.findall(r"[A-Za-z_][A-Za-z0-9_]*", json.dumps(info)))
+                for child in node.get("children", []):
+                    walk(child)
+            elif isinstance(node, list):
+                for child in node:
+                    walk(child)
+
+        try:
+            for _, plan in rows:
+                walk(json.loads(plan))
+        except (ValueError, TypeError):
+            return None
+        return words if saw_scan else set()
+
+    def _prepare(self, query: str) -> None:
+        needed = self._plan_columns(query)
+        for t in self.tables.values():
+            t.needed = None if needed is None else {c for c in t.schema.names if c in needed}
+
+    def sql(self, query: str) -> duckdb.DuckDBPyConnection:
+        """Run `query` now and return the cursor (fetchall / fetchone). A SQL error becomes one
+        InputError line with duckdb's message."""
+        self._prepare(query)
+        try:
+            return self._con.execute(query)
+        except duckdb.Error as err:
+            raise InputError(f"SQL error: {one_line(err)}") from err
+
+    def _relation(self, query: str) -> duckdb.DuckDBPyRelation | None:
+        self._prepare(query)
+        try:
+            return self._con.sql(query)  # statements other than queries run here and give None
+        except duckdb.Error as err:
+            raise InputError(f"SQL error: {one_line(err)}") from err
+
+    def arrow(self, query: str) -> pa.Table:
+        """The whole result as an Arrow table."""
+        rel = self._relation(query)
+        if rel is None:
+            return pa.table({})
+        try:
+            return rel.to_arrow_table()
+        except duckdb.Error as err:
+            raise InputError(f"SQL error: {one_line(err)}") from err
+
+    def batches(self, query: str, rows_per_batch: int = 65536) -> tuple[pa.Schema, Iterator[pa.RecordBatch]]:
+        """The result as a stream of record batches (csv / json / parquet output never hold it whole)."""
+        rel = self._relation(query)
+        if rel is None:
+            return pa.schema([]), iter(())
+        try:
+            reader = rel.to_arrow_reader(rows_per_batch)
+        except duckdb.Error as err:
+            raise InputError(f"SQL error: {one_line(err)}") from err
+
+        def gen() -> Iterator[pa.RecordBatch]:
+            try:
+                yield from reader
+            except duckdb.Error as err:
+                raise InputError(f"SQL error: {one_line(err)}") from err
+
+        return reader.schema, gen()

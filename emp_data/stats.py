@@ -1,0 +1,201 @@
+"""Dataset statistics for `emp stats`, computed with duckdb over the store's views (emp_data.sql).
+
+Everything but the focal-motion split comes from the scenes table and the agents' summary columns
+(valid_steps, path_length, mean/max speed, written at store time), so stats never scan the states
+table. The focal-motion split reads two state rows per scenario (the focal agent's first and last).
+
+`store_stats` returns one store's numbers as plain JSON data; `stats_document` wraps several stores in
+the stable, versioned document that `emp stats --json` prints (documented in docs/stats.md).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from emp_data.schema import LaneType, ObjectType, TrackCategory
+from emp_data.sql import StoreSQL, shards_of
+
+STATS_FORMAT = "emp-stats"
+STATS_VERSION = 1
+PERCENTILES = (5, 25, 50, 75, 95)
+# Focal motion over a scenario (first to last valid state of the focal agent):
+STATIONARY_M = 2.0  # displacement below this: stationary
+TURN_DEG = 30.0  # otherwise, |heading change| at or above this: turning; else straight
+TOP_LOGS = 10
+
+
+def _f(x: Any) -> float | None:
+    if x is None:
+        return None
+    x = float(x)
+    return None if math.isnan(x) else x
+
+
+def _pcts(values: list | None) -> dict[str, float | None]:
+    values = values or [None] * len(PERCENTILES)
+    return {f"p{p}": _f(v) for p, v in zip(PERCENTILES, values, strict=True)}
+
+
+def _code_name(enum, code: int) -> str:
+    try:
+        return enum(int(code)).name.lower()
+    except ValueError:
+        return f"code_{int(code)}"
+
+
+def _named_counts(q, column: str, table: str, enum) -> dict[str, int]:
+    rows = q(f"SELECT {column}, count(*) FROM {table} GROUP BY 1 ORDER BY 1").fetchall()
+    return {_code_name(enum, code): n for code, n in rows}
+
+
+def _take(shard: Any, table: str, column: str, rows: np.ndarray) -> np.ndarray:
+    """Specific rows of one column (a few per scenario), without reading the whole column."""
+    take = getattr(shard, "take", None)
+    if take is not None:
+        return np.asarray(take(table, column, rows))
+    return np.asarray(shard._reader(f"{table}/{column}").take(np.asarray(rows, dtype=np.int64)))
+
+
+def focal_motion(store: Any) -> dict[str, Any]:
+    """Counts of scenarios whose focal agent is stationary / goes straight / turns (see thresholds)."""
+    counts = {"stationary": 0, "straight": 0, "turning": 0}
+    with_focal = 0
+    for shard in shards_of(store):
+        s = shard.scene_table
+        has = np.flatnonzero(s["focal_agent"] >= 0)
+        with_focal += len(has)
+        if len(has) == 0:
+            continue
+        agent_rows = s["agent_start"][has].astype(np.int64) + s["focal_agent"][has].astype(np.int64)
+        start = _take(shard, "agents", "state_start", agent_rows).astype(np.int64)
+        count = _take(shard, "agents", "step_count", agent_rows).astype(np.int64)
+        ok = count > 0
+        first, last = start[ok], start[ok] + count[ok] - 1
+        rows = np.concatenate([first, last])
+        x = _take(shard, "states", "x", rows)
+        y = _take(shard, "states", "y", rows)
+        h = _take(shard, "states", "heading", rows).astype(np.float64)
+        n = len(first)
+        moved = np.hypot(x[n:] - x[:n], y[n:] - y[:n])
+        turn = np.abs(np.angle(np.exp(1j * (h[n:] - h[:n]))))
+        stationary = moved < STATIONARY_M
+        turning = ~stationary & (turn >= np.deg2rad(TURN_DEG))
+        counts["stationary"] += int(stationary.sum()) + int((~ok).sum())
+        counts["turning"] += int(turning.sum())
+        counts["straight"] += int((~stationary & ~turning).sum())
+    return {
+        "thresholds": {"stationary_displacement_m": STATIONARY_M, "turning_heading_change_deg": TURN_DEG},
+        "scenes_with_focal": with_focal,
+        **counts,
+    }
+
+
+def store_stats(store: Any, label: str | None = None, db: StoreSQL | None = None) -> dict[str, Any]:
+    """One store's statistics as JSON-ready data (the layout is documented in docs/stats.md)."""
+    db = db or StoreSQL(store)
+    q = db.sql
+    db.sql(
+        "CREATE TEMP TABLE s AS SELECT scene_index, log_id, city, split, num_steps, hz, focal_agent, "
+        "agent_count, lane_start, lane_count FROM scenes"
+    )
+    db.sql(
+        "CREATE TEMP TABLE a AS SELECT a.object_type, a.category, a.valid_steps, a.path_length, a.mean_speed, "
+        "a.max_speed, a.valid_steps / s.hz::DOUBLE AS duration_s FROM agents a JOIN s USING (scene_index)"
+    )
+    attrs = store.attrs
+    pl = "[" + ", ".join(str(p / 100) for p in PERCENTILES) + "]"
+
+    n_scenes, total_s, min_s, med_s, max_s = q(
+        "SELECT count(*), sum(d), min(d), quantile_cont(d, 0.5), max(d) "
+        "FROM (SELECT num_steps / hz::DOUBLE AS d FROM s)"
+    ).fetchone()
+    splits = dict(q("SELECT split, count(*) FROM s GROUP BY 1 ORDER BY 1").fetchall())
+    cities = dict(q("SELECT city, count(*) FROM s GROUP BY 1 ORDER BY 1").fetchall())
+    n_logs, lmin, lmed, lmax = q(
+        "SELECT count(*), min(n), quantile_cont(n, 0.5), max(n) FROM (SELECT count(*) n FROM s GROUP BY log_id)"
+    ).fetchone()
+    top = q(
+        f"SELECT log_id, count(*) n FROM s GROUP BY 1 ORDER BY n DESC, log_id LIMIT {TOP_LOGS}"
+    ).fetchall()
+
+    n_agents, = q("SELECT count(*) FROM a").fetchone()
+    per_type = _named_counts(q, "object_type", "a", ObjectType)
+    per_cat = _named_counts(q, "category", "a", TrackCategory)
+    amean, amed, amax = q(
+        "SELECT avg(agent_count), quantile_cont(agent_count, 0.5), max(agent_count) FROM s"
+    ).fetchone()
+    tracks: dict[str, Any] = {}
+    for row in q(
+        f"SELECT object_type, count(*), quantile_cont(duration_s, {pl}), quantile_cont(path_length, {pl}), "
+        f"quantile_cont(mean_speed, {pl}), quantile_cont(max_speed, {pl}) FROM a WHERE valid_steps > 0 "
+        "GROUP BY 1 ORDER BY 1"
+    ).fetchall():
+        t, n, dur, path, mean_v, max_v = row
+        tracks[_code_name(ObjectType, t)] = {
+            "count": n,
+            "duration_s": _pcts(dur),
+            "path_length_m": _pcts(path),
+            "mean_speed_mps": _pcts(mean_v),
+            "max_speed_mps": _pcts(max_v),
+        }
+
+    n_lanes, inter = q("SELECT count(*), avg(is_intersection::INTEGER) FROM lanes").fetchone()
+    lanes_per_type = _named_counts(q, "lane_type", "lanes", LaneType)
+    with_map, distinct_maps, lmean, lp50, lp95, lmax2 = q(
+        "SELECT count(*) FILTER (lane_count > 0), count(DISTINCT lane_start) FILTER (lane_count > 0), "
+        "avg(lane_count), quantile_cont(lane_count, 0.5), quantile_cont(lane_count, 0.95), max(lane_count) FROM s"
+    ).fetchone()
+    rows = {t: sum(sh.num_rows(t) for sh in shards_of(store)) for t in ("states", "lane_points", "polygons")}
+    size = store.size_on_disk() if hasattr(store, "size_on_disk") else -1
+    return {
+        "label": label or str(store.path),
+        "path": str(store.path),
+        "content_hash": (attrs.get("lineage") or {}).get("content_hash", ""),
+        "frame": attrs.get("frame"),
+        "hz": attrs.get("hz"),
+        "history_steps": attrs.get("history_steps"),
+        "future_steps": attrs.get("future_steps"),
+        "size_bytes": size,
+        "scenes": {
+            "count": n_scenes,
+            "duration_s": {"total": _f(total_s) or 0.0, "min": _f(min_s), "p50": _f(med_s), "max": _f(max_s)},
+        },
+        "splits": splits,
+        "cities": cities,
+        "logs": {
+            "count": n_logs,
+            "scenes_per_log": {"min": lmin, "p50": _f(lmed), "max": lmax},
+            "top": [{"log_id": lid, "scenes": n} for lid, n in top],
+        },
+        "agents": {
+            "count": n_agents,
+            "states": rows["states"],
+            "per_type": per_type,
+            "per_category": per_cat,
+            "per_scene": {"mean": _f(amean), "p50": _f(amed), "max": amax},
+        },
+        "tracks": tracks,
+        "lanes": {"count": n_lanes, "per_type": lanes_per_type, "intersection_fraction": _f(inter)},
+        "focal_motion": focal_motion(store),
+        "map": {
+            "scenes_with_map": with_map,
+            "scenes_with_map_fraction": (with_map / n_scenes) if n_scenes else None,
+            "distinct_maps": distinct_maps,
+            "lanes_per_scene": {"mean": _f(lmean), "p50": _f(lp50), "p95": _f(lp95), "max": lmax2},
+            "lane_points": rows["lane_points"],
+            "polygons": rows["polygons"],
+        },
+    }
+
+
+def stats_document(stores: list[Any], labels: list[str] | None = None) -> dict[str, Any]:
+    labels = labels or [str(s.path) for s in stores]
+    return {
+        "format": STATS_FORMAT,
+        "version": STATS_VERSION,
+        "percentiles": list(PERCENTILES),
+        "stores": [store_stats(s, lab) for s, lab in zip(stores, labels, strict=True)],
+    }
