@@ -140,13 +140,16 @@ def import_logs(
     workers: int = 1,
     overwrite: bool = False,
     on_progress: Callable[[int, int], None] | None = None,
+    plan: LogsPlan | None = None,
 ) -> tuple[ScenarioStore, ImportReport]:
     """Import fleet logs into a new store at `out`; returns it and the run's report.
 
-    `on_progress(rows_done, rows_total)` is called after each log (the CLI draws its progress bar).
+    `on_progress(rows_done, rows_total)` is called after each log (the CLI draws its progress bar);
+    `plan` is `plan_import(...)`'s result when the caller made it already (to fail before drawing one).
     """
     report = ImportReport(strict=strict)
-    plan = plan_import(tracks, mapping_path, strict)
+    if plan is None:
+        plan = plan_import(tracks, mapping_path, strict)
     _merge(report, plan.issues, "")
     shared_map = MapData()
     if map_path is not None:

@@ -49,9 +49,10 @@ def register(import_app: typer.Typer) -> None:
 def _run_import(
     tracks: str, mapping: Path, map_path: Path | None, out: Path, strict: bool, workers: int, overwrite: bool
 ) -> None:
-    from adapters.logs import import_logs
+    from adapters.logs import import_logs, plan_import
 
     t0 = time.perf_counter()
+    plan = plan_import(tracks, mapping, strict)  # mapping and file errors show before the progress bar
     with progress("rows") as bar:
         task = bar.add_task("import logs", total=None, rate="")
 
@@ -67,6 +68,7 @@ def _run_import(
             workers=workers,
             overwrite=overwrite,
             on_progress=on_progress,
+            plan=plan,
         )
     report.write(out)
     size = sum(f.stat().st_size for f in Path(out).rglob("*") if f.is_file())
