@@ -17,6 +17,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from emp_data.errors import ConfigError
+from emp_data.scene import MapData, Scene
 from emp_model.features import FeatureConfig, batch_features
 
 # per-agent keys: (trailing shape from the sample, pad value); lanes likewise
@@ -51,6 +52,67 @@ def _open(spec: Any):
 
         return MultiStore([ScenarioStore(p) for p in spec])
     return open_store(spec)
+
+
+# The only columns the features read: a scene is 21 contiguous range reads instead of the ~50 of a
+# full `store.scenes` (timestamps, agent summaries, lane ids and links and polygons are not needed).
+FEATURE_COLUMNS = {
+    "agents": ("track_id", "object_type", "category", "first_step", "step_count", "state_start"),
+    "states": ("x", "y", "heading", "vx", "vy", "valid"),
+    "lanes": ("centerline_start", "centerline_count", "left_start", "left_count", "right_start", "right_count"),
+    "lane_points": ("x", "y", "z"),
+}
+
+
+def _locate(store: Any, i: int) -> tuple[Any, int]:
+    """(shard store, row in it) of scene i, for a ScenarioStore or a multi-shard view."""
+    shards = getattr(store, "shards", None)
+    if shards is None:
+        return store, i
+    offsets = np.cumsum([0] + [len(s) for s in shards])
+    k = int(np.searchsorted(offsets, i, side="right") - 1)
+    return shards[k], i - int(offsets[k])
+
+
+def read_feature_scenes(store: Any, indices: Sequence[int]) -> list[Scene]:
+    """Scenes holding just the columns `batch_features` uses, read by range with `store.column`."""
+    out: list[Scene] = []
+    for i in indices:
+        st, j = _locate(store, int(i))
+        sc = st.scene_table
+        a0, na = int(sc["agent_start"][j]), int(sc["agent_count"][j])
+        agents = {c: st.column("agents", c, a0, a0 + na) for c in FEATURE_COLUMNS["agents"]}
+        starts, counts = agents["state_start"].astype(np.int64), agents["step_count"].astype(np.int64)
+        s0, s1 = (int(starts[0]), int(starts[-1] + counts[-1])) if na else (0, 0)
+        agents["state_start"] = starts - s0
+        states = {c: st.column("states", c, s0, s1) for c in FEATURE_COLUMNS["states"]}
+        l0, nl = int(sc["lane_start"][j]), int(sc["lane_count"][j])
+        lanes = {c: st.column("lanes", c, l0, l0 + nl) for c in FEATURE_COLUMNS["lanes"]}
+        # the lane point block the lanes cover (a scene's map points are contiguous)
+        p_lo = [lanes[f"{k}_start"].astype(np.int64) for k in ("centerline", "left", "right")]
+        p_hi = [lo + lanes[f"{k}_count"] for lo, k in zip(p_lo, ("centerline", "left", "right"), strict=True)]
+        p0 = min((int(a.min()) for a in p_lo if len(a)), default=0)
+        p1 = max((int(b.max()) for b in p_hi if len(b)), default=p0)
+        for k in ("centerline", "left", "right"):
+            lanes[f"{k}_start"] = lanes[f"{k}_start"].astype(np.int64) - p0
+        points = {c: st.column("lane_points", c, p0, p1) for c in FEATURE_COLUMNS["lane_points"]}
+        out.append(
+            Scene(
+                scene_id=str(sc["scene_id"][j]),
+                num_steps=int(sc["num_steps"][j]),
+                hz=float(sc["hz"][j]),
+                agents=agents,
+                states=states,
+                timestamps_ns=np.empty(0, dtype=np.int64),
+                map=MapData(lanes=lanes, lane_points=points),
+                city=str(sc["city"][j]),
+                current_step=int(sc["current_step"][j]),
+                focal_agent=int(sc["focal_agent"][j]),
+                has_future=bool(sc["has_future"][j]),
+                origin=(float(sc["origin_x"][j]), float(sc["origin_y"][j]), float(sc["origin_heading"][j])),
+            )
+        )
+    return out
 
 
 class EMPDataset(Dataset):
@@ -103,7 +165,7 @@ class EMPDataset(Dataset):
 
     def __getitems__(self, indices: Sequence[int]) -> list[dict]:
         rows = self.indices[np.asarray(indices, dtype=np.int64)]
-        return batch_features(self.store.scenes(rows.tolist()), self.config)
+        return batch_features(read_feature_scenes(self.store, rows.tolist()), self.config)
 
 
 def _pad(samples: Sequence[dict], key: str, size: int, fill: Any) -> np.ndarray:

@@ -171,21 +171,23 @@ def _agent_features(scenes: Sequence[Scene], hist: int, fut: int, cfg: FeatureCo
     step_of_row = np.repeat(first_step[kept], counts) + (
         np.arange(len(rows)) - np.repeat(ranges_to_offsets(counts), counts)
     )
-    inside = (step_of_row >= 0) & (step_of_row < steps)
-    rows, flat = rows[inside], (agent_of_row * steps + step_of_row)[inside]
+    # only valid states inside the window are scattered; every other cell stays 0 / missing
+    use = (step_of_row >= 0) & (step_of_row < steps)
+    use[use] = st["valid"][rows[use]]
+    rows, flat = rows[use], (agent_of_row * steps + step_of_row)[use]
     valid = np.zeros(n * steps, dtype=bool)
-    valid[flat] = st["valid"][rows]
-    pos = np.zeros((n * steps, 2))
-    pos[flat, 0] = st["x"][rows]
-    pos[flat, 1] = st["y"][rows]
-    heading = np.zeros(n * steps)
-    heading[flat] = st["heading"][rows]
+    valid[flat] = True
+    valid = valid.reshape(n, steps)
+    pos = np.zeros(n * steps * 2)
+    pos[2 * flat] = st["x"][rows]
+    pos[2 * flat + 1] = st["y"][rows]
+    pos = pos.reshape(n, steps, 2)
+    heading = np.zeros(n * steps, dtype=np.float32)
+    heading[flat] = (st["heading"][rows].astype(np.float64) + np.pi) % (2 * np.pi) - np.pi
+    heading = heading.reshape(n, steps)
     speed = np.zeros(n * steps, dtype=np.float32)
     speed[flat] = np.hypot(st["vx"][rows], st["vy"][rows])  # float32, like the published norm
-    valid = valid.reshape(n, steps)
-    pos = np.where(valid[..., None], pos.reshape(n, steps, 2), 0.0)
-    speed = np.where(valid, speed.reshape(n, steps), 0.0).astype(np.float32)
-    heading = np.where(valid, (heading.reshape(n, steps) + np.pi) % (2 * np.pi) - np.pi, 0.0)
+    speed = speed.reshape(n, steps)
 
     a_type = obj_type[kept]
     pad = ~valid
@@ -210,7 +212,7 @@ def _agent_features(scenes: Sequence[Scene], hist: int, fut: int, cfg: FeatureCo
         "x_padding_mask": np.split(pad, splits),
         "x_attr": np.split(attr, splits),
         "x_centers": np.split(centers.astype(np.float32), splits),
-        "x_angles": np.split(heading.astype(np.float32), splits),
+        "x_angles": np.split(heading, splits),
         "x_velocity": np.split(speed, splits),
         "y": np.split(y, splits),
         "agent_ids": np.split(track_ids[kept], splits),
@@ -220,7 +222,7 @@ def _agent_features(scenes: Sequence[Scene], hist: int, fut: int, cfg: FeatureCo
 def _lane_features(scenes: Sequence[Scene], cfg: FeatureConfig) -> dict[str, list[np.ndarray]]:
     p = cfg.lane_points
     lanes = [s.map.lanes for s in scenes]
-    n_lanes = np.array([len(ln["lane_id"]) for ln in lanes], dtype=np.int64)
+    n_lanes = np.array([len(ln["centerline_count"]) for ln in lanes], dtype=np.int64)
     n_points = np.array([len(s.map.lane_points["x"]) for s in scenes], dtype=np.int64)
     point_base = np.repeat(ranges_to_offsets(n_points), n_lanes)
     if n_lanes.sum() == 0:
@@ -229,9 +231,7 @@ def _lane_features(scenes: Sequence[Scene], cfg: FeatureConfig) -> dict[str, lis
     def col(name: str) -> np.ndarray:
         return _concat([ln[name] for ln in lanes]).astype(np.int64)
 
-    xyz = np.stack(
-        [_concat([s.map.lane_points[c] for s in scenes]).astype(np.float64) for c in ("x", "y", "z")], axis=1
-    )
+    xyz = [_concat([s.map.lane_points[c] for s in scenes]) for c in ("x", "y", "z")]
     left_n, right_n, center_n = col("left_count"), col("right_count"), col("centerline_count")
     two_sided = (left_n >= 2) & (right_n >= 2)
     bad = ~two_sided & (center_n < 1)
@@ -272,7 +272,9 @@ def _lane_features(scenes: Sequence[Scene], cfg: FeatureConfig) -> dict[str, lis
 
 def _lane_id(scenes: Sequence[Scene], n_lanes: np.ndarray, i: int) -> str:
     k = int(np.searchsorted(np.cumsum(n_lanes), i, side="right"))
-    return str(scenes[k].map.lanes["lane_id"][i - int(ranges_to_offsets(n_lanes)[k])])
+    j = i - int(ranges_to_offsets(n_lanes)[k])
+    ids = scenes[k].map.lanes.get("lane_id")
+    return str(ids[j]) if ids is not None else f"#{j}"
 
 
 def _empty_lanes(b: int, p: int) -> dict[str, list[np.ndarray]]:
@@ -285,69 +287,56 @@ def _empty_lanes(b: int, p: int) -> dict[str, list[np.ndarray]]:
 
 
 def resample_polylines(
-    points: np.ndarray, starts: np.ndarray, counts: np.ndarray, num: int, out_dims: int | None = None
+    points: np.ndarray | Sequence[np.ndarray],
+    starts: np.ndarray,
+    counts: np.ndarray,
+    num: int,
+    out_dims: int | None = None,
 ) -> np.ndarray:
     """Resample many polylines to ``num`` points equally spaced in chordal arc length: [Q, num, d].
 
-    ``points`` [N, D] holds the polylines as row ranges (starts, counts); arc length is measured in all
-    D dimensions, the first ``out_dims`` (default D) are returned.
+    ``points`` is [N, D] (or D 1-D columns) holding the polylines as row ranges (starts, counts); arc
+    length is measured in all D dimensions, the first ``out_dims`` (default D) are returned.
 
-    The same computation as av2's ``interp_arc`` (chord lengths normalised to a unit total, bins found
-    as ``np.digitize`` does, ends clamped to the first / last segment), vectorised over polylines.
-    Where av2 would divide by zero (a zero-length first or last chord, or a polyline of identical
-    points) the result is the nearest end point instead of NaN; a single point is repeated.
+    The same curve as av2's ``interp_arc``: chord lengths normalised to a unit total, the point at
+    arc fraction u interpolated linearly on the segment where ``cumarc[j-1] <= u < cumarc[j]``, ends
+    at the first / last point. All polylines are done by one ``np.interp`` per coordinate, with each
+    polyline's arc fraction offset by 2 * its index so that the knots are one non-decreasing sequence
+    (zero-length chords are repeated knots, never the interval a query falls in). Where av2 would
+    divide by zero (a zero-length first or last chord, or identical points) the result is the
+    corresponding end point instead of NaN; a single point is repeated.
     """
+    cols = [np.asarray(c, dtype=np.float64) for c in (points.T if isinstance(points, np.ndarray) else points)]
     starts = np.asarray(starts, dtype=np.int64)
     counts = np.asarray(counts, dtype=np.int64)
-    q, dim = len(counts), points.shape[1]
+    q, dim = len(counts), len(cols)
+    d_out = dim if out_dims is None else out_dims
     if q == 0:
-        return np.zeros((0, num, out_dims or dim))
+        return np.zeros((0, num, d_out))
     if (counts < 1).any():
         raise ValueError("every polyline needs at least one point")
-    width = int(counts.max())
-    if width == 1:
-        return np.repeat(points[starts][:, None, : out_dims or dim], num, axis=1)
-    # chord k of a polyline joins its points k and k+1; padded [q, width-1] with zeros.
-    # Coordinates are handled as 1-D columns: np.take on them is far faster than row fancy-indexing.
-    cols = [np.ascontiguousarray(points[:, k], dtype=np.float64) for k in range(dim)]
     rows = gather_ranges(starts, counts)
-    local = np.arange(len(rows)) - np.repeat(ranges_to_offsets(counts), counts)
-    poly = np.repeat(np.arange(q), counts)
-    inner = np.flatnonzero(local[:-1] < np.repeat(counts, counts)[:-1] - 1)  # rows with a next point
-    sq = np.zeros(len(inner))
-    for c in cols:
-        sq += (np.take(c, rows[inner + 1]) - np.take(c, rows[inner])) ** 2
-    chord = np.zeros(q * (width - 1))
-    chord[poly[inner] * (width - 1) + local[inner]] = np.sqrt(sq)
-    chord = chord.reshape(q, width - 1)
-    total = chord.sum(axis=1, keepdims=True)
+    first = ranges_to_offsets(counts)  # position of each polyline's first point in `rows`
+    last = first + counts - 1
+    pts = [np.take(c, rows) for c in cols]
+    # chord from point i to i+1 (within a polyline; the last point's "chord" is 0)
+    sq = np.zeros(len(rows))
+    for c in pts:
+        sq[:-1] += np.diff(c) ** 2
+    chord = np.sqrt(sq)
+    chord[last] = 0.0
+    total = np.add.reduceat(chord, first)
     with np.errstate(invalid="ignore", divide="ignore"):
-        chord = np.where(total > 0, chord / total, 0.0)
-    cumarc = np.zeros((q, width))
-    np.cumsum(chord, axis=1, out=cumarc[:, 1:])
+        norm = np.repeat(np.where(total > 0, 1.0 / total, 0.0), counts)
+    # knots: 2 * polyline + cumulative normalised arc length before each point
+    inc = chord * norm
+    cum = np.cumsum(inc) - inc  # exclusive prefix sum over all points
+    knots = cum - np.repeat(cum[first], counts) + np.repeat(2.0 * np.arange(q), counts)
     u = np.linspace(0.0, 1.0, num)
-    # np.digitize(u, cumarc) = number of bin edges <= u; edge e is <= u[j] for every j >= first_j(e)
-    edges = cumarc.reshape(-1)[poly * width + local]
-    first_j = np.searchsorted(u, edges, side="left")
-    hist = np.bincount(poly * (num + 1) + first_j, minlength=q * (num + 1)).reshape(q, num + 1)
-    bins = np.cumsum(hist[:, :num], axis=1)
-    n = counts[:, None]
-    np.minimum(bins, n - 1, out=bins)
-    bins[:, u <= 0] = 1  # av2's end clamps: u = 0 -> first segment, u = 1 -> last segment
-    ends = np.flatnonzero(u >= 1)
-    bins[:, ends] = n - 1
-    lo = np.maximum(bins, 1) - 1  # single-point polylines: segment "0 -> 0"
-    at = np.arange(q)[:, None]
-    seg = np.take(chord, at * (width - 1) + lo)
-    base = np.take(cumarc, at * width + lo)
-    # a zero-length segment gets s = 0: its anchor is where av2's 0/0 would have been (same point)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        s = np.where(seg > 0, (u[None] - base) / seg, 0.0)
-    i0 = starts[:, None] + lo
-    i1 = i0 + (n > 1)
-    d_out = dim if out_dims is None else out_dims
+    # av2 clamps u = 1 to the last point; cumarc[-1] may round to just below 1
+    top = knots[last] - 2.0 * np.arange(q)
+    query = (2.0 * np.arange(q))[:, None] + np.minimum(u[None], top[:, None])
     out = np.empty((q, num, d_out))
-    for k, c in enumerate(cols[:d_out]):
-        a = np.take(c, i0)
-        out[..., k] = a + (np.take(c, i1) - a) * s
+    for k in range(d_out):
+        out[..., k] = np.interp(query, knots, pts[k])
     return out

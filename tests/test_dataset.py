@@ -102,6 +102,23 @@ def test_the_dataset_pickles_without_open_handles(norm_store) -> None:
     assert again._store is None and again[3]["scenario_id"] == "scene-3"
 
 
+def test_a_dataset_over_two_shards_reads_each_scene_from_its_shard(norm_store, tmp_path) -> None:
+    from emp_data.multistore import MultiStore
+    from emp_data.store import ScenarioStore
+
+    path, scenes = norm_store
+    second = tmp_path / "second"
+    with StoreWriter(second, store_attrs(frame="focal", history_steps=16, future_steps=14)) as w:
+        w.append(normalized_scenes()[3:6])
+    ds = EMPDataset(MultiStore([ScenarioStore(path), ScenarioStore(second)]))
+    assert len(ds) == 15
+    again = pickle.loads(pickle.dumps(ds))  # reopened from the shard paths
+    for d in (ds, again):
+        got = d.__getitems__([2, 12, 14])
+        assert [g["scenario_id"] for g in got] == ["scene-2", "scene-3", "scene-5"]
+        np.testing.assert_allclose(got[1]["lane_positions"], scene_features(scenes[3])["lane_positions"])
+
+
 def test_a_global_frame_store_is_refused_with_the_fix(tmp_path) -> None:
     path = tmp_path / "global"
     with StoreWriter(path, store_attrs(frame="global")) as w:
