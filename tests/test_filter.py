@@ -167,3 +167,42 @@ def test_unwindowed_scene_is_a_clear_error():
     log = Scene(**{**scene.__dict__, "focal_agent": -1, "current_step": -1})
     with pytest.raises(InputError, match="scene hand: no focal agent.*emp window"):
         filter_scene(log, FilterConfig())
+
+
+def test_filter_cli_writes_what_filter_scene_gives_and_prints_rule_counts(tmp_path, capsys):
+    from conftest import make_scene, store_attrs
+    from test_window import files_bytes, run_emp
+
+    from emp_data.store import StoreWriter, open_store
+    from emp_data.validate import validate_store
+
+    scenes = [make_scene(i, n_agents=20, n_steps=30) for i in range(5)] + [_scene()]
+    with StoreWriter(tmp_path / "src", store_attrs()) as w:
+        w.append(scenes)
+    args = ["filter", tmp_path / "src", "--radius", 60, "--types", "vehicle,bus,pedestrian", "--min-history-steps", 5]
+    code, out, err = run_emp([*args, "--out", tmp_path / "f1"], capsys)
+    assert code == 0, err
+    cfg = FilterConfig(radius=60.0, types=(0, 4, 1), min_history_steps=5)
+    report = FilterReport()
+    src = open_store(tmp_path / "src")
+    expected = [filter_scene(s, cfg, report) for s in src.iter_scenes()]
+    got = open_store(tmp_path / "f1")
+    assert validate_store(str(got.path)).ok
+    assert len(got) == len(expected)
+    for e, g_ in zip(expected, got.iter_scenes(), strict=True):
+        assert list(g_.agents["track_id"]) == list(e.agents["track_id"])
+        assert list(g_.map.lanes["lane_id"]) == list(e.map.lanes["lane_id"])
+        assert np.array_equal(g_.map.lane_links["target"], e.map.lane_links["target"])
+        assert g_.focal_agent == e.focal_agent
+    # the printed table carries each rule's count
+    for label, key in (("--types", "types"), ("not observed at the current step", "not_observed_at_current"),
+                       ("--radius", "radius"), ("--min-history-steps", "min_history"),
+                       ("--max-lane-distance", "off_lane")):
+        line = next(ln for ln in out.splitlines() if f"removed by {label} " in ln)
+        assert f"{report.agents_removed[key]:,}" in line
+    assert sum(report.agents_removed.values()) > 0 and report.lanes_removed > 0
+    assert got.attrs["lineage"]["config"]["radius"] == 60.0 and got.attrs["shaping"]["filter"]["types"]
+    assert run_emp([*args, "--out", tmp_path / "f2"], capsys)[0] == 0
+    assert files_bytes(tmp_path / "f1") == files_bytes(tmp_path / "f2")
+    code, _, err = run_emp(["filter", tmp_path / "src", "--out", tmp_path / "f3", "--radius", "far"], capsys)
+    assert code == 1 and "--radius: expected metres or 'off'" in err

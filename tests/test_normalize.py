@@ -88,3 +88,28 @@ def test_real_av2_sample_focal_at_origin_heading_x_at_step_49(av2_sample_dir):
     back = to_global(norm)
     assert np.abs(back.states["x"] - scene.states["x"]).max() < 1e-6
     assert np.abs(back.map.lane_points["y"] - scene.map.lane_points["y"]).max() < 1e-6
+
+
+def test_normalize_cli_frame_origins_round_trip_and_second_run_is_a_no_op(tmp_path, capsys):
+    from conftest import make_scene, store_attrs
+    from test_window import run_emp
+
+    from emp_data.store import StoreWriter, open_store
+    from emp_data.validate import validate_store
+
+    with StoreWriter(tmp_path / "src", store_attrs()) as w:
+        w.append([make_scene(i) for i in range(4)])
+    code, _, err = run_emp(["normalize", tmp_path / "src", "--out", tmp_path / "n", "--name", "normed"], capsys)
+    assert code == 0, err
+    src, norm = open_store(tmp_path / "src"), open_store("normed")
+    assert norm.attrs["frame"] == "focal" and validate_store(str(norm.path)).ok
+    for a, b in zip(src.iter_scenes(), norm.iter_scenes(), strict=True):
+        d = a.dense()
+        f, c = a.focal_agent, a.current_step
+        assert b.origin[:2] == (d["x"][f, c], d["y"][f, c])  # the inverse transform, per scene
+        back = to_global(b)
+        assert np.abs(back.states["x"] - a.states["x"]).max() < 1e-6
+        assert np.abs(back.map.lane_points["y"] - a.map.lane_points["y"]).max() < 1e-6
+    code, out, _ = run_emp(["normalize", "normed", "--out", tmp_path / "n2"], capsys)
+    assert code == 0 and "already in the focal frame" in out and "nothing written" in out
+    assert not (tmp_path / "n2").exists()

@@ -211,3 +211,79 @@ def test_bad_options_and_inputs_are_clear_errors():
     bad = Scene(**{**log.__dict__, "timestamps_ns": log.timestamps_ns[::-1].copy()})
     with pytest.raises(InputError, match="scene e: timestamps do not increase at step 1"):
         list(window_scene(bad, WindowConfig()))
+
+
+# --- through the store and the CLI ---------------------------------------------------------------
+
+
+def run_emp(args: list[str], capsys) -> tuple[int, str, str]:
+    from cli.app import app
+    from cli.console import run_guarded
+
+    code = run_guarded(lambda: app([str(a) for a in args], standalone_mode=False))
+    cap = capsys.readouterr()
+    return code, cap.out, cap.err
+
+
+def write_logs(path, logs: list[Scene]):
+    from emp_data.lineage import make_lineage
+    from emp_data.store import StoreWriter
+
+    attrs = {"frame": "global", "hz": float(logs[0].hz), "history_steps": None, "future_steps": None,
+             "source": "test-logs", "lineage": make_lineage([], "test", {"logs": len(logs)})}
+    with StoreWriter(path, attrs) as w:
+        w.append(logs)
+
+
+def files_bytes(root) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture
+def log_store(tmp_path):
+    logs = [
+        constant_velocity_log("logA", _log_tracks("A"), 400, 10.0, gaps=[(200, 2.0)]),
+        constant_velocity_log("logB", _log_tracks("B"), 250, 10.0),
+    ]
+    path = tmp_path / "logs"
+    write_logs(path, logs)
+    return path, logs
+
+
+def test_window_cli_byte_identical_lineage_name_and_one_map_per_log(tmp_path, log_store, capsys):
+    from emp_data.store import open_store
+    from emp_data.validate import validate_store
+
+    src, logs = log_store
+    args = ["window", src, "--history", 5, "--future", 6, "--stride", 1, "--scored"]
+    code, out, err = run_emp([*args, "--out", tmp_path / "w1", "--name", "fleet-w"], capsys)
+    assert code == 0, err
+    assert "windows without an eligible focal agent" in out
+    assert run_emp([*args, "--out", tmp_path / "w2"], capsys)[0] == 0
+    b1, b2 = files_bytes(tmp_path / "w1"), files_bytes(tmp_path / "w2")
+    assert b1.keys() == b2.keys() and all(b1[k] == b2[k] for k in b1), "same command, different bytes"
+
+    store = open_store("fleet-w")  # registered by --name
+    assert validate_store(str(store.path)).ok
+    expected = sum(1 for _ in window_scenes(logs, WindowConfig(scored=True)))
+    assert len(store) == expected > 0
+    a = store.attrs
+    assert (a["frame"], a["hz"], a["history_steps"], a["future_steps"]) == ("global", 10.0, 50, 60)
+    lin = a["lineage"]
+    assert lin["command"] == "emp window" and lin["config"]["history_s"] == 5.0 and lin["config"]["scored"]
+    assert lin["parents"][0]["content_hash"] == open_store(src).attrs["lineage"]["content_hash"]
+    # the map of each log is stored once, however many windows it has
+    assert store.num_rows("lanes") == sum(log.map.num_lanes for log in logs)
+    assert store.num_rows("lane_points") == sum(len(log.map.lane_points["x"]) for log in logs)
+    # a changed option gives a new content hash
+    assert run_emp([*args[:-1], "--out", tmp_path / "w3"], capsys)[0] == 0
+    assert open_store(tmp_path / "w3").attrs["lineage"]["content_hash"] != lin["content_hash"]
+
+
+def test_window_cli_errors_are_one_line(tmp_path, log_store, capsys):
+    src, _ = log_store
+    code, _, err = run_emp(["window", src, "--out", tmp_path / "x", "--history", 0.55], capsys)
+    assert code == 1 and "whole number of steps" in err and len(err.strip().splitlines()) == 1
+    code, _, err = run_emp(["window", src, "--out", tmp_path / "x", "--focal-types", "car"], capsys)
+    assert code == 1 and "--focal-types: unknown object type 'car'" in err
+    assert not (tmp_path / "x").exists()

@@ -1,0 +1,151 @@
+"""emp query: duckdb views equal polars computations; SQL cannot touch files; formats and errors."""
+
+from __future__ import annotations
+
+import io
+import json
+
+import numpy as np
+import polars as pl
+import pytest
+from conftest import make_scene, store_attrs
+from test_window import run_emp
+
+from emp_data.errors import InputError
+from emp_data.sql import StoreSQL
+from emp_data.store import StoreWriter, open_store
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    path = tmp_path_factory.mktemp("query") / "s"
+    with StoreWriter(path, store_attrs()) as w:
+        w.append([make_scene(i, n_agents=10 + i) for i in range(8)])
+    return open_store(path)
+
+
+def test_group_by_object_type_equals_polars(store):
+    got = pl.from_arrow(StoreSQL(store).arrow(
+        "SELECT object_type, count(*) AS n, avg(mean_speed) AS v FROM agents GROUP BY object_type ORDER BY 1"
+    ))
+    want = (store.polars("agents").group_by("object_type")
+            .agg(n=pl.len(), v=pl.col("mean_speed").cast(pl.Float64).mean()).sort("object_type"))
+    assert got["object_type"].to_list() == want["object_type"].to_list()
+    assert got["n"].to_list() == want["n"].to_list()
+    np.testing.assert_allclose(got["v"].to_numpy(), want["v"].to_numpy(), rtol=1e-9)
+
+
+def test_join_keys_give_each_focal_position_at_the_current_step(store):
+    db = StoreSQL(store)
+    got = pl.from_arrow(db.arrow(
+        "SELECT s.scene_id, st.x, st.y FROM scenes s JOIN agents a ON a.scene_index = s.scene_index "
+        "AND a.agent_index = s.agent_start + s.focal_agent JOIN states st ON st.agent_index = a.agent_index "
+        "AND st.step = s.current_step ORDER BY s.scene_index"
+    ))
+    want = []
+    for scene in store.iter_scenes():
+        d = scene.dense()
+        want.append((scene.scene_id, d["x"][scene.focal_agent, scene.current_step],
+                     d["y"][scene.focal_agent, scene.current_step]))
+    assert got.rows() == want
+
+
+def test_states_view_streams_only_the_columns_a_query_needs_and_stays_correct(store):
+    db = StoreSQL(store)
+    states = store.polars("states")
+    (sx,) = db.sql("SELECT sum(x) FROM states WHERE valid").fetchone()
+    assert db.tables["states"].needed == {"x", "valid"}
+    assert sx == pytest.approx(states.filter(pl.col("valid"))["x"].sum(), rel=1e-12)
+    (n,) = db.sql("SELECT count(*) FROM states").fetchone()
+    assert n == states.height
+    # a self join: each scan gets its own stream
+    (pairs,) = db.sql(
+        "SELECT count(*) FROM states a JOIN states b ON a.agent_index = b.agent_index AND b.step = a.step + 1"
+    ).fetchone()
+    agents = store.polars("agents")
+    assert pairs == int((agents["step_count"].cast(pl.Int64) - 1).clip(0).sum())
+    # every column and derived key of a whole-table read matches the store
+    full = pl.from_arrow(db.arrow("SELECT * FROM states ORDER BY agent_index, step"))
+    assert full.select(states.columns).equals(states)
+    steps = np.concatenate([np.arange(f, f + c) for f, c in zip(agents["first_step"], agents["step_count"],
+                                                                 strict=True)])
+    assert np.array_equal(full["step"].to_numpy(), steps)
+
+
+def test_lane_points_know_their_lane_and_part(store):
+    db = StoreSQL(store)
+    got = pl.from_arrow(db.arrow(
+        "SELECT l.lane_id, p.part, count(*) AS n FROM lane_points p JOIN lanes l USING (lane_index) "
+        "GROUP BY ALL ORDER BY 1, 2"
+    ))
+    lanes = store.polars("lanes")
+    want = []
+    for part in ("centerline", "left", "right"):
+        want += [(lid, part, c) for lid, c in zip(lanes["lane_id"], lanes[f"{part}_count"], strict=True) if c]
+    assert got.rows() == sorted(want)
+
+
+def test_sql_cannot_read_or_write_files(store, tmp_path):
+    db = StoreSQL(store)
+    target = tmp_path / "leak.csv"
+    for sql in (
+        f"COPY (SELECT * FROM scenes) TO '{target}'",
+        "SELECT * FROM read_csv('/etc/passwd')",
+        f"ATTACH '{tmp_path / 'x.db'}'",
+        "SET enable_external_access = true",
+        "INSTALL httpfs",
+    ):
+        with pytest.raises(InputError) as err:
+            db.arrow(sql)
+        assert "\n" not in str(err.value) and str(err.value).startswith("SQL error: ")
+    assert not target.exists() and not (tmp_path / "x.db").exists()
+
+
+def test_cli_formats_equal_polars_and_errors_are_one_line(store, tmp_path, capsys):
+    sql = "SELECT scene_id, num_steps, hz FROM scenes ORDER BY scene_index"
+    want = store.polars("scenes").select("scene_id", "num_steps", "hz")
+    code, out, err = run_emp(["query", store.path, sql, "--format", "csv"], capsys)
+    assert code == 0, err
+    assert pl.read_csv(io.StringIO(out)).select("scene_id", "num_steps").equals(want.select(
+        "scene_id", pl.col("num_steps").cast(pl.Int64)))
+    code, out, _ = run_emp(["query", store.path, sql, "--format", "json"], capsys)
+    rows = json.loads(out)
+    assert [r["scene_id"] for r in rows] == want["scene_id"].to_list() and rows[0]["hz"] == 10.0
+    pq = tmp_path / "r.parquet"
+    code, out, _ = run_emp(["query", store.path, sql, "--format", "parquet", "--out", pq], capsys)
+    assert code == 0 and pl.read_parquet(pq).equals(want)
+    code, out, _ = run_emp(["query", store.path, "SELECT object_type, count(*) FROM agents GROUP BY 1"], capsys)
+    assert code == 0 and "object_type" in out
+    code, _, err = run_emp(["query", store.path, "SELECT nope FROM agents"], capsys)
+    assert code == 1 and len(err.strip().splitlines()) == 1
+    assert 'Referenced column "nope" not found' in err
+    code, _, err = run_emp(["query", store.path, sql, "--format", "parquet"], capsys)
+    assert code == 1 and "--format parquet needs --out" in err
+    code, _, err = run_emp(["query", store.path, sql, "--format", "csv", "--out", tmp_path / "a.csv"], capsys)
+    assert code == 1 and not (tmp_path / "a.csv").exists()
+
+
+def test_a_dataset_of_two_shards_reads_as_one(store, tmp_path):
+    from emp_data.registry import register_dataset
+
+    other = tmp_path / "shard2"
+    with StoreWriter(other, store_attrs()) as w:
+        w.append([make_scene(40 + i) for i in range(3)])
+    register_dataset("two", [store.path, str(other)])
+    db = StoreSQL(open_store("two"))
+    n_scenes, n_agents, max_scene = db.sql(
+        "SELECT (SELECT count(*) FROM scenes), count(*), max(scene_index) FROM agents"
+    ).fetchone()
+    assert n_scenes == len(store) + 3 == max_scene + 1
+    assert n_agents == store.num_rows("agents") + open_store(other).num_rows("agents")
+    # start columns are shifted to the dataset's rows: each agent's states are its own run
+    bad, joined = db.sql(
+        "SELECT count(*) FILTER (s.m <> a.first_step OR s.n <> a.step_count), count(*) FROM agents a JOIN "
+        "(SELECT agent_index, min(step) AS m, count(*) AS n FROM states GROUP BY 1) s USING (agent_index)"
+    ).fetchone()
+    assert bad == 0 and joined == n_agents
+    (agents_ok,) = db.sql(
+        "SELECT count(*) FROM scenes s JOIN agents a ON a.agent_index >= s.agent_start "
+        "AND a.agent_index < s.agent_start + s.agent_count WHERE a.scene_index = s.scene_index"
+    ).fetchone()
+    assert agents_ok == n_agents
