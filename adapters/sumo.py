@@ -43,6 +43,7 @@ from adapters.sumo_networks import (
     needs_walking_areas,
     resolve_network,
 )
+from adapters.sumo_pose import body_pose, smooth_walker_jumps
 from emp_data.errors import ConfigError, InputError
 
 # Timestamps are logger-style epoch milliseconds; the recording starts on a Monday morning (UTC).
@@ -71,6 +72,7 @@ class SimulationResult:
     simulated_s: float  # recorded seconds (the warm-up is not recorded)
     elapsed_s: float
     sumo_s: float  # of which the sumo run
+    sumo_cpu_s: float  # CPU seconds of the sumo process (steadier than wall time on a busy machine)
 
     def summary(self) -> str:
         per_class = ", ".join(f"{k} {v:,}" for k, v in sorted(self.objects.items(), key=lambda kv: -kv[1]))
@@ -159,13 +161,15 @@ def simulate(
     fcd_path = work / f"fcd.{fcd_format}"
     config = _write_sumo_config(work, net_info, routes, fcd_path, total_s, step_s, seed)
     sumo_started = time.perf_counter()
+    cpu_before = _children_cpu_s()
     _run_sumo(install, config, work / "sumo.log", total_s, lambda done: report("simulate", done, total_s))
     sumo_s = time.perf_counter() - sumo_started
+    sumo_cpu_s = _children_cpu_s() - cpu_before
 
     report("write", 0, 1)
     fcd = _read_fcd(fcd_path)
     base = net_info.name if net_info.kind == "generated" else f"{net_info.name}-s{seed}"
-    tracks = fcd_to_tracks(fcd, base, warmup_s, minutes * 60.0, log_minutes * 60.0, hz)
+    tracks, walker_jumps = fcd_to_tracks(fcd, base, warmup_s, minutes * 60.0, log_minutes * 60.0, hz)
     lanes_summary = write_lanes_geojson(net, _tmp(out_dir / "lanes.geojson"), net_info.name)
     tracks.write_parquet(_tmp(out_dir / "tracks.parquet"), compression="zstd", statistics=True)
     write_mapping(_tmp(out_dir / "mapping.toml"), hz=hz, class_values=CLASS_VALUES, lane_type_values=LANE_TYPE_VALUES)
@@ -195,6 +199,7 @@ def simulate(
         "usable_km": demand.usable_km,
         "groups_without_room": demand.skipped_groups,
         "sumo_statistics": _sumo_statistics(work / "stats.xml"),
+        "walker_jumps_smoothed": walker_jumps,
         "lanes": {
             "features": lanes_summary.lanes,
             "by_type": lanes_summary.by_type,
@@ -207,9 +212,9 @@ def simulate(
             "log": "log id (network, seed and a running number per log_minutes of recording)",
             "t_ms": "timestamp, integer milliseconds since the Unix epoch",
             "object_id": "SUMO vehicle / person id, unique within the simulation",
-            "x": "m, SUMO network frame (east)",
-            "y": "m, SUMO network frame (north)",
-            "angle": "heading in degrees, compass convention (0 = north, clockwise), as SUMO's FCD",
+            "x": "m, SUMO network frame (east); centre of the object's box",
+            "y": "m, SUMO network frame (north); centre of the object's box",
+            "angle": "heading of the body in degrees, compass convention (0 = north, clockwise), as SUMO's FCD",
             "speed": "m/s",
             "class": "object class label; mapping.toml maps it to the canonical object types",
             "length": "m, of the object's vehicle type",
@@ -235,7 +240,17 @@ def simulate(
         simulated_s=minutes * 60.0,
         elapsed_s=time.perf_counter() - started,
         sumo_s=sumo_s,
+        sumo_cpu_s=sumo_cpu_s,
     )
+
+
+def _children_cpu_s() -> float:
+    try:
+        import resource
+    except ImportError:  # Windows: no rusage; the benchmark then reports wall time only
+        return float("nan")
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
 
 
 def _read_net(sumolib: object, path: Path) -> object:
@@ -270,6 +285,7 @@ def _write_sumo_config(
         "fcd-output": fcd.name,
         "fcd-output.attributes": "id,x,y,angle,speed,type",
         "statistic-output": "stats.xml",
+        "precision": "3",  # mm positions in the XML FCD, as in tracks.parquet
         "pedestrian.model": "striping",
         # Smooth lane changes (a fleet log never sees a car jump sideways by a lane width in 0.1 s).
         "lanechange.duration": "2",
@@ -374,22 +390,23 @@ def _type_table() -> pl.DataFrame:
 
 def fcd_to_tracks(
     fcd: pl.DataFrame, log_base: str, warmup_s: float, record_s: float, log_s: float, hz: float
-) -> pl.DataFrame:
-    """Cut the recorded window out of the FCD, split it into logs and write the logger's conventions."""
+) -> tuple[pl.DataFrame, dict]:
+    """Body pose, walker jumps smoothed, the recorded window cut out and split into logs, in the
+    logger's conventions. Also returns the count of smoothed walker jumps."""
     step_ms = round(1000.0 / hz)
     # Integer steps since the start of the recording: exact, whatever float noise the times carry.
     step = ((pl.col("time") - warmup_s) * hz).round().cast(pl.Int64)
     log_steps = max(1, round(log_s * hz))
     record_steps = round(record_s * hz)
-    framed = (
-        fcd.with_columns(step=step)
-        .filter((pl.col("step") >= 0) & (pl.col("step") < record_steps))
-        .join(_type_table(), on="type", how="left")
-    )
-    unknown = framed.filter(pl.col("class").is_null()).get_column("type").unique().to_list()
+    typed = fcd.join(_type_table(), on="type", how="left")
+    unknown = typed.filter(pl.col("class").is_null()).get_column("type").unique().to_list()
     if unknown:  # only our own vTypes are ever loaded, so this is a bug, not bad input
         raise InputError(f"SUMO's FCD names vehicle types this simulation did not define: {unknown[:5]}")
-    return framed.select(
+    # The pose over each object's whole life (warm-up included), then the recorded window.
+    posed = body_pose(typed, pl.col("class") != "pedestrian")
+    posed, walker_jumps = smooth_walker_jumps(posed, pl.col("class") == "pedestrian", hz)
+    framed = posed.with_columns(step=step).filter((pl.col("step") >= 0) & (pl.col("step") < record_steps))
+    tracks = framed.select(
         log=pl.format("{}-{}", pl.lit(log_base), (pl.col("step") // log_steps).cast(pl.String).str.zfill(3)),
         t_ms=pl.lit(EPOCH_MS, pl.Int64) + pl.col("step") * step_ms,
         object_id=pl.col("id"),
@@ -401,6 +418,7 @@ def fcd_to_tracks(
         length=pl.col("length"),
         width=pl.col("width"),
     ).sort("log", "t_ms", "object_id")
+    return tracks, walker_jumps
 
 
 def _objects_per_class(tracks: pl.DataFrame) -> dict[str, int]:

@@ -134,6 +134,10 @@ def netgenerate_args(kind: str, seed: int) -> list[str]:
         "--sidewalks.guess",
         "--sidewalks.guess.max-speed=17",  # sidewalks up to 60 km/h roads: every generated network has walkers
         "--crossings.guess",
+        # U-turns only at dead ends inside the network: SUMO would otherwise send a 16 m truck round
+        # a turnaround at any junction, a manoeuvre no fleet log shows.
+        "--no-turnarounds.except-deadend",
+        "--no-turnarounds.fringe",
         f"--seed={seed}",
     ]
     if lanes > 1 and rng.random() < 0.5:

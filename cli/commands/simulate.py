@@ -6,9 +6,10 @@ import time
 from pathlib import Path
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
-from cli.console import console, progress, rate_text
+from cli.console import console, err_console, progress, rate_text
 from emp_data.errors import ConfigError
 
 HELP = (
@@ -23,6 +24,17 @@ HELP = (
     "    emp import logs --tracks sim/grid3/tracks.parquet --mapping sim/grid3/mapping.toml "
     "--map sim/grid3/lanes.geojson --out stores/grid3"
 )
+
+
+def _require_sumo() -> object:
+    """find_sumo(), printing its error without rich markup: the extra's name `[sim]` is a markup tag."""
+    from adapters.sumo_env import find_sumo
+
+    try:
+        return find_sumo()
+    except ConfigError as err:
+        err_console.print(f"[bold red]error:[/] {escape(str(err))}", highlight=False, soft_wrap=True)
+        raise SystemExit(err.exit_code) from None
 
 
 def register(app: typer.Typer) -> None:
@@ -44,11 +56,10 @@ def register(app: typer.Typer) -> None:
         list_networks: bool = typer.Option(False, "--list-networks", help="List the networks and exit."),
     ) -> None:
         from adapters.sumo import check_options, simulate
-        from adapters.sumo_env import find_sumo
         from adapters.sumo_networks import GENERATORS, available_networks, check_network_name
 
         if list_networks:
-            install = find_sumo()
+            install = _require_sumo()
             table = Table(title=f"networks for emp simulate (SUMO at {install.home})")
             table.add_column("name")
             table.add_column("kind")
@@ -64,7 +75,7 @@ def register(app: typer.Typer) -> None:
         # Bad options fail here, in one line, before any progress bar is drawn.
         check_options(minutes, seed, hz, log_minutes, warmup, density)
         check_network_name(network)
-        find_sumo()
+        _require_sumo()
 
         with progress("sim s") as bar:
             task = bar.add_task("network", total=1, rate="")
