@@ -493,6 +493,28 @@ class ChunkReader:
         base = first * self.chunk
         return joined[start - base : stop - base]
 
+    def read_ranges(self, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+        """The concatenation of rows [start, start + count) for many ranges; each chunk decoded once."""
+        starts = np.asarray(starts, dtype=np.int64)
+        counts = np.asarray(counts, dtype=np.int64)
+        nonempty = counts > 0
+        if not nonempty.any():
+            return np.empty(0, dtype=self.dtype)
+        ends = starts + counts
+        if starts[nonempty].min() < 0 or ends.max() > self.length:
+            raise StoreError(f"{self.dir}: a row range lies outside the array of {self.length} rows")
+        # one slice (a view when the range sits in one chunk) per range, one copy into the output
+        pieces = []
+        chunk = self.chunk
+        for a, b in zip(starts[nonempty].tolist(), ends[nonempty].tolist(), strict=True):
+            k0, k1 = a // chunk, (b - 1) // chunk
+            if k0 == k1:
+                pieces.append(self._chunk(k0)[a - k0 * chunk : b - k0 * chunk])
+            else:
+                joined = np.concatenate([self._chunk(k) for k in range(k0, k1 + 1)])
+                pieces.append(joined[a - k0 * chunk : b - k0 * chunk])
+        return pieces[0] if len(pieces) == 1 else np.concatenate(pieces)
+
     def take(self, rows: np.ndarray) -> np.ndarray:
         """Rows at arbitrary indices (sorted or not), chunk by chunk."""
         rows = np.asarray(rows, dtype=np.int64)
@@ -523,6 +545,9 @@ class ZarrReader:
 
     def take(self, rows: np.ndarray) -> np.ndarray:
         return np.asarray(self.array.get_coordinate_selection(np.asarray(rows, dtype=np.int64)))
+
+    def read_ranges(self, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+        return self.take(gather_ranges(starts, counts))
 
 
 def _zarr_dtype(name: str) -> np.dtype:
@@ -688,8 +713,137 @@ class ScenarioStore:
         return self._read_scene(int(i))
 
     def scenes(self, indices: Sequence[int]) -> list[Scene]:
-        maps: dict[tuple[int, int], MapData] = {}
-        return [self._read_scene(int(i), maps) for i in indices]
+        """Several scenes in one pass: each column decodes each chunk it needs once for the whole batch."""
+        idx = np.asarray(indices, dtype=np.int64)
+        n = len(self)
+        if len(idx) and (idx.min() < -n or idx.max() >= n):
+            raise IndexError(f"scene index out of range for a store of {n} scenes")
+        idx = np.where(idx < 0, idx + n, idx)
+        if len(idx) == 0:
+            return []
+        s = self.scene_table
+        a_start, a_count = s["agent_start"][idx].astype(np.int64), s["agent_count"][idx].astype(np.int64)
+        agents = self._read_ranges("agents", a_start, a_count)
+        a_off = _offsets(a_count)
+        st_start = agents["state_start"].astype(np.int64)
+        st_count = agents["step_count"].astype(np.int64)
+        # each scene's states are one contiguous block (checked by _check_block)
+        first_agent = a_off[:-1]
+        has = a_count > 0
+        blk_start = np.zeros(len(idx), np.int64)
+        blk_start[has] = st_start[first_agent[has]]
+        blk_end = blk_start.copy()
+        blk_end[has] = st_start[a_off[1:][has] - 1] + st_count[a_off[1:][has] - 1]
+        expected = np.repeat(blk_start, a_count) + (
+            _offsets(st_count)[:-1] - np.repeat(_offsets(st_count)[:-1][first_agent] if len(st_count) else
+                                                 np.zeros(len(idx), np.int64), a_count)
+        )
+        if len(st_start) and (st_start != expected).any():
+            bad = int(np.repeat(idx, a_count)[np.flatnonzero(st_start != expected)[0]])
+            raise StoreError(f"{self.path}: scene {bad} has agent state ranges that are not contiguous")
+        states = self._read_ranges("states", blk_start, blk_end - blk_start)
+        s_off = _offsets(blk_end - blk_start)
+        t_start, t_count = s["step_start"][idx].astype(np.int64), s["num_steps"][idx].astype(np.int64)
+        times = self._reader("timestamps/timestamp_ns").read_ranges(t_start, t_count)
+        t_off = _offsets(t_count)
+        maps = self._read_maps(idx)
+        out = []
+        for k, i in enumerate(idx):
+            ag = {name: col[a_off[k] : a_off[k + 1]] for name, col in agents.items()}
+            ag["state_start"] = ag["state_start"].astype(np.int64) - blk_start[k]
+            out.append(
+                Scene(
+                    scene_id=str(s["scene_id"][i]),
+                    num_steps=int(t_count[k]),
+                    hz=float(s["hz"][i]),
+                    agents=ag,
+                    states={name: col[s_off[k] : s_off[k + 1]] for name, col in states.items()},
+                    timestamps_ns=times[t_off[k] : t_off[k + 1]],
+                    map=maps[(int(s["lane_start"][i]), int(s["polygon_start"][i]))],
+                    log_id=str(s["log_id"][i]),
+                    city=str(s["city"][i]),
+                    split=str(s["split"][i]),
+                    current_step=int(s["current_step"][i]),
+                    focal_agent=int(s["focal_agent"][i]),
+                    has_future=bool(s["has_future"][i]),
+                    origin=(float(s["origin_x"][i]), float(s["origin_y"][i]), float(s["origin_heading"][i])),
+                )
+            )
+        return out
+
+    def _read_ranges(self, table: str, starts: np.ndarray, counts: np.ndarray) -> Columns:
+        out: Columns = {}
+        for name, col in TABLES[table].items():
+            if col.is_string:
+                out[name] = self._read_string_ranges(f"{table}/{name}", starts, counts)
+            else:
+                out[name] = self._reader(f"{table}/{name}").read_ranges(starts, counts)
+        return out
+
+    def _read_string_ranges(self, path: str, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+        """Strings of many row ranges: one offsets read and one contiguous byte block per range."""
+        counts = np.asarray(counts, dtype=np.int64)
+        keep = counts > 0
+        starts, counts = np.asarray(starts, dtype=np.int64)[keep], counts[keep]
+        if len(counts) == 0:
+            return np.empty(0, dtype=object)
+        off = self._reader(f"{path}/offsets").read_ranges(starts, counts + 1).astype(np.int64)
+        pos = _offsets(counts + 1)
+        first, last = off[pos[:-1]], off[pos[1:] - 1]
+        data = self._reader(f"{path}/data").read_ranges(first, last - first)
+        data_off = _offsets(last - first)
+        rel = off - np.repeat(first, counts + 1) + np.repeat(data_off[:-1], counts + 1)
+        boundary = np.zeros(len(off), bool)
+        boundary[pos[1:-1]] = True  # each later range's leading offset repeats the previous range's end
+        return decode_strings(data, rel[~boundary])
+
+    def _read_maps(self, idx: np.ndarray) -> dict[tuple[int, int], MapData]:
+        """The distinct maps of a batch of scenes, every map table read in one ranged pass."""
+        s = self.scene_table
+        keys = np.stack([s["lane_start"][idx], s["polygon_start"][idx]], axis=1).astype(np.int64)
+        keys, first = np.unique(keys, axis=0, return_index=True)
+        scene_rows = idx[first]
+        l0, nl = s["lane_start"][scene_rows].astype(np.int64), s["lane_count"][scene_rows].astype(np.int64)
+        p0, npoly = s["polygon_start"][scene_rows].astype(np.int64), s["polygon_count"][scene_rows].astype(np.int64)
+        lanes = self._read_ranges("lanes", l0, nl)
+        polys = self._read_ranges("polygons", p0, npoly)
+        lane_off, poly_off = _offsets(nl), _offsets(npoly)
+        pt_lo, pt_hi = self._spans(lanes, ("centerline", "left", "right"), lane_off)
+        lk_lo, lk_hi = self._spans(lanes, ("link",), lane_off)
+        pp_lo, pp_hi = self._spans(polys, ("point",), poly_off)
+        points = self._read_ranges("lane_points", pt_lo, pt_hi - pt_lo)
+        links = self._read_ranges("lane_links", lk_lo, lk_hi - lk_lo)
+        ppoints = self._read_ranges("polygon_points", pp_lo, pp_hi - pp_lo)
+        pt_off, lk_off, pp_off = _offsets(pt_hi - pt_lo), _offsets(lk_hi - lk_lo), _offsets(pp_hi - pp_lo)
+        out: dict[tuple[int, int], MapData] = {}
+        for m in range(len(keys)):
+            def cut(cols: Columns, off: np.ndarray, m=m) -> Columns:
+                return {name: col[off[m] : off[m + 1]] for name, col in cols.items()}
+
+            base = {"lanes": int(l0[m]), "polygons": int(p0[m]), "lane_points": int(pt_lo[m]),
+                    "lane_links": int(lk_lo[m]), "polygon_points": int(pp_lo[m])}
+            tables = {"lanes": cut(lanes, lane_off), "polygons": cut(polys, poly_off),
+                      "lane_points": cut(points, pt_off), "lane_links": cut(links, lk_off),
+                      "polygon_points": cut(ppoints, pp_off)}
+            out[(int(keys[m, 0]), int(keys[m, 1]))] = build_map(tables, base)
+        return out
+
+    @staticmethod
+    def _spans(rows: Columns, prefixes: tuple[str, ...], row_off: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per group of rows (a map), the [lo, hi) block of the child table their ranges cover."""
+        n_groups = len(row_off) - 1
+        lo = np.full(n_groups, np.iinfo(np.int64).max)
+        hi = np.zeros(n_groups, np.int64)
+        group = np.repeat(np.arange(n_groups), np.diff(row_off))
+        for p in prefixes:
+            st = rows[f"{p}_start"].astype(np.int64)
+            en = st + rows[f"{p}_count"].astype(np.int64)
+            keep = en > st
+            np.minimum.at(lo, group[keep], st[keep])
+            np.maximum.at(hi, group[keep], en[keep])
+        empty = hi == 0
+        lo[empty] = 0
+        return lo, hi
 
     def iter_scenes(self, batch_size: int = 256) -> Iterator[Scene]:
         maps: dict[tuple[int, int], MapData] = {}
@@ -778,6 +932,12 @@ class ScenarioStore:
 
     def code_table(self, name: str) -> dict[str, int]:
         return dict(self.attrs.get("code_tables", {}).get(name, {}))
+
+
+def _offsets(counts: np.ndarray) -> np.ndarray:
+    out = np.zeros(len(counts) + 1, dtype=np.int64)
+    np.cumsum(counts, out=out[1:])
+    return out
 
 
 def open_store(path_or_name: str | os.PathLike) -> ScenarioStore:

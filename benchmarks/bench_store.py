@@ -1,0 +1,73 @@
+"""ScenarioStore write / random-read throughput and bytes per scene on synthetic AV2-sized scenes.
+
+Usage: python benchmarks/bench_store.py [--scenes 2000] [--cache-mb 64]
+Single process, single thread for numpy work (OMP/MKL threads = 1). The read cache is set smaller than
+the store so random reads really decode chunks (the figure is not a cache-hit rate).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from synthetic import av2_sized_scene  # noqa: E402
+
+from emp_data.store import ScenarioStore, StoreWriter  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scenes", type=int, default=2000)
+    ap.add_argument("--cache-mb", type=int, default=64)
+    ap.add_argument("--batch", type=int, default=32)
+    args = ap.parse_args()
+    import numpy as np
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-store-"))
+    try:
+        t0 = time.perf_counter()
+        template = [av2_sized_scene(i) for i in range(50)]
+        gen = time.perf_counter() - t0
+        scenes = [template[i % 50] for i in range(args.scenes)]
+        for i, s in enumerate(scenes):  # distinct ids, shared arrays: generation is not what we time
+            scenes[i] = type(s)(**{**s.__dict__, "scene_id": f"{i:08d}"})
+        attrs = {"frame": "global", "hz": 10.0, "history_steps": 50, "future_steps": 60, "source": "bench",
+                 "lineage": {}}
+        t0, c0 = time.perf_counter(), time.process_time()
+        with StoreWriter(tmp / "s", attrs) as w:
+            for k in range(0, len(scenes), 256):
+                w.append(scenes[k : k + 256])
+        write_s, write_cpu = time.perf_counter() - t0, time.process_time() - c0
+        store = ScenarioStore(tmp / "s", cache_bytes=args.cache_mb << 20)
+        size = store.size_on_disk()
+        rng = np.random.default_rng(0)
+        order = rng.permutation(len(store))
+        store.scenes(order[:64])  # warm-up: imports, file handles
+        t0, c0 = time.perf_counter(), time.process_time()
+        n = 0
+        for k in range(64, len(order), args.batch):
+            n += len(store.scenes(order[k : k + args.batch]))
+        read_s, read_cpu = time.perf_counter() - t0, time.process_time() - c0
+        s0 = scenes[0]
+        raw = sum(v.nbytes for v in s0.states.values()) + sum(v.nbytes for v in s0.map.lane_points.values())
+        print(f"scenes: {args.scenes} (60 agents x 110 steps, 120 lanes x 20 pts + 2x10 boundary pts); "
+              f"generated 50 templates in {gen:.1f} s")
+        print(f"write:        {args.scenes / write_s:8.0f} scenes/s wall, {args.scenes / write_cpu:8.0f} per CPU-second "
+              "(parts + commit)")
+        print(f"random read:  {n / read_s:8.0f} scenes/s wall, {n / read_cpu:8.0f} per CPU-second (batches of "
+              f"{args.batch}, one process, cache {args.cache_mb} MB vs store {size / 1e6:.0f} MB)")
+        print(f"load average during the run: {os.getloadavg()[0]:.1f} (CPU-seconds are the figure on a busy machine)")
+        print(f"on disk:      {size / args.scenes / 1e3:8.1f} kB/scene  (raw states+points {raw / 1e3:.0f} kB)")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
