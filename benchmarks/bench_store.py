@@ -59,7 +59,8 @@ def main() -> None:
         raw = sum(v.nbytes for v in s0.states.values()) + sum(v.nbytes for v in s0.map.lane_points.values())
         print(f"scenes: {args.scenes} (60 agents x 110 steps, 120 lanes x 20 pts + 2x10 boundary pts); "
               f"generated 50 templates in {gen:.1f} s")
-        print(f"write:        {args.scenes / write_s:8.0f} scenes/s wall, {args.scenes / write_cpu:8.0f} per CPU-second "
+        print(f"write:        {args.scenes / write_s:8.0f} scenes/s wall, "
+              f"{args.scenes / write_cpu:8.0f} per CPU-second "
               "(parts + commit)")
         print(f"random read:  {n / read_s:8.0f} scenes/s wall, {n / read_cpu:8.0f} per CPU-second (batches of "
               f"{args.batch}, one process, cache {args.cache_mb} MB vs store {size / 1e6:.0f} MB)")
