@@ -191,14 +191,18 @@ def collate(samples: Sequence[dict]) -> dict[str, Any]:
     num_lanes = np.array([len(s["lane_positions"]) for s in samples], dtype=np.int64)
     n, m = int(num_actors.max()), max(int(num_lanes.max()), 1)
     batch: dict[str, Any] = {}
+    arrays: dict[str, np.ndarray] = {}
     for key, fill in _AGENT_PAD.items():
         if key == "y" and not all("y" in s for s in samples):
             continue
-        batch[key] = torch.from_numpy(_pad(samples, key, n, fill))
+        arrays[key] = _pad(samples, key, n, fill)
     for key, fill in _LANE_PAD.items():
-        batch[key] = torch.from_numpy(_pad(samples, key, m, fill))
-    batch["x_key_padding_mask"] = batch["x_padding_mask"].all(-1)
-    batch["lane_key_padding_mask"] = batch["lane_padding_mask"].all(-1)
+        arrays[key] = _pad(samples, key, m, fill)
+    # numpy, not torch: torch's bool all() over the last dim is ~100x slower here
+    arrays["x_key_padding_mask"] = arrays["x_padding_mask"].all(-1)
+    arrays["lane_key_padding_mask"] = arrays["lane_padding_mask"].all(-1)
+    for key, v in arrays.items():
+        batch[key] = torch.from_numpy(v)
     batch["num_actors"] = torch.from_numpy(num_actors)
     batch["num_lanes"] = torch.from_numpy(num_lanes)
     batch["origin"] = torch.from_numpy(np.stack([s["origin"] for s in samples]))

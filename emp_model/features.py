@@ -85,12 +85,14 @@ def batch_features(scenes: Sequence[Scene], config: FeatureConfig | None = None)
     if not scenes:
         return []
     hist, fut = _window(scenes, cfg)
-    agents = _agent_features(scenes, hist, fut, cfg)
-    lanes = _lane_features(scenes, cfg)
+    agents, agent_off = _agent_features(scenes, hist, fut, cfg)
+    lanes, lane_off = _lane_features(scenes, cfg)
     out: list[dict] = []
     for i, s in enumerate(scenes):
-        sample = {k: v[i] for k, v in agents.items()}
-        sample.update({k: v[i] for k, v in lanes.items()})
+        a0, a1 = agent_off[i], agent_off[i + 1]
+        l0, l1 = lane_off[i], lane_off[i + 1]
+        sample = {k: v[a0:a1] for k, v in agents.items()}
+        sample.update({k: v[l0:l1] for k, v in lanes.items()})
         if not s.has_future:
             sample.pop("y")
         focal = s.focal_agent
@@ -205,21 +207,22 @@ def _agent_features(scenes: Sequence[Scene], hist: int, fut: int, cfg: FeatureCo
     y = np.where(pad[:, hist:, None], 0.0, pos[:, hist:] - centers[:, None]).astype(np.float32)
     attr = np.stack([a_type, category[kept], combined_type(a_type)], axis=1)
 
-    splits = np.cumsum(per_scene)[:-1]
-    return {
-        "x": np.split(x, splits),
-        "x_velocity_diff": np.split(vdiff, splits),
-        "x_padding_mask": np.split(pad, splits),
-        "x_attr": np.split(attr, splits),
-        "x_centers": np.split(centers.astype(np.float32), splits),
-        "x_angles": np.split(heading, splits),
-        "x_velocity": np.split(speed, splits),
-        "y": np.split(y, splits),
-        "agent_ids": np.split(track_ids[kept], splits),
+    features = {
+        "x": x,
+        "x_velocity_diff": vdiff,
+        "x_padding_mask": pad,
+        "x_attr": attr,
+        "x_centers": centers.astype(np.float32),
+        "x_angles": heading,
+        "x_velocity": speed,
+        "y": y,
+        "agent_ids": track_ids[kept],
     }
+    return features, np.concatenate([[0], np.cumsum(per_scene)]).tolist()
 
 
-def _lane_features(scenes: Sequence[Scene], cfg: FeatureConfig) -> dict[str, list[np.ndarray]]:
+def _lane_features(scenes: Sequence[Scene], cfg: FeatureConfig) -> tuple[dict[str, np.ndarray], list[int]]:
+    """Lane features of all scenes stacked, and each scene's [start, end) rows in them."""
     p = cfg.lane_points
     lanes = [s.map.lanes for s in scenes]
     n_lanes = np.array([len(ln["centerline_count"]) for ln in lanes], dtype=np.int64)
@@ -261,13 +264,13 @@ def _lane_features(scenes: Sequence[Scene], cfg: FeatureConfig) -> dict[str, lis
     positions = np.where(mask[..., None], 0.0, positions)
     scene_of_lane = np.repeat(np.arange(len(scenes)), n_lanes)
     per_scene = np.bincount(scene_of_lane[keep], minlength=len(scenes))
-    splits = np.cumsum(per_scene)[:-1]
-    return {
-        "lane_positions": np.split(positions[keep].astype(np.float32), splits),
-        "lane_centers": np.split(centers[keep].astype(np.float32), splits),
-        "lane_angles": np.split(angles[keep].astype(np.float32), splits),
-        "lane_padding_mask": np.split(mask[keep], splits),
+    features = {
+        "lane_positions": positions[keep].astype(np.float32),
+        "lane_centers": centers[keep].astype(np.float32),
+        "lane_angles": angles[keep].astype(np.float32),
+        "lane_padding_mask": mask[keep],
     }
+    return features, np.concatenate([[0], np.cumsum(per_scene)]).tolist()
 
 
 def _lane_id(scenes: Sequence[Scene], n_lanes: np.ndarray, i: int) -> str:
@@ -277,13 +280,14 @@ def _lane_id(scenes: Sequence[Scene], n_lanes: np.ndarray, i: int) -> str:
     return str(ids[j]) if ids is not None else f"#{j}"
 
 
-def _empty_lanes(b: int, p: int) -> dict[str, list[np.ndarray]]:
-    return {
-        "lane_positions": [np.zeros((0, p, 2), dtype=np.float32) for _ in range(b)],
-        "lane_centers": [np.zeros((0, 2), dtype=np.float32) for _ in range(b)],
-        "lane_angles": [np.zeros(0, dtype=np.float32) for _ in range(b)],
-        "lane_padding_mask": [np.zeros((0, p), dtype=bool) for _ in range(b)],
+def _empty_lanes(b: int, p: int) -> tuple[dict[str, np.ndarray], list[int]]:
+    empty = {
+        "lane_positions": np.zeros((0, p, 2), dtype=np.float32),
+        "lane_centers": np.zeros((0, 2), dtype=np.float32),
+        "lane_angles": np.zeros(0, dtype=np.float32),
+        "lane_padding_mask": np.zeros((0, p), dtype=bool),
     }
+    return empty, [0] * (b + 1)
 
 
 def resample_polylines(

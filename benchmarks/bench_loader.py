@@ -1,0 +1,269 @@
+"""Loader throughput and bytes on disk per scenario, on copies of the real AV2 sample.
+
+    python benchmarks/bench_loader.py                    # 2048 copies, batches of 32, 0/1/2 workers
+    python benchmarks/bench_loader.py --copies 4096 --batches 96
+
+Prints, measured in this run:
+- scenarios/s into collated batches of 32 (random order) with 0, 1 and 2 DataLoader workers, and per
+  worker process; next to it the published loader's core, one `torch.load` of a per-scenario .pt file
+  (no collate), on the same machine;
+- where a batch's time goes (store read, features, collate) in the main process;
+- bytes on disk of the filtered, normalized store of the sample (whole store, and its chunk data
+  without the fixed per-store metadata) against the published per-scenario .pt file (71 kB) and a
+  .pt written here with torch.save of this toolkit's features dict for the same scenario.
+The machine is shared: figures are noisy; compare the ratios within one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE = REPO.parent / "shared" / "data" / "av2" / "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
+PUBLISHED_PT_BYTES = 71_000  # the published extractor's scenario_<id>.pt for this scenario
+
+
+def normalized_sample():
+    """The real sample through the toolkit's own pipeline: AV2 adapter -> filter (published rules) -> normalize."""
+    from adapters.av2_map import read_av2_map
+    from adapters.av2_scenario import read_av2_scenario
+    from emp_data.transforms.filter import FilterConfig, filter_scene
+    from emp_data.transforms.normalize import normalize_scene
+
+    map_data, _ = read_av2_map(next(SAMPLE.glob("log_map_archive_*.json")))
+    scene = read_av2_scenario(next(SAMPLE.glob("scenario_*.parquet")), map_data)
+    return normalize_scene(filter_scene(scene, FilterConfig()))
+
+
+def write_store(path: Path, scene, copies: int):
+    from emp_data.store import StoreWriter
+
+    attrs = {"frame": "focal", "hz": 10.0, "history_steps": 50, "future_steps": 60, "source": "av2", "lineage": {}}
+    with StoreWriter(path, attrs, overwrite=True) as w:
+        for start in range(0, copies, 512):
+            batch = []
+            for i in range(start, min(start + 512, copies)):
+                s = _copy(scene)
+                s.scene_id = f"{scene.scene_id}-{i:06d}" if copies > 1 else scene.scene_id
+                batch.append(s)
+            w.append(batch)
+    from emp_data.store import open_store
+
+    return open_store(path)
+
+
+def _copy(scene):
+    import copy
+
+    s = copy.copy(scene)
+    s.map = copy.copy(scene.map)  # its own map object: a normalized store holds one map per scene
+    return s
+
+
+def dir_bytes(path: Path, data_only: bool = False) -> int:
+    files = [f for f in path.rglob("*") if f.is_file()]
+    if data_only:
+        files = [f for f in files if f.name != "zarr.json"]
+    return sum(f.stat().st_size for f in files)
+
+
+def to_torch(sample: dict) -> dict:
+    return {k: torch.from_numpy(v) if isinstance(v, np.ndarray) and v.dtype != object else v for k, v in sample.items()}
+
+
+def loader_rate(store_path: Path, workers: int, batches: int, seed: int = 0) -> float:
+    from emp_model.dataset import make_dataloader
+
+    loader = make_dataloader(
+        store_path, batch_size=32, shuffle=True, seed=seed, num_workers=workers, persistent_workers=False
+    )
+    it = iter(loader)
+    for _ in range(2 + workers):  # warm-up: worker start, store open, first chunks
+        next(it)
+    t0 = time.perf_counter()
+    n = 0
+    for _ in range(batches):
+        n += len(next(it)["scenario_id"])
+    return n / (time.perf_counter() - t0)
+
+
+def breakdown(store_path: Path, batches: int, seed: int = 0) -> dict[str, float]:
+    """Microseconds per scenario of each stage of a batch, in this process."""
+    from emp_model.dataset import EMPDataset, collate, read_feature_scenes
+    from emp_model.features import batch_features
+
+    ds = EMPDataset(store_path)
+    order = np.random.default_rng(seed).permutation(len(ds))
+    t = {"full store.scenes (not used)": 0.0, "read_feature_scenes": 0.0, "batch_features": 0.0, "collate": 0.0}
+    for b in range(batches + 2):
+        idx = order[(b * 32) % len(ds) :][:32].tolist()
+        t0 = time.perf_counter()
+        ds.store.scenes(idx)
+        t1 = time.perf_counter()
+        scenes = read_feature_scenes(ds.store, idx)
+        t2 = time.perf_counter()
+        samples = batch_features(scenes, ds.config)
+        t3 = time.perf_counter()
+        collate(samples)
+        t4 = time.perf_counter()
+        if b >= 2:
+            for key, dt in zip(t, (t1 - t0, t2 - t1, t3 - t2, t4 - t3), strict=True):
+                t[key] += dt
+    return {k: v / (batches * 32) * 1e6 for k, v in t.items()}
+
+
+# what-if quantisation steps (column name -> step): positions 1 mm, z 1 cm, heading 1e-4 rad, speed 1 cm/s
+QUANTUM = {"x": 1e-3, "y": 1e-3, "z": 1e-2, "heading": 1e-4, "vx": 1e-2, "vy": 1e-2}
+
+
+def column_bytes(scene, quantize: bool = False) -> dict[str, int]:
+    """Each column of the scene compressed alone with the store's codec (no shard index): what the
+    scene costs inside a large store, where the fixed per-array metadata is amortised away.
+
+    ``quantize``: the what-if of storing the float columns as integers of QUANTUM steps, delta-coded,
+    blosc-zstd (the error is half a step)."""
+    from numcodecs import Blosc
+
+    from emp_data.store import BLOSC
+    from emp_data.strings import encode_strings
+
+    codec = Blosc(cname=BLOSC["cname"], clevel=BLOSC["clevel"], shuffle=Blosc.SHUFFLE)
+    zstd = Blosc(cname="zstd", clevel=5, shuffle=Blosc.SHUFFLE)
+    tables = {"agents": scene.agents, "states": scene.states, **vars(scene.map)}
+    out: dict[str, int] = {}
+    for name, cols in tables.items():
+        total = 0
+        for col, v in cols.items():
+            v = np.asarray(v)
+            if v.dtype == object:
+                data, offsets = encode_strings(v)
+                total += len(codec.encode(data)) + len(codec.encode(offsets))
+            elif (
+                quantize
+                and v.dtype.kind == "f"
+                and col in QUANTUM
+                and name in ("states", "lane_points", "polygon_points")
+            ):
+                steps = np.round(v.astype(np.float64) / QUANTUM[col]).astype(np.int64)
+                total += len(zstd.encode(np.diff(steps, prepend=0).astype(np.int32)))
+            else:
+                total += len(codec.encode(np.ascontiguousarray(v)))
+        out[name] = total
+    return out
+
+
+def torch_load_rate(sample: dict, folder: Path, files: int) -> float:
+    data = to_torch(sample)
+    paths = [folder / f"scenario_{i:05d}.pt" for i in range(files)]
+    for p in paths:
+        torch.save(data, p)
+    rng = np.random.default_rng(0)
+    order = rng.permutation(files)
+    for i in order[:32]:
+        torch.load(paths[i], weights_only=False)
+    t0 = time.perf_counter()
+    for i in order:
+        torch.load(paths[i], weights_only=False)
+    return files / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--copies", type=int, default=2048, help="scenes in the throughput store")
+    ap.add_argument("--batches", type=int, default=48, help="timed batches of 32 per measurement")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved repetitions (median reported)")
+    ap.add_argument("--workdir", type=Path, default=None, help="where to write the stores (default: a temp dir)")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    if not SAMPLE.is_dir():
+        raise SystemExit(f"the real AV2 sample is needed at {SAMPLE}")
+
+    from emp_model.features import scene_features
+
+    work = args.workdir or Path(tempfile.mkdtemp(prefix="bench_loader_"))
+    work.mkdir(parents=True, exist_ok=True)
+    try:
+        scene = normalized_sample()
+        sample = scene_features(scene)
+        print(
+            f"sample {scene.scene_id}: {len(sample['x'])} agents, {len(sample['lane_positions'])} lanes, "
+            f"H={sample['x'].shape[1]}, F={sample['y'].shape[1]}"
+        )
+
+        # --- bytes on disk --------------------------------------------------------------------
+        one = work / "one.zarr"
+        write_store(one, scene, 1)
+        pt = work / "features.pt"
+        torch.save(to_torch(sample), pt)
+        total, data = dir_bytes(one), dir_bytes(one, data_only=True)
+        pt_bytes = pt.stat().st_size
+        print("\nbytes on disk for the one scenario (filtered, normalized):")
+        print(f"  store, whole folder            {total:>8,d} B   {total / PUBLISHED_PT_BYTES:5.2f} x published .pt")
+        print(
+            f"  store, chunk data (no zarr.json metadata) {data:>8,d} B   "
+            f"{data / PUBLISHED_PT_BYTES:5.2f} x published .pt (71 kB), {data / pt_bytes:5.2f} x our .pt"
+        )
+        print(f"  torch.save(features dict) .pt  {pt_bytes:>8,d} B   (published extractor's file: 71,000 B)")
+        per_table = column_bytes(scene)
+        est = sum(per_table.values())
+        print(
+            f"  inside a large store (columns compressed alone, no per-array index): {est:,d} B = "
+            f"{est / PUBLISHED_PT_BYTES:4.2f} x published .pt;  by table: "
+            + ", ".join(f"{k} {v:,d}" for k, v in per_table.items() if v > 200)
+        )
+        q = sum(column_bytes(scene, quantize_mm=True).values())
+        print(
+            f"  what-if, float64 coordinates stored as 1 mm integers, delta + zstd: {q:,d} B = "
+            f"{q / PUBLISHED_PT_BYTES:4.2f} x published .pt"
+        )
+        many = work / "many.zarr"
+        t0 = time.perf_counter()
+        store = write_store(many, scene, args.copies)
+        per_scene = dir_bytes(many) / args.copies
+        print(
+            f"  store of {args.copies} identical copies: {per_scene:,.0f} B per scene "
+            f"(a lower bound: copies compress against each other), written in {time.perf_counter() - t0:.1f} s"
+        )
+
+        # --- throughput -----------------------------------------------------------------------
+        print(f"\nloader throughput, {args.copies}-scene store, batches of 32, random order, torch threads 1:")
+        # interleaved rounds, median: the machine is shared and its load drifts during the run
+        rates: dict[str, list[float]] = {"torch.load": [], 0: [], 1: [], 2: []}
+        for _ in range(args.rounds):
+            rates["torch.load"].append(torch_load_rate(sample, work, min(512, args.copies)))
+            for w in (0, 1, 2):
+                rates[w].append(loader_rate(many, w, args.batches))
+        base = float(np.median(rates["torch.load"]))
+        print(f"  published core: torch.load per .pt file (no collate)   {base:8.0f} scenarios/s")
+        for w in (0, 1, 2):
+            rate = float(np.median(rates[w]))
+            procs = max(w, 1)
+            print(
+                f"  make_dataloader num_workers={w}:  {rate:8.0f} scenarios/s  "
+                f"({rate / procs:6.0f} per worker process, {rate / base:4.2f} x torch.load)"
+            )
+        parts = breakdown(many, args.batches)
+        tot = sum(v for k, v in parts.items() if "not used" not in k)
+        print(
+            "  main-process time per scenario: "
+            + ", ".join(f"{k} {v:.0f} us" for k, v in parts.items())
+            + f"  (total {tot:.0f} us = {1e6 / tot:.0f} scenarios/s)"
+        )
+        print(f"  cpu count {os.cpu_count()}; load average {os.getloadavg()[0]:.2f} (shared machine: noisy)")
+        del store
+    finally:
+        if args.workdir is None:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
