@@ -269,13 +269,13 @@ def canonical_exprs(mapping: Mapping, schema: pl.Schema) -> list[pl.Expr]:
 
 
 def read_piece(piece: Piece, log_id: str, mapping: Mapping) -> pl.DataFrame:
+    schema = file_schema(piece.file, mapping)
+    # a fresh scan: building on a LazyFrame whose schema was collected loses the slice pushdown (10x slower)
     lf = scan(piece.file, mapping)
-    schema = lf.collect_schema()
-    lf = lf.with_row_index(ROW)
     if piece.length >= 0:
-        lf = lf.slice(piece.offset, piece.length)
+        lf = lf.slice(piece.offset, piece.length).with_row_index(ROW, offset=piece.offset)
     else:
-        lf = lf.filter(pl.col(mapping.tracks.log_id).cast(pl.String) == log_id)
+        lf = lf.with_row_index(ROW).filter(pl.col(mapping.tracks.log_id).cast(pl.String) == log_id)
     try:
         return lf.select(canonical_exprs(mapping, schema)).collect()
     except pl.exceptions.PolarsError as err:
@@ -382,12 +382,9 @@ def label_codes(labels: pl.Series, table: ValueTable | None, issues: Issues) -> 
             code_of[u] = canonical[lookup[key]]
         elif key in canonical:
             code_of[u] = canonical[key]
-        else:
+        else:  # counted per label (a few labels: one comparison pass each)
             code_of[u] = default
-    vc = labels.value_counts()
-    for u, n in vc.iter_rows():
-        key = None if u is None else u.strip().lower()
-        if key not in lookup and key not in canonical:
+            n = labels.null_count() if u is None else int((labels == u).sum())
             issues.count(f"rows with unmapped type label {'<missing>' if u is None else repr(u)} -> {table.default}", n)
     codes = labels.replace_strict(
         {k: v for k, v in code_of.items() if k is not None}, default=default, return_dtype=pl.Int8
@@ -428,32 +425,38 @@ def load_log(task: LogTask, mapping: Mapping, projection: Projection | None, iss
             "rows dropped: bad coordinates",
         )
 
-    # sort by (track, time); stable, so among duplicate timestamps the file's first row wins
-    df = df.with_columns((pl.col("track").rank("dense") - 1).cast(pl.Int64).alias("tc"))
-    df = df.sort(["tc", "t"], maintain_order=True)
-    track = df["tc"].to_numpy()
+    # dense track codes in the ids' lexical order (a scene's agents are sorted by track id)
+    uniq = df["track"].unique().sort()
+    codes_all = df["track"].replace_strict(uniq, pl.int_range(len(uniq), eager=True), return_dtype=pl.Int64)
+    tc = codes_all.to_numpy()
     t = df["t"].to_numpy()
-    order = df["__piece"].to_numpy().astype(np.int64) * (1 << 40) + df[ROW].to_numpy()
-    same = track[1:] == track[:-1]
-    issues.count("rows out of time order (sorted)", int(np.count_nonzero(same & (order[1:] < order[:-1]))))
-    dup = np.zeros(len(t), dtype=bool)
-    dup[1:] = same & (t[1:] == t[:-1])
-    n_dup = int(dup.sum())
-    if n_dup:
-        xs, ys = df["x"].to_numpy(), df["y"].to_numpy()
-        differs = dup[1:] & ((xs[1:] != xs[:-1]) | (ys[1:] != ys[:-1]))
-        issues.count("duplicate timestamps dropped (first row kept)", n_dup)
-        issues.count("duplicate timestamps with different positions", int(differs.sum()))
-        df = df.filter(pl.Series(~dup))
-        track, t = track[~dup], t[~dup]
-
-    n_tracks = int(track.max()) + 1 if len(track) else 0
-    track_ids = df.select(pl.col("track").unique().sort())["track"].to_numpy().astype(object)
-    x, y = df["x"].to_numpy(), df["y"].to_numpy()
-    jump = _jumps(df, track, t, x, y, track_ids, mapping, file_of_piece, issues)
+    pos = df["__piece"].to_numpy().astype(np.int64) * (1 << 40) + df[ROW].to_numpy()  # file order
+    # sort by (track, time, file order): among duplicate timestamps the file's first row wins
+    order = np.lexsort((pos, t, tc))
+    tc, t, pos = tc[order], t[order], pos[order]
+    same = tc[1:] == tc[:-1]
+    issues.count("rows out of time order (sorted)", int(np.count_nonzero(same & (pos[1:] < pos[:-1]))))
+    keep = np.ones(len(t), dtype=bool)
+    keep[1:] = ~(same & (t[1:] == t[:-1]))
 
     def col(name: str) -> np.ndarray | None:
-        return df[name].to_numpy().astype(np.float64) if name in df.columns else None
+        if name not in df.columns:
+            return None
+        return df[name].to_numpy().astype(np.float64, copy=False)[order][keep]
+
+    x, y = col("x"), col("y")
+    n_dup = int((~keep).sum())
+    if n_dup:
+        xs, ys = df["x"].to_numpy()[order], df["y"].to_numpy()[order]
+        dup = ~keep[1:]
+        differs = dup & ((xs[1:] != xs[:-1]) | (ys[1:] != ys[:-1]))
+        issues.count("duplicate timestamps dropped (first row kept)", n_dup)
+        issues.count("duplicate timestamps with different positions", int(differs.sum()))
+    track, t, pos = tc[keep], t[keep], pos[keep]
+
+    n_tracks = len(uniq)
+    track_ids = uniq.to_numpy().astype(object)
+    jump = _jumps(pos, track, t, x, y, track_ids, mapping, file_of_piece, issues)
 
     heading, speed, vx, vy = col("heading"), col("speed"), col("vx"), col("vy")
     for name, arr in (("heading", heading), ("speed", speed), ("vx", vx), ("vy", vy)):
@@ -462,13 +465,13 @@ def load_log(task: LogTask, mapping: Mapping, projection: Projection | None, iss
             if missing.any():
                 issues.count(f"rows with no {name} (derived from motion)", int(missing.sum()))
 
-    codes = label_codes(df["label"], tm.object_type, issues) if "label" in df.columns else None
-    if codes is None:
-        object_type = np.full(n_tracks, int(ObjectType.UNKNOWN), dtype=np.int8)
-    else:
+    if "label" in df.columns:
+        codes = label_codes(df["label"], tm.object_type, issues)[order][keep]
         # the track's most frequent type: one misclassified frame does not change it
         votes = np.bincount(track * len(ObjectType) + codes, minlength=n_tracks * len(ObjectType))
         object_type = votes.reshape(n_tracks, len(ObjectType)).argmax(axis=1).astype(np.int8)
+    else:
+        object_type = np.full(n_tracks, int(ObjectType.UNKNOWN), dtype=np.int8)
 
     length = _per_track_mean(col("length"), track, n_tracks) if "length" in df.columns else None
     width = _per_track_mean(col("width"), track, n_tracks) if "width" in df.columns else None
@@ -487,7 +490,7 @@ def load_log(task: LogTask, mapping: Mapping, projection: Projection | None, iss
     return LogRows(task.log_id, rows, track_ids, object_type, length, width, task.rows)
 
 
-def _jumps(df, track, t, x, y, track_ids, mapping: Mapping, files: list[Path], issues: Issues) -> np.ndarray:
+def _jumps(pos, track, t, x, y, track_ids, mapping: Mapping, files: list[Path], issues: Issues) -> np.ndarray:
     """Row i -> i+1 of the same track faster than checks.max_speed: reported once per track, and never
     interpolated across (the resampler treats it like a gap)."""
     n = len(t)
@@ -504,8 +507,8 @@ def _jumps(df, track, t, x, y, track_ids, mapping: Mapping, files: list[Path], i
     if fast.any():
         idx = np.flatnonzero(fast)
         first_per_track = idx[np.r_[True, track[idx[1:]] != track[idx[:-1]]]]
-        rows = df[ROW].to_numpy()
-        pieces = df["__piece"].to_numpy()
+        rows = pos & ((1 << 40) - 1)
+        pieces = pos >> 40
         issues.count("jumps faster than max_speed (not interpolated across)", len(idx))
         for i in first_per_track[:20]:  # one message per track, the first few tracks
             issues.problem(
