@@ -58,8 +58,8 @@ def convert_av2(item: Item) -> tuple[Scene, dict[str, int]]:
     """One AV2 scenario + its map -> Scene (InputError on bad input)."""
     map_path, split = item.args
     map_data, stats = read_av2_map(Path(map_path))
-    scene = read_av2_scenario(Path(item.file), map_data, split=split)
     counters = {"dangling lane links": stats.dangling_links, "lanes": stats.lanes}
+    scene = read_av2_scenario(Path(item.file), map_data, split=split, counters=counters)
     if stats.computed_centerlines:
         counters["lanes without JSON centerline (midpoint computed)"] = stats.computed_centerlines
     if scene.scene_id != item.scene_id:

@@ -55,16 +55,27 @@ def exact_timestamps(start: float | int, end: float | int, count: int) -> np.nda
     return s + (steps * span + (count - 1) // 2) // (count - 1)
 
 
-def _arrow_column(table: pa.Table, name: str, path: Path) -> pa.ChunkedArray:
-    if name not in table.column_names:
-        raise InputError(f"{path}: missing column {name!r}")
-    return table.column(name)
+def _arrow_columns(table: pa.Table, names: list[str], path: Path) -> dict[str, pa.Array]:
+    present = table.column_names
+    missing = [n for n in names if n not in present]
+    if missing:
+        raise InputError(f"{path}: missing column {missing[0]!r}")
+    return {n: table.column(n).combine_chunks() for n in names}
 
 
 def read_av2_scenario(
-    parquet_path: Path, map_data: MapData | None = None, *, split: str = "", scene_id: str | None = None
+    parquet_path: Path,
+    map_data: MapData | None = None,
+    *,
+    split: str = "",
+    scene_id: str | None = None,
+    counters: dict[str, int] | None = None,
 ) -> Scene:
-    """One AV2 scenario as a Scene in the global (city) frame. Raises InputError on bad input."""
+    """One AV2 scenario as a Scene in the global (city) frame. Raises InputError on bad input.
+
+    The `observed` column is not stored: it must equal `timestep <= 49`; rows where it does not are
+    counted in `counters` (the store's current_step / has_future carry the same information).
+    """
     path = Path(parquet_path)
     try:
         # ParquetFile on the bytes, named columns, one thread: ~40 % faster than read_table on small files
@@ -77,7 +88,7 @@ def read_av2_scenario(
         raise InputError(f"{path}: unreadable parquet ({err})") from err
     if table.num_rows == 0:
         raise InputError(f"{path}: parquet has no rows")
-    cols = {name: _arrow_column(table, name, path) for name in STATE_COLUMNS[1:] + SCENARIO_COLUMNS}
+    cols = _arrow_columns(table, STATE_COLUMNS[1:] + SCENARIO_COLUMNS, path)
 
     first = {name: cols[name][0].as_py() for name in SCENARIO_COLUMNS}
     sid = scene_id or str(first["scenario_id"])
@@ -95,7 +106,7 @@ def read_av2_scenario(
     timestamps = exact_timestamps(start, end, num_steps)
 
     # Tracks: dictionary-encode the ids, order the dictionary as strings (av2's groupby order).
-    enc = cols["track_id"].combine_chunks().dictionary_encode()
+    enc = cols["track_id"].dictionary_encode()
     names = np.asarray(enc.dictionary.to_pylist(), dtype=object)
     order = np.argsort(names.astype(str), kind="stable")
     rank = np.empty(len(order), dtype=np.int64)
@@ -138,7 +149,7 @@ def read_av2_scenario(
     # Per-track type and category from the track's first row (as av2 does); a track must not change type.
     first_row = np.full(n_tracks, len(flat), dtype=np.int64)
     np.minimum.at(first_row, track_of_row, np.arange(len(flat)))
-    type_enc = cols["object_type"].combine_chunks().dictionary_encode()
+    type_enc = cols["object_type"].dictionary_encode()
     type_codes_of_value = np.empty(len(type_enc.dictionary), dtype=np.int8)
     for i, name in enumerate(type_enc.dictionary.to_pylist()):
         try:
@@ -170,6 +181,9 @@ def read_av2_scenario(
     if "observed" in table.column_names:
         observed = table.column("observed").to_numpy(zero_copy_only=False)
         has_future = has_future or bool((~observed).any())
+        disagree = int((observed != (step <= AV2_CURRENT_STEP)).sum())
+        if disagree and counters is not None:
+            counters["rows whose observed flag differs from timestep <= 49"] = disagree
 
     return Scene.from_dense(
         scene_id=sid,
