@@ -83,10 +83,20 @@ class StoreWriter:
         self.final = Path(path).absolute()
         self.attrs = {**default_attrs(), **attrs}
         self.overwrite = overwrite
-        self.final.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.final.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise StoreError(f"{self.final}: cannot create the output folder: {err.strerror or err}") from err
         if self.final.exists() and not overwrite:
             raise StoreError(f"{self.final}: already exists (pass --overwrite to replace it)")
         self._lock_file = self._acquire_lock()
+        try:
+            self._start(resume)
+        except OSError as err:
+            self._release()
+            raise StoreError(f"{self.final}: cannot write here: {err.strerror or err}") from err
+
+    def _start(self, resume: bool) -> None:
         self.partial = _partial_dir(self.final)
         self.parts_dir = self.partial / "parts"
         self._config_file = self.partial / "writer.json"
@@ -107,7 +117,10 @@ class StoreWriter:
     # --- locking and resume -------------------------------------------------------------------
     def _acquire_lock(self):
         lock = _lock_path(self.final)
-        f = open(lock, "a+")  # noqa: SIM115 - held open for the writer's lifetime
+        try:
+            f = open(lock, "a+")  # noqa: SIM115 - held open for the writer's lifetime
+        except OSError as err:
+            raise StoreError(f"{self.final}: cannot write here: {err.strerror or err}") from err
         try:
             fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as err:
@@ -158,6 +171,20 @@ class StoreWriter:
     def _flush(self) -> None:
         if not self._pending:
             return
+        base_before, maps_before = dict(self.base), dict(self._map_rows)
+        try:
+            self._write_part()
+        except OSError as err:
+            # nothing of this part counts; whole parts already written stay for a resume
+            self.base, self._map_rows = base_before, maps_before
+            self._pending = []
+            for tmp in self.parts_dir.glob("*.tmp*"):
+                tmp.unlink(missing_ok=True)
+            self._release()
+            raise StoreError(f"{self.final}: writing failed ({err.strerror or err}); "
+                             f"{self.base['scenes']} scenes already written are kept for --resume") from err
+
+    def _write_part(self) -> None:
         parts = flatten_scenes(self._pending, self.base, self._map_rows)
         self._map_keepalive.extend(s.map for s in self._pending)
         arrays: dict[str, np.ndarray] = {}
@@ -189,7 +216,9 @@ class StoreWriter:
             content_hash = _write_zarr(staging, sorted(self.parts_dir.glob("part-*.npz")), self.attrs)
         except OSError as err:
             shutil.rmtree(staging, ignore_errors=True)
-            raise StoreError(f"{self.final}: could not write the store: {err}") from err
+            self._release()
+            raise StoreError(f"{self.final}: could not write the store ({err.strerror or err}); the scenes "
+                             "written so far are kept for --resume") from err
         _replace_dir(staging, self.final)
         shutil.rmtree(self.partial, ignore_errors=True)
         self._release()
@@ -383,11 +412,63 @@ def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any]) -> str:
 _MISSING = np.iinfo(np.uint64).max
 
 
+class StoreDir:
+    """A store folder opened once: every later file is opened relative to this descriptor.
+
+    Replacing a store renames a new folder over the old one; a reader that had opened the old folder keeps
+    reading the old folder's files (or fails cleanly if they were deleted), so it never mixes the two.
+    """
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+        try:
+            self.fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+        except OSError as err:
+            raise StoreError(f"{path}: cannot open the store folder: {err.strerror or err}") from err
+
+    def open(self, rel: str) -> int:
+        try:
+            return os.open(rel, os.O_RDONLY, dir_fd=self.fd)
+        except FileNotFoundError:
+            raise
+        except OSError as err:
+            raise StoreError(f"{self.path}/{rel}: {err.strerror or err}") from err
+
+    def read_bytes(self, rel: str) -> bytes:
+        fd = self.open(rel)
+        try:
+            size = os.fstat(fd).st_size
+            return os.pread(fd, size, 0)
+        finally:
+            os.close(fd)
+
+    def listdir(self, rel: str) -> list[str]:
+        try:
+            fd = os.open(rel, os.O_RDONLY | os.O_DIRECTORY, dir_fd=self.fd)
+        except FileNotFoundError:
+            return []
+        try:
+            return os.listdir(fd)
+        finally:
+            os.close(fd)
+
+    def __del__(self) -> None:
+        try:
+            os.close(self.fd)
+        except Exception:
+            pass
+
+
 class ChunkReader:
     """Rows of one zarr v3 1-D array, decoding sharded blosc chunks directly with an LRU cache."""
 
-    def __init__(self, array_dir: Path, cache: ChunkCache) -> None:
-        meta = json.loads((array_dir / "zarr.json").read_text())
+    def __init__(self, root: StoreDir, rel: str, cache: ChunkCache) -> None:
+        try:
+            meta = json.loads(root.read_bytes(f"{rel}/zarr.json"))
+        except FileNotFoundError as err:
+            raise StoreError(f"{root.path}: array {rel} is missing (or the store was replaced while open)") from err
+        array_dir = Path(root.path) / rel
+        self.root, self.rel = root, rel
         self.dir = array_dir
         self.length = int(meta["shape"][0])
         self.dtype = _zarr_dtype(meta["data_type"])
@@ -406,7 +487,7 @@ class ChunkReader:
         self.cache = cache
         self._indexes: dict[int, np.ndarray] = {}
         sep = meta.get("chunk_key_encoding", {}).get("configuration", {}).get("separator", "/")
-        prefix = os.path.join(str(array_dir), "c") + ("/" if sep == "/" else ".")
+        prefix = f"{rel}/c" + ("/" if sep == "/" else ".")
         self._key = lambda i: prefix + str(i)
         self._fds: dict[int, int] = {}
         self._check_claimed_length()
@@ -415,8 +496,7 @@ class ChunkReader:
         """Refuse metadata that claims more rows than the shard files can hold, before allocating."""
         if self.length == 0:
             return
-        shard_dir = self.dir / "c"
-        present = [int(p.name) for p in shard_dir.iterdir() if p.name.isdigit()] if shard_dir.is_dir() else []
+        present = [int(name) for name in self.root.listdir(f"{self.rel}/c") if name.isdigit()]
         capacity = (max(present) + 1) * self.shard if present else 0
         if self.length > capacity:
             raise StoreError(
@@ -427,9 +507,13 @@ class ChunkReader:
         fd = self._fds.get(shard)
         if fd is None:
             try:
-                fd = os.open(self._key(shard), os.O_RDONLY)
-            except FileNotFoundError:
-                return None
+                fd = self.root.open(self._key(shard))
+            except FileNotFoundError as err:
+                # our writer writes every shard of an array, so a missing one is damage (or the store
+                # was replaced and the old folder deleted under this reader), never "all fill values"
+                raise StoreError(
+                    f"{self.dir}: shard {shard} is missing (store damaged, or replaced while open: reopen it)"
+                ) from err
             self._fds[shard] = fd
         return fd
 
@@ -591,16 +675,26 @@ class ScenarioStore:
         import zarr
 
         where = self.path
-        if not is_url(where) and not (Path(where) / "zarr.json").exists():
-            raise StoreError(f"{where}: no scenario store here (missing zarr.json)")
-        try:
-            self._group = zarr.open_group(where, mode="r", zarr_format=3)
-            attrs = dict(self._group.attrs)
-        except Exception as err:  # zarr raises many kinds for a damaged store
-            raise StoreError(f"{where}: cannot open the store: {err}") from err
+        self._local = not is_url(where)
+        if self._local:
+            self._dir = StoreDir(where)
+            try:
+                meta = json.loads(self._dir.read_bytes("zarr.json"))
+            except FileNotFoundError as err:
+                raise StoreError(f"{where}: no scenario store here (missing zarr.json)") from err
+            except ValueError as err:
+                raise StoreError(f"{where}: zarr.json is not valid JSON ({err})") from err
+            if not isinstance(meta, dict) or meta.get("zarr_format") != 3 or meta.get("node_type") != "group":
+                raise StoreError(f"{where}: not a zarr v3 group")
+            attrs = dict(meta.get("attributes") or {})
+        else:
+            try:
+                self._group = zarr.open_group(where, mode="r", zarr_format=3)
+                attrs = dict(self._group.attrs)
+            except Exception as err:  # zarr raises many kinds for a damaged store
+                raise StoreError(f"{where}: cannot open the store: {err}") from err
         check_schema_version(attrs, where)
         self.attrs: dict[str, Any] = attrs
-        self._local = not is_url(where)
         self.scene_table = self._read_table_full("scenes")
         self._check_ranges()
 
@@ -613,7 +707,7 @@ class ScenarioStore:
         if r is None:
             try:
                 if self._local:
-                    r = ChunkReader(Path(self.path) / path, self._cache)
+                    r = ChunkReader(self._dir, path, self._cache)
                 else:
                     r = ZarrReader(self._group[path])
             except (OSError, KeyError, ValueError) as err:
