@@ -185,7 +185,10 @@ def _agent_features(scenes: Sequence[Scene], hist: int, fut: int, cfg: FeatureCo
     pos[2 * flat + 1] = st["y"][rows]
     pos = pos.reshape(n, steps, 2)
     heading = np.zeros(n * steps, dtype=np.float32)
-    heading[flat] = (st["heading"][rows].astype(np.float64) + np.pi) % (2 * np.pi) - np.pi
+    h = st["heading"][rows]
+    if not (np.abs(h) < np.pi).all():  # normalized stores are already wrapped; wrap like the extractor
+        h = (h.astype(np.float64) + np.pi) % (2 * np.pi) - np.pi
+    heading[flat] = h
     heading = heading.reshape(n, steps)
     speed = np.zeros(n * steps, dtype=np.float32)
     speed[flat] = np.hypot(st["vx"][rows], st["vy"][rows])  # float32, like the published norm
@@ -193,7 +196,9 @@ def _agent_features(scenes: Sequence[Scene], hist: int, fut: int, cfg: FeatureCo
 
     a_type = obj_type[kept]
     pad = ~valid
-    no_future = np.isin(a_type, np.asarray(cfg.unsupervised_types, dtype=np.int64))
+    unsupervised = np.zeros(256, dtype=bool)
+    unsupervised[np.asarray(cfg.unsupervised_types, dtype=np.int64)] = True
+    no_future = unsupervised[a_type & 0xFF]
     no_future |= np.repeat(np.array([not s.has_future for s in scenes]), per_scene)
     pad[:, hist:] |= no_future[:, None]
 
