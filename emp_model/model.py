@@ -178,7 +178,7 @@ class EMP(nn.Module):
         idx = (~hist_pad.all(-1)).nonzero().squeeze(1)
         out = x.new_zeros(b * n, self.cfg.dim)
         if idx.numel() == 0:
-            return out.view(b, n, -1)
+            return out.view(b, n, self.cfg.dim)
         pad = hist_pad.index_select(0, idx)
         t = torch.arange(h, dtype=x.dtype, device=x.device)
         if self.cfg.normalized_time:
@@ -196,7 +196,7 @@ class EMP(nn.Module):
         mask = AttnMask.from_key_padding(pad, z.dtype)
         for blk in self.h_embed:
             z = blk(z, mask)
-        return out.index_copy(0, idx, z.amax(dim=1).to(out.dtype)).view(b, n, -1)
+        return out.index_copy(0, idx, z.amax(dim=1).to(out.dtype)).view(b, n, self.cfg.dim)
 
     def encode_lanes(self, batch: dict) -> Tensor:
         """PointNet lane tokens [B, M, D]. In training all B*M lanes pass the encoder so that BatchNorm's
@@ -206,18 +206,18 @@ class EMP(nn.Module):
         b, m, p, _ = pos.shape
         out = pos.new_zeros(b * m, self.cfg.dim)
         if b * m == 0:
-            return out.view(b, m, -1)
+            return out.view(b, m, self.cfg.dim)
         lane_pad = batch["lane_padding_mask"]
         feat = torch.cat(
             [pos - batch["lane_centers"][:, :, None], (~lane_pad).unsqueeze(-1).to(pos.dtype)], dim=-1
         ).view(b * m, p, 3)
         if self.training and not self.cfg.lane_bn_real_only:
-            return self.lane_embed(feat).view(b, m, -1)
+            return self.lane_embed(feat).view(b, m, self.cfg.dim)
         idx = (~batch["lane_key_padding_mask"].reshape(-1)).nonzero().squeeze(1)
         if idx.numel() == 0:
-            return out.view(b, m, -1)
+            return out.view(b, m, self.cfg.dim)
         z = self.lane_embed(feat.index_select(0, idx))
-        return out.index_copy(0, idx, z.to(out.dtype)).view(b, m, -1)
+        return out.index_copy(0, idx, z.to(out.dtype)).view(b, m, self.cfg.dim)
 
     # --- forward --------------------------------------------------------------------------------------
     def forward(self, batch: dict) -> dict:

@@ -35,13 +35,14 @@ def random_batch(
     *,
     P: int = 20,
     full: bool = False,
+    min_lanes: int = 0,
     with_y: bool = True,
 ) -> dict:
     """A collated batch of B scenes with up to N agents, M lanes, H history and F future steps.
 
     `full=True` makes every scene use all N agents and M lanes (no batch padding, like the benchmark's
     32 copies of one scene); otherwise each scene draws its own counts (at least 1 agent, possibly
-    0 lanes) and the rest is batch padding. Agent 0 is the focal agent, observed at every step.
+    `min_lanes`) and the rest is batch padding. Agent 0 is the focal agent, observed at every step.
     """
     if min(B, N, H, F) < 1 or M < 0 or P < 11:
         raise ValueError(f"random_batch needs B, N, H, F >= 1, M >= 0 and P >= 11 (got {B}, {N}, {M}, {H}, {F}, P={P})")
@@ -57,7 +58,7 @@ def random_batch(
         num_lanes = torch.full((B,), M, dtype=torch.int64)
     else:
         num_actors = torch.randint(1, N + 1, (B,), generator=g)
-        num_lanes = torch.randint(0, M + 1, (B,), generator=g)
+        num_lanes = torch.randint(min(min_lanes, M), M + 1, (B,), generator=g)
     real = torch.arange(N)[None] < num_actors[:, None]  # [B,N]
 
     # Constant turn-rate, constant-acceleration tracks with some noise: smooth like real traffic.
