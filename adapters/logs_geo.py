@@ -11,8 +11,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from pyproj import CRS, Transformer
-from pyproj.exceptions import CRSError
 
 from adapters.logs_mapping import ProjectionConfig
 from emp_data.errors import ConfigError
@@ -35,6 +33,9 @@ class Projection:
     def from_config(cfg: ProjectionConfig, centre: tuple[float, float] | None, where: str) -> Projection:
         """The projection the mapping asks for; `centre` (lat, lon of the data) when it names none."""
         if cfg.crs is not None:
+            from pyproj import CRS
+            from pyproj.exceptions import CRSError
+
             try:
                 crs = CRS.from_user_input(cfg.crs)
             except CRSError as err:
@@ -47,14 +48,16 @@ class Projection:
         # a round origin is easier to read back from the attributes and identical across re-runs
         return Projection.local(round(lat, 5), round(lon, 5))
 
-    def _forward(self) -> Transformer:
-        return Transformer.from_crs(WGS84, self.crs, always_xy=True)
-
     def to_xy(self, lat: np.ndarray, lon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        x, y = self._forward().transform(np.asarray(lon, np.float64), np.asarray(lat, np.float64))
+        from pyproj import Transformer  # imported here: workers of metric logs never need it
+
+        forward = Transformer.from_crs(WGS84, self.crs, always_xy=True)
+        x, y = forward.transform(np.asarray(lon, np.float64), np.asarray(lat, np.float64))
         return np.asarray(x), np.asarray(y)
 
     def to_latlon(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        from pyproj import Transformer
+
         lon, lat = Transformer.from_crs(self.crs, WGS84, always_xy=True).transform(x, y)
         return np.asarray(lat), np.asarray(lon)
 

@@ -41,7 +41,7 @@ x           = "px"
 y           = "py"
 heading     = { column = "yaw", unit = "deg", convention = "compass" }
 speed       = { column = "v", unit = "km/h" }
-object_type = { column = "class", values = { car = "vehicle", lorry = "truck", cyclist = "cyclist", walker = "pedestrian" } }
+object_type = { column = "class", values = { car = "vehicle", lorry = "truck", walker = "pedestrian" } }
 
 [resample]
 hz      = 10
@@ -153,9 +153,10 @@ def run_one(mode: str, parquet: Path, mapping: Path, out: Path, workers: int) ->
             _, report = import_logs(str(parquet), mapping, out, workers=workers, overwrite=True)
             rows = report.counters["input rows"]
         seconds = time.perf_counter() - t0
-    self_peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-    child_peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    self_peak, child_peak = me.ru_maxrss * 1024, kids.ru_maxrss * 1024
     return {
+        "cpu": me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime,
         "mode": mode,
         "workers": workers,
         "rows": rows,
@@ -201,14 +202,19 @@ def main() -> None:
         shutil.rmtree(out, ignore_errors=True)
 
     base = results[0]
-    print(f"\n{'run':<22}{'rows/s':>14}{'seconds':>10}{'peak RSS MB':>14}{'x Parquet':>11}{'bound MB':>10}")
+    print(
+        f"\n{'run':<22}{'rows/s':>12}{'seconds':>9}{'CPU s':>8}{'rows/CPU-s':>12}"
+        f"{'peak RSS MB':>13}{'x Parquet':>11}{'bound MB':>10}"
+    )
     for r in results:
         name = "polars read_parquet" if r["mode"] == "read" else f"import, {r['workers']} worker(s)"
         rate = r["rows"] / r["seconds"]
         print(
-            f"{name:<22}{rate:>14,.0f}{r['seconds']:>10.2f}{r['tree_peak'] / 1e6:>14,.0f}"
-            f"{r['tree_peak'] / size:>11.2f}{r['upper_bound'] / 1e6:>10,.0f}"
+            f"{name:<22}{rate:>12,.0f}{r['seconds']:>9.2f}{r['cpu']:>8.1f}{r['rows'] / r['cpu']:>12,.0f}"
+            f"{r['tree_peak'] / 1e6:>13,.0f}{r['tree_peak'] / size:>11.2f}{r['upper_bound'] / 1e6:>10,.0f}"
         )
+    load = os.getloadavg()[0]
+    print(f"load average at the end: {load:.1f} on {os.cpu_count()} CPUs (rows/CPU-s does not depend on it)")
     imports = {r["workers"]: r for r in results if r["mode"] == "import"}
     if 1 in imports and 2 in imports:
         print(f"\nspeed-up 2 workers vs 1: {imports[1]['seconds'] / imports[2]['seconds']:.2f}x")
