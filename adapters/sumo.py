@@ -84,6 +84,32 @@ class SimulationResult:
         )
 
 
+def load_simulation(out_dir: Path) -> SimulationResult:
+    """The result of an earlier `simulate` into out_dir, from its meta.json (timings are NaN)."""
+    out_dir = Path(out_dir)
+    meta_path = out_dir / "meta.json"
+    if not meta_path.exists():
+        raise InputError(f"{out_dir}: no simulation here (meta.json is missing)")
+    meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    nan = float("nan")
+    return SimulationResult(
+        out_dir=out_dir,
+        tracks=out_dir / "tracks.parquet",
+        lanes=out_dir / "lanes.geojson",
+        mapping=out_dir / "mapping.toml",
+        meta=meta_path,
+        network=meta["network"]["name"],
+        logs=[log["log"] for log in meta["logs"]],
+        rows=meta["rows"],
+        objects=meta["objects"],
+        lane_count=meta["lanes"]["features"],
+        simulated_s=meta["minutes"] * 60.0,
+        elapsed_s=nan,
+        sumo_s=nan,
+        sumo_cpu_s=nan,
+    )
+
+
 def check_options(minutes: float, seed: int, hz: float, log_minutes: float, warmup_s: float, density: float) -> None:
     if not (minutes > 0 and math.isfinite(minutes)):
         raise ConfigError(f"--minutes must be a positive number of simulated minutes, got {minutes}")

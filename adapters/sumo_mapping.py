@@ -45,7 +45,8 @@ format          = "geojson"
 lane_id         = "id"
 successors      = "next"
 predecessors    = "prev"
-neighbours      = "neighbours"
+left_neighbours  = "left"    # SUMO knows the side; the side-less list is in "neighbours" too
+right_neighbours = "right"
 is_intersection = "in_junction"
 lane_type       = {{ property = "type", values = {_inline(lane_type_values)} }}
 

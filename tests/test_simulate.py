@@ -18,10 +18,11 @@ import numpy as np
 import polars as pl
 import pytest
 import tomllib
+from filelock import FileLock
 
 pytest.importorskip("sumo", reason="Eclipse SUMO (extra 'sim') is not installed")
 
-from adapters.sumo import EPOCH_MS, TRACK_COLUMNS, SimulationResult, simulate  # noqa: E402
+from adapters.sumo import EPOCH_MS, TRACK_COLUMNS, SimulationResult, load_simulation, simulate  # noqa: E402
 from adapters.sumo_demand import CLASS_VALUES  # noqa: E402
 from emp_data.schema import LaneType, ObjectType  # noqa: E402
 
@@ -30,21 +31,34 @@ OUTPUT_FILES = ("tracks.parquet", "lanes.geojson", "mapping.toml", "meta.json")
 VEHICLE_CLASSES = ("car", "van", "truck", "bus", "motorbike")
 
 
-def run(tmp: Path, name: str, network: str, minutes: float, seed: int, **kw) -> SimulationResult:
-    return simulate(tmp / name, network, minutes, seed, **kw)
+def shared_simulation(tmp_path_factory, name: str, network: str, minutes: float, seed: int,
+                      **kw) -> SimulationResult:
+    """Run a simulation once per test session, also under pytest-xdist (the README runs `-n 2`): the
+    workers share one folder and the first to take the lock runs SUMO, the others read its result."""
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent
+    out = root / "emp-simulate" / name
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(str(out) + ".lock"):
+        if (out / "meta.json").exists():
+            return load_simulation(out)
+        return simulate(out, network, minutes, seed, **kw)
 
 
 @pytest.fixture(scope="module")
 def sims(tmp_path_factory) -> dict[str, SimulationResult]:
     """The module's simulations, each run once (SUMO is the slow part)."""
-    tmp = tmp_path_factory.mktemp("sim")
+    def run(name: str, network: str, minutes: float, seed: int, **kw) -> SimulationResult:
+        return shared_simulation(tmp_path_factory, name, network, minutes, seed, **kw)
+
     return {
         # 1.5 recorded minutes cut into 1-minute logs: two logs
-        "grid": run(tmp, "grid", "grid", 1.5, 3, warmup_s=30, log_minutes=1),
-        "grid_again": run(tmp, "grid_again", "grid", 1.5, 3, warmup_s=30, log_minutes=1),
-        "grid_other_seed": run(tmp, "grid_other", "grid", 0.5, 4, warmup_s=20),
-        "grid_other_seed_xml": run(tmp, "grid_other_xml", "grid", 0.5, 4, warmup_s=20, fcd_format="xml"),
-        "ingolstadt": run(tmp, "ingolstadt", "ingolstadt", 1.0, 1, warmup_s=30),
+        "grid": run("grid", "grid", 1.5, 3, warmup_s=30, log_minutes=1),
+        "grid_again": run("grid_again", "grid", 1.5, 3, warmup_s=30, log_minutes=1),
+        "grid_other_seed": run("grid_other", "grid", 0.5, 4, warmup_s=20),
+        "grid_other_seed_xml": run("grid_other_xml", "grid", 0.5, 4, warmup_s=20, fcd_format="xml"),
+        "ingolstadt": run("ingolstadt", "ingolstadt", 1.0, 1, warmup_s=30),
     }
 
 
@@ -179,7 +193,7 @@ def test_mapping_toml_names_existing_columns_and_canonical_types(sims):
     m = mapping["map"]
     assert m["format"] == "geojson"
     props = lanes(result)[0]["properties"]
-    for key in ("lane_id", "successors", "predecessors", "neighbours", "is_intersection"):
+    for key in ("lane_id", "successors", "predecessors", "left_neighbours", "right_neighbours", "is_intersection"):
         assert m[key] in props, key
     lane_types = {f["properties"][m["lane_type"]["property"]] for f in lanes(result)}
     assert lane_types <= set(m["lane_type"]["values"])
@@ -242,6 +256,30 @@ def test_meta_counts_agree_with_the_tracks(sims):
     assert int(meta["sumo_statistics"]["persons"]["loaded"]) == meta["trips"]["ped"]
     log = (result.out_dir / "sumo" / "sumo.log").read_text()
     assert "No connection" not in log and "Error" not in log
+
+
+def test_emp_import_logs_reads_the_simulation_as_written(sims, tmp_path, capsys):
+    """The user path end to end: the files go into `emp import logs` as they are, nothing is reported
+    as bad input, and the store holds every log, object, class and lane of the simulation."""
+    from emp_data.store import open_store
+
+    result = sims["grid"]
+    store_path = tmp_path / "store"
+    code, out, err = emp_in_process(capsys, "import", "logs", "--tracks", str(result.tracks), "--mapping",
+                                    str(result.mapping), "--map", str(result.lanes), "--out", str(store_path),
+                                    "--strict")
+    assert code == 0, err
+    store = open_store(store_path)
+    assert len(store) == len(result.logs)
+    assert sorted(store.column("scenes", "log_id").tolist()) == result.logs
+    agents = store.polars("agents")
+    t = tracks(result)
+    assert agents.height == t.select("log", "object_id").unique().height
+    expected = {int(ObjectType.parse(CLASS_VALUES[c])) for c in t.get_column("class").unique()}
+    assert set(agents.get_column("object_type").unique().to_list()) == expected
+    assert store.polars("lanes").height == result.lane_count  # one map, stored once for both logs
+    links = store.polars("lane_links")
+    assert (links.get_column("target") >= 0).all()  # every successor / neighbour id resolved
 
 
 # --- determinism -----------------------------------------------------------------------------------
