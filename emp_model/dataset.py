@@ -18,6 +18,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from emp_data.errors import ConfigError
 from emp_data.scene import MapData, Scene
+from emp_data.schema import TABLES
 from emp_model.features import FeatureConfig, batch_features
 
 # per-agent keys: (trailing shape from the sample, pad value); lanes likewise
@@ -54,8 +55,8 @@ def _open(spec: Any):
     return open_store(spec)
 
 
-# The only columns the features read: a scene is 21 contiguous range reads instead of the ~50 of a
-# full `store.scenes` (timestamps, agent summaries, lane ids and links and polygons are not needed).
+# The only columns the features read (timestamps, agent summaries, lane ids, links and polygons are not
+# needed): a batch is 21 ranged column reads instead of the ~50 of a full `store.scenes`.
 FEATURE_COLUMNS = {
     "agents": ("track_id", "object_type", "category", "first_step", "step_count", "state_start"),
     "states": ("x", "y", "heading", "vx", "vy", "valid"),
@@ -64,47 +65,107 @@ FEATURE_COLUMNS = {
 }
 
 
-def _locate(store: Any, i: int) -> tuple[Any, int]:
-    """(shard store, row in it) of scene i, for a ScenarioStore or a multi-shard view."""
+def _shard_of(store: Any, indices: np.ndarray) -> tuple[list[Any], np.ndarray, np.ndarray]:
+    """(shard stores, shard of each index, row within its shard), for a store or a multi-shard view."""
     shards = getattr(store, "shards", None)
     if shards is None:
-        return store, i
+        return [store], np.zeros(len(indices), dtype=np.int64), indices
     offsets = np.cumsum([0] + [len(s) for s in shards])
-    k = int(np.searchsorted(offsets, i, side="right") - 1)
-    return shards[k], i - int(offsets[k])
+    k = np.searchsorted(offsets, indices, side="right") - 1
+    return list(shards), k, indices - offsets[k]
 
 
-def read_feature_scenes(store: Any, indices: Sequence[int]) -> list[Scene]:
-    """Scenes holding just the columns `batch_features` uses, read by range with `store.column`."""
-    out: list[Scene] = []
-    for i in indices:
-        st, j = _locate(store, int(i))
-        sc = st.scene_table
-        a0, na = int(sc["agent_start"][j]), int(sc["agent_count"][j])
-        agents = {c: st.column("agents", c, a0, a0 + na) for c in FEATURE_COLUMNS["agents"]}
-        starts, counts = agents["state_start"].astype(np.int64), agents["step_count"].astype(np.int64)
-        s0, s1 = (int(starts[0]), int(starts[-1] + counts[-1])) if na else (0, 0)
-        agents["state_start"] = starts - s0
-        states = {c: st.column("states", c, s0, s1) for c in FEATURE_COLUMNS["states"]}
-        l0, nl = int(sc["lane_start"][j]), int(sc["lane_count"][j])
-        lanes = {c: st.column("lanes", c, l0, l0 + nl) for c in FEATURE_COLUMNS["lanes"]}
-        # the lane point block the lanes cover (a scene's map points are contiguous)
-        p_lo = [lanes[f"{k}_start"].astype(np.int64) for k in ("centerline", "left", "right")]
-        p_hi = [lo + lanes[f"{k}_count"] for lo, k in zip(p_lo, ("centerline", "left", "right"), strict=True)]
-        p0 = min((int(a.min()) for a in p_lo if len(a)), default=0)
-        p1 = max((int(b.max()) for b in p_hi if len(b)), default=p0)
-        for k in ("centerline", "left", "right"):
-            lanes[f"{k}_start"] = lanes[f"{k}_start"].astype(np.int64) - p0
-        points = {c: st.column("lane_points", c, p0, p1) for c in FEATURE_COLUMNS["lane_points"]}
+def _range_reader(store: Any, batched: bool = True):
+    """read(table, column, starts, counts) -> the concatenated rows of many ranges.
+
+    Uses the store's batched range reader when it has one (each chunk decoded once per batch), else
+    one public `store.column` call per range."""
+    reader = getattr(store, "_reader", None)
+    strings = getattr(store, "_read_string_ranges", None)
+    if batched and reader is not None and strings is not None and hasattr(reader("scenes/num_steps"), "read_ranges"):
+
+        def read(table: str, column: str, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+            path = f"{table}/{column}"
+            if TABLES[table][column].is_string:
+                return strings(path, starts, counts)
+            return reader(path).read_ranges(starts, counts)
+
+        return read
+
+    def read_each(table: str, column: str, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+        parts = [store.column(table, column, int(a), int(a + n)) for a, n in zip(starts, counts, strict=True)]
+        return np.concatenate(parts) if parts else store.column(table, column, 0, 0)
+
+    return read_each
+
+
+def _offsets(counts: np.ndarray) -> np.ndarray:
+    out = np.zeros(len(counts) + 1, dtype=np.int64)
+    np.cumsum(counts, out=out[1:])
+    return out
+
+
+def read_feature_scenes(store: Any, indices: Sequence[int], batched: bool = True) -> list[Scene]:
+    """Scenes holding just the columns `batch_features` uses (FEATURE_COLUMNS), in the given order.
+
+    ``batched=False`` reads every range with the public `store.column` (the fallback path)."""
+    idx = np.asarray(indices, dtype=np.int64)
+    shards, shard, local = _shard_of(store, idx)
+    out: list[Scene | None] = [None] * len(idx)
+    for k, st in enumerate(shards):
+        pos = np.flatnonzero(shard == k)
+        if len(pos):
+            for p, scene in zip(pos.tolist(), _read_batch(st, local[pos], batched), strict=True):
+                out[p] = scene
+    return out  # type: ignore[return-value]
+
+
+def _read_batch(st: Any, idx: np.ndarray, batched: bool) -> list[Scene]:
+    read = _range_reader(st, batched)
+    sc = st.scene_table
+    a0, na = sc["agent_start"][idx].astype(np.int64), sc["agent_count"][idx].astype(np.int64)
+    agents = {c: read("agents", c, a0, na) for c in FEATURE_COLUMNS["agents"]}
+    a_off = _offsets(na)
+    ss, cnt = agents["state_start"].astype(np.int64), agents["step_count"].astype(np.int64)
+    has = na > 0
+    s0 = np.zeros(len(idx), dtype=np.int64)
+    s1 = np.zeros(len(idx), dtype=np.int64)
+    s0[has] = ss[a_off[:-1][has]]
+    s1[has] = ss[a_off[1:][has] - 1] + cnt[a_off[1:][has] - 1]
+    states = {c: read("states", c, s0, s1 - s0) for c in FEATURE_COLUMNS["states"]}
+    s_off = _offsets(s1 - s0)
+    l0, nl = sc["lane_start"][idx].astype(np.int64), sc["lane_count"][idx].astype(np.int64)
+    lanes = {c: read("lanes", c, l0, nl) for c in FEATURE_COLUMNS["lanes"]}
+    l_off = _offsets(nl)
+    # each scene's lane points: the block from its lanes' smallest start to their largest end
+    lo = np.full(len(idx), np.iinfo(np.int64).max)
+    hi = np.zeros(len(idx), dtype=np.int64)
+    scene_of_lane = np.repeat(np.arange(len(idx)), nl)
+    for part in ("centerline", "left", "right"):
+        a = lanes[f"{part}_start"].astype(np.int64)
+        b = a + lanes[f"{part}_count"].astype(np.int64)
+        used = b > a
+        np.minimum.at(lo, scene_of_lane[used], a[used])
+        np.maximum.at(hi, scene_of_lane[used], b[used])
+    lo = np.where(hi > 0, lo, 0)
+    points = {c: read("lane_points", c, lo, hi - lo) for c in FEATURE_COLUMNS["lane_points"]}
+    p_off = _offsets(hi - lo)
+    out = []
+    for k, j in enumerate(idx.tolist()):
+        ag = {c: v[a_off[k] : a_off[k + 1]] for c, v in agents.items()}
+        ag["state_start"] = ag["state_start"].astype(np.int64) - s0[k]
+        ln = {c: v[l_off[k] : l_off[k + 1]] for c, v in lanes.items()}
+        for part in ("centerline", "left", "right"):
+            ln[f"{part}_start"] = ln[f"{part}_start"].astype(np.int64) - lo[k]
         out.append(
             Scene(
                 scene_id=str(sc["scene_id"][j]),
                 num_steps=int(sc["num_steps"][j]),
                 hz=float(sc["hz"][j]),
-                agents=agents,
-                states=states,
+                agents=ag,
+                states={c: v[s_off[k] : s_off[k + 1]] for c, v in states.items()},
                 timestamps_ns=np.empty(0, dtype=np.int64),
-                map=MapData(lanes=lanes, lane_points=points),
+                map=MapData(lanes=ln, lane_points={c: v[p_off[k] : p_off[k + 1]] for c, v in points.items()}),
                 city=str(sc["city"][j]),
                 current_step=int(sc["current_step"][j]),
                 focal_agent=int(sc["focal_agent"][j]),

@@ -57,6 +57,31 @@ def test_samples_from_the_store_equal_features_of_the_scenes_written(norm_store)
     assert ds[10]["scenario_id"] == "single-agent"
 
 
+def test_batched_and_per_range_readers_give_the_same_scenes(norm_store) -> None:
+    from emp_data.store import open_store
+    from emp_model.dataset import FEATURE_COLUMNS, read_feature_scenes
+
+    path, _ = norm_store
+    store = open_store(path)
+    order = [11, 3, 10, 0, 7]
+    fast, slow = read_feature_scenes(store, order), read_feature_scenes(store, order, batched=False)
+    full = store.scenes(order)
+    for a, b, c in zip(fast, slow, full, strict=True):
+        assert a.scene_id == b.scene_id == c.scene_id
+        for table, cols in FEATURE_COLUMNS.items():
+            for col in cols:
+                src = {
+                    "agents": (a.agents, b.agents, c.agents),
+                    "states": (a.states, b.states, c.states),
+                    "lanes": (a.map.lanes, b.map.lanes, c.map.lanes),
+                    "lane_points": (a.map.lane_points, b.map.lane_points, c.map.lane_points),
+                }[table]
+                np.testing.assert_array_equal(src[0][col], src[1][col], err_msg=f"{table}.{col}")
+        fa, fc = scene_features(a), scene_features(c)
+        for key in ("x", "y", "lane_positions", "lane_padding_mask", "x_attr"):
+            np.testing.assert_array_equal(fa[key], fc[key], err_msg=key)
+
+
 def test_a_batch_with_a_single_agent_and_a_mapless_scene_collates(norm_store) -> None:
     path, _ = norm_store
     ds = EMPDataset(path)
