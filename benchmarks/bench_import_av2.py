@@ -32,17 +32,23 @@ from av2_fixtures import SAMPLE_MAP, SAMPLE_PARQUET, make_copies  # noqa: E402
 from adapters.av2 import find_av2_inputs, import_av2  # noqa: E402
 
 
-def av2_loading_time(src: Path) -> float:
-    """Seconds for av2's two loading calls over every scenario under `src`."""
+def cpu_seconds() -> float:
+    """User + system CPU of this process and its reaped children (workers): robust to a busy machine."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+def av2_loading_time(src: Path) -> tuple[float, float]:
+    """(wall, cpu) seconds for av2's two loading calls over every scenario under `src`."""
     from av2.datasets.motion_forecasting import scenario_serialization as ss
     from av2.map.map_api import ArgoverseStaticMap
 
     items = find_av2_inputs(src)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), cpu_seconds()
     for it in items:
         ss.load_argoverse_scenario_parquet(Path(it.file))
         ArgoverseStaticMap.from_json(Path(it.args[0]))
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, cpu_seconds() - c0
 
 
 def main() -> None:
@@ -70,25 +76,28 @@ def main() -> None:
 
     av2_loading_time(src.parent)  # warm the page cache and av2's imports, untimed
     base = [av2_loading_time(src.parent)]
-    ours: dict[int, float] = {}
+    ours: dict[int, tuple[float, float]] = {}
     size = 0
     for w in (int(x) for x in args.workers.split(",")):
         out = work / f"store-w{w}.zarr"
         if out.exists():
             shutil.rmtree(out)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), cpu_seconds()
         store, report = import_av2(src.parent, out, workers=w, log=lambda m: None)
-        ours[w] = time.perf_counter() - t0
+        ours[w] = (time.perf_counter() - t0, cpu_seconds() - c0)
         assert len(store) == n and report.skipped == 0, report.problems[:3]
         size = store.size_on_disk()
     base.append(av2_loading_time(src.parent))
-    av2_ms = sum(base) / len(base) / n * 1e3
+    av2_ms = sum(b[0] for b in base) / len(base) / n * 1e3
+    av2_cpu = sum(b[1] for b in base) / len(base) / n * 1e3
 
-    print(f"\nav2 loaders alone: {av2_ms:.1f} ms/scenario (runs: {', '.join(f'{b / n * 1e3:.1f}' for b in base)})")
-    for w, secs in ours.items():
+    runs = ", ".join(f"{b[0] / n * 1e3:.1f}" for b in base)
+    print(f"\nav2 loaders alone: {av2_ms:.1f} ms/scenario wall (runs: {runs}), {av2_cpu:.1f} ms CPU")
+    for w, (secs, cpu) in ours.items():
         ms = secs / n * 1e3
-        print(f"emp import av2 --workers {w}: {ms:.1f} ms/scenario, {n / secs:.0f} scenes/s, "
-              f"ratio to av2 {ms / av2_ms:.3f}x (target <= 0.25)")
+        print(f"emp import av2 --workers {w}: {ms:.1f} ms/scenario wall, {n / secs:.0f} scenes/s, "
+              f"ratio to av2 {ms / av2_ms:.3f}x (target <= 0.25); CPU {cpu / n * 1e3:.1f} ms/scenario "
+              f"(all processes), CPU ratio {cpu / n * 1e3 / av2_cpu:.3f}x")
     print(f"store: {size / n / 1e3:.1f} kB/scenario vs source {source_bytes / n / 1e3:.1f} kB "
           f"({100 * size / source_bytes:.1f} %; vs the original fastparquet sample {orig_bytes / 1e3:.1f} kB: "
           f"{100 * size / n / orig_bytes:.1f} %) (target <= 25 %)")

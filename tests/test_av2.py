@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pytest
 from av2_fixtures import (
     SAMPLE_ID,
@@ -193,6 +194,17 @@ def test_test_split_imports_without_future(tmp_path, av2_api, av2_sample_dir):
     d = scene.dense()
     assert d["valid"].sum() == 1130  # the observed rows of the real file
     assert scene.num_agents == len(scn.tracks)
+
+
+def test_test_split_with_full_length_timestamps(tmp_path, av2_sample_dir):
+    """Observed rows only, but num_timestamps still 110: no future either, all 110 timestamps kept."""
+    t = sample_table()
+    t = t.filter(pc.equal(t["observed"], True))
+    write_scenario(tmp_path / "test", SAMPLE_ID, t)
+    store, _ = import_av2(tmp_path / "test", tmp_path / "t.zarr", log=lambda m: None)
+    scene = store[0]
+    assert not scene.has_future and scene.num_steps == 110 and len(scene.timestamps_ns) == 110
+    assert scene.dense()["valid"][:, 50:].sum() == 0
 
 
 def test_workers_give_identical_bytes(tmp_path, av2_sample_dir):
