@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from emp_data.errors import ConfigError, InputError
-from emp_data.scene import Scene, gather_ranges
+from emp_data.scene import MapData, Scene, gather_ranges
 from emp_data.schema import ObjectType
 from emp_data.transforms.select import (
     lane_point_parts,
@@ -107,19 +107,82 @@ def _focal_pose(scene: Scene) -> tuple[float, float, float]:
     return float(scene.states["x"][r]), float(scene.states["y"][r]), float(scene.states["heading"][r])
 
 
+class _MapIndex:
+    """Per-lane / per-polygon bounding boxes of a map, so the region test only looks at the points
+    of lanes near the focal agent. Windows of a log share one map object: the index is built once
+    per map (a small cache holds the last few, with the map itself so its id stays unique)."""
+
+    def __init__(self, m: MapData) -> None:
+        self.map = m
+        rows, owner = lane_point_parts(m)
+        self.lane_rows, self.lane_owner = rows, owner
+        self.lane_box = _boxes(m.lane_points["x"][rows], m.lane_points["y"][rows], owner, m.num_lanes)
+        prow, powner = polygon_point_rows(m)
+        self.poly_rows, self.poly_owner = prow, powner
+        self.poly_box = _boxes(
+            m.polygon_points["x"][prow], m.polygon_points["y"][prow], powner, len(m.polygons["polygon_id"])
+        )
+
+
+def _boxes(x: np.ndarray, y: np.ndarray, owner: np.ndarray, n: int) -> np.ndarray:
+    """(n, 4) min x, min y, max x, max y per owner (NaN for owners without points)."""
+    box = np.full((n, 4), np.nan)
+    if len(owner) == 0:
+        return box
+    order = np.argsort(owner, kind="stable")
+    o = owner[order]
+    starts = np.flatnonzero(np.r_[True, o[1:] != o[:-1]])
+    who = o[starts]
+    box[who, 0] = np.minimum.reduceat(x[order], starts)
+    box[who, 1] = np.minimum.reduceat(y[order], starts)
+    box[who, 2] = np.maximum.reduceat(x[order], starts)
+    box[who, 3] = np.maximum.reduceat(y[order], starts)
+    return box
+
+
+_INDEX_CACHE: dict[int, _MapIndex] = {}
+_INDEX_CACHE_SIZE = 8
+
+
+def map_index(m: MapData) -> _MapIndex:
+    idx = _INDEX_CACHE.get(id(m))
+    if idx is None or idx.map is not m:
+        if len(_INDEX_CACHE) >= _INDEX_CACHE_SIZE:
+            _INDEX_CACHE.pop(next(iter(_INDEX_CACHE)))
+        idx = _INDEX_CACHE[id(m)] = _MapIndex(m)
+    return idx
+
+
+def _in_region(
+    px: np.ndarray, py: np.ndarray, rows: np.ndarray, owner: np.ndarray, box: np.ndarray,
+    cx: float, cy: float, heading: float, radius: float, shape: str,
+) -> np.ndarray:
+    n = len(box)
+    # Bounding-box prefilter: the region lies inside the axis-aligned square of half-size `reach`.
+    reach = radius if shape == "circle" else radius * (abs(np.cos(heading)) + abs(np.sin(heading)))
+    with np.errstate(invalid="ignore"):
+        near = (box[:, 0] <= cx + reach) & (box[:, 2] >= cx - reach) & (box[:, 1] <= cy + reach) & (
+            box[:, 3] >= cy - reach
+        )
+    if not near.any():
+        return np.zeros(n, dtype=bool)
+    sel = near[owner]
+    r, o = rows[sel], owner[sel]
+    inside = _inside(px[r], py[r], cx, cy, heading, radius, shape)
+    return np.bincount(o[inside], minlength=n) > 0
+
+
 def lanes_in_region(scene: Scene, cx: float, cy: float, heading: float, radius: float, shape: str) -> np.ndarray:
     """Mask over the scene's lanes: any point inside the region (see the module docstring)."""
-    m = scene.map
-    rows, owner = lane_point_parts(m)
-    inside = _inside(m.lane_points["x"][rows], m.lane_points["y"][rows], cx, cy, heading, radius, shape)
-    return np.bincount(owner[inside], minlength=m.num_lanes) > 0
+    idx = map_index(scene.map)
+    pts = scene.map.lane_points
+    return _in_region(pts["x"], pts["y"], idx.lane_rows, idx.lane_owner, idx.lane_box, cx, cy, heading, radius, shape)
 
 
 def polygons_in_region(scene: Scene, cx: float, cy: float, heading: float, radius: float, shape: str) -> np.ndarray:
-    m = scene.map
-    rows, owner = polygon_point_rows(m)
-    inside = _inside(m.polygon_points["x"][rows], m.polygon_points["y"][rows], cx, cy, heading, radius, shape)
-    return np.bincount(owner[inside], minlength=len(m.polygons["polygon_id"])) > 0
+    idx = map_index(scene.map)
+    pts = scene.map.polygon_points
+    return _in_region(pts["x"], pts["y"], idx.poly_rows, idx.poly_owner, idx.poly_box, cx, cy, heading, radius, shape)
 
 
 def _inside(x, y, cx, cy, heading, radius, shape) -> np.ndarray:
