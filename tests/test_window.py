@@ -287,3 +287,43 @@ def test_window_cli_errors_are_one_line(tmp_path, log_store, capsys):
     code, _, err = run_emp(["window", src, "--out", tmp_path / "x", "--focal-types", "car"], capsys)
     assert code == 1 and "--focal-types: unknown object type 'car'" in err
     assert not (tmp_path / "x").exists()
+
+
+def test_real_av2_scenario_windows_to_itself_with_given_focal(av2_sample_dir):
+    av2 = pytest.importorskip("adapters.av2", reason="the AV2 adapter (adapters/av2.py) is not built yet")
+    [item] = av2.find_av2_inputs(av2_sample_dir)
+    scene, _ = av2.convert_av2(item)
+    report = WindowReport()
+    [out] = list(window_scene(scene, WindowConfig(), report))  # auto -> given: one 5 s + 6 s window
+    assert report.per_policy == {"given": 1}
+    assert out.num_steps == 110 and out.current_step == 49 == scene.current_step
+    assert out.agents["track_id"][out.focal_agent] == scene.agents["track_id"][scene.focal_agent]
+    assert out.map is scene.map
+    src = {str(t): i for i, t in enumerate(scene.agents["track_id"])}
+    d0, d = scene.dense(), out.dense()
+    for j, tid in enumerate(out.agents["track_id"]):
+        i = src[str(tid)]
+        assert np.array_equal(d["x"][j], d0["x"][i]) and np.array_equal(d["valid"][j], d0["valid"][i])
+        assert out.agents["category"][j] == scene.agents["category"][i]  # AV2 categories are kept
+    assert out.num_agents == int((scene.agents["valid_steps"] > 0).sum())
+
+
+def test_run_index_clips_exactly_like_a_full_scan():
+    from emp_data.transforms.resample import Runs, RunWindows, clip_runs
+
+    rng = np.random.default_rng(3)
+    n = 300
+    first = rng.integers(0, 5000, n)
+    count = np.where(rng.random(n) < 0.1, rng.integers(1500, 4000, n), rng.integers(1, 200, n))
+    rows = int(count.sum())
+    runs = Runs(
+        agent=np.arange(n), first=first, count=count,
+        states={"x": rng.normal(size=rows), "valid": rng.random(rows) < 0.9},
+        timestamps_ns=np.arange(9000, dtype=np.int64),
+    )
+    index = RunWindows(runs, 110)
+    assert len(index.long) > 0
+    for start in range(0, 8000, 137):
+        a, b = index.clip(start, start + 110), clip_runs(runs, start, start + 110)
+        assert np.array_equal(a.agent, b.agent) and np.array_equal(a.first, b.first)
+        assert np.array_equal(a.count, b.count) and np.array_equal(a.states["x"], b.states["x"])

@@ -97,20 +97,51 @@ def scene_runs(scene: Scene, start: int, stop: int) -> Runs:
     )
 
 
-def clip_runs(runs: Runs, start: int, stop: int) -> Runs:
-    """Runs clipped to grid steps [start, stop), steps counted from `start`."""
-    lo = np.maximum(runs.first, start)
-    hi = np.minimum(runs.first + runs.count, stop)
-    keep = np.flatnonzero(hi > lo)
-    n = hi[keep] - lo[keep]
-    rows = gather_ranges(runs.offsets()[keep] + lo[keep] - runs.first[keep], n)
+def clip_runs(runs: Runs, start: int, stop: int, candidates: np.ndarray | None = None,
+              offsets: np.ndarray | None = None) -> Runs:
+    """Runs clipped to grid steps [start, stop), steps counted from `start` (only `candidates`, sorted
+    run indices, are looked at when given)."""
+    cand = np.arange(len(runs.count)) if candidates is None else candidates
+    offsets = runs.offsets() if offsets is None else offsets
+    first = runs.first[cand]
+    lo = np.maximum(first, start)
+    hi = np.minimum(first + runs.count[cand], stop)
+    ok = np.flatnonzero(hi > lo)
+    keep = cand[ok]
+    lo, hi, first = lo[ok], hi[ok], first[ok]
+    n = hi - lo
+    rows = gather_ranges(offsets[keep] + lo - first, n)
     return Runs(
         agent=runs.agent[keep],
-        first=lo[keep] - start,
+        first=lo - start,
         count=n,
         states={c: v[rows] for c, v in runs.states.items()},
         timestamps_ns=runs.timestamps_ns[start:stop],
     )
+
+
+class RunWindows:
+    """Clip the runs of a long segment to many windows without scanning every run each time.
+
+    Runs no longer than `reach` steps are kept sorted by first step: only those starting in
+    [start - reach, stop) can overlap [start, stop). The few longer runs are always looked at.
+    """
+
+    def __init__(self, runs: Runs, window_steps: int) -> None:
+        self.runs = runs
+        self.offsets = runs.offsets()
+        self.reach = max(8 * window_steps, 1024)
+        long = runs.count > self.reach
+        self.long = np.flatnonzero(long)
+        short = np.flatnonzero(~long)
+        self.short = short[np.argsort(runs.first[short], kind="stable")]
+        self.short_first = runs.first[self.short]
+
+    def clip(self, start: int, stop: int) -> Runs:
+        i0 = np.searchsorted(self.short_first, start - self.reach, side="left")
+        i1 = np.searchsorted(self.short_first, stop, side="left")
+        cand = np.sort(np.concatenate([self.long, self.short[i0:i1]]))  # source agent order
+        return clip_runs(self.runs, start, stop, cand, self.offsets)
 
 
 def trim_invalid(runs: Runs) -> Runs:

@@ -31,7 +31,14 @@ import numpy as np
 from emp_data.errors import ConfigError, InputError
 from emp_data.scene import MapData, Scene, agent_summaries, ranges_to_offsets
 from emp_data.schema import ObjectType, TrackCategory
-from emp_data.transforms.resample import Runs, clip_runs, resample_runs, scene_runs, split_segments, trim_invalid
+from emp_data.transforms.resample import (
+    Runs,
+    RunWindows,
+    resample_runs,
+    scene_runs,
+    split_segments,
+    trim_invalid,
+)
 
 FOCAL_POLICIES = ("auto", "given", "moving")
 
@@ -170,9 +177,10 @@ def window_scene(
         if runs.num_steps < n_win:
             report.short_segments += 1
             continue
+        index = RunWindows(runs, n_win)
         for start in range(0, runs.num_steps - n_win + 1, stride):
             report.windows += 1
-            win = trim_invalid(clip_runs(runs, start, start + n_win))
+            win = trim_invalid(index.clip(start, start + n_win))
             focals, full = _eligible(win, policy, scene, n_win, focal_types, object_type, config)
             if len(focals) == 0:
                 report.windows_without_focal += 1
