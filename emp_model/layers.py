@@ -18,7 +18,8 @@ agree to 1e-5), but is written for speed on CPU:
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import contextlib
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import torch
@@ -26,6 +27,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 _FUSED_OK: bool | None = None
+_FUSED_ENABLED = True
 
 
 def fused_ops_available() -> bool:
@@ -48,10 +50,24 @@ def fused_ops_available() -> bool:
     return _FUSED_OK
 
 
+@contextlib.contextmanager
+def fused_kernels(enabled: bool) -> Iterator[None]:
+    """Switch the fused inference kernels on or off inside the block (tests, FLOP counting: the
+    flop counter sees aten matmuls, not oneDNN's fused ops)."""
+    global _FUSED_ENABLED
+    before = _FUSED_ENABLED
+    _FUSED_ENABLED = enabled
+    try:
+        yield
+    finally:
+        _FUSED_ENABLED = before
+
+
 def _fused(x: Tensor) -> bool:
     """Use the fused inference kernels: no autograd, fp32 on CPU, no autocast."""
     return (
-        not torch.is_grad_enabled()
+        _FUSED_ENABLED
+        and not torch.is_grad_enabled()
         and x.device.type == "cpu"
         and x.dtype == torch.float32
         and not torch.is_autocast_enabled("cpu")

@@ -10,7 +10,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from emp_model.layers import Attention, AttnMask, LaneEncoder
+from emp_model.layers import Attention, AttnMask, LaneEncoder, fused_kernels, fused_ops_available
 from emp_model.loss import emp_loss
 from emp_model.model import EMP, EMPConfig
 from emp_model.optim import build_optimizer, parameter_groups, warmup_cosine_lr, warmup_cosine_scheduler
@@ -162,6 +162,18 @@ def test_attention_equals_nn_multihead_attention(fused):
     assert (nomask - ref(x, x, x)[0]).abs().max() < TOL
 
 
+def test_fused_kernels_are_available_and_used_here():
+    """This CPU build has oneDNN's fused linear ops, so the inference tests above exercise them."""
+    assert fused_ops_available()
+    x = torch.randn(4, 3, 16)
+    attn = Attention(16, 2)
+    with torch.inference_mode():
+        with torch.profiler.profile() as prof:
+            attn(x, residual=x)
+    names = {e.name for e in prof.events()}
+    assert "mkldnn::_linear_pointwise" in names
+
+
 def test_attention_with_every_key_masked_gives_zero_context_not_nan():
     ours = Attention(16, 2)
     x = torch.randn(3, 4, 16)
@@ -212,9 +224,12 @@ def test_model_equals_straightforward_reference(decoder, mode):
     if mode == "inference":
         with torch.inference_mode():
             out = model(b)
+            with fused_kernels(False):
+                plain = model(b)
         with torch.no_grad():
             ref_out = ref(b)
         assert_outputs_close(out, ref_out)
+        assert_outputs_close(plain, ref_out)
         return
     torch.manual_seed(11)
     out = model(b)

@@ -1,0 +1,287 @@
+"""EMP speed on this CPU: forward latency (eval) and one training step (forward + loss + backward +
+AdamW), EMP-M and EMP-D, batch of 32 copies of the real AV2 sample (A=20 agents, L=71 lanes, H=50,
+F=60), 2 threads, median of 20 after warm-up.
+
+Printed beside each figure, measured in the same process: the straightforward published-style
+implementation (emp_model/reference.py: nn.MultiheadAttention, Conv1d, mask-multiplying DropPath) as the
+baseline ratio; the forward's FLOPs (torch.utils.flop_counter) and the GFLOP/s achieved against a
+4096^3 fp32 matrix product; the temporal agent encoder's share; the optional bf16 autocast mode and its
+output difference. Each allocator setting runs in its own process, because PyTorch reads
+THP_MEM_ALLOC_ENABLE once at start-up:
+
+    default      glibc malloc as is (large blocks are mmap'ed and returned on free)
+    thp          THP_MEM_ALLOC_ENABLE=1
+    thp+keep     THP_MEM_ALLOC_ENABLE=1 and emp_model.cpu.keep_freed_memory() (no mmap, no trim)
+
+Usage:
+    python benchmarks/bench_model.py                          # all settings, EMP-M and EMP-D
+    python benchmarks/bench_model.py --configs thp+keep --iters 10 --ref-iters 3
+    python benchmarks/bench_model.py --synthetic              # random scenes of the same size
+
+The machine is shared: figures are noisy, so the load average is printed with every run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+AV2_SAMPLE = SHARED / "data" / "av2" / "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
+CONFIGS = {
+    "default": ({}, False),
+    "thp": ({"THP_MEM_ALLOC_ENABLE": "1"}, False),
+    "thp+keep": ({"THP_MEM_ALLOC_ENABLE": "1"}, True),
+}
+
+
+# --- child: one allocator setting ----------------------------------------------------------------
+
+
+def real_sample_batch(copies: int):
+    """32 copies of the real AV2 sample through the project's own pipeline (import, filter, normalize,
+    features, collate); None when ../shared or a pipeline stage is missing."""
+    try:
+        from adapters.av2_map import read_av2_map
+        from adapters.av2_scenario import read_av2_scenario
+        from emp_data.transforms.filter import FilterConfig, filter_scene
+        from emp_data.transforms.normalize import normalize_scene
+        from emp_model.dataset import collate
+        from emp_model.features import scene_features
+    except ImportError:
+        return None
+    if not AV2_SAMPLE.exists():
+        return None
+    map_data, _ = read_av2_map(next(AV2_SAMPLE.glob("log_map_archive_*.json")))
+    scene = read_av2_scenario(next(AV2_SAMPLE.glob("scenario_*.parquet")), map_data)
+    f = scene_features(normalize_scene(filter_scene(scene, FilterConfig())))
+    return collate([f] * copies)
+
+
+def synthetic_batch(copies: int, agents: int, lanes: int, h: int, f: int):
+    import torch
+
+    from emp_model.testing import random_batch
+
+    one = random_batch(1, agents, lanes, h, f, seed=0, full=True)
+    return {
+        k: (v.expand(copies, *v.shape[1:]).contiguous() if torch.is_tensor(v) else v * copies) for k, v in one.items()
+    }
+
+
+def timed(fn, iters: int, warmup: int) -> list[float]:
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def summary(ts: list[float]) -> dict:
+    return {"median": statistics.median(ts), "min": min(ts), "max": max(ts), "n": len(ts)}
+
+
+def matmul_rate(dtype_name: str) -> float:
+    import torch
+
+    dtype = getattr(torch, dtype_name)
+    a = torch.randn(4096, 4096).to(dtype)
+    b = torch.randn(4096, 4096).to(dtype)
+    ts = timed(lambda: a @ b, 3, 1)
+    return 2 * 4096**3 / min(ts) / 1e9
+
+
+def measure(decoder: str, batch: dict, h: int, f: int, args: argparse.Namespace) -> dict:
+    """Forward, train step, FLOPs, bf16 and reference timings of one EMP variant."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from emp_model.layers import fused_kernels
+    from emp_model.loss import emp_loss
+    from emp_model.model import EMP, EMPConfig
+    from emp_model.optim import build_optimizer
+    from emp_model.reference import reference_from
+
+    cfg = EMPConfig(decoder=decoder, history_steps=h, future_steps=f)
+    model = EMP(cfg)
+    r: dict = {"params": model.num_parameters()}
+
+    model.eval()
+    with torch.inference_mode():
+        with fused_kernels(False), FlopCounterMode(display=False) as fc:  # counts aten matmuls
+            out32 = model(batch)
+        r["forward_gflop"] = fc.get_total_flops() / 1e9
+        r["forward"] = summary(timed(lambda: model(batch), args.iters, args.warmup))
+        r["agent_encoder"] = summary(timed(lambda: model.encode_agents(batch), args.iters, 1))
+        if not args.no_bf16:
+            bf = EMP(EMPConfig(**{**cfg.to_dict(), "autocast_bf16": True})).eval()
+            bf.load_state_dict(model.state_dict())
+            out16 = bf(batch)
+            r["bf16_forward"] = summary(timed(lambda: bf(batch), args.iters, args.warmup))
+            r["bf16_max_abs_diff_m"] = {k: (out16[k] - out32[k]).abs().max().item() for k in out32}
+            r["y_hat_abs_max_m"] = out32["y_hat"].abs().max().item()
+
+    model.train()
+    opt = build_optimizer(model)
+
+    def step(model=model, opt=opt) -> None:
+        opt.zero_grad(set_to_none=True)
+        loss = emp_loss(model(batch), batch)["loss"]
+        loss.backward()
+        opt.step()
+
+    with FlopCounterMode(display=False) as fc:
+        loss = emp_loss(model(batch), batch)["loss"]
+        loss.backward()
+    r["train_gflop"] = fc.get_total_flops() / 1e9
+    r["train_step"] = summary(timed(step, args.iters, args.warmup))
+
+    if args.ref_iters:
+        ref = reference_from(model).eval()
+        with torch.inference_mode():
+            r["ref_forward"] = summary(timed(lambda ref=ref: ref(batch), args.ref_iters, 1))
+        ref.train()
+        ref_opt = build_optimizer(ref)
+        r["ref_train_step"] = summary(timed(lambda ref=ref, o=ref_opt: step(ref, o), args.ref_iters, 1))
+    return r
+
+
+def child(args: argparse.Namespace) -> None:
+    env_keep = CONFIGS[args.child][1]
+    import torch
+
+    from emp_model import cpu
+
+    kept = cpu.keep_freed_memory() if env_keep else False
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    res: dict = {
+        "config": args.child,
+        "thp": cpu.thp_enabled(),
+        "keep_freed_memory": kept,
+        "threads": torch.get_num_threads(),
+        "load_start": os.getloadavg()[0],
+    }
+    batch = None if args.synthetic else real_sample_batch(args.batch)
+    res["data"] = "real AV2 sample" if batch is not None else "synthetic (emp_model.testing.random_batch)"
+    if batch is None:
+        batch = synthetic_batch(args.batch, args.agents, args.lanes, args.history, args.future)
+    h = batch["x"].shape[2]
+    f = batch["x_padding_mask"].shape[2] - h
+    res["shape"] = {
+        "B": batch["x"].shape[0],
+        "A": batch["x"].shape[1],
+        "L": batch["lane_positions"].shape[1],
+        "H": h,
+        "F": f,
+    }
+    res["matmul_gflops"] = {"fp32": matmul_rate("float32"), "bf16": matmul_rate("bfloat16")}
+
+    for decoder in args.models.split(","):
+        res[{"mlp": "EMP-M", "detr": "EMP-D"}[decoder]] = measure(decoder, batch, h, f, args)
+    res["load_end"] = os.getloadavg()[0]
+    print("RESULT " + json.dumps(res))
+
+
+# --- driver: one child per setting, then a table ---------------------------------------------------
+
+
+def fmt_s(d: dict) -> str:
+    return f"{d['median']:.3f} s (min {d['min']:.3f}, max {d['max']:.3f}, n={d['n']})"
+
+
+def report(res: dict) -> None:
+    print(
+        f"\n== {res['config']}: THP={res['thp']} keep_freed_memory={res['keep_freed_memory']} "
+        f"threads={res['threads']}  load avg {res['load_start']:.1f} -> {res['load_end']:.1f}"
+    )
+    s = res["shape"]
+    print(f"   data: {res['data']}, B={s['B']} A={s['A']} L={s['L']} H={s['H']} F={s['F']}")
+    mm = res["matmul_gflops"]
+    print(f"   4096^3 matmul: {mm['fp32']:.0f} GFLOP/s fp32, {mm['bf16']:.0f} GFLOP/s bf16")
+    for name in ("EMP-M", "EMP-D"):
+        if name not in res:
+            continue
+        r = res[name]
+        fwd, tr = r["forward"], r["train_step"]
+        print(f"   {name} ({r['params']:,} params)")
+        rate = r["forward_gflop"] / fwd["median"]
+        print(
+            f"     forward      {fmt_s(fwd)}   {r['forward_gflop']:.1f} GFLOP -> {rate:.0f} GFLOP/s "
+            f"({rate / mm['fp32']:.0%} of matmul; best run {r['forward_gflop'] / fwd['min']:.0f} GFLOP/s)"
+        )
+        share = r["agent_encoder"]["median"] / fwd["median"]
+        print(f"     agent encoder {fmt_s(r['agent_encoder'])}  ({share:.0%} of the forward)")
+        trate = r["train_gflop"] / tr["median"]
+        print(f"     train step   {fmt_s(tr)}   fwd+bwd {r['train_gflop']:.1f} GFLOP -> {trate:.0f} GFLOP/s")
+        if "ref_forward" in r:
+            rf, rt = r["ref_forward"], r["ref_train_step"]
+            print(
+                f"     reference    forward {fmt_s(rf)} -> {rf['median'] / fwd['median']:.2f}x ; "
+                f"train step {fmt_s(rt)} -> {rt['median'] / tr['median']:.2f}x"
+            )
+        if "bf16_forward" in r:
+            d = r["bf16_max_abs_diff_m"]
+            print(
+                f"     bf16 autocast forward {fmt_s(r['bf16_forward'])} -> "
+                f"{fwd['median'] / r['bf16_forward']['median']:.2f}x; max |diff| y_hat {d['y_hat']:.3g} m "
+                f"(|y_hat| <= {r['y_hat_abs_max_m']:.1f} m), y_hat_others {d['y_hat_others']:.3g} m, "
+                f"pi {d['pi']:.3g}"
+            )
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--configs", default="default,thp,thp+keep", help="allocator settings, comma-separated")
+    p.add_argument("--models", default="mlp,detr", help="decoders: mlp (EMP-M), detr (EMP-D)")
+    p.add_argument("--iters", type=int, default=20)
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--ref-iters", type=int, default=5, help="iterations of the reference (0 = skip it)")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--synthetic", action="store_true", help="random scenes instead of the real sample")
+    p.add_argument("--agents", type=int, default=20)
+    p.add_argument("--lanes", type=int, default=71)
+    p.add_argument("--history", type=int, default=50)
+    p.add_argument("--future", type=int, default=60)
+    p.add_argument("--no-bf16", action="store_true")
+    p.add_argument("--json", type=Path, help="also write the raw results here")
+    p.add_argument("--child", choices=sorted(CONFIGS), help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.child:
+        child(args)
+        return
+    results = []
+    for name in args.configs.split(","):
+        if name not in CONFIGS:
+            raise SystemExit(f"unknown --configs entry {name!r}; choose from {', '.join(CONFIGS)}")
+        env = {k: v for k, v in os.environ.items() if k != "THP_MEM_ALLOC_ENABLE"}
+        env.update(CONFIGS[name][0])
+        env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+        argv = [a for a in sys.argv[1:]]
+        cmd = [sys.executable, __file__, "--child", name, *argv]
+        print(f"running {name} ...", flush=True)
+        proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+        line = next((x for x in proc.stdout.splitlines() if x.startswith("RESULT ")), None)
+        if proc.returncode or line is None:
+            sys.stderr.write(proc.stderr)
+            raise SystemExit(f"benchmark child {name} failed (exit {proc.returncode})")
+        res = json.loads(line[len("RESULT ") :])
+        results.append(res)
+        report(res)
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()
