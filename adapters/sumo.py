@@ -174,6 +174,7 @@ def simulate(
     report("network", 1, 1)
 
     step_s = round(1.0 / hz, 3)
+    warmup_s = round(warmup_s * hz) / hz  # on the step grid, so the recording starts on a step
     total_s = warmup_s + minutes * 60.0
     report("demand", 0, 1)
     rng = np.random.default_rng([seed, 0x64656D])  # the demand's own stream (the network has another)
@@ -224,6 +225,7 @@ def simulate(
         "trips": demand.trips,
         "usable_km": demand.usable_km,
         "groups_without_room": demand.skipped_groups,
+        "trips_without_destination": demand.unplaced,
         "sumo_statistics": _sumo_statistics(work / "stats.xml"),
         "walker_jumps_smoothed": walker_jumps,
         "lanes": {

@@ -283,6 +283,7 @@ class Demand:
     trips: dict[str, int] = field(default_factory=dict)  # group -> trips written
     usable_km: dict[str, float] = field(default_factory=dict)  # group -> km of edges endpoints come from
     skipped_groups: list[str] = field(default_factory=list)  # groups the network has no room for
+    unplaced: dict[str, int] = field(default_factory=dict)  # group -> drawn trips with no reachable end
 
 
 class Reachability:
@@ -378,8 +379,20 @@ def edge_graph(net: Any, group: AgentGroup) -> tuple[list[Any], Reachability]:
                 succ[t].append(e)
     reach = Reachability(edges, succ)
     min_length = 5.0 if group.is_person else 15.0  # room to depart on
-    usable = [e for e in edges if e.getFunction() == "" and e.getLength() >= min_length]
+    usable = [e for e in edges if e.getFunction() == "" and e.getLength() >= min_length and _fits(e, group)]
     return usable, reach
+
+
+def _fits(edge: Any, group: AgentGroup) -> bool:
+    """Whether a trip of this group may start or end here. Networks built without permissions let
+    everybody everywhere; walkers start on a walkway of their own, cyclists on one of theirs or on a
+    street of at most 60 km/h, never on a motorway."""
+    own_lane = any(lane.allows(group.vclass) and not lane.allows("passenger") for lane in edge.getLanes())
+    if group.is_person:
+        return own_lane
+    if group.vclass == "bicycle":
+        return own_lane or edge.getSpeed() <= 16.7
+    return True
 
 
 def _endpoint_weights(edges: list[Any], group: AgentGroup) -> np.ndarray:
@@ -411,9 +424,11 @@ def draw_trips(
         centre = np.array([_edge_centre(e) for e in edges])
         component = np.array([reach.component[e] for e in edges])
         src, dst = _endpoint_pairs(centre, component, reach, weights, n, group.min_trip_m, rng)
+        if n > 0 and len(src) == 0:  # no origin reaches any destination far enough away
+            demand.skipped_groups.append(group.name)
+        demand.unplaced[group.name] = n - len(src)
         n = len(src)
         if n == 0:
-            demand.skipped_groups.append(group.name)
             continue
         # Departures on the simulation's step grid, so the time line is the same however it is read.
         depart = np.sort(np.round(rng.uniform(0.0, duration_s - 1.0, n) / step_s) * step_s)

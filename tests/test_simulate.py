@@ -330,7 +330,6 @@ def test_real_city_network_ingolstadt(sims):
     assert np.quantile(d, 0.99) < 2.0
 
 
-@pytest.mark.slow
 def test_real_city_without_walking_areas_gets_them_so_walkers_never_jump(tmp_path):
     """Braunschweig's shipped network has sidewalks but no walking areas; SUMO would then move walkers
     across a junction in one step. We rebuild it with walking areas."""
