@@ -11,6 +11,8 @@ The plug-in entry point (`emp.adapters`: logs = "adapters.logs:ADAPTER") adds `e
 
 from __future__ import annotations
 
+import hashlib
+import json
 import multiprocessing as mp
 import os
 from collections import deque
@@ -69,14 +71,22 @@ def plan_import(tracks: str, mapping_path: str | Path, strict: bool = False) -> 
     return LogsPlan(mapping, files, tasks, projection, issues)
 
 
-def store_attrs(plan: LogsPlan, tracks: str, map_path: str | Path | None, strict: bool) -> dict:
+def inputs_digest(tasks: list[LogTask]) -> str:
+    h = hashlib.blake2b(digest_size=16)
+    for t in tasks:
+        h.update(json.dumps([t.log_id, t.rows, [[str(p.file), p.offset, p.length] for p in t.pieces]]).encode())
+    return h.hexdigest()
+
+
+def store_attrs(plan: LogsPlan, tracks: str, map_path: str | Path | None) -> dict:
     m = plan.mapping
     config = {
         "tracks": str(tracks),
         "mapping": m.to_dict(),
         "mapping_file": m.path,
         "map": None if map_path is None else str(map_path),
-        "strict": strict,
+        # which rows of which files make each log: a changed input never resumes an old partial store
+        "inputs_digest": inputs_digest(plan.tasks),
     }
     return {
         "frame": "global",
@@ -104,16 +114,17 @@ def _worker_env(workers: int) -> Iterator[None]:
             os.environ.pop(key, None)
 
 
-def _results(plan: LogsPlan, strict: bool, workers: int) -> Iterator[LogResult]:
-    """Converted logs in plan order; at most 2 per worker in flight, so memory stays bounded."""
+def _results(plan: LogsPlan, strict: bool, workers: int, start: int = 0) -> Iterator[LogResult]:
+    """Converted logs in plan order from task `start`; at most 2 per worker in flight (bounded memory)."""
     args = (plan.mapping, plan.projection, strict)
-    if workers <= 1:
-        for task in plan.tasks:
+    tasks = plan.tasks[start:]
+    if workers <= 1 or len(tasks) <= 1:
+        for task in tasks:
             yield convert_log(task, *args)
         return
     with _worker_env(workers), ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
         pending: deque[Future] = deque()
-        todo = iter(plan.tasks)
+        todo = iter(tasks)
         try:
             for task in todo:
                 pending.append(pool.submit(convert_log, task, *args))
@@ -139,13 +150,17 @@ def import_logs(
     strict: bool = False,
     workers: int = 1,
     overwrite: bool = False,
+    resume: bool = True,
     on_progress: Callable[[int, int], None] | None = None,
     plan: LogsPlan | None = None,
+    log: Callable[[str], None] = lambda message: None,
 ) -> tuple[ScenarioStore, ImportReport]:
     """Import fleet logs into a new store at `out`; returns it and the run's report.
 
-    `on_progress(rows_done, rows_total)` is called after each log (the CLI draws its progress bar);
-    `plan` is `plan_import(...)`'s result when the caller made it already (to fail before drawing one).
+    An interrupted run (a crash, Ctrl-C, a --strict failure) keeps its finished parts; the same command
+    again resumes after the last durable scene (`resume=False` starts over). `on_progress(rows_done,
+    rows_total)` is called after each log; `plan` is `plan_import(...)`'s result when the caller made it
+    already (to fail before drawing a progress bar); `log` gets one-line notes such as "resuming: ...".
     """
     report = ImportReport(strict=strict)
     if plan is None:
@@ -157,29 +172,95 @@ def import_logs(
         shared_map = load_lanes(map_path, plan.mapping, plan.projection, map_issues)
         _merge(report, map_issues, "")
         report.count("lanes", shared_map.num_lanes)
-    total = plan.rows
-    done = 0
-    writer = StoreWriter(out, store_attrs(plan, tracks, map_path, strict), overwrite=overwrite)
+    attrs = store_attrs(plan, tracks, map_path)
+    writer = StoreWriter(out, attrs, overwrite=overwrite, resume=resume)
+    journal_path = writer.partial / JOURNAL
+    start, replayed = _resume_point(journal_path, writer.scenes_written) if resume else (0, [])
+    if start is None:  # the partial store does not match its journal: not ours to continue
+        log(f"restarting: the interrupted import at {out} cannot be resumed")
+        writer.abort()
+        writer = StoreWriter(out, attrs, overwrite=overwrite, resume=False)
+        journal_path, start, replayed = writer.partial / JOURNAL, 0, []
+    elif start:
+        log(f"resuming: {writer.scenes_written} scenes already written, {start} of {len(plan.tasks)} logs done")
+    for entry in replayed:
+        _replay(report, entry)
+    done = sum(t.rows for t in plan.tasks[:start])
     try:
-        for result in _results(plan, strict, workers):
-            _merge(report, result.issues, result.log_id)
-            done += result.input_rows
-            report.count("input rows", result.input_rows)
-            if result.scene is not None:
-                result.scene.map = shared_map
-                writer.append([result.scene])
-                report.scenes_written += 1
-                report.count("tracks", result.tracks)
-                report.count("states", len(result.scene.states["valid"]))
-            if on_progress is not None:
-                on_progress(done, total)
+        with open(journal_path, "w", encoding="utf-8") as journal:
+            journal.writelines(json.dumps(e) + "\n" for e in replayed)
+            for k, result in enumerate(_results(plan, strict, workers, start), start):
+                entry = _journal_entry(k, result)
+                # journalled before the append: a journalled scene may be lost, never an unjournalled one kept
+                journal.write(json.dumps(entry) + "\n")
+                journal.flush()
+                _replay(report, entry)
+                if result.scene is not None:
+                    result.scene.map = shared_map
+                    writer.append([result.scene])
+                done += result.input_rows
+                if on_progress is not None:
+                    on_progress(done, plan.rows)
         if report.scenes_written == 0:
             raise InputError(f"{tracks}: no log had usable rows; nothing to write (see the problems above)")
         store = writer.commit()
-    except BaseException:
-        writer.abort()
+        report.scenes_written = len(store)
+    except BaseException as err:
+        writer.__exit__(type(err), err, err.__traceback__)  # keeps whole parts for a resume
         raise
     return store, report
+
+
+JOURNAL = "logs-journal.jsonl"
+
+
+def _journal_entry(index: int, result: LogResult) -> dict:
+    counts = dict(result.issues.counts)
+    counts["input rows"] = result.input_rows
+    for note in result.issues.notes:
+        counts[note] = counts.get(note, 0) + 1
+    if result.scene is not None:
+        counts["tracks"] = result.tracks
+        counts["states"] = len(result.scene.states["valid"])
+    return {
+        "index": index,
+        "log_id": result.log_id,
+        "scene": result.scene is not None,
+        "problems": [list(p) for p in result.issues.problems],
+        "counts": counts,
+    }
+
+
+def _replay(report: ImportReport, entry: dict) -> None:
+    for file, reason in entry["problems"]:
+        report.add_problem(entry["log_id"], file, reason)
+    for key, n in entry["counts"].items():
+        report.count(key, n)
+    report.scenes_written += int(entry["scene"])
+
+
+def _resume_point(path: Path, durable: int) -> tuple[int | None, list[dict]]:
+    """(first log to convert, journal entries of the logs before it) given `durable` written scenes;
+    (None, []) when the journal cannot account for them."""
+    entries: list[dict] = []
+    if path.exists():
+        for line in path.read_text(encoding="utf-8").splitlines():
+            try:
+                entries.append(json.loads(line))
+            except ValueError:
+                break  # a torn last line after a crash: everything before it is whole
+    kept: list[dict] = []
+    scenes = 0
+    for k, e in enumerate(entries):
+        if e.get("index") != k:
+            return (None, []) if durable else (0, [])
+        if e["scene"] and scenes == durable:
+            break  # its scene was only buffered: convert it again
+        scenes += int(e["scene"])
+        kept.append(e)
+    if scenes != durable:
+        return None, []
+    return len(kept), kept
 
 
 def _merge(report: ImportReport, issues: Issues, scene_id: str) -> None:

@@ -24,6 +24,7 @@ from typer.testing import CliRunner
 from adapters.logs import import_logs
 from adapters.logs_geo import Projection
 from cli.app import app
+from emp_data.errors import InputError
 from emp_data.schema import LinkKind, ObjectType
 from emp_data.store import open_store
 from emp_data.validate import validate_store
@@ -307,3 +308,29 @@ def test_two_workers_write_the_same_store_as_one(tmp_path, log_df):
     s1, _ = import_logs(str(tmp_path / "log.parquet"), mapping, tmp_path / "w1.emp", workers=1)
     s2, _ = import_logs(str(tmp_path / "log.parquet"), mapping, tmp_path / "w2.emp", workers=2)
     assert s1.attrs["lineage"]["content_hash"] == s2.attrs["lineage"]["content_hash"]
+
+
+def test_interrupted_import_resumes_without_duplicates(tmp_path, monkeypatch):
+    import emp_data.store as store_module
+
+    monkeypatch.setattr(store_module, "PART_SCENES", 2)  # a durable part every 2 logs, as with 512 big ones
+    df = fleet_log(seed=5, n_logs=7, n_tracks=3, duration_s=4.0)
+    bad_log = df["log"].unique(maintain_order=True)[5]
+    first_bad = df.with_row_index().filter(pl.col("log") == bad_log)["index"][3]
+    df = df.with_columns(
+        pl.when(pl.int_range(pl.len()) == first_bad).then(float("nan")).otherwise(pl.col("x")).alias("x")
+    )
+    mapping = write_parquet_ms_compass_kmh(df, tmp_path / "log.parquet")
+    tracks = str(tmp_path / "log.parquet")
+    full, full_report = import_logs(tracks, mapping, tmp_path / "full.emp")
+
+    out = tmp_path / "r.emp"
+    with pytest.raises(InputError, match=rf"row {first_bad}"):
+        import_logs(tracks, mapping, out, strict=True)  # fatal at log 5: logs 0-3 are durable, log 4 buffered
+    assert not out.exists() and (tmp_path / ".r.emp.partial").exists()
+    notes: list[str] = []
+    store, report = import_logs(tracks, mapping, out, log=notes.append)
+    assert notes == ["resuming: 4 scenes already written, 4 of 7 logs done"]
+    assert store.attrs["lineage"]["content_hash"] == full.attrs["lineage"]["content_hash"]
+    assert [(p.scene_id, p.reason) for p in report.problems] == [(p.scene_id, p.reason) for p in full_report.problems]
+    assert report.counters == full_report.counters and report.scenes_written == 7

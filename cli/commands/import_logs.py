@@ -37,17 +37,29 @@ def register(import_app: typer.Typer) -> None:
         check_rows: int = typer.Option(10, "--check-rows", min=1, help="Rows --check reads."),
         workers: int = typer.Option(1, "--workers", min=1, help="Worker processes converting logs in parallel."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store at --out."),
+        resume: bool = typer.Option(
+            True,
+            "--resume/--no-resume",
+            help="Finish an interrupted import of the same inputs (default) or start over.",
+        ),
     ) -> None:
         if check:
             _print_check(tracks, mapping, map_path, check_rows)
             return
         if out is None:
             raise typer.BadParameter("--out is required (or use --check to dry-run the mapping)", param_hint="--out")
-        _run_import(tracks, mapping, map_path, out, strict, workers, overwrite)
+        _run_import(tracks, mapping, map_path, out, strict, workers, overwrite, resume)
 
 
 def _run_import(
-    tracks: str, mapping: Path, map_path: Path | None, out: Path, strict: bool, workers: int, overwrite: bool
+    tracks: str,
+    mapping: Path,
+    map_path: Path | None,
+    out: Path,
+    strict: bool,
+    workers: int,
+    overwrite: bool,
+    resume: bool,
 ) -> None:
     from adapters.logs import import_logs, plan_import
 
@@ -67,8 +79,10 @@ def _run_import(
             strict=strict,
             workers=workers,
             overwrite=overwrite,
+            resume=resume,
             on_progress=on_progress,
             plan=plan,
+            log=lambda message: err_console.print(message, highlight=False),
         )
     report.write(out)
     size = sum(f.stat().st_size for f in Path(out).rglob("*") if f.is_file())
