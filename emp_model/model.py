@@ -140,6 +140,11 @@ class EMP(nn.Module):
         self.lane_type_embed = nn.Parameter(torch.empty(1, 1, d))
         self.dense_predictor = MLPHead(d, 256, cfg.future_steps * 2)
         self.decoder = MLPDecoder(cfg) if cfg.decoder == "mlp" else DETRDecoder(cfg)
+        # Export mode (emp_model/export.py, ONNX): no data-dependent shapes or branches. Every agent and
+        # lane row is encoded and the padded rows are zeroed afterwards, and attention masks are always
+        # materialised (all-masked rows attend to nothing, never NaN). Real rows get the same tokens as
+        # the indexed path; tests/test_export.py checks the outputs are identical. Not a parameter.
+        self.export_mode = False
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -172,6 +177,10 @@ class EMP(nn.Module):
         x = batch["x"]
         b, n, h, _ = x.shape
         hist_pad = batch["x_padding_mask"][:, :, :h].reshape(b * n, h)
+        vdiff = batch["x_velocity_diff"].reshape(b * n, h, 1)
+        if self.export_mode:  # every row; unobserved ones have empty attention rows and are zeroed
+            z = self._temporal(x.reshape(b * n, h, 2), vdiff, hist_pad)
+            return z.masked_fill(hist_pad.all(-1)[:, None], 0.0).view(b, n, self.cfg.dim)
         # Encode an agent iff it has an observed history step. In published data this is exactly the
         # non-padding agents (every kept agent is observed at the current step); an agent with no
         # observed history would give an all-masked attention row (NaN) there and a zero token here.
@@ -179,24 +188,33 @@ class EMP(nn.Module):
         out = x.new_zeros(b * n, self.cfg.dim)
         if idx.numel() == 0:
             return out.view(b, n, self.cfg.dim)
-        pad = hist_pad.index_select(0, idx)
-        t = torch.arange(h, dtype=x.dtype, device=x.device)
+        z = self._temporal(
+            x.reshape(b * n, h, 2).index_select(0, idx), vdiff.index_select(0, idx), hist_pad.index_select(0, idx)
+        )
+        return out.index_copy(0, idx, z.to(out.dtype)).view(b, n, self.cfg.dim)
+
+    def _temporal(self, xy: Tensor, vdiff: Tensor, pad: Tensor) -> Tensor:
+        """[rows, H, 2] displacements, [rows, H, 1] speed changes, [rows, H] padding -> [rows, D]."""
+        rows, h, _ = xy.shape
+        t = torch.arange(h, dtype=xy.dtype, device=xy.device)
         if self.cfg.normalized_time:
             t = t / max(h - 1, 1)
-        feat = torch.cat(
-            [
-                x.reshape(b * n, h, 2).index_select(0, idx),
-                batch["x_velocity_diff"].reshape(b * n, h, 1).index_select(0, idx),
-                (~pad).unsqueeze(-1).to(x.dtype),
-                t.view(1, h, 1).expand(idx.numel(), h, 1),
-            ],
-            dim=-1,
-        )
+        feat = torch.cat([xy, vdiff, (~pad).unsqueeze(-1).to(xy.dtype), t.view(1, h, 1).expand(rows, h, 1)], dim=-1)
         z = self.h_proj(feat)
-        mask = AttnMask.from_key_padding(pad, z.dtype)
+        mask = self._key_mask(pad, z.dtype)
         for blk in self.h_embed:
             z = blk(z, mask)
-        return out.index_copy(0, idx, z.amax(dim=1).to(out.dtype)).view(b, n, self.cfg.dim)
+        return z.amax(dim=1)
+
+    def _key_mask(self, key_padding_mask: Tensor, dtype: torch.dtype) -> AttnMask | None:
+        """AttnMask.from_key_padding; in export mode always materialised (no data-dependent `any()`
+        branch, which tracing would freeze): the same bias and empty rows, never None."""
+        if not self.export_mode:
+            return AttnMask.from_key_padding(key_padding_mask, dtype)
+        empty = key_padding_mask.all(-1)
+        masked = key_padding_mask & ~empty[:, None]
+        bias = torch.zeros(masked.shape, dtype=dtype, device=masked.device).masked_fill(masked, float("-inf"))
+        return AttnMask(bias[:, None, None, :], empty)
 
     def encode_lanes(self, batch: dict) -> Tensor:
         """PointNet lane tokens [B, M, D]. In training all B*M lanes pass the encoder so that BatchNorm's
@@ -213,6 +231,9 @@ class EMP(nn.Module):
         ).view(b * m, p, 3)
         if self.training and not self.cfg.lane_bn_real_only:
             return self.lane_embed(feat).view(b, m, self.cfg.dim)
+        if self.export_mode:  # every lane (eval BatchNorm works per row), padding lanes zeroed
+            z = self.lane_embed(feat)
+            return z.masked_fill(batch["lane_key_padding_mask"].reshape(-1, 1), 0.0).view(b, m, self.cfg.dim)
         idx = (~batch["lane_key_padding_mask"].reshape(-1)).nonzero().squeeze(1)
         if idx.numel() == 0:
             return out.view(b, m, self.cfg.dim)
@@ -259,7 +280,7 @@ class EMP(nn.Module):
         )
         tokens = torch.cat([x_agent, x_lane], dim=1) + self.pos_embed(pos_feat)
         key_pad = torch.cat([batch["x_key_padding_mask"], batch["lane_key_padding_mask"]], dim=1)
-        mask = AttnMask.from_key_padding(key_pad, tokens.dtype)
+        mask = self._key_mask(key_pad, tokens.dtype)
         for blk in self.blocks:
             tokens = blk(tokens, mask)
         tokens = self.norm(tokens)
@@ -267,7 +288,7 @@ class EMP(nn.Module):
         x_focal = tokens[:, 0]
         f = self.cfg.future_steps
         y_hat_others = self.dense_predictor(tokens[:, 1:n]).view(b, n - 1, f, 2)
-        lane_mask = AttnMask.from_key_padding(batch["lane_key_padding_mask"], tokens.dtype) if m else None
-        agent_mask = AttnMask.from_key_padding(batch["x_key_padding_mask"][:, :1], tokens.dtype)
+        lane_mask = self._key_mask(batch["lane_key_padding_mask"], tokens.dtype) if m else None
+        agent_mask = self._key_mask(batch["x_key_padding_mask"][:, :1], tokens.dtype)
         y_hat, pi = self.decoder(x_focal, tokens[:, n:], lane_mask, agent_mask)
         return {"y_hat": y_hat, "pi": pi, "y_hat_others": y_hat_others}
