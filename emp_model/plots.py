@@ -81,7 +81,7 @@ def plot_scenario(scene: Scene, example: dict[str, Any], path: str | Path, model
     ax.set_title(f"{example['scenario_id']}  track {example['track_id']}", fontsize=10)
     ax.legend(loc="upper left", fontsize=7)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.1, right=0.97, bottom=0.09, top=0.93)  # tight_layout draws twice: slow
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     plt.close(fig)
@@ -104,7 +104,7 @@ def plot_horizon(result: EvalResult, path: str | Path, model_label: str = "EMP")
     ax.legend()
     ax.set_xlim(0, t[-1] if t else 1)
     ax.set_ylim(bottom=0)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.1, right=0.97, bottom=0.09, top=0.93)  # tight_layout draws twice: slow
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     plt.close(fig)

@@ -1,14 +1,65 @@
-"""`emp predict`: not built yet."""
+"""`emp predict`: a checkpoint's predictions in the global frame, as parquet or an AV2 submission."""
 
 from __future__ import annotations
 
+import time
+from pathlib import Path
+
 import typer
 
-from emp_data.errors import NotBuiltError
+from cli.commands.eval import COMMON_HELP, load_for_dataset
+from cli.console import console, progress, rate_text
+from emp_data.errors import ConfigError
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("predict", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-    def predict() -> None:
-        """Not built yet."""
-        raise NotBuiltError("'emp predict' is not built yet")
+    @app.command("predict")
+    def predict(
+        checkpoint: Path = typer.Option(..., "--checkpoint", "-c", help=COMMON_HELP["checkpoint"]),
+        dataset: str = typer.Option(..., "--dataset", "-d", help=COMMON_HELP["dataset"]),
+        out: Path = typer.Option(..., "--out", "-o", help="Output parquet file."),
+        fmt: str = typer.Option(
+            "parquet", "--format", help="parquet: one row per scenario and mode; av2: the AV2 challenge submission."
+        ),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output file."),
+        batch_size: int = typer.Option(32, "--batch-size", help=COMMON_HELP["batch_size"]),
+        workers: int = typer.Option(0, "--workers", help=COMMON_HELP["workers"]),
+        device: str = typer.Option("auto", "--device", help=COMMON_HELP["device"]),
+    ) -> None:
+        """Predict the focal agent of every scenario and write the K modes in the global frame.
+
+        Each scene's stored origin (x, y, heading) maps the focal-frame output back to the global
+        frame. --format parquet writes scenario_id, track_id, mode (0 = most probable), probability
+        (softmax of the mode logits) and trajectory_x / trajectory_y (lists of F positions, m).
+        --format av2 writes the Argoverse 2 challenge submission with av2's ChallengeSubmission (needs
+        60 future steps at 10 Hz). Ground truth is not needed: test splits work.
+
+        Example: emp predict --checkpoint runs/emp-m/best.ckpt --dataset av2-test --out sub.parquet --format av2
+        """
+        from emp_model.predict import FORMATS, write_predictions
+
+        if fmt not in FORMATS:
+            raise ConfigError(f"--format {fmt!r}: choose one of {', '.join(FORMATS)}")
+        if out.exists() and not overwrite:
+            raise ConfigError(f"{out}: already exists (pass --overwrite to replace it)")
+        model, config, meta, store, ds, dev = load_for_dataset(checkpoint, dataset, device)
+        hz = store.attrs.get("hz") or meta.get("hz")
+        t0 = time.perf_counter()
+        with progress("scenarios") as bar:
+            task = bar.add_task("emp predict", total=len(ds), rate="")
+            done = 0
+
+            def on_batch(n: int) -> None:
+                nonlocal done
+                done += n
+                bar.update(task, advance=n, rate=rate_text(done, time.perf_counter() - t0, "scenarios"))
+
+            n = write_predictions(
+                model, ds, out, fmt=fmt, hz=hz, batch_size=batch_size, device=dev, num_workers=workers,
+                on_batch=on_batch,
+            )
+        seconds = time.perf_counter() - t0
+        console.print(
+            f"[green]wrote[/] {out}: {n:,} scenarios x {config.num_modes} modes ({fmt}) in {seconds:.1f} s",
+            highlight=False,
+        )
