@@ -98,17 +98,17 @@ def inputs_digest(items: Sequence[Item]) -> str:
 _convert: Converter | None = None
 
 
-def _init_worker(convert: Converter, init: Callable[..., None] | None, initargs: tuple) -> None:
+def _init_worker(
+    convert: Converter, init: Callable[..., None] | None, initargs: tuple, in_pool: bool = False
+) -> None:
     global _convert
     _convert = convert
     if init is not None:
         init(*initargs)
-    try:  # workers must not oversubscribe the cores with numpy / arrow threads
+    if in_pool:  # worker processes must not oversubscribe the cores with arrow threads
         import pyarrow as pa
 
         pa.set_cpu_count(1)
-    except Exception:  # pragma: no cover - best effort
-        pass
 
 
 def _convert_batch(batch: list[tuple[int, Item]]) -> list[tuple[int, Scene | None, str | None, dict]]:
@@ -257,7 +257,7 @@ def run_import(
 
 def _run_pool(batches, consume, convert, init, initargs, workers: int) -> None:
     ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(convert, init, initargs)) as pool:
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(convert, init, initargs, True)) as pool:
         pending: deque = deque()
         it = iter(batches)
         for b in it:

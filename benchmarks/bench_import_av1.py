@@ -35,6 +35,12 @@ from adapters.av1 import import_av1, load_city_maps  # noqa: E402
 from adapters.av1_scenario import read_av1_csv  # noqa: E402
 
 
+def cpu_seconds() -> float:
+    """User + system CPU of this process and its reaped children (workers): robust to a busy machine."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 def scan_all_lanes(city, xy: np.ndarray, radius: float) -> np.ndarray:
     """The baseline: exact distance to every centerline segment of the city (no index)."""
     seg = city._seg_xy
@@ -100,13 +106,14 @@ def main() -> None:
         out = work / f"store-w{w}.zarr"
         if out.exists():
             shutil.rmtree(out)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), cpu_seconds()
         store, report = import_av1(work / "train", maps.parent, out, workers=w, log=lambda m: None,
                                    city_maps=city_maps)
-        secs = time.perf_counter() - t0
+        secs, cpu = time.perf_counter() - t0, cpu_seconds() - c0
         assert len(store) == args.scenes and report.skipped == 0, report.problems[:3]
         print(f"emp import av1 --workers {w}: {args.scenes / secs:.0f} scenes/s ({secs / args.scenes * 1e3:.2f} "
               f"ms/scene, {t_pd / (secs / args.scenes):.2f}x the speed of read_csv alone), "
+              f"CPU {cpu / args.scenes * 1e3:.2f} ms/scene (all processes), "
               f"{store.size_on_disk() / args.scenes / 1e3:.1f} kB/scene; + {t_map:.1f} s map parse once per run")
     if args.workdir is None:
         shutil.rmtree(work, ignore_errors=True)
