@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import shutil
 import tempfile
 import time
@@ -79,36 +80,43 @@ def to_torch(sample: dict) -> dict:
     return {k: torch.from_numpy(v) if isinstance(v, np.ndarray) and v.dtype != object else v for k, v in sample.items()}
 
 
-def loader_rate(store_path: Path, workers: int, batches: int, seed: int = 0) -> float:
-    from emp_model.dataset import make_dataloader
+def _cpu_seconds() -> float:
+    """CPU time of this process and of its finished children (DataLoader workers)."""
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
-    loader = make_dataloader(
-        store_path, batch_size=32, shuffle=True, seed=seed, num_workers=workers, persistent_workers=False
-    )
-    it = iter(loader)
-    for _ in range(2 + workers):  # warm-up: worker start, store open, first chunks
-        next(it)
-    t0 = time.perf_counter()
-    n = 0
-    for _ in range(batches):
-        n += len(next(it)["scenario_id"])
-    return n / (time.perf_counter() - t0)
+
+def loader_rate(store_path: Path, workers: int, batches: int, seed: int = 0) -> tuple[float, float]:
+    """(scenarios per wall second, scenarios per CPU second of all processes) for one epoch.
+
+    The epoch covers `batches` batches of 32 from a random subset; its CPU time includes the workers'
+    start-up (they exit at the end of the epoch so that their CPU time can be read)."""
+    from emp_model.dataset import EMPDataset, make_dataloader
+
+    subset = np.random.default_rng(seed).permutation(len(EMPDataset(store_path)))[: batches * 32]
+    ds = EMPDataset(store_path, indices=subset)
+    loader = make_dataloader(ds, batch_size=32, shuffle=True, seed=seed, num_workers=workers, persistent_workers=False)
+    c0, t0 = _cpu_seconds(), time.perf_counter()
+    n = sum(len(b["scenario_id"]) for b in loader)
+    wall, cpu = time.perf_counter() - t0, _cpu_seconds() - c0
+    return n / wall, n / cpu
 
 
 def breakdown(store_path: Path, batches: int, seed: int = 0) -> dict[str, float]:
     """Microseconds per scenario of each stage of a batch, in this process."""
-    from emp_model.dataset import EMPDataset, collate, read_feature_scenes
+    from emp_model.dataset import EMPDataset, collate, read_feature_columns
     from emp_model.features import batch_features
 
     ds = EMPDataset(store_path)
     order = np.random.default_rng(seed).permutation(len(ds))
-    t = {"full store.scenes (not used)": 0.0, "read_feature_scenes": 0.0, "batch_features": 0.0, "collate": 0.0}
+    t = {"full store.scenes (not used)": 0.0, "read_feature_columns": 0.0, "batch_features": 0.0, "collate": 0.0}
     for b in range(batches + 2):
         idx = order[(b * 32) % len(ds) :][:32].tolist()
         t0 = time.perf_counter()
         ds.store.scenes(idx)
         t1 = time.perf_counter()
-        scenes = read_feature_scenes(ds.store, idx)
+        scenes = read_feature_columns(ds.store, idx)
         t2 = time.perf_counter()
         samples = batch_features(scenes, ds.config)
         t3 = time.perf_counter()
@@ -160,19 +168,20 @@ def column_bytes(scene, quantize: bool = False) -> dict[str, int]:
     return out
 
 
-def torch_load_rate(sample: dict, folder: Path, files: int) -> float:
+def torch_load_rate(sample: dict, folder: Path, files: int) -> tuple[float, float]:
+    """(files per wall second, per CPU second) of torch.load on per-scenario .pt files, random order."""
     data = to_torch(sample)
     paths = [folder / f"scenario_{i:05d}.pt" for i in range(files)]
     for p in paths:
-        torch.save(data, p)
-    rng = np.random.default_rng(0)
-    order = rng.permutation(files)
+        if not p.exists():
+            torch.save(data, p)
+    order = np.random.default_rng(0).permutation(files)
     for i in order[:32]:
         torch.load(paths[i], weights_only=False)
-    t0 = time.perf_counter()
+    c0, t0 = _cpu_seconds(), time.perf_counter()
     for i in order:
         torch.load(paths[i], weights_only=False)
-    return files / (time.perf_counter() - t0)
+    return files / (time.perf_counter() - t0), files / (_cpu_seconds() - c0)
 
 
 def main() -> None:
@@ -220,9 +229,9 @@ def main() -> None:
             f"{est / PUBLISHED_PT_BYTES:4.2f} x published .pt;  by table: "
             + ", ".join(f"{k} {v:,d}" for k, v in per_table.items() if v > 200)
         )
-        q = sum(column_bytes(scene, quantize_mm=True).values())
+        q = sum(column_bytes(scene, quantize=True).values())
         print(
-            f"  what-if, float64 coordinates stored as 1 mm integers, delta + zstd: {q:,d} B = "
+            f"  what-if, float columns as integers (1 mm, z 1 cm, 1e-4 rad, 1 cm/s), delta + zstd: {q:,d} B = "
             f"{q / PUBLISHED_PT_BYTES:4.2f} x published .pt"
         )
         many = work / "many.zarr"
@@ -236,20 +245,29 @@ def main() -> None:
 
         # --- throughput -----------------------------------------------------------------------
         print(f"\nloader throughput, {args.copies}-scene store, batches of 32, random order, torch threads 1:")
-        # interleaved rounds, median: the machine is shared and its load drifts during the run
-        rates: dict[str, list[float]] = {"torch.load": [], 0: [], 1: [], 2: []}
+        # interleaved rounds, median: the machine is shared and its load drifts during the run. CPU-second
+        # rates (scenarios per CPU second summed over the processes) are what one uncontended worker
+        # process delivers; wall rates are what this loaded machine delivered.
+        rates: dict[object, list[tuple[float, float]]] = {"torch.load": [], 0: [], 1: [], 2: []}
         for _ in range(args.rounds):
             rates["torch.load"].append(torch_load_rate(sample, work, min(512, args.copies)))
             for w in (0, 1, 2):
                 rates[w].append(loader_rate(many, w, args.batches))
-        base = float(np.median(rates["torch.load"]))
-        print(f"  published core: torch.load per .pt file (no collate)   {base:8.0f} scenarios/s")
+
+        def med(key: object) -> tuple[float, float]:
+            arr = np.array(rates[key])
+            return float(np.median(arr[:, 0])), float(np.median(arr[:, 1]))
+
+        base_wall, base_cpu = med("torch.load")
+        print(
+            f"  published core, torch.load per .pt file (no collate): {base_wall:6.0f} /s wall, "
+            f"{base_cpu:6.0f} per CPU-second"
+        )
         for w in (0, 1, 2):
-            rate = float(np.median(rates[w]))
-            procs = max(w, 1)
+            wall, cpu = med(w)
             print(
-                f"  make_dataloader num_workers={w}:  {rate:8.0f} scenarios/s  "
-                f"({rate / procs:6.0f} per worker process, {rate / base:4.2f} x torch.load)"
+                f"  make_dataloader num_workers={w}: {wall:6.0f} /s wall ({wall / max(w, 1):5.0f} per worker process), "
+                f"{cpu:6.0f} per CPU-second ({cpu / base_cpu:4.2f} x torch.load's)"
             )
         parts = breakdown(many, args.batches)
         tot = sum(v for k, v in parts.items() if "not used" not in k)

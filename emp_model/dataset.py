@@ -19,7 +19,15 @@ from torch.utils.data import DataLoader, Dataset
 from emp_data.errors import ConfigError
 from emp_data.scene import MapData, Scene
 from emp_data.schema import TABLES
-from emp_model.features import FeatureConfig, batch_features
+from emp_model.features import (
+    AGENT_COLUMNS,
+    LANE_COLUMNS,
+    POINT_COLUMNS,
+    STATE_COLUMNS,
+    FeatureConfig,
+    SceneColumns,
+    batch_features,
+)
 
 # per-agent keys: (trailing shape from the sample, pad value); lanes likewise
 _AGENT_PAD = {
@@ -58,10 +66,10 @@ def _open(spec: Any):
 # The only columns the features read (timestamps, agent summaries, lane ids, links and polygons are not
 # needed): a batch is 21 ranged column reads instead of the ~50 of a full `store.scenes`.
 FEATURE_COLUMNS = {
-    "agents": ("track_id", "object_type", "category", "first_step", "step_count", "state_start"),
-    "states": ("x", "y", "heading", "vx", "vy", "valid"),
-    "lanes": ("centerline_start", "centerline_count", "left_start", "left_count", "right_start", "right_count"),
-    "lane_points": ("x", "y", "z"),
+    "agents": AGENT_COLUMNS,
+    "states": STATE_COLUMNS,
+    "lanes": LANE_COLUMNS,
+    "lane_points": POINT_COLUMNS,
 }
 
 
@@ -105,22 +113,69 @@ def _offsets(counts: np.ndarray) -> np.ndarray:
     return out
 
 
-def read_feature_scenes(store: Any, indices: Sequence[int], batched: bool = True) -> list[Scene]:
-    """Scenes holding just the columns `batch_features` uses (FEATURE_COLUMNS), in the given order.
+def read_feature_columns(store: Any, indices: Sequence[int], batched: bool = True) -> SceneColumns:
+    """The feature columns (FEATURE_COLUMNS) of the scenes at `indices` of one store (not a multi-shard
+    view: see `_shard_of`), in that order, as one batch.
 
     ``batched=False`` reads every range with the public `store.column` (the fallback path)."""
+    return _read_batch(store, np.asarray(indices, dtype=np.int64), batched)
+
+
+def _per_shard(store: Any, indices: Sequence[int], fn) -> list:
+    """fn(shard store, rows in it) -> list, per shard, reassembled in the order of `indices`."""
     idx = np.asarray(indices, dtype=np.int64)
     shards, shard, local = _shard_of(store, idx)
-    out: list[Scene | None] = [None] * len(idx)
+    if len(shards) == 1:
+        return fn(shards[0], local)
+    out: list = [None] * len(idx)
     for k, st in enumerate(shards):
         pos = np.flatnonzero(shard == k)
         if len(pos):
-            for p, scene in zip(pos.tolist(), _read_batch(st, local[pos], batched), strict=True):
-                out[p] = scene
-    return out  # type: ignore[return-value]
+            for p, item in zip(pos.tolist(), fn(st, local[pos]), strict=True):
+                out[p] = item
+    return out
 
 
-def _read_batch(st: Any, idx: np.ndarray, batched: bool) -> list[Scene]:
+def read_feature_scenes(store: Any, indices: Sequence[int], batched: bool = True) -> list[Scene]:
+    """The same reads as `read_feature_columns`, as one lean Scene per index (for inspection)."""
+    return _per_shard(store, indices, lambda st, rows: _as_scenes(read_feature_columns(st, rows, batched)))
+
+
+def _as_scenes(cols: SceneColumns) -> list[Scene]:
+    a_off, l_off = _offsets(cols.agent_count), _offsets(cols.lane_count)
+    out = []
+    for k in range(len(cols)):
+        ag = {c: v[a_off[k] : a_off[k + 1]] for c, v in cols.agents.items()}
+        s0 = int(ag["state_start"][0]) if len(ag["state_start"]) else 0
+        s1 = int(ag["state_start"][-1] + ag["step_count"][-1]) if len(ag["state_start"]) else 0
+        ag["state_start"] = ag["state_start"] - s0
+        ln = {c: v[l_off[k] : l_off[k + 1]] for c, v in cols.lanes.items()}
+        starts = [ln[f"{p}_start"][ln[f"{p}_count"] > 0] for p in ("centerline", "left", "right")]
+        ends = [ln[f"{p}_start"] + ln[f"{p}_count"] for p in ("centerline", "left", "right")]
+        p0 = min((int(a.min()) for a in starts if len(a)), default=0)
+        p1 = max((int(e.max()) for e in ends if len(e)), default=p0)
+        for p in ("centerline", "left", "right"):
+            ln[f"{p}_start"] = ln[f"{p}_start"] - p0
+        out.append(
+            Scene(
+                scene_id=cols.scene_id[k],
+                num_steps=int(cols.num_steps[k]),
+                hz=0.0,
+                agents=ag,
+                states={c: v[s0:s1] for c, v in cols.states.items()},
+                timestamps_ns=np.empty(0, dtype=np.int64),
+                map=MapData(lanes=ln, lane_points={c: v[p0:p1] for c, v in cols.lane_points.items()}),
+                city=cols.city[k],
+                current_step=int(cols.current_step[k]),
+                focal_agent=int(cols.focal_agent[k]),
+                has_future=bool(cols.has_future[k]),
+                origin=tuple(float(v) for v in cols.origin[k]),
+            )
+        )
+    return out
+
+
+def _read_batch(st: Any, idx: np.ndarray, batched: bool) -> SceneColumns:
     read = _range_reader(st, batched)
     sc = st.scene_table
     a0, na = sc["agent_start"][idx].astype(np.int64), sc["agent_count"][idx].astype(np.int64)
@@ -133,10 +188,10 @@ def _read_batch(st: Any, idx: np.ndarray, batched: bool) -> list[Scene]:
     s0[has] = ss[a_off[:-1][has]]
     s1[has] = ss[a_off[1:][has] - 1] + cnt[a_off[1:][has] - 1]
     states = {c: read("states", c, s0, s1 - s0) for c in FEATURE_COLUMNS["states"]}
-    s_off = _offsets(s1 - s0)
+    # rows of the concatenated read: each scene's block moves from s0 to its offset in the batch
+    agents["state_start"] = ss + np.repeat(_offsets(s1 - s0)[:-1] - s0, na)
     l0, nl = sc["lane_start"][idx].astype(np.int64), sc["lane_count"][idx].astype(np.int64)
     lanes = {c: read("lanes", c, l0, nl) for c in FEATURE_COLUMNS["lanes"]}
-    l_off = _offsets(nl)
     # each scene's lane points: the block from its lanes' smallest start to their largest end
     lo = np.full(len(idx), np.iinfo(np.int64).max)
     hi = np.zeros(len(idx), dtype=np.int64)
@@ -149,31 +204,26 @@ def _read_batch(st: Any, idx: np.ndarray, batched: bool) -> list[Scene]:
         np.maximum.at(hi, scene_of_lane[used], b[used])
     lo = np.where(hi > 0, lo, 0)
     points = {c: read("lane_points", c, lo, hi - lo) for c in FEATURE_COLUMNS["lane_points"]}
-    p_off = _offsets(hi - lo)
-    out = []
-    for k, j in enumerate(idx.tolist()):
-        ag = {c: v[a_off[k] : a_off[k + 1]] for c, v in agents.items()}
-        ag["state_start"] = ag["state_start"].astype(np.int64) - s0[k]
-        ln = {c: v[l_off[k] : l_off[k + 1]] for c, v in lanes.items()}
-        for part in ("centerline", "left", "right"):
-            ln[f"{part}_start"] = ln[f"{part}_start"].astype(np.int64) - lo[k]
-        out.append(
-            Scene(
-                scene_id=str(sc["scene_id"][j]),
-                num_steps=int(sc["num_steps"][j]),
-                hz=float(sc["hz"][j]),
-                agents=ag,
-                states={c: v[s_off[k] : s_off[k + 1]] for c, v in states.items()},
-                timestamps_ns=np.empty(0, dtype=np.int64),
-                map=MapData(lanes=ln, lane_points={c: v[p_off[k] : p_off[k + 1]] for c, v in points.items()}),
-                city=str(sc["city"][j]),
-                current_step=int(sc["current_step"][j]),
-                focal_agent=int(sc["focal_agent"][j]),
-                has_future=bool(sc["has_future"][j]),
-                origin=(float(sc["origin_x"][j]), float(sc["origin_y"][j]), float(sc["origin_heading"][j])),
-            )
-        )
-    return out
+    shift = np.repeat(_offsets(hi - lo)[:-1] - lo, nl)
+    for part in ("centerline", "left", "right"):
+        lanes[f"{part}_start"] = lanes[f"{part}_start"].astype(np.int64) + shift
+    return SceneColumns(
+        scene_id=[str(v) for v in sc["scene_id"][idx]],
+        city=[str(v) for v in sc["city"][idx]],
+        num_steps=sc["num_steps"][idx].astype(np.int64),
+        current_step=sc["current_step"][idx].astype(np.int64),
+        focal_agent=sc["focal_agent"][idx].astype(np.int64),
+        has_future=sc["has_future"][idx].astype(bool),
+        origin=np.stack([sc["origin_x"][idx], sc["origin_y"][idx], sc["origin_heading"][idx]], axis=1).astype(
+            np.float64
+        ),
+        agent_count=na,
+        lane_count=nl,
+        agents=agents,
+        states=states,
+        lanes=lanes,
+        lane_points=points,
+    )
 
 
 class EMPDataset(Dataset):
@@ -226,7 +276,9 @@ class EMPDataset(Dataset):
 
     def __getitems__(self, indices: Sequence[int]) -> list[dict]:
         rows = self.indices[np.asarray(indices, dtype=np.int64)]
-        return batch_features(read_feature_scenes(self.store, rows.tolist()), self.config)
+        return _per_shard(
+            self.store, rows, lambda st, local: batch_features(read_feature_columns(st, local), self.config)
+        )
 
 
 def _pad(samples: Sequence[dict], key: str, size: int, fill: Any) -> np.ndarray:

@@ -66,12 +66,78 @@ def combined_type(object_type: np.ndarray) -> np.ndarray:
     return _COMBINED[np.asarray(object_type).astype(np.int64) & 0xFF]
 
 
+AGENT_COLUMNS = ("track_id", "object_type", "category", "first_step", "step_count", "state_start")
+STATE_COLUMNS = ("x", "y", "heading", "vx", "vy", "valid")
+LANE_COLUMNS = ("centerline_start", "centerline_count", "left_start", "left_count", "right_start", "right_count")
+POINT_COLUMNS = ("x", "y", "z")
+
+
+@dataclass
+class SceneColumns:
+    """Several scenes' feature inputs as flat columns (the only columns the features read).
+
+    ``agents``/``states``/``lanes``/``lane_points`` hold the scenes' rows one scene after the other;
+    ``agent_count`` / ``lane_count`` say how many rows each scene has; ``state_start`` and the lane
+    ``*_start`` columns index the concatenated states / lane points. The loader builds this directly
+    from batched store reads; `from_scenes` builds it from Scene objects.
+    """
+
+    scene_id: list[str]
+    city: list[str]
+    num_steps: np.ndarray  # [B]
+    current_step: np.ndarray  # [B]
+    focal_agent: np.ndarray  # [B], index within the scene's agents
+    has_future: np.ndarray  # [B] bool
+    origin: np.ndarray  # [B, 3] float64: x, y, heading of the focal frame in the global frame
+    agent_count: np.ndarray  # [B]
+    lane_count: np.ndarray  # [B]
+    agents: dict[str, np.ndarray]
+    states: dict[str, np.ndarray]
+    lanes: dict[str, np.ndarray]
+    lane_points: dict[str, np.ndarray]
+    lane_ids: list[np.ndarray] | None = None  # only for error messages
+
+    def __len__(self) -> int:
+        return len(self.scene_id)
+
+    @classmethod
+    def from_scenes(cls, scenes: Sequence[Scene]) -> SceneColumns:
+        n_agents = np.array([s.num_agents for s in scenes], dtype=np.int64)
+        n_states = np.array([len(s.states["valid"]) for s in scenes], dtype=np.int64)
+        n_lanes = np.array([len(s.map.lanes["centerline_count"]) for s in scenes], dtype=np.int64)
+        n_points = np.array([len(s.map.lane_points["x"]) for s in scenes], dtype=np.int64)
+        agents = {c: _concat([s.agents[c] for s in scenes]) for c in AGENT_COLUMNS}
+        agents["state_start"] = agents["state_start"].astype(np.int64) + np.repeat(
+            ranges_to_offsets(n_states), n_agents
+        )
+        lanes = {c: _concat([s.map.lanes[c] for s in scenes]) for c in LANE_COLUMNS}
+        point_base = np.repeat(ranges_to_offsets(n_points), n_lanes)
+        for part in ("centerline", "left", "right"):
+            lanes[f"{part}_start"] = lanes[f"{part}_start"].astype(np.int64) + point_base
+        return cls(
+            scene_id=[s.scene_id for s in scenes],
+            city=[s.city for s in scenes],
+            num_steps=np.array([s.num_steps for s in scenes], dtype=np.int64),
+            current_step=np.array([s.current_step for s in scenes], dtype=np.int64),
+            focal_agent=np.array([s.focal_agent for s in scenes], dtype=np.int64),
+            has_future=np.array([s.has_future for s in scenes], dtype=bool),
+            origin=np.array([s.origin for s in scenes], dtype=np.float64).reshape(len(scenes), 3),
+            agent_count=n_agents,
+            lane_count=n_lanes,
+            agents=agents,
+            states={c: _concat([s.states[c] for s in scenes]) for c in STATE_COLUMNS},
+            lanes=lanes,
+            lane_points={c: _concat([s.map.lane_points[c] for s in scenes]) for c in POINT_COLUMNS},
+            lane_ids=[s.map.lanes.get("lane_id") for s in scenes],
+        )
+
+
 def scene_features(scene: Scene, config: FeatureConfig | None = None) -> dict:
     """Features of one scene (see `batch_features`)."""
     return batch_features([scene], config)[0]
 
 
-def batch_features(scenes: Sequence[Scene], config: FeatureConfig | None = None) -> list[dict]:
+def batch_features(scenes: Sequence[Scene] | SceneColumns, config: FeatureConfig | None = None) -> list[dict]:
     """Per-scene feature dicts (numpy arrays, published names and shapes; see docs/features.md).
 
     N agents, M lanes, H history and F future steps, P lane points. Keys: x [N,H,2] f32,
@@ -82,72 +148,76 @@ def batch_features(scenes: Sequence[Scene], config: FeatureConfig | None = None)
     ids of the N agents, object array).
     """
     cfg = config or FeatureConfig()
-    if not scenes:
+    cols = scenes if isinstance(scenes, SceneColumns) else SceneColumns.from_scenes(scenes)
+    if len(cols) == 0:
         return []
-    hist, fut = _window(scenes, cfg)
-    agents, agent_off = _agent_features(scenes, hist, fut, cfg)
-    lanes, lane_off = _lane_features(scenes, cfg)
+    hist, fut = _window(cols, cfg)
+    agents, agent_off, focal_ids = _agent_features(cols, hist, fut, cfg)
+    lanes, lane_off = _lane_features(cols, cfg)
+    origin = cols.origin.astype(np.float32)
     out: list[dict] = []
-    for i, s in enumerate(scenes):
+    for i in range(len(cols)):
         a0, a1 = agent_off[i], agent_off[i + 1]
         l0, l1 = lane_off[i], lane_off[i + 1]
         sample = {k: v[a0:a1] for k, v in agents.items()}
         sample.update({k: v[l0:l1] for k, v in lanes.items()})
-        if not s.has_future:
+        if not cols.has_future[i]:
             sample.pop("y")
-        focal = s.focal_agent
-        sample["origin"] = np.asarray(s.origin[:2], dtype=np.float32)
-        sample["theta"] = np.float32(s.origin[2])
-        sample["scenario_id"] = s.scene_id
-        sample["track_id"] = str(s.agents["track_id"][focal])
-        sample["city"] = s.city
+        sample["origin"] = origin[i, :2]
+        sample["theta"] = origin[i, 2]
+        sample["scenario_id"] = cols.scene_id[i]
+        sample["track_id"] = str(focal_ids[i])
+        sample["city"] = cols.city[i]
         out.append(sample)
     return out
 
 
-def _window(scenes: Sequence[Scene], cfg: FeatureConfig) -> tuple[int, int]:
+def _window(cols: SceneColumns, cfg: FeatureConfig) -> tuple[int, int]:
     """The common history / future length of the scenes; refuses scenes the model cannot take."""
-    first = scenes[0]
-    hist = first.current_step + 1
-    for s in scenes:
-        if s.current_step < 0:
-            raise InputError(f"scene {s.scene_id}: no current step (un-windowed); run `emp window` first")
-        if not 0 <= s.focal_agent < s.num_agents:
-            raise InputError(f"scene {s.scene_id}: no focal agent (focal_agent={s.focal_agent})")
-        if s.current_step + 1 != hist or (cfg.future_steps is None and s.num_steps != first.num_steps):
-            raise InputError(
-                f"scene {s.scene_id}: window {s.current_step + 1}+{s.num_steps - s.current_step - 1} steps "
-                f"differs from scene {first.scene_id}'s {hist}+{first.num_steps - hist}; "
-                "a batch needs one history/future length"
-            )
-    fut = cfg.future_steps if cfg.future_steps is not None else first.num_steps - hist
+    hist = int(cols.current_step[0]) + 1
+    bad_current = cols.current_step < 0
+    bad_focal = (cols.focal_agent < 0) | (cols.focal_agent >= cols.agent_count)
+    mismatch = cols.current_step + 1 != hist
+    if cfg.future_steps is None:
+        mismatch |= cols.num_steps != cols.num_steps[0]
+    for bad, what in ((bad_current, "current"), (bad_focal, "focal"), (mismatch, "window")):
+        if not bad.any():
+            continue
+        i = int(np.flatnonzero(bad)[0])
+        sid = cols.scene_id[i]
+        if what == "current":
+            raise InputError(f"scene {sid}: no current step (un-windowed); run `emp window` first")
+        if what == "focal":
+            raise InputError(f"scene {sid}: no focal agent (focal_agent={int(cols.focal_agent[i])})")
+        c, t = int(cols.current_step[i]), int(cols.num_steps[i])
+        raise InputError(
+            f"scene {sid}: window {c + 1}+{t - c - 1} steps differs from scene {cols.scene_id[0]}'s "
+            f"{hist}+{int(cols.num_steps[0]) - hist}; a batch needs one history/future length"
+        )
+    fut = cfg.future_steps if cfg.future_steps is not None else int(cols.num_steps[0]) - hist
     if fut < 0:
-        raise InputError(f"scene {first.scene_id}: future_steps must be >= 0, got {fut}")
+        raise InputError(f"scene {cols.scene_id[0]}: future_steps must be >= 0, got {fut}")
     return hist, fut
 
 
-def _concat(parts: list[np.ndarray], dtype=None) -> np.ndarray:
-    return np.concatenate(parts) if len(parts) > 1 else np.asarray(parts[0], dtype=dtype)
+def _concat(parts: list[np.ndarray]) -> np.ndarray:
+    return np.concatenate(parts) if len(parts) > 1 else np.asarray(parts[0])
 
 
-def _agent_features(scenes: Sequence[Scene], hist: int, fut: int, cfg: FeatureConfig) -> dict[str, list[np.ndarray]]:
+def _agent_features(
+    cols: SceneColumns, hist: int, fut: int, cfg: FeatureConfig
+) -> tuple[dict[str, np.ndarray], list[int], np.ndarray]:
+    """Agent features of all scenes stacked, each scene's [start, end) rows in them, focal track ids."""
     steps = hist + fut
     cur = hist - 1
-    n_agents = np.array([s.num_agents for s in scenes], dtype=np.int64)
-    n_states = np.array([len(s.states["valid"]) for s in scenes], dtype=np.int64)
-    agent_base = ranges_to_offsets(n_agents)
-    state_base = ranges_to_offsets(n_states)
-
-    first_step = _concat([s.agents["first_step"] for s in scenes]).astype(np.int64)
-    step_count = _concat([s.agents["step_count"] for s in scenes]).astype(np.int64)
-    state_start = _concat([s.agents["state_start"] for s in scenes]).astype(np.int64)
-    state_start = state_start + np.repeat(state_base, n_agents)
-    obj_type = _concat([s.agents["object_type"] for s in scenes]).astype(np.int64)
-    track_ids = _concat([s.agents["track_id"] for s in scenes])
-    category = _concat([s.agents["category"] for s in scenes]).astype(np.int64)
-    st = {k: _concat([s.states[k] for s in scenes]) for k in ("x", "y", "heading", "vx", "vy", "valid")}
-    scene_of_agent = np.repeat(np.arange(len(scenes)), n_agents)
-    focal_global = agent_base + np.array([s.focal_agent for s in scenes], dtype=np.int64)
+    n_agents = cols.agent_count
+    b = len(cols)
+    ag, st = cols.agents, cols.states
+    first_step = ag["first_step"].astype(np.int64)
+    step_count = ag["step_count"].astype(np.int64)
+    state_start = ag["state_start"].astype(np.int64)
+    scene_of_agent = np.repeat(np.arange(b), n_agents)
+    focal_global = ranges_to_offsets(n_agents) + cols.focal_agent
 
     # present at the current step: the published extractor keeps only these
     off = cur - first_step
@@ -156,15 +226,15 @@ def _agent_features(scenes: Sequence[Scene], hist: int, fut: int, cfg: FeatureCo
     present = has_row & (st["valid"][row] if len(row) else has_row)
     missing_focal = ~present[focal_global]
     if missing_focal.any():
-        s = scenes[int(np.flatnonzero(missing_focal)[0])]
-        raise InputError(f"scene {s.scene_id}: the focal agent is not observed at the current step {cur}")
+        sid = cols.scene_id[int(np.flatnonzero(missing_focal)[0])]
+        raise InputError(f"scene {sid}: the focal agent is not observed at the current step {cur}")
     kept = np.flatnonzero(present)
     is_focal = np.zeros(len(present), dtype=bool)
     is_focal[focal_global] = True
     # focal first, then store order, scene by scene
     kept = kept[np.lexsort((kept, ~is_focal[kept], scene_of_agent[kept]))]
     n = len(kept)
-    per_scene = np.bincount(scene_of_agent[kept], minlength=len(scenes))
+    per_scene = np.bincount(scene_of_agent[kept], minlength=b)
 
     # dense [n, steps] buffers of the kept agents (steps beyond the window are ignored)
     counts = step_count[kept]
@@ -194,12 +264,12 @@ def _agent_features(scenes: Sequence[Scene], hist: int, fut: int, cfg: FeatureCo
     speed[flat] = np.hypot(st["vx"][rows], st["vy"][rows])  # float32, like the published norm
     speed = speed.reshape(n, steps)
 
-    a_type = obj_type[kept]
+    a_type = ag["object_type"][kept].astype(np.int64)
     pad = ~valid
     unsupervised = np.zeros(256, dtype=bool)
     unsupervised[np.asarray(cfg.unsupervised_types, dtype=np.int64)] = True
     no_future = unsupervised[a_type & 0xFF]
-    no_future |= np.repeat(np.array([not s.has_future for s in scenes]), per_scene)
+    no_future |= np.repeat(~cols.has_future, per_scene)
     pad[:, hist:] |= no_future[:, None]
 
     # published zeroing: 0 at t = 0 and wherever t or t-1 is missing
@@ -210,7 +280,7 @@ def _agent_features(scenes: Sequence[Scene], hist: int, fut: int, cfg: FeatureCo
     vdiff[:, 1:] = np.where(gap, 0.0, speed[:, 1:hist] - speed[:, : hist - 1])
     centers = pos[:, cur]
     y = np.where(pad[:, hist:, None], 0.0, pos[:, hist:] - centers[:, None]).astype(np.float32)
-    attr = np.stack([a_type, category[kept], combined_type(a_type)], axis=1)
+    attr = np.stack([a_type, ag["category"][kept].astype(np.int64), combined_type(a_type)], axis=1)
 
     features = {
         "x": x,
@@ -221,68 +291,58 @@ def _agent_features(scenes: Sequence[Scene], hist: int, fut: int, cfg: FeatureCo
         "x_angles": heading,
         "x_velocity": speed,
         "y": y,
-        "agent_ids": track_ids[kept],
+        "agent_ids": ag["track_id"][kept],
     }
-    return features, np.concatenate([[0], np.cumsum(per_scene)]).tolist()
+    return features, ranges_to_offsets(np.append(per_scene, 0)).tolist(), ag["track_id"][focal_global]
 
 
-def _lane_features(scenes: Sequence[Scene], cfg: FeatureConfig) -> tuple[dict[str, np.ndarray], list[int]]:
+def _lane_features(cols: SceneColumns, cfg: FeatureConfig) -> tuple[dict[str, np.ndarray], list[int]]:
     """Lane features of all scenes stacked, and each scene's [start, end) rows in them."""
     p = cfg.lane_points
-    lanes = [s.map.lanes for s in scenes]
-    n_lanes = np.array([len(ln["centerline_count"]) for ln in lanes], dtype=np.int64)
-    n_points = np.array([len(s.map.lane_points["x"]) for s in scenes], dtype=np.int64)
-    point_base = np.repeat(ranges_to_offsets(n_points), n_lanes)
+    b = len(cols)
+    n_lanes = cols.lane_count
     if n_lanes.sum() == 0:
-        return _empty_lanes(len(scenes), p)
-
-    def col(name: str) -> np.ndarray:
-        return _concat([ln[name] for ln in lanes]).astype(np.int64)
-
-    xyz = [_concat([s.map.lane_points[c] for s in scenes]) for c in ("x", "y", "z")]
-    left_n, right_n, center_n = col("left_count"), col("right_count"), col("centerline_count")
+        return _empty_lanes(b, p)
+    ln = cols.lanes
+    left_n, right_n = ln["left_count"].astype(np.int64), ln["right_count"].astype(np.int64)
+    center_n = ln["centerline_count"].astype(np.int64)
     two_sided = (left_n >= 2) & (right_n >= 2)
     bad = ~two_sided & (center_n < 1)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        scene = scenes[int(np.searchsorted(np.cumsum(n_lanes), i, side="right"))]
-        lane = _lane_id(scenes, n_lanes, i)
-        raise InputError(f"scene {scene.scene_id}: lane {lane} has no centerline and no two boundaries")
+        k = int(np.searchsorted(np.cumsum(n_lanes), i, side="right"))
+        j = i - int(ranges_to_offsets(n_lanes)[k])
+        ids = cols.lane_ids[k] if cols.lane_ids is not None else None
+        lane = str(ids[j]) if ids is not None else f"#{j}"
+        raise InputError(f"scene {cols.scene_id[k]}: lane {lane} has no centerline and no two boundaries")
     # one resampling pass over every polyline: lefts and rights of two-sided lanes, centerlines of others
     ts = np.flatnonzero(two_sided)
     cl = np.flatnonzero(~two_sided)
-    starts = np.concatenate([col("left_start")[ts], col("right_start")[ts], col("centerline_start")[cl]])
-    starts = starts + np.concatenate([point_base[ts], point_base[ts], point_base[cl]])
+    starts = np.concatenate([ln["left_start"][ts], ln["right_start"][ts], ln["centerline_start"][cl]])
     counts = np.concatenate([left_n[ts], right_n[ts], center_n[cl]])
-    res = resample_polylines(xyz, starts, counts, p, out_dims=2)
+    xyz = [cols.lane_points[c] for c in POINT_COLUMNS]
+    res = resample_polylines(xyz, starts.astype(np.int64), counts, p, out_dims=2)
     positions = np.empty((len(two_sided), p, 2))
     positions[ts] = (res[: len(ts)] + res[len(ts) : 2 * len(ts)]) / 2.0
     positions[cl] = res[2 * len(ts) :]
 
-    a, b = p // 2 - 1, p // 2  # points 9 and 10 of 20
-    centers = positions[:, a : b + 1].mean(axis=1)
-    d = positions[:, b] - positions[:, a]
+    a, c = p // 2 - 1, p // 2  # points 9 and 10 of 20
+    centers = positions[:, a : c + 1].mean(axis=1)
+    d = positions[:, c] - positions[:, a]
     angles = np.arctan2(d[:, 1], d[:, 0])
     box = cfg.lane_box_m
     mask = (np.abs(positions[..., 0]) > box) | (np.abs(positions[..., 1]) > box)
     keep = ~mask.all(axis=1)
     positions = np.where(mask[..., None], 0.0, positions)
-    scene_of_lane = np.repeat(np.arange(len(scenes)), n_lanes)
-    per_scene = np.bincount(scene_of_lane[keep], minlength=len(scenes))
+    scene_of_lane = np.repeat(np.arange(b), n_lanes)
+    per_scene = np.bincount(scene_of_lane[keep], minlength=b)
     features = {
         "lane_positions": positions[keep].astype(np.float32),
         "lane_centers": centers[keep].astype(np.float32),
         "lane_angles": angles[keep].astype(np.float32),
         "lane_padding_mask": mask[keep],
     }
-    return features, np.concatenate([[0], np.cumsum(per_scene)]).tolist()
-
-
-def _lane_id(scenes: Sequence[Scene], n_lanes: np.ndarray, i: int) -> str:
-    k = int(np.searchsorted(np.cumsum(n_lanes), i, side="right"))
-    j = i - int(ranges_to_offsets(n_lanes)[k])
-    ids = scenes[k].map.lanes.get("lane_id")
-    return str(ids[j]) if ids is not None else f"#{j}"
+    return features, ranges_to_offsets(np.append(per_scene, 0)).tolist()
 
 
 def _empty_lanes(b: int, p: int) -> tuple[dict[str, np.ndarray], list[int]]:
