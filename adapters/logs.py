@@ -29,7 +29,7 @@ from adapters.logs_geo import Projection
 from adapters.logs_map import load_lanes
 from adapters.logs_mapping import Mapping, load_mapping
 from adapters.logs_read import Issues, LogTask, expand_tracks, plan_logs
-from adapters.logs_scene import LogResult, convert_log
+from adapters.logs_scene import LogResult, convert_unit
 from emp_data.errors import InputError
 from emp_data.lineage import make_lineage
 from emp_data.scene import MapData
@@ -114,28 +114,51 @@ def _worker_env(workers: int) -> Iterator[None]:
             os.environ.pop(key, None)
 
 
+SCATTERED_ROWS = 2_000_000  # rows of scattered logs read together: one pass over their file per batch
+
+
+def work_units(tasks: list[LogTask]) -> list[list[LogTask]]:
+    """Group consecutive logs that are scattered over the same file (up to SCATTERED_ROWS rows), so
+    their file is read once per group; every other log is a unit of its own."""
+
+    def scattered(t: LogTask) -> Path | None:
+        return t.pieces[0].file if len(t.pieces) == 1 and t.pieces[0].length < 0 else None
+
+    units: list[list[LogTask]] = []
+    rows = 0
+    for t in tasks:
+        f = scattered(t)
+        if f is not None and units and scattered(units[-1][0]) == f and rows + t.rows <= SCATTERED_ROWS:
+            units[-1].append(t)
+            rows += t.rows
+        else:
+            units.append([t])
+            rows = t.rows
+    return units
+
+
 def _results(plan: LogsPlan, strict: bool, workers: int, start: int = 0) -> Iterator[LogResult]:
-    """Converted logs in plan order from task `start`; at most 2 per worker in flight (bounded memory)."""
+    """Converted logs in plan order from log `start`; at most 2 units per worker in flight (bounded memory)."""
     args = (plan.mapping, plan.projection, strict)
-    tasks = plan.tasks[start:]
-    if workers <= 1 or len(tasks) <= 1:
-        for task in tasks:
-            yield convert_log(task, *args)
+    units = work_units(plan.tasks[start:])
+    if workers <= 1 or len(units) <= 1:
+        for unit in units:
+            yield from convert_unit(unit, *args)
         return
     with _worker_env(workers), ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
         pending: deque[Future] = deque()
-        todo = iter(tasks)
+        todo = iter(units)
         try:
-            for task in todo:
-                pending.append(pool.submit(convert_log, task, *args))
+            for unit in todo:
+                pending.append(pool.submit(convert_unit, unit, *args))
                 if len(pending) >= 2 * workers:
                     break
             while pending:
-                result = pending.popleft().result()
+                results = pending.popleft().result()
                 nxt = next(todo, None)
                 if nxt is not None:
-                    pending.append(pool.submit(convert_log, nxt, *args))
-                yield result
+                    pending.append(pool.submit(convert_unit, nxt, *args))
+                yield from results
         finally:
             for f in pending:
                 f.cancel()

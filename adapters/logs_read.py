@@ -282,6 +282,19 @@ def read_piece(piece: Piece, log_id: str, mapping: Mapping) -> pl.DataFrame:
         raise InputError(f"{piece.file}: cannot convert log {log_id!r} ({_short(err)})") from err
 
 
+def read_scattered(path: Path, log_ids: list[str], mapping: Mapping) -> dict[str, pl.DataFrame]:
+    """Several logs whose rows are scattered over one file, in one pass over it (a filter per log would
+    read the whole file once per log)."""
+    schema = file_schema(path, mapping)
+    log = pl.col(mapping.tracks.log_id).cast(pl.String)
+    lf = scan(path, mapping).with_row_index(ROW).filter(log.is_in(log_ids))
+    try:
+        df = lf.select(log.alias("__log"), *canonical_exprs(mapping, schema)).collect()
+    except pl.exceptions.PolarsError as err:
+        raise InputError(f"{path}: cannot convert logs {log_ids[0]!r}... ({_short(err)})") from err
+    return {key[0]: part for key, part in df.partition_by("__log", as_dict=True, include_key=False).items()}
+
+
 def raw_value(path: Path, mapping: Mapping, row: int, column: str) -> str:
     """The user's raw value at one row, for an error message."""
     try:
@@ -400,8 +413,16 @@ def _per_track_mean(values: np.ndarray, track: np.ndarray, n: int) -> np.ndarray
         return np.where(c > 0, s / np.maximum(c, 1), np.nan).astype(np.float32)
 
 
-def load_log(task: LogTask, mapping: Mapping, projection: Projection | None, issues: Issues) -> LogRows:
-    frames = [read_piece(p, task.log_id, mapping) for p in task.pieces]
+def load_log(
+    task: LogTask,
+    mapping: Mapping,
+    projection: Projection | None,
+    issues: Issues,
+    frames: list[pl.DataFrame] | None = None,
+) -> LogRows:
+    """One log's rows, checked, sorted and de-duplicated; `frames` are its pieces when already read."""
+    if frames is None:
+        frames = [read_piece(p, task.log_id, mapping) for p in task.pieces]
     file_of_piece = [p.file for p in task.pieces]
     checked = []
     for df, file in zip(frames, file_of_piece, strict=True):

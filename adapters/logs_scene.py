@@ -14,7 +14,7 @@ import numpy as np
 
 from adapters.logs_geo import Projection
 from adapters.logs_mapping import Mapping
-from adapters.logs_read import Issues, LogRows, LogTask, load_log
+from adapters.logs_read import Issues, LogRows, LogTask, load_log, read_scattered
 from adapters.logs_resample import Resampled, resample
 from emp_data.scene import Scene, agent_summaries, as_string_array
 from emp_data.schema import TrackCategory
@@ -62,11 +62,25 @@ def scene_from_rows(log: LogRows, res: Resampled, mapping: Mapping) -> Scene:
     )
 
 
-def convert_log(task: LogTask, mapping: Mapping, projection: Projection | None, strict: bool) -> LogResult:
+def convert_unit(unit: list[LogTask], mapping: Mapping, projection: Projection | None, strict: bool) -> list[LogResult]:
+    """Convert one unit of work: a log, or several logs scattered over one file (read in one pass)."""
+    if len(unit) == 1:
+        return [convert_log(unit[0], mapping, projection, strict)]
+    frames = read_scattered(unit[0].pieces[0].file, [t.log_id for t in unit], mapping)
+    return [convert_log(t, mapping, projection, strict, [frames.pop(t.log_id)]) for t in unit]
+
+
+def convert_log(
+    task: LogTask,
+    mapping: Mapping,
+    projection: Projection | None,
+    strict: bool,
+    frames: list | None = None,
+) -> LogResult:
     """Read, check, resample and build one log's scene (run in a worker process)."""
     issues = Issues(strict=strict)
     files = tuple(str(p.file) for p in task.pieces)
-    log = load_log(task, mapping, projection, issues)
+    log = load_log(task, mapping, projection, issues, frames)
     if log.rows.n_tracks == 0:
         issues.problem(files[0], f"log {task.log_id!r}: no usable rows; no scene written")
         return LogResult(task.log_id, None, issues, task.rows, 0, files)

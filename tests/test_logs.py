@@ -304,7 +304,8 @@ def test_cli_import_writes_store_and_status_table(tmp_path, log_df):
 
 
 def test_two_workers_write_the_same_store_as_one(tmp_path, log_df):
-    mapping = write_parquet_ms_compass_kmh(shuffled(log_df), tmp_path / "log.parquet")
+    # logs contiguous in the file: one unit of work per log, so the worker pool gets three
+    mapping = write_parquet_ms_compass_kmh(log_df, tmp_path / "log.parquet")
     s1, _ = import_logs(str(tmp_path / "log.parquet"), mapping, tmp_path / "w1.emp", workers=1)
     s2, _ = import_logs(str(tmp_path / "log.parquet"), mapping, tmp_path / "w2.emp", workers=2)
     assert s1.attrs["lineage"]["content_hash"] == s2.attrs["lineage"]["content_hash"]
