@@ -31,6 +31,7 @@ from adapters.base import ImportReport
 from emp_data import store as store_module
 from emp_data.errors import InputError
 from emp_data.multistore import MultiStore
+from emp_data.registry import register_dataset
 from emp_data.schema import LaneType, LinkKind, ObjectType, PolygonKind
 from emp_data.store import open_store
 
@@ -227,8 +228,9 @@ def test_shards_are_disjoint_and_read_as_the_whole(tmp_path, av2_sample_dir):
     ids = [[s[i].scene_id for i in range(len(s))] for s in shards]
     assert [len(x) for x in ids] == [3, 3, 4]
     assert sum(ids, []) == [whole[i].scene_id for i in range(len(whole))]  # disjoint, ordered, complete
-    view = MultiStore(shards)
-    assert len(view) == 10
+    register_dataset("av2-sharded", [str(tmp_path / f"s{k}.zarr") for k in (1, 2, 3)])
+    view = open_store("av2-sharded")  # the three shards, registered as one dataset, read as one
+    assert isinstance(view, MultiStore) and len(view) == 10
     for i in (0, 4, 9):
         np.testing.assert_array_equal(view[i].dense()["x"], whole[i].dense()["x"])
     with pytest.raises(Exception, match="between 1 and N"):
