@@ -12,7 +12,7 @@ car data (FCD) at the target rate, and writes exactly what `emp import logs` tak
     DIR/meta.json        network, seed, durations, counts, SUMO version
     DIR/sumo/            the network (if generated), routes, sumo config and log, to rerun in sumo-gui
 
-The same seed gives byte-identical tracks.parquet, lanes.geojson and mapping.toml.
+The same seed gives byte-identical tracks.parquet, lanes.geojson, mapping.toml and meta.json.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ import xml.etree.ElementTree as ET
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from xml.sax.saxutils import quoteattr
 
 import numpy as np
 import polars as pl
@@ -160,6 +161,8 @@ def simulate(
     existing = [name for name in OUTPUT_FILES if (out_dir / name).exists()]
     if existing and not overwrite:
         raise ConfigError(f"{out_dir} already holds a simulation ({existing[0]}); pass --overwrite to replace it")
+    for name in existing:  # an interrupted re-run must not leave the old files beside new inputs
+        (out_dir / name).unlink()
     work = out_dir / "sumo"
     if work.exists():
         shutil.rmtree(work)
@@ -197,6 +200,9 @@ def simulate(
     fcd = _read_fcd(fcd_path)
     base = net_info.name if net_info.kind == "generated" else f"{net_info.name}-s{seed}"
     tracks, walker_jumps = fcd_to_tracks(fcd, base, warmup_s, minutes * 60.0, log_minutes * 60.0, hz)
+    if tracks.height == 0:
+        raise InputError(f"network {net_info.path}: no road user was on the network during the recording "
+                         f"({minutes:g} min after {warmup_s:g} s of warm-up); record longer or raise --density")
     lanes_summary = write_lanes_geojson(net, _tmp(out_dir / "lanes.geojson"), net_info.name)
     tracks.write_parquet(_tmp(out_dir / "tracks.parquet"), compression="zstd", statistics=True)
     write_mapping(_tmp(out_dir / "mapping.toml"), hz=hz, class_values=CLASS_VALUES, lane_type_values=LANE_TYPE_VALUES)
@@ -250,7 +256,7 @@ def simulate(
         },
     }
     _tmp(out_dir / "meta.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
-    for name in OUTPUT_FILES:  # all four appear together: an interrupted run leaves no mixed set
+    for name in OUTPUT_FILES:  # renamed last, together: an interrupted run leaves none of the four
         os.replace(_tmp(out_dir / name), out_dir / name)
     fcd_path.unlink(missing_ok=True)  # the raw FCD is large and fully contained in tracks.parquet
     report("write", 1, 1)
@@ -327,7 +333,7 @@ def _write_sumo_config(
         "step-log.period": str(max(1, round(1.0 / step_s))),  # one progress line per simulated second
         "threads": "1",
     }
-    body = "\n".join(f'    <{k} value="{v}"/>' for k, v in options.items())
+    body = "\n".join(f"    <{k} value={quoteattr(v)}/>" for k, v in options.items())
     path = work / "run.sumocfg"
     path.write_text(f"<configuration>\n{body}\n</configuration>\n", encoding="utf-8")
     return path

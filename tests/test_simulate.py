@@ -20,11 +20,10 @@ import pytest
 import tomllib
 from filelock import FileLock
 
-pytest.importorskip("sumo", reason="Eclipse SUMO (extra 'sim') is not installed")
-
-from adapters.sumo import EPOCH_MS, TRACK_COLUMNS, SimulationResult, load_simulation, simulate  # noqa: E402
-from adapters.sumo_demand import CLASS_VALUES  # noqa: E402
-from emp_data.schema import LaneType, ObjectType  # noqa: E402
+from adapters.sumo import EPOCH_MS, TRACK_COLUMNS, SimulationResult, load_simulation, simulate
+from adapters.sumo_demand import CLASS_VALUES, Reachability
+from adapters.sumo_pose import body_pose, smooth_walker_jumps
+from emp_data.schema import LaneType, ObjectType
 
 REPO = Path(__file__).resolve().parents[1]
 OUTPUT_FILES = ("tracks.parquet", "lanes.geojson", "mapping.toml", "meta.json")
@@ -47,7 +46,12 @@ def shared_simulation(tmp_path_factory, name: str, network: str, minutes: float,
 
 
 @pytest.fixture(scope="module")
-def sims(tmp_path_factory) -> dict[str, SimulationResult]:
+def sumo_installed() -> None:
+    pytest.importorskip("sumo", reason="Eclipse SUMO (the extra 'sim') is not installed")
+
+
+@pytest.fixture(scope="module")
+def sims(tmp_path_factory, sumo_installed) -> dict[str, SimulationResult]:
     """The module's simulations, each run once (SUMO is the slow part)."""
     def run(name: str, network: str, minutes: float, seed: int, **kw) -> SimulationResult:
         return shared_simulation(tmp_path_factory, name, network, minutes, seed, **kw)
@@ -102,6 +106,60 @@ def distance_to_segments(points: np.ndarray, seg: np.ndarray) -> np.ndarray:
     t = np.clip(((p - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
     closest = a + t[..., None] * ab
     return np.sqrt(((p - closest) ** 2).sum(-1)).min(axis=1)
+
+
+# --- the pieces that need no SUMO run ------------------------------------------------------------
+
+
+def test_reachability_follows_the_condensation_of_the_edge_graph():
+    # d -> a -> b <-> c, and e alone: {b, c} is one component
+    succ = {"a": ["b"], "b": ["c"], "c": ["b"], "d": ["a"], "e": []}
+    reach = Reachability(list(succ), succ)
+    comp = reach.component
+    assert comp["b"] == comp["c"] and len({comp[n] for n in "abde"}) == 4
+
+    def can(a: str, b: str) -> bool:
+        return bool(reach.reachable(np.array([comp[a]]), np.array([comp[b]]))[0])
+
+    assert can("d", "c") and can("a", "b") and can("c", "b") and can("b", "c")
+    assert not can("c", "a") and not can("a", "d") and not can("e", "a") and not can("d", "e")
+
+
+def _fcd(ids, xs, ys, angles, length, speed=None):
+    n = len(xs)
+    return pl.DataFrame({
+        "id": ids, "time": np.arange(n) * 0.1, "x": np.asarray(xs, float), "y": np.asarray(ys, float),
+        "angle": np.asarray(angles, float), "length": np.full(n, length),
+        "speed": np.zeros(n) if speed is None else np.asarray(speed, float), "class": ["car"] * n,
+    })
+
+
+def test_body_pose_puts_the_centre_half_a_path_length_behind_the_bumper():
+    # front drives north from (0, 0) to (0, 10), turns, and goes east to (3, 10): a 4 m car
+    front = [(0.0, y) for y in range(0, 11)] + [(x, 10.0) for x in (1.0, 2.0, 3.0)]
+    f = _fcd(["car1"] * len(front), [p[0] for p in front], [p[1] for p in front], [0.0] * 11 + [90.0] * 3, 4.0)
+    posed = body_pose(f, pl.lit(True))
+    first, straight, turned = posed.row(0, named=True), posed.row(8, named=True), posed.row(13, named=True)
+    # before it has travelled a length, the rear is on the straight it departed along
+    assert first["x"] == pytest.approx(0.0) and first["y"] == pytest.approx(-2.0) and first["angle"] == 0.0
+    assert straight["y"] == pytest.approx(6.0) and straight["angle"] == pytest.approx(0.0)
+    # after the turn: front (3, 10), rear 4 m back along the path at (0, 9)
+    assert (turned["x"], turned["y"]) == (pytest.approx(1.5), pytest.approx(9.5))
+    assert turned["angle"] == pytest.approx(np.degrees(np.arctan2(3.0, 1.0)))  # compass, from rear to front
+    walkers = body_pose(f, pl.lit(False))
+    assert walkers.get_column("x").to_list() == f.get_column("x").to_list()
+
+
+def test_walker_jumps_are_walked_off_and_counted():
+    x = np.arange(60) * 0.1  # 1 m/s east
+    x[30:] += 2.0  # SUMO moves the walker 2 m in one step
+    f = _fcd(["ped1"] * 60, x, np.zeros(60), np.full(60, 90.0), 0.25, speed=np.ones(60))
+    smoothed, stats = smooth_walker_jumps(f, pl.lit(True), hz=10.0)
+    assert stats == {"count": 1, "max_m": 2.1}
+    steps_m = np.diff(smoothed.get_column("x").to_numpy())
+    assert steps_m.max() <= 0.2 + 1e-9  # own 0.1 m per step plus at most 1 m/s of catching up
+    assert smoothed.get_column("x").to_numpy()[-1] == pytest.approx(x[-1])  # back on SUMO's path after
+    assert smoothed.get_column("x").to_numpy()[29] == x[29]  # nothing changes before the jump
 
 
 # --- files and their agreement -------------------------------------------------------------------
@@ -330,7 +388,7 @@ def test_real_city_network_ingolstadt(sims):
     assert np.quantile(d, 0.99) < 2.0
 
 
-def test_real_city_without_walking_areas_gets_them_so_walkers_never_jump(tmp_path):
+def test_real_city_without_walking_areas_gets_them_so_walkers_never_jump(tmp_path, sumo_installed):
     """Braunschweig's shipped network has sidewalks but no walking areas; SUMO would then move walkers
     across a junction in one step. We rebuild it with walking areas."""
     result = simulate(tmp_path / "bs", "braunschweig", 0.5, 2, warmup_s=20)
@@ -372,7 +430,7 @@ def test_cli_help_has_an_example(capsys):
     assert "Example" in out and "emp simulate --out" in out and "--list-networks" in out
 
 
-def test_cli_lists_the_shipped_networks(capsys):
+def test_cli_lists_the_shipped_networks(capsys, sumo_installed):
     code, out, _ = emp_in_process(capsys, "simulate", "--list-networks")
     assert code == 0
     for name in ("grid", "spider", "random", "braunschweig", "ingolstadt", "berlin"):
@@ -397,7 +455,7 @@ def test_cli_bad_options_are_one_line_errors(tmp_path, capsys, args, message):
     assert not (tmp_path / "x").exists()
 
 
-def test_cli_simulates_prints_a_summary_and_refuses_to_overwrite(tmp_path, capsys):
+def test_cli_simulates_prints_a_summary_and_refuses_to_overwrite(tmp_path, capsys, sumo_installed):
     target = tmp_path / "cli"
     code, out, err = emp_in_process(capsys, "simulate", "--out", str(target), "--network", "spider",
                                     "--minutes", "0.2", "--seed", "2", "--warmup", "10")
