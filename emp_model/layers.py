@@ -331,6 +331,8 @@ class LaneEncoder(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         """x [L, P, in_dim] -> [L, D]. BatchNorm statistics are over all L*P points (as published)."""
+        if not self.training and _fused(x):
+            return self._forward_inference(x)
         n_lanes, n_points, _ = x.shape
         f = self.first_conv(x.reshape(n_lanes * n_points, -1))  # [L*P, 256]
         c = f.shape[1]
@@ -341,6 +343,29 @@ class LaneEncoder(nn.Module):
         h = F.linear(f, lin.weight[:, c:], lin.bias) + F.linear(g, lin.weight[:, :c]).unsqueeze(1)
         h = self.second_conv[1:](h.view(n_lanes * n_points, -1))
         return h.view(n_lanes, n_points, -1).amax(dim=1)
+
+    def _forward_inference(self, x: Tensor) -> Tensor:
+        """Eval-mode BatchNorm is affine: fold it into the preceding layer, ReLU into the GEMM epilogue."""
+        lp = torch.ops.mkldnn._linear_pointwise
+        n_lanes, n_points, _ = x.shape
+        lin1, bn1, _, lin2 = self.first_conv
+        lin3, bn2, _, lin4 = self.second_conv
+        w1, b1 = _fold_bn(lin1.weight, lin1.bias, bn1)
+        f = lp(x.reshape(n_lanes * n_points, -1), w1, b1, "relu", [], "")
+        f = lp(f, lin2.weight, lin2.bias, "none", [], "")
+        c = f.shape[1]
+        g = f.view(n_lanes, n_points, c).amax(dim=1)
+        w3, b3 = _fold_bn(lin3.weight, lin3.bias, bn2)
+        h = lp(f, w3[:, c:].contiguous(), b3, "none", [], "").view(n_lanes, n_points, -1)
+        h = h.add_(F.linear(g, w3[:, :c]).unsqueeze(1)).relu_()
+        out = lp(h.view(n_lanes * n_points, -1), lin4.weight, lin4.bias, "none", [], "")
+        return out.view(n_lanes, n_points, -1).amax(dim=1)
+
+
+def _fold_bn(weight: Tensor, bias: Tensor, bn: nn.BatchNorm1d) -> tuple[Tensor, Tensor]:
+    """Weight and bias of Linear followed by eval-mode BatchNorm as one Linear."""
+    scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+    return weight * scale[:, None], (bias - bn.running_mean) * scale + bn.bias
 
 
 class MLPHead(nn.Sequential):

@@ -205,6 +205,9 @@ def test_lane_encoder_equals_conv1d_pointnet(training):
     x = torch.randn(9, 20, 3, generator=g)
     out, ref_out = ours(x), ref(x)
     assert (out - ref_out).abs().max() < TOL
+    if not training:  # the inference path folds BatchNorm into the layers before it
+        with torch.inference_mode():
+            assert (ours(x) - ref_out).abs().max() < TOL
     if training:  # same running statistics after the update
         assert torch.allclose(ours.second_conv[1].running_var, ref.second_conv[1].running_var, atol=TOL)
 
