@@ -177,4 +177,5 @@ def test_eval_refuses_a_store_of_other_lengths_and_a_test_split(tmp_path) -> Non
     ckpt = save_checkpoint(tmp_path / "ok.ckpt", small_model(H, F))
     res = runner.invoke(app, ["eval", "--checkpoint", str(ckpt), "--dataset", str(test_store), "--device", "cpu"])
     assert res.exit_code == 1 and "no ground-truth future" in res.output and "emp predict" in res.output
+    assert len(res.output.strip().splitlines()) == 1
 

@@ -155,6 +155,11 @@ def register(app: typer.Typer) -> None:
         from emp_model.evaluate import evaluate
 
         model, config, meta, store, ds, dev = load_for_dataset(checkpoint, dataset, device)
+        if store.attrs.get("future_steps") == 0:  # before the progress bar: a refusal is one line
+            raise InputError(
+                f"{dataset}: the store has no ground-truth future (future_steps = 0, a test split?): "
+                "`emp eval` needs futures; use `emp predict` for predictions only"
+            )
         hz = float(store.attrs.get("hz") or meta.get("hz") or 10.0)
         t0 = time.perf_counter()
         with progress("scenarios") as bar:

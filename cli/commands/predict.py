@@ -36,7 +36,7 @@ def register(app: typer.Typer) -> None:
 
         Example: emp predict --checkpoint runs/emp-m/best.ckpt --dataset av2-test --out sub.parquet --format av2
         """
-        from emp_model.predict import FORMATS, write_predictions
+        from emp_model.predict import FORMATS, check_av2, write_predictions
 
         if fmt not in FORMATS:
             raise ConfigError(f"--format {fmt!r}: choose one of {', '.join(FORMATS)}")
@@ -44,6 +44,8 @@ def register(app: typer.Typer) -> None:
             raise ConfigError(f"{out}: already exists (pass --overwrite to replace it)")
         model, config, meta, store, ds, dev = load_for_dataset(checkpoint, dataset, device)
         hz = store.attrs.get("hz") or meta.get("hz")
+        if fmt == "av2":
+            check_av2(model, hz)  # before the progress bar: a refusal is one line
         t0 = time.perf_counter()
         with progress("scenarios") as bar:
             task = bar.add_task("emp predict", total=len(ds), rate="")
