@@ -80,31 +80,33 @@ def to_torch(sample: dict) -> dict:
     return {k: torch.from_numpy(v) if isinstance(v, np.ndarray) and v.dtype != object else v for k, v in sample.items()}
 
 
-def _cpu_seconds() -> float:
-    """CPU time of this process and of its finished children (DataLoader workers)."""
+def _cpu_seconds() -> tuple[float, float]:
+    """CPU seconds of (this process, its finished children: DataLoader workers)."""
     me = resource.getrusage(resource.RUSAGE_SELF)
     kids = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+    return me.ru_utime + me.ru_stime, kids.ru_utime + kids.ru_stime
 
 
 def loader_rate(store_path: Path, workers: int, batches: int, seed: int = 0) -> tuple[float, float]:
-    """(scenarios per wall second, scenarios per CPU second of all processes) for one epoch.
+    """(scenarios per wall second, scenarios per CPU second of the process(es) that build batches).
 
-    The epoch covers `batches` batches of 32 from a random subset; its CPU time includes the workers'
-    start-up (they exit at the end of the epoch so that their CPU time can be read)."""
+    One epoch of `batches` batches of 32 from a random subset. With workers, the CPU seconds are the
+    workers' (they exit at the end of the epoch so that their usage can be read; it includes their
+    start-up); without, the main process's."""
     from emp_model.dataset import EMPDataset, make_dataloader
 
     subset = np.random.default_rng(seed).permutation(len(EMPDataset(store_path)))[: batches * 32]
     ds = EMPDataset(store_path, indices=subset)
     loader = make_dataloader(ds, batch_size=32, shuffle=True, seed=seed, num_workers=workers, persistent_workers=False)
-    c0, t0 = _cpu_seconds(), time.perf_counter()
+    (m0, k0), t0 = _cpu_seconds(), time.perf_counter()
     n = sum(len(b["scenario_id"]) for b in loader)
-    wall, cpu = time.perf_counter() - t0, _cpu_seconds() - c0
-    return n / wall, n / cpu
+    wall = time.perf_counter() - t0
+    m1, k1 = _cpu_seconds()
+    return n / wall, n / ((k1 - k0) if workers else (m1 - m0))
 
 
 def breakdown(store_path: Path, batches: int, seed: int = 0) -> dict[str, float]:
-    """Microseconds per scenario of each stage of a batch, in this process."""
+    """CPU microseconds per scenario of each stage of a batch, in this process."""
     from emp_model.dataset import EMPDataset, collate, read_feature_columns
     from emp_model.features import batch_features
 
@@ -113,15 +115,15 @@ def breakdown(store_path: Path, batches: int, seed: int = 0) -> dict[str, float]
     t = {"full store.scenes (not used)": 0.0, "read_feature_columns": 0.0, "batch_features": 0.0, "collate": 0.0}
     for b in range(batches + 2):
         idx = order[(b * 32) % len(ds) :][:32].tolist()
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         ds.store.scenes(idx)
-        t1 = time.perf_counter()
+        t1 = time.process_time()
         scenes = read_feature_columns(ds.store, idx)
-        t2 = time.perf_counter()
+        t2 = time.process_time()
         samples = batch_features(scenes, ds.config)
-        t3 = time.perf_counter()
+        t3 = time.process_time()
         collate(samples)
-        t4 = time.perf_counter()
+        t4 = time.process_time()
         if b >= 2:
             for key, dt in zip(t, (t1 - t0, t2 - t1, t3 - t2, t4 - t3), strict=True):
                 t[key] += dt
@@ -178,10 +180,10 @@ def torch_load_rate(sample: dict, folder: Path, files: int) -> tuple[float, floa
     order = np.random.default_rng(0).permutation(files)
     for i in order[:32]:
         torch.load(paths[i], weights_only=False)
-    c0, t0 = _cpu_seconds(), time.perf_counter()
+    c0, t0 = _cpu_seconds()[0], time.perf_counter()
     for i in order:
         torch.load(paths[i], weights_only=False)
-    return files / (time.perf_counter() - t0), files / (_cpu_seconds() - c0)
+    return files / (time.perf_counter() - t0), files / (_cpu_seconds()[0] - c0)
 
 
 def main() -> None:
@@ -245,9 +247,9 @@ def main() -> None:
 
         # --- throughput -----------------------------------------------------------------------
         print(f"\nloader throughput, {args.copies}-scene store, batches of 32, random order, torch threads 1:")
-        # interleaved rounds, median: the machine is shared and its load drifts during the run. CPU-second
-        # rates (scenarios per CPU second summed over the processes) are what one uncontended worker
-        # process delivers; wall rates are what this loaded machine delivered.
+        # Interleaved rounds, median: the machine is shared and its load drifts during the run. "per
+        # CPU-second" = scenarios per CPU second of the process(es) building batches, i.e. what one
+        # worker process delivers when it has a core to itself; wall rates are what this machine did.
         rates: dict[object, list[tuple[float, float]]] = {"torch.load": [], 0: [], 1: [], 2: []}
         for _ in range(args.rounds):
             rates["torch.load"].append(torch_load_rate(sample, work, min(512, args.copies)))
@@ -265,14 +267,15 @@ def main() -> None:
         )
         for w in (0, 1, 2):
             wall, cpu = med(w)
+            who = "main process" if w == 0 else "worker"
             print(
-                f"  make_dataloader num_workers={w}: {wall:6.0f} /s wall ({wall / max(w, 1):5.0f} per worker process), "
-                f"{cpu:6.0f} per CPU-second ({cpu / base_cpu:4.2f} x torch.load's)"
+                f"  make_dataloader num_workers={w}: {wall:6.0f} /s wall; {cpu:6.0f} per {who} CPU-second "
+                f"({cpu / base_cpu:4.2f} x torch.load's)"
             )
         parts = breakdown(many, args.batches)
         tot = sum(v for k, v in parts.items() if "not used" not in k)
         print(
-            "  main-process time per scenario: "
+            "  CPU time per scenario in one process: "
             + ", ".join(f"{k} {v:.0f} us" for k, v in parts.items())
             + f"  (total {tot:.0f} us = {1e6 / tot:.0f} scenarios/s)"
         )
