@@ -319,6 +319,53 @@ class LogRows:
     input_rows: int
 
 
+def _row_checks(mapping: Mapping) -> list[tuple[str, pl.Expr, str, str]]:
+    """(name, bad-row expression, message, counter) of every per-row check, in reporting order."""
+    tm = mapping.tracks
+    ts = tm.timestamp
+    unit = "a datetime" if ts.unit == "datetime" else f"a number of {ts.unit}"
+    checks = [
+        ("t", pl.col("t").is_null(), f"column {ts.column!r}: timestamp {{raw}} is not {unit}", "bad timestamp"),
+        ("track", pl.col("track").is_null(), f"column {tm.track_id!r}: missing track id", "no track id"),
+    ]
+    if tm.geographic:
+        for col, name, lim in (("lat", tm.lat, 90.0), ("lon", tm.lon, 180.0)):
+            bad = pl.col(col).is_null() | pl.col(col).is_nan() | (pl.col(col).abs() > lim)
+            msg = f"column {name!r}: missing or out-of-range {col} (|{col}| > {lim:g})"
+            checks.append((col, bad, msg, "bad coordinates"))
+    else:
+        bound = mapping.checks.max_abs_coordinate
+        for col, spec in (("x", tm.x), ("y", tm.y)):
+            bad = pl.col(col).is_null() | ~pl.col(col).is_finite() | (pl.col(col).abs() > bound)
+            msg = f"column {spec.column!r}: NaN or absurd coordinate (|{col}| > max_abs_coordinate {bound:g})"
+            checks.append((col, bad, msg, "bad coordinates"))
+    return checks
+
+
+def check_rows(df: pl.DataFrame, file: Path, mapping: Mapping, issues: Issues) -> pl.DataFrame:
+    """Drop the rows no check accepts, each reported (first row, how many) and counted once."""
+    checks = _row_checks(mapping)
+    # every check in one pass over the frame; the usual clean frame costs one select and no filter
+    masks = df.select(*[expr.fill_null(True).alias(name) for name, expr, _, _ in checks])
+    if not masks.select(pl.any_horizontal(pl.all()).any()).item():
+        return df
+    rows = df[ROW].to_numpy()
+    dropped = np.zeros(df.height, dtype=bool)
+    for name, _, message, key in checks:
+        bad = masks[name].to_numpy() & ~dropped  # a row bad in two ways is reported and counted once
+        n = int(bad.sum())
+        if n == 0:
+            continue
+        first = int(rows[np.argmax(bad)])
+        if "{raw}" in message:
+            message = message.replace("{raw}", raw_value(file, mapping, first, mapping.tracks.timestamp.column))
+        more = f" and {n - 1} more rows" if n > 1 else ""
+        issues.problem(file, f"{message} (row {first}{more}); dropped")
+        issues.count(f"rows dropped: {key}", n)
+        dropped |= bad
+    return df.filter(pl.Series(~dropped))
+
+
 def _drop_bad(df: pl.DataFrame, mask: pl.Expr, file: Path, what: str, issues: Issues, key: str) -> pl.DataFrame:
     bad = df.select(mask.alias("m"))["m"].fill_null(True)
     n = int(bad.sum())
@@ -328,55 +375,6 @@ def _drop_bad(df: pl.DataFrame, mask: pl.Expr, file: Path, what: str, issues: Is
     issues.problem(file, f"{what} (row {first}{f' and {n - 1} more rows' if n > 1 else ''}); dropped")
     issues.count(key, n)
     return df.filter(~bad)
-
-
-def check_rows(df: pl.DataFrame, file: Path, mapping: Mapping, issues: Issues) -> pl.DataFrame:
-    tm = mapping.tracks
-    ts = tm.timestamp
-    null_t = df["t"].is_null()
-    if null_t.any():
-        first = int(df.filter(null_t)[ROW][0])
-        unit = "a datetime" if ts.unit == "datetime" else f"a number of {ts.unit}"
-        df = _drop_bad(
-            df,
-            pl.col("t").is_null(),
-            file,
-            f"column {ts.column!r}: timestamp {raw_value(file, mapping, first, ts.column)} is not {unit}",
-            issues,
-            "rows dropped: bad timestamp",
-        )
-    df = _drop_bad(
-        df,
-        pl.col("track").is_null(),
-        file,
-        f"column {tm.track_id!r}: missing track id",
-        issues,
-        "rows dropped: no track id",
-    )
-    if tm.geographic:
-        for col, name, lim in (("lat", tm.lat, 90.0), ("lon", tm.lon, 180.0)):
-            bad = pl.col(col).is_null() | pl.col(col).is_nan() | (pl.col(col).abs() > lim)
-            df = _drop_bad(
-                df,
-                bad,
-                file,
-                f"column {name!r}: missing or out-of-range {col} (|{col}| > {lim:g})",
-                issues,
-                "rows dropped: bad coordinates",
-            )
-    else:
-        bound = mapping.checks.max_abs_coordinate
-        for col, spec in (("x", tm.x), ("y", tm.y)):
-            bad = pl.col(col).is_null() | ~pl.col(col).is_finite() | (pl.col(col).abs() > bound)
-            df = _drop_bad(
-                df,
-                bad,
-                file,
-                f"column {spec.column!r}: NaN or absurd coordinate (|{col}| > max_abs_coordinate {bound:g})",
-                issues,
-                "rows dropped: bad coordinates",
-            )
-    return df
 
 
 def label_codes(labels: pl.Series, table: ValueTable | None, issues: Issues) -> np.ndarray:
@@ -459,11 +457,12 @@ def load_log(
     issues.count("rows out of time order (sorted)", int(np.count_nonzero(same & (pos[1:] < pos[:-1]))))
     keep = np.ones(len(t), dtype=bool)
     keep[1:] = ~(same & (t[1:] == t[:-1]))
+    take = order[keep]  # one gather per column: sorted, duplicates dropped
 
     def col(name: str) -> np.ndarray | None:
         if name not in df.columns:
             return None
-        return df[name].to_numpy().astype(np.float64, copy=False)[order][keep]
+        return df[name].to_numpy().astype(np.float64, copy=False)[take]
 
     x, y = col("x"), col("y")
     n_dup = int((~keep).sum())
@@ -487,7 +486,7 @@ def load_log(
                 issues.count(f"rows with no {name} (derived from motion)", int(missing.sum()))
 
     if "label" in df.columns:
-        codes = label_codes(df["label"], tm.object_type, issues)[order][keep]
+        codes = label_codes(df["label"], tm.object_type, issues)[take]
         # the track's most frequent type: one misclassified frame does not change it
         votes = np.bincount(track * len(ObjectType) + codes, minlength=n_tracks * len(ObjectType))
         object_type = votes.reshape(n_tracks, len(ObjectType)).argmax(axis=1).astype(np.int8)

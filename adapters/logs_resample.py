@@ -269,15 +269,16 @@ def resample(rows: TrackRows, hz: float, max_gap: float, heading_min_speed: floa
     h = wrap_angle(heading[i] + w * wrap_angle(heading[j] - heading[i]))
     gvx, gvy = lerp(vx), lerp(vy)
 
-    # trim each track's run to its first..last valid step (the schema's dense run per agent)
-    idx = np.arange(len(g))
+    # trim each track's run to its first..last valid step (the schema's dense run per agent); runs are
+    # contiguous per track, so the k-th valid index of the whole array gives firsts and lasts directly
     run_start = ranges_to_offsets(n_steps)
-    big = np.iinfo(np.int64).max
-    first_valid = np.full(n_tracks, big, dtype=np.int64)
-    last_valid = np.full(n_tracks, -1, dtype=np.int64)
-    np.minimum.at(first_valid, g_track[ok], idx[ok])
-    np.maximum.at(last_valid, g_track[ok], idx[ok])
-    has = last_valid >= 0
+    valid_idx = np.flatnonzero(ok)
+    before = np.searchsorted(valid_idx, run_start)  # valid steps in earlier tracks' runs
+    n_ok = np.searchsorted(valid_idx, run_start + n_steps) - before
+    has = n_ok > 0
+    padded = np.r_[valid_idx, 0]  # a sentinel, so tracks without a valid step index safely
+    first_valid = np.where(has, padded[before], 0)
+    last_valid = np.where(has, padded[np.maximum(before + n_ok - 1, 0)], -1)
     keep_count = np.where(has, last_valid - first_valid + 1, 0)
     keep = gather_ranges(np.where(has, first_valid, 0), keep_count)
     first_step = np.where(has, k_first + (first_valid - run_start), 0)
