@@ -87,22 +87,47 @@ def _cpu_seconds() -> tuple[float, float]:
     return me.ru_utime + me.ru_stime, kids.ru_utime + kids.ru_stime
 
 
-def loader_rate(store_path: Path, workers: int, batches: int, seed: int = 0) -> tuple[float, float]:
+def _proc_cpu(pid: int) -> float:
+    """CPU seconds (user + system) of a live process, from /proc (Linux)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def loader_rate(store, workers: int, batches: int, seed: int = 0) -> tuple[float, float]:
     """(scenarios per wall second, scenarios per CPU second of the process(es) that build batches).
 
-    One epoch of `batches` batches of 32 from a random subset. With workers, the CPU seconds are the
-    workers' (they exit at the end of the epoch so that their usage can be read; it includes their
-    start-up); without, the main process's."""
+    Two epochs over a random subset of `batches` x 32 scenes with persistent workers; the second is
+    timed, so worker start-up is excluded. CPU seconds are the workers' (read from /proc), or the main
+    process's without workers. `store` is a path or an open store (kept by the main process only)."""
     from emp_model.dataset import EMPDataset, make_dataloader
 
-    subset = np.random.default_rng(seed).permutation(len(EMPDataset(store_path)))[: batches * 32]
-    ds = EMPDataset(store_path, indices=subset)
-    loader = make_dataloader(ds, batch_size=32, shuffle=True, seed=seed, num_workers=workers, persistent_workers=False)
-    (m0, k0), t0 = _cpu_seconds(), time.perf_counter()
-    n = sum(len(b["scenario_id"]) for b in loader)
-    wall = time.perf_counter() - t0
-    m1, k1 = _cpu_seconds()
-    return n / wall, n / ((k1 - k0) if workers else (m1 - m0))
+    probe = EMPDataset(store)
+    subset = np.random.default_rng(seed).permutation(len(probe))[: batches * 32]
+    ds = EMPDataset(store, indices=subset)
+    loader = make_dataloader(
+        ds, batch_size=32, shuffle=True, seed=seed, num_workers=workers, persistent_workers=workers > 0
+    )
+    for _ in loader:  # warm-up epoch: workers start, stores open
+        pass
+    pids = [w.pid for w in loader._iterator._workers] if workers else []
+
+    def cpu() -> float:
+        return sum(_proc_cpu(p) for p in pids) if workers else time.process_time()
+
+    c0, t0 = cpu(), time.perf_counter()
+    it = iter(loader)
+    count = 0
+    for _ in range(len(loader)):
+        count += len(next(it)["scenario_id"])
+    wall, used = time.perf_counter() - t0, cpu() - c0
+    del it, loader
+    return count / wall, count / used
+
+
+def _proc_cpu(pid: int) -> float:
+    """CPU seconds (user + system) of a live process, from /proc (Linux)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def breakdown(store_path: Path, batches: int, seed: int = 0) -> dict[str, float]:
@@ -250,11 +275,15 @@ def main() -> None:
         # Interleaved rounds, median: the machine is shared and its load drifts during the run. "per
         # CPU-second" = scenarios per CPU second of the process(es) building batches, i.e. what one
         # worker process delivers when it has a core to itself; wall rates are what this machine did.
-        rates: dict[object, list[tuple[float, float]]] = {"torch.load": [], 0: [], 1: [], 2: []}
+        rates: dict[object, list[tuple[float, float]]] = {"torch.load": [], 0: [], 1: [], 2: [], "cold": []}
+        from emp_data.store import ScenarioStore
+
         for _ in range(args.rounds):
             rates["torch.load"].append(torch_load_rate(sample, work, min(512, args.copies)))
             for w in (0, 1, 2):
                 rates[w].append(loader_rate(many, w, args.batches))
+            # a dataset far larger than the chunk cache: every batch decodes its chunks again
+            rates["cold"].append(loader_rate(ScenarioStore(many, cache_bytes=4 << 20), 0, args.batches))
 
         def med(key: object) -> tuple[float, float]:
             arr = np.array(rates[key])
@@ -265,11 +294,12 @@ def main() -> None:
             f"  published core, torch.load per .pt file (no collate): {base_wall:6.0f} /s wall, "
             f"{base_cpu:6.0f} per CPU-second"
         )
-        for w in (0, 1, 2):
+        for w in (0, 1, 2, "cold"):
             wall, cpu = med(w)
-            who = "main process" if w == 0 else "worker"
+            label = "num_workers=0, 4 MB chunk cache" if w == "cold" else f"num_workers={w}"
+            who = "worker" if w in (1, 2) else "main process"
             print(
-                f"  make_dataloader num_workers={w}: {wall:6.0f} /s wall; {cpu:6.0f} per {who} CPU-second "
+                f"  make_dataloader {label}: {wall:6.0f} /s wall; {cpu:6.0f} per {who} CPU-second "
                 f"({cpu / base_cpu:4.2f} x torch.load's)"
             )
         parts = breakdown(many, args.batches)
