@@ -138,7 +138,7 @@ def load_lanes(path: str | Path, mapping: Mapping, projection: Projection | None
 
     if features:
         for key, prop in named.items():
-            if prop is not None and prop not in seen_props and not (key == "lane_id" and prop is None):
+            if prop is not None and prop not in seen_props:
                 have = ", ".join(sorted(seen_props)[:20]) or "none"
                 raise ConfigError(
                     f"{mapping.path}: [map] {key} = {prop!r}, but no feature in {p} has that property "
