@@ -57,9 +57,9 @@ def sims(tmp_path_factory, sumo_installed) -> dict[str, SimulationResult]:
         return shared_simulation(tmp_path_factory, name, network, minutes, seed, **kw)
 
     return {
-        # 1.5 recorded minutes cut into 1-minute logs: two logs
-        "grid": run("grid", "grid", 1.5, 3, warmup_s=30, log_minutes=1),
-        "grid_again": run("grid_again", "grid", 1.5, 3, warmup_s=30, log_minutes=1),
+        # 1.2 recorded minutes cut into 0.6-minute logs: two logs
+        "grid": run("grid", "grid", 1.2, 3, warmup_s=30, log_minutes=0.6),
+        "grid_again": run("grid_again", "grid", 1.2, 3, warmup_s=30, log_minutes=0.6),
         "grid_other_seed": run("grid_other", "grid", 0.5, 4, warmup_s=20),
         "grid_other_seed_xml": run("grid_other_xml", "grid", 0.5, 4, warmup_s=20, fcd_format="xml"),
         "ingolstadt": run("ingolstadt", "ingolstadt", 1.0, 1, warmup_s=30),
@@ -182,11 +182,11 @@ def test_outputs_exist_with_the_documented_columns(sims):
 def test_tracks_are_gap_free_runs_on_the_time_grid(sims):
     result = sims["grid"]
     t = tracks(result)
-    # 1.5 recorded minutes in 1-minute logs
+    # 1.2 recorded minutes in 0.6-minute logs
     assert result.logs == ["grid-s3-000", "grid-s3-001"]
     by_log = t.group_by("log").agg(lo=pl.col("t_ms").min(), hi=pl.col("t_ms").max()).sort("log")
-    assert by_log.get_column("lo").to_list() == [EPOCH_MS, EPOCH_MS + 60_000]
-    assert by_log.get_column("hi").to_list() == [EPOCH_MS + 59_900, EPOCH_MS + 89_900]
+    assert by_log.get_column("lo").to_list() == [EPOCH_MS, EPOCH_MS + 36_000]
+    assert by_log.get_column("hi").to_list() == [EPOCH_MS + 35_900, EPOCH_MS + 71_900]
     assert ((t.get_column("t_ms") - EPOCH_MS) % 100 == 0).all()  # 10 Hz grid
     # each object appears once per time, and its rows are consecutive steps: no gaps, no repeats
     assert t.select(pl.struct("log", "t_ms", "object_id").is_unique().all()).item()
@@ -306,7 +306,7 @@ def test_meta_counts_agree_with_the_tracks(sims):
     assert meta["objects"] == dict(objects.iter_rows()) == result.objects
     assert [log["log"] for log in meta["logs"]] == result.logs
     assert sum(log["rows"] for log in meta["logs"]) == t.height
-    assert meta["seed"] == 3 and meta["network"]["kind"] == "generated" and meta["minutes"] == 1.5
+    assert meta["seed"] == 3 and meta["network"]["kind"] == "generated" and meta["minutes"] == 1.2
     assert meta["sumo_version"].count(".") == 2
     # every trip drawn was routable: SUMO loaded and inserted every vehicle, dropped no person
     vehicles = sum(v for k, v in meta["trips"].items() if k != "ped")
