@@ -58,13 +58,17 @@ def _conversion(mapping: Mapping, name: str) -> str:
         return f"{spec.unit} -> ns" + (f" (format {spec.format})" if spec.format else "")
     if name in ("x", "y", "z", "length", "width"):
         return f"{spec.unit} -> m"
-    if name in ("lat", "lon"):
-        return "degrees -> local metres (projected)"
+    if name == "lat":
+        return "degrees -> y, local metres (projected)"
+    if name == "lon":
+        return "degrees -> x, local metres (projected)"
     if name == "heading":
         return f"{spec.unit}, {spec.convention} -> rad, 0 = east, counter-clockwise"
     if name in ("speed", "vx", "vy"):
         return f"{spec.unit} -> m/s"
     if name == "object_type":
+        if not spec.values:
+            return f"labels must be canonical type names; others -> {spec.default}"
         return f"value table ({len(spec.values)} labels), others -> {spec.default}"
     return "as string"
 
@@ -95,11 +99,11 @@ def check_mapping(
             conv = conv.join(
                 checked.select(ROW).with_columns(pl.Series("x_m", x), pl.Series("y_m", y)), on=ROW, how="left"
             )
-            result.notes.append(f"projection: {projection.crs}")
+            result.notes.append(f"projection (centred on the sample; the import centres on all rows): {projection.crs}")
         if "label" in conv.columns:
             codes = label_codes(conv["label"], tm.object_type, result.issues)
             conv = conv.with_columns(pl.Series("type", [ObjectType(int(c)).name.lower() for c in codes]))
-    canon = {"log_id": None, "track_id": "track", "timestamp": "t", "x": "x", "y": "y", "lat": "x_m", "lon": "y_m"}
+    canon = {"log_id": None, "track_id": "track", "timestamp": "t", "x": "x", "y": "y", "lat": "y_m", "lon": "x_m"}
     canon.update({k: k for k in ("heading", "speed", "vx", "vy", "length", "width")})
     canon["object_type"] = "type"
     for name, column in sources.items():

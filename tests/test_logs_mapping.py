@@ -152,3 +152,21 @@ def test_a_log_split_over_two_files_is_one_scene(tmp_path):
     for col in ("x", "y", "heading", "vx", "vy", "valid"):
         np.testing.assert_array_equal(a.states[col], b.states[col])
     np.testing.assert_array_equal(a.agents["track_id"], b.agents["track_id"])
+
+
+def test_check_shows_lat_as_north_and_lon_as_east_metres(tmp_path):
+    from adapters.logs_check import check_mapping
+
+    t = np.arange(20) * 100
+    lat, lon = 48.2 + t * 1e-7, 16.37 + t * 2e-7
+    pl.DataFrame({"t": 1_700_000_000_000 + t, "id": "a", "la": lat, "lo": lon}).write_parquet(tmp_path / "g.parquet")
+    (tmp_path / "g.toml").write_text(
+        '[tracks]\ntimestamp = { column = "t", unit = "ms" }\ntrack_id = "id"\nlat = "la"\nlon = "lo"\n'
+    )
+    result = check_mapping(str(tmp_path / "g.parquet"), tmp_path / "g.toml", rows=10)
+    rows = {r.field: r for r in result.rows}
+    proj = Projection.local(round(float(lat[:10].mean()), 5), round(float(lon[:10].mean()), 5))
+    x, y = proj.to_xy(lat[:3], lon[:3])
+    assert rows["lat"].converted == ", ".join(f"{v:.6g}" for v in y)
+    assert rows["lon"].converted == ", ".join(f"{v:.6g}" for v in x)
+    assert rows["heading"].conversion == "derived from motion"
