@@ -1,9 +1,10 @@
 """A torch Dataset of EMP inputs over a normalized scenario store, its collate and DataLoader.
 
-`EMPDataset.__getitems__` (what torch's DataLoader calls for a whole batch) reads the batch's scenes
-with one `store.scenes(indices)` call and builds their features in one vectorised pass
-(`features.batch_features`). The store is opened lazily in each process that reads it, so the dataset
-pickles into DataLoader workers (fork or spawn) as a path, never as open file handles.
+`EMPDataset.__getitems__` (what torch's DataLoader calls for a whole batch) reads just the columns the
+features use, one ranged read per column for the whole batch (`read_feature_columns`), and builds the
+features in one vectorised pass (`features.batch_features`). The store is opened lazily in each
+process that reads it, so the dataset pickles into DataLoader workers (fork or spawn) as a path, never
+as open file handles.
 """
 
 from __future__ import annotations
@@ -247,9 +248,9 @@ class EMPDataset(Dataset):
                 f"{store.path}: the store's frame is {attrs.get('frame')!r}; EMP features need a normalized "
                 "store (frame 'focal'): run `emp normalize` on it first"
             )
-        future = attrs.get("future_steps")
         self.history_steps = attrs.get("history_steps")
-        self.config = config or FeatureConfig(future_steps=future if future is not None else None)
+        # F from the store's window, so a test split stored without its future still gets F steps
+        self.config = config or FeatureConfig(future_steps=attrs.get("future_steps"))
         self.future_steps = self.config.future_steps
         self.indices = np.arange(len(store)) if indices is None else np.asarray(indices, dtype=np.int64)
         self._store = store
