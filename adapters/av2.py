@@ -57,6 +57,8 @@ def find_av2_inputs(src: Path, split: str = "") -> list[Item]:
 def convert_av2(item: Item) -> tuple[Scene, dict[str, int]]:
     """One AV2 scenario + its map -> Scene (InputError on bad input)."""
     map_path, split = item.args
+    if not Path(map_path).exists():  # the reason first, so the status table groups these together
+        raise InputError(f"missing map file {map_path}")
     map_data, stats = read_av2_map(Path(map_path))
     counters = {"dangling lane links": stats.dangling_links, "lanes": stats.lanes}
     scene = read_av2_scenario(Path(item.file), map_data, split=split, counters=counters)

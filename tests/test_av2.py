@@ -284,7 +284,7 @@ def bad_src(tmp_path, av2_sample_dir):
 
 
 EXPECTED_REASONS = {
-    "b1-missing-map": "map file not found",
+    "b1-missing-map": "missing map file",
     "b2-unreadable": "unreadable parquet",
     "b3-missing-column": "missing column 'heading'",
     "b4-no-focal": "no focal agent",
@@ -311,7 +311,7 @@ def test_strict_stops_at_the_first_problem_with_its_message(bad_src, tmp_path):
     with pytest.raises(InputError) as err:
         import_av2(src, tmp_path / "strict.zarr", strict=True, log=lambda m: None)
     msg = str(err.value)
-    assert "scene b1-missing-map" in msg and "map file not found" in msg  # b1 sorts first
+    assert "scene b1-missing-map: missing map file" in msg  # b1 sorts first
     assert not (tmp_path / "strict.zarr").exists()
 
 
