@@ -102,12 +102,20 @@ def generate(path: Path, n_scenes: int, seed: int = 0) -> None:
     print(f"  generated {n_scenes:,} scenes in {time.perf_counter() - t0:.0f} s", flush=True)
 
 
-def timed(fn, repeat: int = 3) -> tuple[float, object]:
+CPU: dict[str, float] = {}
+
+
+def timed(fn, repeat: int = 3, key: str | None = None) -> tuple[float, object]:
+    """Best wall time of `repeat` runs; the CPU time of that run goes to CPU[key]."""
     best, out = float("inf"), None
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
-        best = min(best, time.perf_counter() - t0)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        if wall < best:
+            best = wall
+            if key:
+                CPU[key] = cpu
     return best, out
 
 
@@ -130,13 +138,14 @@ def main() -> None:
     from emp_data.sql import StoreSQL
     from emp_data.stats import stats_document
 
-    t_stats, doc = timed(lambda: stats_document([ScenarioStore(path)]))
-    t_query, table = timed(lambda: StoreSQL(ScenarioStore(path)).arrow(QUERY))
+    t_stats, doc = timed(lambda: stats_document([ScenarioStore(path)]), key="stats")
+    t_query, table = timed(lambda: StoreSQL(ScenarioStore(path)).arrow(QUERY), key="query")
     st = ScenarioStore(path)
     db = StoreSQL(st)
-    t_query_warm, _ = timed(lambda: db.arrow(QUERY))
+    t_query_warm, _ = timed(lambda: db.arrow(QUERY), key="warm")
     t_polars, pl_out = timed(lambda: ScenarioStore(path).polars("agents", ["object_type"]).group_by(
-        "object_type").len().sort("object_type"))
+        "object_type").len().sort("object_type"), key="polars")
+    t_open, _ = timed(lambda: ScenarioStore(path), key="open")
     assert table.column("n").to_pylist() == pl_out["len"].to_list()
 
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
@@ -150,18 +159,20 @@ def main() -> None:
     print(f"stats document: scenes {s['scenes']['count']:,}, agents {s['agents']['count']:,}, "
           f"focal motion {json.dumps({k: s['focal_motion'][k] for k in ('stationary', 'straight', 'turning')})}")
     print()
-    print(f"{'measure':58s} {'seconds':>8s} {'target':>7s}")
+    print(f"{'measure':58s} {'wall s':>8s} {'CPU s':>7s} {'target':>7s}")
     rows = [
-        ("emp stats, in-process (open + views + all queries)", t_stats, "3.0"),
-        ("emp stats --json, CLI wall time (fresh process)", t_cli_stats, "3.0"),
-        ("GROUP BY object_type, in-process (open + views + query)", t_query, "0.5"),
-        ("GROUP BY object_type, warm connection", t_query_warm, "0.5"),
-        ("emp query ... --format csv, CLI wall time (fresh process)", t_cli_query, ""),
-        ("  of which CLI start-up alone (emp --version)", t_cli_start, ""),
-        ("baseline: polars group_by on store.polars('agents')", t_polars, ""),
+        ("emp stats, in-process (open + views + all queries)", t_stats, "stats", "3.0"),
+        ("emp stats --json, CLI wall time (fresh process)", t_cli_stats, "", "3.0"),
+        ("GROUP BY object_type, in-process (open + views + query)", t_query, "query", "0.5"),
+        ("GROUP BY object_type, warm connection", t_query_warm, "warm", "0.5"),
+        ("emp query ... --format csv, CLI wall time (fresh process)", t_cli_query, "", ""),
+        ("  of which CLI start-up alone (emp --version)", t_cli_start, "", ""),
+        ("opening the store alone (ScenarioStore(path))", t_open, "open", ""),
+        ("baseline: polars group_by on store.polars('agents')", t_polars, "polars", ""),
     ]
-    for name, sec, target in rows:
-        print(f"{name:58s} {sec:8.3f} {target:>7s}")
+    for name, sec, key, target in rows:
+        cpu = f"{CPU[key]:7.3f}" if key else f"{'':7s}"
+        print(f"{name:58s} {sec:8.3f} {cpu} {target:>7s}")
     print(f"\nquery / polars baseline: {t_query / t_polars:.2f}x; stats / query: {t_stats / t_query:.1f}x")
     print("best of 3 (CLI: best of 2); shared 2-core machine, numbers are noisy", file=sys.stderr)
 

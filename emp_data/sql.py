@@ -233,6 +233,12 @@ class StoreSQL:
         ):
             self._con.execute(setting)
 
+    def register(self, name: str, table: pa.Table) -> None:
+        """Add an in-memory Arrow table (e.g. columns already read for several queries)."""
+        if name in self.tables:
+            raise ValueError(f"{name!r} is a store view")
+        self._con.register(name, table)
+
     def _plan_columns(self, query: str) -> set[str] | None:
         """Column names the plan's Arrow scans touch (projections and pushed filters), or None
         when the plan cannot be had (then every column is read)."""

@@ -14,7 +14,9 @@ import math
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 
+from emp_data.errors import StoreError
 from emp_data.schema import LaneType, ObjectType, TrackCategory
 from emp_data.sql import StoreSQL, shards_of
 
@@ -51,12 +53,41 @@ def _named_counts(q, column: str, table: str, enum) -> dict[str, int]:
     return {_code_name(enum, code): n for code, n in rows}
 
 
-def _take(shard: Any, table: str, column: str, rows: np.ndarray) -> np.ndarray:
-    """Specific rows of one column (a few per scenario), without reading the whole column."""
-    take = getattr(shard, "take", None)
-    if take is not None:
-        return np.asarray(take(table, column, rows))
-    return np.asarray(shard._reader(f"{table}/{column}").take(np.asarray(rows, dtype=np.int64)))
+def _take(shard: Any, table: str, column: str, rows: np.ndarray, run_rows: int = 1 << 19) -> np.ndarray:
+    """Rows at arbitrary indices of one column, without reading the whole column at once: sorted rows
+    are read in contiguous blocks of at most `run_rows` (each block's chunks decoded once)."""
+    rows = np.asarray(rows, dtype=np.int64)
+    if len(rows) == 0:
+        return shard.column(table, column, 0, 0)
+    order = np.argsort(rows, kind="stable")
+    srt = rows[order]
+    block = srt // run_rows
+    cuts = np.flatnonzero(np.diff(block)) + 1
+    out = None
+    for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, len(srt)], strict=True):
+        a, b = int(srt[lo]), int(srt[hi - 1]) + 1
+        part = shard.column(table, column, a, b)[srt[lo:hi] - a]
+        if out is None:
+            out = np.empty(len(rows), dtype=part.dtype)
+        out[order[lo:hi]] = part
+    return out
+
+
+AGENT_COLUMNS = ("object_type", "category", "valid_steps", "path_length", "mean_speed", "max_speed")
+
+
+def agent_summary_table(store: Any) -> pa.Table:
+    """The agents' summary columns, each read from the store once, plus observed seconds."""
+    cols: dict[str, list[np.ndarray]] = {c: [] for c in (*AGENT_COLUMNS, "duration_s")}
+    for shard in shards_of(store):
+        for c in AGENT_COLUMNS:
+            cols[c].append(shard.column("agents", c))
+        hz = np.repeat(shard.scene_table["hz"].astype(np.float64), shard.scene_table["agent_count"])
+        if len(hz) != len(cols["valid_steps"][-1]):
+            raise StoreError(f"{shard.path}: scenes claim {len(hz):,} agents, the agents table has "
+                             f"{len(cols['valid_steps'][-1]):,} rows (run emp validate)")
+        cols["duration_s"].append(cols["valid_steps"][-1] / hz)
+    return pa.table({c: np.concatenate(v) for c, v in cols.items()})
 
 
 def focal_motion(store: Any) -> dict[str, Any]:
@@ -101,10 +132,7 @@ def store_stats(store: Any, label: str | None = None, db: StoreSQL | None = None
         "CREATE TEMP TABLE s AS SELECT scene_index, log_id, city, split, num_steps, hz, focal_agent, "
         "agent_count, lane_start, lane_count FROM scenes"
     )
-    db.sql(
-        "CREATE TEMP TABLE a AS SELECT a.object_type, a.category, a.valid_steps, a.path_length, a.mean_speed, "
-        "a.max_speed, a.valid_steps / s.hz::DOUBLE AS duration_s FROM agents a JOIN s USING (scene_index)"
-    )
+    db.register("a", agent_summary_table(store))
     attrs = store.attrs
     pl = "[" + ", ".join(str(p / 100) for p in PERCENTILES) + "]"
 
