@@ -94,11 +94,15 @@ def test_sql_cannot_read_or_write_files(store, tmp_path):
         f"ATTACH '{tmp_path / 'x.db'}'",
         "SET enable_external_access = true",
         "INSTALL httpfs",
+        "LOAD httpfs",
+        "SELECT * FROM glob('/etc/*')",
+        "SELECT * FROM read_text('/etc/hostname')",
+        f"EXPORT DATABASE '{tmp_path / 'dump'}'",
     ):
         with pytest.raises(InputError) as err:
             db.arrow(sql)
         assert "\n" not in str(err.value) and str(err.value).startswith("SQL error: ")
-    assert not target.exists() and not (tmp_path / "x.db").exists()
+    assert not target.exists() and not (tmp_path / "x.db").exists() and not (tmp_path / "dump").exists()
 
 
 def test_cli_formats_equal_polars_and_errors_are_one_line(store, tmp_path, capsys):
