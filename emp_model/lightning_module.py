@@ -79,6 +79,7 @@ class EMPModule(pl.LightningModule):
                 module.requires_grad_(False)
             for name in ENCODER_PARAMETERS:
                 getattr(self.model, name).requires_grad_(False)
+            self.train()  # modules start in training mode and Lightning does not call train() itself
         self.val_metrics = MetricAccumulator()
         self._train_sums = torch.zeros(len(LOSS_KEYS) + 1, dtype=torch.float64)
         self._val_sums = torch.zeros(len(LOSS_KEYS) + 1, dtype=torch.float64)
@@ -118,6 +119,8 @@ class EMPModule(pl.LightningModule):
 
     # --- training ---------------------------------------------------------------------------------------
     def on_train_epoch_start(self) -> None:
+        if self.freeze:  # whatever switched modes before (validation, a restore), frozen stays in eval
+            self.train(self.training)
         self._train_sums.zero_()
         self._train_done = False
 
