@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import click
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
@@ -53,7 +54,7 @@ def rate_text(done: float, seconds: float, unit: str) -> str:
 
 
 def fail(message: str, code: int = 1) -> None:
-    err_console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    err_console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     raise SystemExit(code)
 
 
@@ -87,14 +88,14 @@ def run_guarded(fn: Callable[[], object]) -> int:
     except EmpError as e:
         if state.debug:
             err_console.print(traceback.format_exc(), highlight=False, markup=False)
-        err_console.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True)
+        err_console.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
         return e.exit_code
     except Exception as e:  # a bug or an unexpected environment problem: still one line
         if state.debug:
             err_console.print(traceback.format_exc(), highlight=False, markup=False)
         else:
             err_console.print(
-                f"[bold red]error:[/] {type(e).__name__}: {e} (run with --debug for the traceback)",
+                f"[bold red]error:[/] {escape(f'{type(e).__name__}: {e}')} (run with --debug for the traceback)",
                 highlight=False,
                 soft_wrap=True,
             )

@@ -44,6 +44,7 @@ from emp_data.schema import (
 from emp_data.strings import decode_strings, encode_strings, strings_to_arrow
 
 PART_SCENES = 512  # scenes per part file: the unit of resume
+PART_STATES = 4_000_000  # ... or fewer scenes when they are long (fleet logs): parts stay ~100 MB
 
 
 def is_url(path: str | os.PathLike) -> bool:
@@ -101,6 +102,7 @@ class StoreWriter:
         self.parts_dir = self.partial / "parts"
         self._config_file = self.partial / "writer.json"
         self._pending: list[Scene] = []
+        self._pending_states = 0
         self._map_rows: dict[int, tuple[int, int, int, int]] = {}
         self._map_keepalive: list[MapData] = []
         self.base = {name: 0 for name in TABLES}
@@ -165,8 +167,15 @@ class StoreWriter:
         if self._closed:
             raise StoreError(f"{self.final}: writer already closed")
         self._pending.extend(scenes)
-        if len(self._pending) >= PART_SCENES:
+        self._pending_states += sum(len(s.states["valid"]) for s in scenes)
+        if len(self._pending) >= PART_SCENES or self._pending_states >= PART_STATES:
             self._flush()
+
+    def flush(self) -> None:
+        """Make everything appended so far durable now (a resume point), e.g. after each long log."""
+        if self._closed:
+            raise StoreError(f"{self.final}: writer already closed")
+        self._flush()
 
     def _flush(self) -> None:
         if not self._pending:
@@ -206,6 +215,7 @@ class StoreWriter:
         os.replace(tmp, target)
         self._parts += 1
         self._pending = []
+        self._pending_states = 0
 
     def commit(self) -> ScenarioStore:
         self._flush()
@@ -873,6 +883,16 @@ class ScenarioStore:
             else:
                 out[name] = self._reader(f"{table}/{name}").read_ranges(starts, counts)
         return out
+
+    def read_ranges(self, table: str, column: str, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+        """Rows [start, start + count) of one column for many ranges, concatenated; one pass over chunks.
+
+        The fast path for loaders that need only some columns of many scenes (strings: object array).
+        """
+        col = TABLES[table][column]
+        if col.is_string:
+            return self._read_string_ranges(f"{table}/{column}", np.asarray(starts), np.asarray(counts))
+        return self._reader(f"{table}/{column}").read_ranges(np.asarray(starts), np.asarray(counts))
 
     def _read_string_ranges(self, path: str, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
         """Strings of many row ranges: one offsets read and one contiguous byte block per range."""

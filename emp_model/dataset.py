@@ -19,7 +19,6 @@ from torch.utils.data import DataLoader, Dataset
 
 from emp_data.errors import ConfigError
 from emp_data.scene import MapData, Scene
-from emp_data.schema import TABLES
 from emp_model.features import (
     AGENT_COLUMNS,
     LANE_COLUMNS,
@@ -87,19 +86,11 @@ def _shard_of(store: Any, indices: np.ndarray) -> tuple[list[Any], np.ndarray, n
 def _range_reader(store: Any, batched: bool = True):
     """read(table, column, starts, counts) -> the concatenated rows of many ranges.
 
-    Uses the store's batched range reader when it has one (each chunk decoded once per batch), else
-    one public `store.column` call per range."""
-    reader = getattr(store, "_reader", None)
-    strings = getattr(store, "_read_string_ranges", None)
-    if batched and reader is not None and strings is not None and hasattr(reader("scenes/num_steps"), "read_ranges"):
-
-        def read(table: str, column: str, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
-            path = f"{table}/{column}"
-            if TABLES[table][column].is_string:
-                return strings(path, starts, counts)
-            return reader(path).read_ranges(starts, counts)
-
-        return read
+    Uses the store's public batched `read_ranges` when it has one (each chunk decoded once per batch),
+    else one public `store.column` call per range."""
+    read_ranges = getattr(store, "read_ranges", None)
+    if batched and read_ranges is not None:
+        return read_ranges
 
     def read_each(table: str, column: str, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
         parts = [store.column(table, column, int(a), int(a + n)) for a, n in zip(starts, counts, strict=True)]

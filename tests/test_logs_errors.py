@@ -95,10 +95,6 @@ def test_cli_prints_mapping_error_as_one_line(tmp_path):
     assert line.startswith(f"error: {mapping}: ") and "unknown unit 'minutes'; known: s, ms" in line
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="cli/console.py prints error messages as rich markup, so '[tracks.timestamp]' vanishes (lead to escape)",
-)
 def test_cli_error_line_keeps_the_toml_section_name(tmp_path):
     tracks, mapping = _write(tmp_path, _log(), mapping=GOOD.replace('unit = "ms"', 'unit = "minutes"'))
     res = CliRunner().invoke(app, ["import", "logs", "--tracks", tracks, "--mapping", str(mapping), "--out", "o"])
