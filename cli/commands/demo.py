@@ -114,8 +114,10 @@ def register(app: typer.Typer) -> None:
                  ["window", str(stores / f"{name}-logs"), "--out", str(stores / f"{name}-windows"), "--history",
                   "2", "--future", "3", "--stride", "2", "--focal", "moving", "--min-motion", "5",
                   "--max-focal-per-window", "3", *force])
-            step(f"{name}: filter as published (150 m, 5 m off-lane)",
-                 ["filter", str(stores / f"{name}-windows"), "--out", str(stores / f"{name}-filtered"), *force])
+            # 3 s futures cover at most ~50 m: a 60 m region keeps what matters at a third of the lanes
+            step(f"{name}: filter (60 m around the focal agent, 5 m off-lane as published)",
+                 ["filter", str(stores / f"{name}-windows"), "--out", str(stores / f"{name}-filtered"),
+                  "--radius", "60", "--lane-radius", "60", *force])
             step(f"{name}: normalize into the focal frame",
                  ["normalize", str(stores / f"{name}-filtered"), "--out", str(stores / f"{name}-normalized"),
                   *force])
@@ -143,15 +145,15 @@ def register(app: typer.Typer) -> None:
 
 def _summary(out: Path, run_dir: Path, report: dict, steps: list[Step], seconds: float) -> None:
     console.print(Rule("[bold]done"))
-    overall = report.get("overall", {})
-    model = overall.get("model", {})
-    baseline = overall.get("constant_velocity", {})
+    metrics = report.get("metrics", {})
+    model = metrics.get("model", {}).get("overall", {})
+    baseline = metrics.get("constant_velocity", {}).get("overall", {})
     t = Table(title=f"held-out city: {report.get('scenarios', '?')} scenarios never seen in training")
     t.add_column("metric")
     t.add_column("EMP-M", justify="right")
     t.add_column("constant velocity", justify="right")
     t.add_column("EMP-M vs CV", justify="right")
-    for key in ("minADE_1", "minFDE_1", "minADE_6", "minFDE_6", "MR_6", "brier_minFDE_6"):
+    for key in report.get("metric_names", []):
         m, b = model.get(key), baseline.get(key)
         if m is None or b is None:
             continue
