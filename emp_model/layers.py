@@ -172,6 +172,14 @@ def residual(base: Tensor, drop_path: DropPath, branch: Callable[..., Tensor], *
     return base.index_add(0, idx, out, alpha=scale)
 
 
+def max_over(x: Tensor, dim: int) -> Tensor:
+    """Max over a dimension. With autograd this is torch.max (the published call: the gradient goes to
+    one position per tie, and its backward is a cheap scatter); without, amax (no index output)."""
+    if torch.is_grad_enabled() and x.requires_grad:
+        return torch.max(x, dim=dim).values
+    return x.amax(dim=dim)
+
+
 class Attention(nn.Module):
     """Multi-head attention with nn.MultiheadAttention's parameters and maths (batch_first, no dropout,
     no bias_k/bias_v), computed with one fused projection and F.scaled_dot_product_attention."""
@@ -337,12 +345,12 @@ class LaneEncoder(nn.Module):
         f = self.first_conv(x.reshape(n_lanes * n_points, -1))  # [L*P, 256]
         c = f.shape[1]
         f = f.view(n_lanes, n_points, c)
-        g = f.amax(dim=1)  # [L, 256]
+        g = max_over(f, 1)  # [L, 256]
         # Linear(cat[g, f]) == Linear_f(f) + Linear_g(g): the global half is computed once per lane.
         lin = self.second_conv[0]
         h = F.linear(f, lin.weight[:, c:], lin.bias) + F.linear(g, lin.weight[:, :c]).unsqueeze(1)
         h = self.second_conv[1:](h.view(n_lanes * n_points, -1))
-        return h.view(n_lanes, n_points, -1).amax(dim=1)
+        return max_over(h.view(n_lanes, n_points, -1), 1)
 
     def _forward_inference(self, x: Tensor) -> Tensor:
         """Eval-mode BatchNorm is affine: fold it into the preceding layer, ReLU into the GEMM epilogue."""

@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass, fields
 import torch
 from torch import Tensor, nn
 
-from .layers import AttnMask, Block, LaneEncoder, MLPHead, PointwiseLinear
+from .layers import AttnMask, Block, LaneEncoder, MLPHead, PointwiseLinear, max_over
 
 DECODERS = ("mlp", "detr")
 
@@ -204,7 +204,7 @@ class EMP(nn.Module):
         mask = self._key_mask(pad, z.dtype)
         for blk in self.h_embed:
             z = blk(z, mask)
-        return z.amax(dim=1)
+        return max_over(z, 1)
 
     def _key_mask(self, key_padding_mask: Tensor, dtype: torch.dtype) -> AttnMask | None:
         """AttnMask.from_key_padding; in export mode always materialised (no data-dependent `any()`
