@@ -158,6 +158,7 @@ def read_av1_csv(path: Path, *, split: str = "", min_speed: float = MIN_SPEED) -
         heading=heading,
         velocity=vel,
         valid=valid,
+        motion_valid=ok,
         timestamps_ns=steps,
         hz=AV1_HZ,
         city=city,

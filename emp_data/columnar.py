@@ -11,7 +11,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from emp_data.scene import Columns, MapData, Scene, empty_columns
-from emp_data.schema import TABLES
+from emp_data.schema import OPTIONAL_DEFAULTS, TABLES
 
 # (table, start column) -> the table its rows point into
 REFERENCES: dict[tuple[str, str], str] = {
@@ -102,7 +102,8 @@ def concat_columns(parts: list[Columns], table: str) -> Columns:
         return empty_columns(table)
     out: Columns = {}
     for name, col in TABLES[table].items():
-        arrays = [p[name] for p in parts]
+        stand_in = OPTIONAL_DEFAULTS.get((table, name))
+        arrays = [p[name] if name in p or stand_in is None else p[stand_in] for p in parts]
         if col.is_string:
             out[name] = np.concatenate([np.asarray(a, dtype=object) for a in arrays])
         else:

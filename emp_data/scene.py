@@ -208,11 +208,13 @@ class Scene:
         hz: float,
         length: np.ndarray | None = None,
         width: np.ndarray | None = None,
+        motion_valid: np.ndarray | None = None,
         **scene_fields,
     ) -> Scene:
         """Build a scene from dense [A, T] arrays, keeping each agent's first..last valid step run.
 
         Agents with no valid step are kept (step_count 0) so that nothing is dropped silently.
+        `motion_valid` [A, T] marks steps whose heading and velocity could not be derived (False).
         """
         valid = np.asarray(valid, dtype=bool)
         n_agents, n_steps = valid.shape
@@ -233,6 +235,7 @@ class Scene:
             "vx": np.where(v, take(velocity[..., 0], np.float32), 0.0).astype(np.float32),
             "vy": np.where(v, take(velocity[..., 1], np.float32), 0.0).astype(np.float32),
             "valid": v,
+            "motion_valid": v if motion_valid is None else v & take(motion_valid, bool),
         }
         nan = np.full(n_agents, np.nan, dtype=np.float32)
         agents: Columns = {

@@ -16,7 +16,7 @@ import numpy as np
 from emp_data.errors import StoreError
 
 SCHEMA_NAME = "emp-scenario"
-SCHEMA_VERSION = "1.0"
+SCHEMA_VERSION = "1.1"
 SCHEMA_MAJOR = 1
 
 # Root attributes every store carries (the writer refuses to create a store without them).
@@ -120,6 +120,10 @@ def _cols(*cols: Column) -> dict[str, Column]:
     return {c.name: c for c in cols}
 
 
+# Columns a producer may leave out of its in-memory tables, with the column whose values stand in.
+# (Added in 1.1; a transform that does not know a column keeps the default meaning.)
+OPTIONAL_DEFAULTS: dict[tuple[str, str], str] = {("states", "motion_valid"): "valid"}
+
 # Table name -> columns. Order is the on-disk and Arrow order.
 TABLES: dict[str, dict[str, Column]] = {
     "scenes": _cols(
@@ -166,6 +170,11 @@ TABLES: dict[str, dict[str, Column]] = {
         Column("vx", "float32", "m/s"),
         Column("vy", "float32", "m/s"),
         Column("valid", "bool", doc="False: the step is missing; its other columns are 0"),
+        Column(
+            "motion_valid",
+            "bool",
+            doc="heading and velocity are measured or derived; False where they could not be derived (then 0)",
+        ),
     ),
     "lanes": _cols(
         Column("lane_id", "str", doc="source lane id"),

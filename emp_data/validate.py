@@ -238,6 +238,7 @@ def _check_agents(store, c: _Collector, s, rows, scene) -> None:
         c.check("states.heading in [-pi, pi]", v & (np.abs(st["heading"]) > math.pi + 1e-5), state)
         speed = np.hypot(st["vx"].astype(np.float64), st["vy"].astype(np.float64))
         c.check(f"states speed below {SPEED_BOUND:.0f} m/s", v & (speed > SPEED_BOUND), state)
+        c.check("states.motion_valid only where valid", st["motion_valid"] & ~v, state)
         c.check(
             "states are zero where not valid",
             ~v & ((st["x"] != 0) | (st["y"] != 0) | (st["heading"] != 0) | (st["vx"] != 0) | (st["vy"] != 0)),
