@@ -76,19 +76,32 @@ def synthetic_batch(copies: int, agents: int, lanes: int, h: int, f: int):
     }
 
 
-def timed(fn, iters: int, warmup: int) -> list[float]:
+def timed(fn, iters: int, warmup: int) -> tuple[list[float], list[float]]:
+    """Wall-clock seconds and process CPU seconds per thread of each call."""
+    import torch
+
+    threads = torch.get_num_threads()
     for _ in range(warmup):
         fn()
-    out = []
+    wall, cpu = [], []
     for _ in range(iters):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         fn()
-        out.append(time.perf_counter() - t0)
-    return out
+        wall.append(time.perf_counter() - t0)
+        cpu.append((time.process_time() - c0) / threads)
+    return wall, cpu
 
 
-def summary(ts: list[float]) -> dict:
-    return {"median": statistics.median(ts), "min": min(ts), "max": max(ts), "n": len(ts)}
+def summary(times: tuple[list[float], list[float]]) -> dict:
+    wall, cpu = times
+    return {
+        "median": statistics.median(wall),
+        "min": min(wall),
+        "max": max(wall),
+        "n": len(wall),
+        "cpu_median": statistics.median(cpu),
+        "cpu_min": min(cpu),
+    }
 
 
 def matmul_rate(dtype_name: str) -> float:
@@ -97,8 +110,8 @@ def matmul_rate(dtype_name: str) -> float:
     dtype = getattr(torch, dtype_name)
     a = torch.randn(4096, 4096).to(dtype)
     b = torch.randn(4096, 4096).to(dtype)
-    ts = timed(lambda: a @ b, 3, 1)
-    return 2 * 4096**3 / min(ts) / 1e9
+    wall, cpu = timed(lambda: a @ b, 3, 1)
+    return 2 * 4096**3 / min(wall) / 1e9, 2 * 4096**3 / min(cpu) / 1e9
 
 
 def measure(decoder: str, batch: dict, h: int, f: int, args: argparse.Namespace) -> dict:
@@ -145,6 +158,10 @@ def measure(decoder: str, batch: dict, h: int, f: int, args: argparse.Namespace)
         loss.backward()
     r["train_gflop"] = fc.get_total_flops() / 1e9
     r["train_step"] = summary(timed(step, args.iters, args.warmup))
+    if not args.no_bf16:
+        bf = EMP(EMPConfig(**{**cfg.to_dict(), "autocast_bf16": True})).train()
+        bf.load_state_dict(model.state_dict())
+        r["bf16_train_step"] = summary(timed(lambda bf=bf, o=build_optimizer(bf): step(bf, o), args.iters, 1))
 
     if args.ref_iters:
         ref = reference_from(model).eval()
@@ -171,6 +188,7 @@ def child(args: argparse.Namespace) -> None:
         "keep_freed_memory": kept,
         "threads": torch.get_num_threads(),
         "load_start": os.getloadavg()[0],
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default"),
     }
     batch = None if args.synthetic else real_sample_batch(args.batch)
     res["data"] = "real AV2 sample" if batch is not None else "synthetic (emp_model.testing.random_batch)"
@@ -197,47 +215,58 @@ def child(args: argparse.Namespace) -> None:
 
 
 def fmt_s(d: dict) -> str:
-    return f"{d['median']:.3f} s (min {d['min']:.3f}, max {d['max']:.3f}, n={d['n']})"
+    return f"{d['median']:.3f} s (min {d['min']:.3f}, max {d['max']:.3f}, n={d['n']}; CPU/thread {d['cpu_median']:.3f})"
 
 
 def report(res: dict) -> None:
     print(
         f"\n== {res['config']}: THP={res['thp']} keep_freed_memory={res['keep_freed_memory']} "
-        f"threads={res['threads']}  load avg {res['load_start']:.1f} -> {res['load_end']:.1f}"
+        f"threads={res['threads']} OMP_WAIT_POLICY={res['omp_wait_policy']}  "
+        f"load avg {res['load_start']:.1f} -> {res['load_end']:.1f}"
     )
     s = res["shape"]
     print(f"   data: {res['data']}, B={s['B']} A={s['A']} L={s['L']} H={s['H']} F={s['F']}")
     mm = res["matmul_gflops"]
-    print(f"   4096^3 matmul: {mm['fp32']:.0f} GFLOP/s fp32, {mm['bf16']:.0f} GFLOP/s bf16")
+    print(
+        f"   4096^3 matmul: {mm['fp32'][0]:.0f} GFLOP/s fp32, {mm['bf16'][0]:.0f} GFLOP/s bf16 (wall); "
+        f"{mm['fp32'][1]:.0f} / {mm['bf16'][1]:.0f} by CPU time per thread"
+    )
+    peak = mm["fp32"][0]
     for name in ("EMP-M", "EMP-D"):
         if name not in res:
             continue
         r = res[name]
         fwd, tr = r["forward"], r["train_step"]
+        gf, tg = r["forward_gflop"], r["train_gflop"]
         print(f"   {name} ({r['params']:,} params)")
-        rate = r["forward_gflop"] / fwd["median"]
         print(
-            f"     forward      {fmt_s(fwd)}   {r['forward_gflop']:.1f} GFLOP -> {rate:.0f} GFLOP/s "
-            f"({rate / mm['fp32']:.0%} of matmul; best run {r['forward_gflop'] / fwd['min']:.0f} GFLOP/s)"
+            f"     forward       {fmt_s(fwd)}\n"
+            f"                   {gf:.1f} GFLOP -> {gf / fwd['median']:.0f} GFLOP/s median "
+            f"({gf / fwd['median'] / peak:.0%} of the fp32 matmul rate), {gf / fwd['min']:.0f} best run, "
+            f"{gf / fwd['cpu_median']:.0f} by CPU time"
         )
         share = r["agent_encoder"]["median"] / fwd["median"]
-        print(f"     agent encoder {fmt_s(r['agent_encoder'])}  ({share:.0%} of the forward)")
-        trate = r["train_gflop"] / tr["median"]
-        print(f"     train step   {fmt_s(tr)}   fwd+bwd {r['train_gflop']:.1f} GFLOP -> {trate:.0f} GFLOP/s")
+        print(f"     agent encoder {fmt_s(r['agent_encoder'])} ({share:.0%} of the forward)")
+        print(
+            f"     train step    {fmt_s(tr)}\n"
+            f"                   fwd+bwd {tg:.1f} GFLOP -> {tg / tr['median']:.0f} GFLOP/s median, "
+            f"{tg / tr['cpu_median']:.0f} by CPU time"
+        )
         if "ref_forward" in r:
             rf, rt = r["ref_forward"], r["ref_train_step"]
             print(
-                f"     reference    forward {fmt_s(rf)} -> {rf['median'] / fwd['median']:.2f}x ; "
-                f"train step {fmt_s(rt)} -> {rt['median'] / tr['median']:.2f}x"
+                f"     reference     forward {fmt_s(rf)} = {rf['median'] / fwd['median']:.2f}x\n"
+                f"                   train step {fmt_s(rt)} = {rt['median'] / tr['median']:.2f}x"
             )
         if "bf16_forward" in r:
-            d = r["bf16_max_abs_diff_m"]
+            d, b16 = r["bf16_max_abs_diff_m"], r["bf16_forward"]
             print(
-                f"     bf16 autocast forward {fmt_s(r['bf16_forward'])} -> "
-                f"{fwd['median'] / r['bf16_forward']['median']:.2f}x; max |diff| y_hat {d['y_hat']:.3g} m "
-                f"(|y_hat| <= {r['y_hat_abs_max_m']:.1f} m), y_hat_others {d['y_hat_others']:.3g} m, "
-                f"pi {d['pi']:.3g}"
+                f"     bf16 autocast forward {fmt_s(b16)} = {fwd['median'] / b16['median']:.2f}x faster\n"
+                f"                   max |bf16 - fp32|: y_hat {d['y_hat']:.3g} m (|y_hat| up to "
+                f"{r['y_hat_abs_max_m']:.1f} m), y_hat_others {d['y_hat_others']:.3g} m, pi {d['pi']:.3g}"
             )
+            bt = r["bf16_train_step"]
+            print(f"     bf16 autocast train step {fmt_s(bt)} = {tr['median'] / bt['median']:.2f}x faster")
 
 
 def main() -> None:
@@ -256,6 +285,12 @@ def main() -> None:
     p.add_argument("--future", type=int, default=60)
     p.add_argument("--no-bf16", action="store_true")
     p.add_argument("--json", type=Path, help="also write the raw results here")
+    p.add_argument(
+        "--passive",
+        action="store_true",
+        help="OMP_WAIT_POLICY=PASSIVE: idle threads sleep, so CPU time per thread approximates the wall time "
+        "of an unloaded machine (useful when the machine is shared)",
+    )
     p.add_argument("--child", choices=sorted(CONFIGS), help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.child:
@@ -267,6 +302,8 @@ def main() -> None:
             raise SystemExit(f"unknown --configs entry {name!r}; choose from {', '.join(CONFIGS)}")
         env = {k: v for k, v in os.environ.items() if k != "THP_MEM_ALLOC_ENABLE"}
         env.update(CONFIGS[name][0])
+        if args.passive:
+            env["OMP_WAIT_POLICY"] = "PASSIVE"
         env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
         argv = [a for a in sys.argv[1:]]
         cmd = [sys.executable, __file__, "--child", name, *argv]
