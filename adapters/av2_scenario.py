@@ -9,6 +9,7 @@ i of the store is track i of av2's loader. Object type and category come from ea
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,7 @@ import pyarrow.parquet as pq
 from emp_data.errors import InputError
 from emp_data.scene import MapData, Scene
 from emp_data.schema import ObjectType
+from emp_data.validate import COORD_BOUND
 
 AV2_HZ = 10.0
 AV2_OBS_STEPS = 50  # av2's AV2_SCENARIO_OBS_TIMESTEPS: steps 0..49 are observed
@@ -60,7 +62,15 @@ def _arrow_columns(table: pa.Table, names: list[str], path: Path) -> dict[str, p
     missing = [n for n in names if n not in present]
     if missing:
         raise InputError(f"{path}: missing column {missing[0]!r}")
+    for n in _NUMERIC:
+        if n in names and not (pa.types.is_floating(table.schema.field(n).type)
+                               or pa.types.is_integer(table.schema.field(n).type)):
+            # a text column would only fail later deep inside numpy/arrow with an unhelpful message
+            raise InputError(f"{path}: column {n!r} is {table.schema.field(n).type}, expected numbers")
     return {n: table.column(n).combine_chunks() for n in names}
+
+
+_NUMERIC = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
 
 
 def read_av2_scenario(
@@ -144,6 +154,22 @@ def read_av2_scenario(
         raise InputError(
             f"{path}: row {row} (track {track_ids[track_of_row[row]]}, timestep {int(step[row])}): "
             f"NaN or infinite position/heading/velocity ({int((~finite).sum())} such rows)"
+        )
+
+    # Values the schema cannot hold would give a store that fails `emp validate`: refuse the scenario.
+    far = (np.abs(x) > COORD_BOUND) | (np.abs(y) > COORD_BOUND)
+    if far.any():
+        row = int(np.flatnonzero(far)[0])
+        raise InputError(
+            f"{path}: row {row} (track {track_ids[track_of_row[row]]}, timestep {int(step[row])}): "
+            f"position ({x[row]:.6g}, {y[row]:.6g}) beyond +-{COORD_BOUND:.0e} m ({int(far.sum())} such rows)"
+        )
+    wild = np.abs(heading) > math.pi + 1e-5
+    if wild.any():
+        row = int(np.flatnonzero(wild)[0])
+        raise InputError(
+            f"{path}: row {row} (track {track_ids[track_of_row[row]]}, timestep {int(step[row])}): "
+            f"heading {heading[row]:.6g} outside [-pi, pi] ({int(wild.sum())} such rows; degrees stored as radians?)"
         )
 
     # Per-track type and category from the track's first row (as av2 does); a track must not change type.
