@@ -93,12 +93,14 @@ def read_av2_map(path: Path) -> tuple[MapData, MapStats]:
         raise InputError(f"{path}: unreadable map JSON ({err})") from err
     try:
         return _build_map(raw)
-    except (KeyError, TypeError, ValueError) as err:
+    except (KeyError, TypeError, ValueError, AttributeError) as err:
         raise InputError(f"{path}: malformed map JSON ({type(err).__name__}: {err})") from err
 
 
 def _build_map(raw: dict) -> tuple[MapData, MapStats]:
-    segs = list(raw.get("lane_segments", {}).values())
+    if "lane_segments" not in raw:  # not an empty map: a different file, or a broken export
+        raise ValueError("no 'lane_segments' key")
+    segs = list(raw["lane_segments"].values())
     n = len(segs)
     lane_ids = [str(s["id"]) for s in segs]
     index_of = {lid: i for i, lid in enumerate(lane_ids)}
