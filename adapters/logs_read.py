@@ -339,6 +339,13 @@ def _row_checks(mapping: Mapping) -> list[tuple[str, pl.Expr, str, str]]:
             bad = pl.col(col).is_null() | ~pl.col(col).is_finite() | (pl.col(col).abs() > bound)
             msg = f"column {spec.column!r}: NaN or absurd coordinate (|{col}| > max_abs_coordinate {bound:g})"
             checks.append((col, bad, msg, "bad coordinates"))
+    if tm.heading is not None and tm.heading.unit == "rad":
+        # no radian heading (even an unwrapped compass one) goes past 2.5 pi: such values are degrees
+        lim = 2.5 * math.pi + 1e-6
+        bad = pl.col("heading").is_finite() & (pl.col("heading").abs() > lim)
+        msg = (f"column {tm.heading.column!r}: heading beyond +-2.5 pi rad, implausible for radians "
+               '(degrees? set unit = "deg")')
+        checks.append(("heading", bad, msg, "implausible heading"))
     return checks
 
 
