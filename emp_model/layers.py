@@ -14,6 +14,9 @@ agree to 1e-5), but is written for speed on CPU:
 - `LaneEncoder` is the PointNet-style encoder with 1x1 convolutions written as Linear layers over
   (lanes x points) rows: the same maths and BatchNorm statistics, no [B, C, P] transposes, and the
   concat of the global feature is done as a split matmul (global part once per lane, not per point).
+- Inference (no autograd, fp32 on CPU) uses oneDNN's fused linear kernels: bias, GELU, ReLU and the
+  residual add happen in the GEMM epilogue, eval-mode BatchNorm is folded into the layer before it.
+  `fused_kernels(False)` turns them off (tests compare both paths with the reference).
 """
 
 from __future__ import annotations
@@ -169,7 +172,7 @@ def residual(base: Tensor, drop_path: DropPath, branch: Callable[..., Tensor], *
     if idx.numel() == 0:
         return base
     out = branch(*[_select(a, idx) for a in inputs])
-    return base.index_add(0, idx, out, alpha=scale)
+    return base.index_add(0, idx, out.to(base.dtype), alpha=scale)
 
 
 def max_over(x: Tensor, dim: int) -> Tensor:

@@ -346,14 +346,19 @@ def test_deviation_options_change_what_they_say():
 
 def test_bf16_autocast_option_stays_close_to_fp32():
     b = random_batch(4, 6, 8, 12, 9, seed=13)
-    fp32 = EMP(small_cfg("mlp")).eval()
-    bf16 = EMP(small_cfg("mlp", autocast_bf16=True)).eval()
+    fp32 = EMP(small_cfg("mlp", drop_path=0.5)).eval()
+    bf16 = EMP(small_cfg("mlp", autocast_bf16=True, drop_path=0.5)).eval()
     bf16.load_state_dict(fp32.state_dict())
     with torch.inference_mode():
         a, o = fp32(b), bf16(b)
     assert o["y_hat"].dtype == torch.float32
     scale = a["y_hat"].abs().max().item()
     assert (a["y_hat"] - o["y_hat"]).abs().max().item() < 0.05 * scale + 1e-3
+    bf16.train()  # and it trains: drop path, BatchNorm statistics and the loss under autocast
+    loss = emp_loss(bf16(b), b)["loss"]
+    loss.backward()
+    assert torch.isfinite(loss)
+    assert all(p.grad is None or torch.isfinite(p.grad).all() for p in bf16.parameters())
 
 
 # --- loss -------------------------------------------------------------------------------------------
