@@ -25,6 +25,7 @@ are written by the toolkit (`write_parquet`), never by SQL.
 from __future__ import annotations
 
 import json
+import os
 import re
 from collections.abc import Iterator
 from typing import Any
@@ -32,8 +33,9 @@ from typing import Any
 import duckdb
 import numpy as np
 import pyarrow as pa
+from numcodecs import blosc
 
-from emp_data.errors import InputError
+from emp_data.errors import InputError, StoreError
 from emp_data.schema import CHUNK_ELEMENTS, CHUNKS_PER_SHARD, TABLES
 
 REFERENCES = {
@@ -78,6 +80,143 @@ def shards_of(store: Any) -> list[Any]:
     return list(getattr(store, "shards", [store]))
 
 
+class ShardScan:
+    """Sequential reads of one local zarr v3 array in the sharded layout StoreWriter writes (inner
+    codecs: bytes, optionally blosc; index at the end): one read per shard file and no chunk cache,
+    about twice as fast as chunk-by-chunk reads for scans. `open` gives None for any other layout
+    (a remote store, another writer) and callers fall back to `store.column`."""
+
+    _MISSING = np.iinfo(np.uint64).max
+
+    def __init__(self, path: str, meta: dict) -> None:
+        self.path = path
+        self.length = int(meta["shape"][0])
+        self.dtype = np.dtype(meta["data_type"]).newbyteorder("<")
+        conf = meta["codecs"][0]["configuration"]
+        self.shard = int(meta["chunk_grid"]["configuration"]["chunk_shape"][0])
+        self.chunk = int(conf["chunk_shape"][0])
+        self.per_shard = self.shard // self.chunk
+        self.compressed = len(conf["codecs"]) == 2
+        self.fill = meta.get("fill_value", 0) or 0
+        sep = meta.get("chunk_key_encoding", {}).get("configuration", {}).get("separator", "/")
+        self._prefix = os.path.join(path, "c") + ("/" if sep == "/" else ".")
+
+    @classmethod
+    def open(cls, store: Any, table: str, column: str) -> ShardScan | None:
+        root = str(getattr(store, "path", ""))
+        if "://" in root or not root:
+            return None
+        path = os.path.join(root, table, column)
+        try:
+            with open(os.path.join(path, "zarr.json"), encoding="utf-8") as f:
+                meta = json.load(f)
+            codecs = meta["codecs"]
+            conf = codecs[0]["configuration"]
+            inner = [c["name"] for c in conf["codecs"]]
+            ok = (
+                len(codecs) == 1 and codecs[0]["name"] == "sharding_indexed"
+                and conf.get("index_location", "end") == "end"
+                and inner in (["bytes"], ["bytes", "blosc"])
+                and conf["codecs"][0].get("configuration", {}).get("endian", "little") == "little"
+                and [c["name"] for c in conf.get("index_codecs", [])] == ["bytes", "crc32c"]
+                and len(meta["shape"]) == 1
+            )
+        except (OSError, ValueError, KeyError, TypeError, IndexError):
+            return None
+        return cls(path, meta) if ok else None
+
+    def _shard_chunks(self, s: int, wanted: np.ndarray | None = None) -> dict[int, np.ndarray]:
+        """Decoded chunks (index within the shard -> values) of shard `s`, all or only `wanted`."""
+        try:
+            with open(self._prefix + str(s), "rb") as f:
+                buf = f.read()
+        except FileNotFoundError:
+            buf = b""
+        n_index = self.per_shard * 16 + 4
+        if len(buf) < n_index:
+            if buf:
+                raise StoreError(f"{self._prefix}{s}: shard file is truncated")
+            index = [(self._MISSING, 0)] * self.per_shard
+        else:
+            index = np.frombuffer(buf, "<u8", count=2 * self.per_shard, offset=len(buf) - n_index)
+            index = index.reshape(self.per_shard, 2).tolist()
+        view = memoryview(buf)
+        out = {}
+        for k in range(self.per_shard) if wanted is None else wanted.tolist():
+            off, nbytes = index[k]
+            if off == self._MISSING:
+                out[k] = np.full(self.chunk, self.fill, dtype=self.dtype)
+                continue
+            if off + nbytes > len(buf):
+                raise StoreError(f"{self._prefix}{s}: chunk {k} lies outside the shard file")
+            raw = blosc.decompress(view[off : off + nbytes]) if self.compressed else view[off : off + nbytes]
+            out[k] = np.frombuffer(raw, dtype=self.dtype)
+        return out
+
+    def read(self, start: int = 0, stop: int | None = None) -> np.ndarray:
+        stop = self.length if stop is None else stop
+        if not 0 <= start <= stop <= self.length:
+            raise StoreError(f"{self.path}: rows {start}:{stop} outside the array of {self.length} rows")
+        out = np.empty(stop - start, dtype=self.dtype)
+        for s in range(start // self.shard, (stop - 1) // self.shard + 1 if stop > start else 0):
+            base = s * self.shard
+            k0 = max(start - base, 0) // self.chunk
+            k1 = (min(stop - base, self.shard) - 1) // self.chunk
+            for k, values in self._shard_chunks(s, np.arange(k0, k1 + 1)).items():
+                lo = base + k * self.chunk
+                a, b = max(lo, start), min(lo + self.chunk, stop)
+                out[a - start : b - start] = values[a - lo : b - lo]
+        return out
+
+    def take(self, rows: np.ndarray) -> np.ndarray:
+        """Values at arbitrary rows; only the chunks holding them are decoded."""
+        rows = np.asarray(rows, dtype=np.int64)
+        out = np.empty(len(rows), dtype=self.dtype)
+        if len(rows) == 0:
+            return out
+        if rows.min() < 0 or rows.max() >= self.length:
+            raise StoreError(f"{self.path}: row index outside the array of {self.length} rows")
+        order = np.argsort(rows, kind="stable")
+        srt = rows[order]
+        shard_of = srt // self.shard
+        cuts = np.flatnonzero(np.diff(shard_of)) + 1
+        for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, len(srt)], strict=True):
+            s = int(shard_of[lo])
+            local = srt[lo:hi] - s * self.shard
+            k = local // self.chunk
+            chunks = self._shard_chunks(s, np.unique(k))
+            vals = np.empty(hi - lo, dtype=self.dtype)
+            for kk, values in chunks.items():
+                sel = k == kk
+                vals[sel] = values[local[sel] - kk * self.chunk]
+            out[order[lo:hi]] = vals
+        return out
+
+
+def read_column(shard: Any, table: str, column: str, start: int | None = None, stop: int | None = None) -> np.ndarray:
+    """A numeric column (or a row range of it) of one store: a shard scan where the layout allows."""
+    scan = ShardScan.open(shard, table, column)
+    if scan is None:
+        return shard.column(table, column, start, stop)
+    return scan.read(0 if start is None else start, stop)
+
+
+def take_column(shard: Any, table: str, column: str, rows: np.ndarray) -> np.ndarray:
+    scan = ShardScan.open(shard, table, column)
+    if scan is not None:
+        return scan.take(rows)
+    rows = np.asarray(rows, dtype=np.int64)
+    out = np.empty(len(rows), dtype=np.dtype(TABLES[table][column].dtype))
+    order = np.argsort(rows, kind="stable")
+    srt = rows[order]
+    block = srt // (1 << 19)  # contiguous blocks: each chunk decoded once, memory bounded
+    cuts = np.flatnonzero(np.diff(block)) + 1
+    for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, len(srt)], strict=True):
+        a, b = int(srt[lo]), int(srt[hi - 1]) + 1
+        out[order[lo:hi]] = shard.column(table, column, a, b)[srt[lo:hi] - a]
+    return out
+
+
 class _Owners:
     """Row -> owning row lookups for one shard (agent of a state, scene of an agent, ...), loaded
     lazily and kept: they are small next to the tables they index."""
@@ -89,7 +228,7 @@ class _Owners:
     def _col(self, table: str, col: str) -> np.ndarray:
         key = f"{table}.{col}"
         if key not in self._cache:
-            self._cache[key] = np.asarray(self.shard.column(table, col), dtype=np.int64)
+            self._cache[key] = np.asarray(read_column(self.shard, table, col), dtype=np.int64)
         return self._cache[key]
 
     def owner(self, starts: np.ndarray, rows: np.ndarray) -> np.ndarray:
@@ -157,7 +296,7 @@ class LazyTable:
                 if TABLES[self.table][name].is_string:
                     arrays.append(shard.arrow_column(self.table, name, start, stop))
                     continue
-                a = shard.column(self.table, name, start, stop)
+                a = read_column(shard, self.table, name, start, stop)
                 target = REFERENCES.get((self.table, name))
                 if target and base[target]:
                     a = a.astype(np.int64) + base[target]

@@ -18,7 +18,7 @@ import pyarrow as pa
 
 from emp_data.errors import StoreError
 from emp_data.schema import LaneType, ObjectType, TrackCategory
-from emp_data.sql import StoreSQL, shards_of
+from emp_data.sql import StoreSQL, read_column, shards_of, take_column
 
 STATS_FORMAT = "emp-stats"
 STATS_VERSION = 1
@@ -53,26 +53,6 @@ def _named_counts(q, column: str, table: str, enum) -> dict[str, int]:
     return {_code_name(enum, code): n for code, n in rows}
 
 
-def _take(shard: Any, table: str, column: str, rows: np.ndarray, run_rows: int = 1 << 19) -> np.ndarray:
-    """Rows at arbitrary indices of one column, without reading the whole column at once: sorted rows
-    are read in contiguous blocks of at most `run_rows` (each block's chunks decoded once)."""
-    rows = np.asarray(rows, dtype=np.int64)
-    if len(rows) == 0:
-        return shard.column(table, column, 0, 0)
-    order = np.argsort(rows, kind="stable")
-    srt = rows[order]
-    block = srt // run_rows
-    cuts = np.flatnonzero(np.diff(block)) + 1
-    out = None
-    for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, len(srt)], strict=True):
-        a, b = int(srt[lo]), int(srt[hi - 1]) + 1
-        part = shard.column(table, column, a, b)[srt[lo:hi] - a]
-        if out is None:
-            out = np.empty(len(rows), dtype=part.dtype)
-        out[order[lo:hi]] = part
-    return out
-
-
 AGENT_COLUMNS = ("object_type", "category", "valid_steps", "path_length", "mean_speed", "max_speed")
 
 
@@ -81,7 +61,7 @@ def agent_summary_table(store: Any) -> pa.Table:
     cols: dict[str, list[np.ndarray]] = {c: [] for c in (*AGENT_COLUMNS, "duration_s")}
     for shard in shards_of(store):
         for c in AGENT_COLUMNS:
-            cols[c].append(shard.column("agents", c))
+            cols[c].append(read_column(shard, "agents", c))
         hz = np.repeat(shard.scene_table["hz"].astype(np.float64), shard.scene_table["agent_count"])
         if len(hz) != len(cols["valid_steps"][-1]):
             raise StoreError(f"{shard.path}: scenes claim {len(hz):,} agents, the agents table has "
@@ -101,14 +81,14 @@ def focal_motion(store: Any) -> dict[str, Any]:
         if len(has) == 0:
             continue
         agent_rows = s["agent_start"][has].astype(np.int64) + s["focal_agent"][has].astype(np.int64)
-        start = _take(shard, "agents", "state_start", agent_rows).astype(np.int64)
-        count = _take(shard, "agents", "step_count", agent_rows).astype(np.int64)
+        start = take_column(shard, "agents", "state_start", agent_rows).astype(np.int64)
+        count = take_column(shard, "agents", "step_count", agent_rows).astype(np.int64)
         ok = count > 0
         first, last = start[ok], start[ok] + count[ok] - 1
         rows = np.concatenate([first, last])
-        x = _take(shard, "states", "x", rows)
-        y = _take(shard, "states", "y", rows)
-        h = _take(shard, "states", "heading", rows).astype(np.float64)
+        x = take_column(shard, "states", "x", rows)
+        y = take_column(shard, "states", "y", rows)
+        h = take_column(shard, "states", "heading", rows).astype(np.float64)
         n = len(first)
         moved = np.hypot(x[n:] - x[:n], y[n:] - y[:n])
         turn = np.abs(np.angle(np.exp(1j * (h[n:] - h[:n]))))

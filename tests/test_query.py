@@ -153,3 +153,49 @@ def test_a_dataset_of_two_shards_reads_as_one(store, tmp_path):
         "AND a.agent_index < s.agent_start + s.agent_count WHERE a.scene_index = s.scene_index"
     ).fetchone()
     assert agents_ok == n_agents
+
+
+def test_shard_scan_reads_and_takes_exactly_what_the_store_reader_gives(store):
+    from emp_data.schema import TABLES
+    from emp_data.sql import ShardScan, read_column, take_column
+
+    rng = np.random.default_rng(0)
+    checked = 0
+    for table, cols in TABLES.items():
+        n = store.num_rows(table)
+        for name, col in cols.items():
+            if col.is_string:
+                continue
+            scan = ShardScan.open(store, table, name)
+            assert scan is not None, f"{table}/{name}: the writer's layout should be scannable"
+            full = store.column(table, name)
+            nan = full.dtype.kind == "f"  # lengths / widths are NaN where the source has none
+            assert np.array_equal(scan.read(), full, equal_nan=nan) and scan.read().dtype == full.dtype
+            if n:
+                a, b = sorted(rng.integers(0, n + 1, 2))
+                assert np.array_equal(read_column(store, table, name, int(a), int(b)), full[a:b], equal_nan=nan)
+                rows = rng.integers(0, n, 50)
+                assert np.array_equal(take_column(store, table, name, rows), full[rows], equal_nan=nan)
+            checked += 1
+    assert checked > 30
+
+    class Remote:  # any store the scanner cannot read directly falls back to store.column
+        path = "s3://bucket/store"
+
+    assert ShardScan.open(Remote(), "agents", "valid_steps") is None
+
+
+def test_shard_scan_across_several_shards(tmp_path):
+    from emp_data.sql import ShardScan
+
+    with StoreWriter(tmp_path / "big", store_attrs()) as w:  # > 16,384 agents: two agents shards
+        w.append([make_scene(i, n_agents=90, n_steps=4, n_lanes=1) for i in range(185)])
+    big = open_store(tmp_path / "big")
+    scan = ShardScan.open(big, "agents", "valid_steps")
+    assert scan.length > scan.shard
+    full = big.column("agents", "valid_steps")
+    assert np.array_equal(scan.read(), full)
+    a, b = scan.shard - 7, scan.shard + 200
+    assert b < len(full) and np.array_equal(scan.read(a, b), full[a:b])
+    rows = np.random.default_rng(1).integers(0, len(full), 2000)
+    assert np.array_equal(scan.take(rows), full[rows])
