@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -156,8 +157,6 @@ def _not_a_vector_map(path: Path) -> None:
 def _av1_dangling(path: Path) -> None:
     text = path.read_text()
     # every successor points at a lane the map does not hold
-    import re
-
     path.write_text(re.sub(r'k="successor" v="\d+"', 'k="successor" v="999999"', text))
 
 
@@ -268,7 +267,7 @@ CASES = [
          av2(av2_map(lambda d: {k: v for k, v in d.items() if k != "lane_segments"})), "reported",
          "malformed map JSON (ValueError: no 'lane_segments' key)"),
     Case("av2-map-dangling-only", "av2", "every lane link points at a missing lane",
-         av2(av2_map(_dangling)), "imports", "dangling"),
+         av2(av2_map(_dangling)), "imports", "counted: dangling lane links"),
     Case("av2-no-focal", "av2", "focal_track_id not among the tracks",
          av2(av2_table(lambda t: with_column(t, "focal_track_id", ["999999"] * t.num_rows))),
          "reported", "no focal agent"),
@@ -288,7 +287,7 @@ CASES = [
          av2(av2_table(lambda t: _scale(t, "heading", 180 / math.pi))), "reported",
          "outside [-pi, pi]"),
     Case("av2-unicode-long-ids", "av2", "unicode, 300+ character track ids",
-         av2(av2_table(_long_unicode_ids)), "imports", "Ünïcødé-轨迹-🚗-"),
+         av2(av2_table(_long_unicode_ids)), "imports", "id:Ünïcødé-轨迹-🚗-"),
     # --- AV1 ---------------------------------------------------------------------------------------------
     Case("av1-map-not-vector-map", "av1", "XML that is an OSM file, not an AV1 vector map",
          av1(bad_map=_not_a_vector_map), "error", "line 2: bad <node>"),
@@ -299,11 +298,12 @@ CASES = [
          av1(bad_map=lambda p: p.write_text(p.read_text()[: len(p.read_text()) // 2])), "error",
          "not well-formed XML"),
     Case("av1-map-dangling-only", "av1", "every successor id names a missing lane", av1(bad_map=_av1_dangling),
-         "imports", "dangling"),
-    Case("av1-csv-empty", "av1", "0-byte sequence CSV", av1(lambda p: p.write_text("")), "reported", "empty"),
-    Case("av1-csv-bom", "av1", "UTF-8 BOM before the header", av1(_csv_bom), "imports", "bom"),
+         "imports", "counted: dangling lane links 12"),
+    Case("av1-csv-empty", "av1", "0-byte sequence CSV", av1(lambda p: p.write_text("")), "reported",
+         "unreadable CSV (Empty CSV file)"),
+    Case("av1-csv-bom", "av1", "UTF-8 BOM before the header", av1(_csv_bom), "imports", "id:bad"),
     Case("av1-csv-semicolons", "av1", "';' as the delimiter", av1(_csv_text(lambda s: s.replace(",", ";"))),
-         "reported", "missing column"),
+         "reported", "missing column 'TIMESTAMP' (header is TIMESTAMP;TRACK_ID;"),
     Case("av1-csv-bad-number", "av1", "X value that is not a number",
          av1(_csv_text(lambda s: s.replace("\n315969629.119700,aaaa-agent,AGENT,",
                                            "\n315969629.119700,aaaa-agent,AGENT,abc", 1))), "reported",
@@ -314,14 +314,15 @@ CASES = [
     Case("logs-mapping-wrong-type", "logs", "mapping TOML with a string where a number belongs",
          logs(mapping=MAPPING + '[resample]\nhz = "10"\n'), "error", "[resample] hz must be"),
     Case("logs-mapping-not-toml", "logs", "mapping file that is not TOML", logs(mapping="[tracks\nx ="),
-         "error", "m.toml"),
+         "error", "m.toml: not valid TOML (Expected ']' at the end of a table declaration"),
     # --- fleet logs: track files -------------------------------------------------------------------------
-    Case("logs-empty-file", "logs", "0-byte CSV", logs(writer=_write_bytes(b"", "log.csv")), "error", "log.csv"),
+    Case("logs-empty-file", "logs", "0-byte CSV", logs(writer=_write_bytes(b"", "log.csv")), "error",
+         "log.csv: cannot read as csv (empty CSV)"),
     Case("logs-truncated-parquet", "logs", "parquet cut in half", logs(writer=_truncated_parquet), "error",
-         "log.parquet"),
+         "log.parquet: cannot read as parquet (parquet: File out of specification"),
     Case("logs-semicolon-csv", "logs", "';' as the delimiter", logs(writer=_semicolons), "error",
          "column 'trip' (mapped to [tracks] log_id) is not in the file; its columns: trip;t;obj;px;py;h"),
-    Case("logs-bom-csv", "logs", "UTF-8 BOM before the header", logs(writer=_bom), "imports", "A"),
+    Case("logs-bom-csv", "logs", "UTF-8 BOM before the header", logs(writer=_bom), "imports", "id:A0"),
     Case("logs-string-x", "logs", "x column holding text", logs(lambda df: df.with_columns(
         pl.when(pl.col("obj") == "B0").then(pl.lit("east")).otherwise(pl.col("px").cast(pl.String)).alias("px"))),
          "reported", "column 'px': NaN or absurd coordinate (|x| > max_abs_coordinate 1e+07) (row 60 and 29 more"),
@@ -332,18 +333,21 @@ CASES = [
     Case("logs-huge-coordinate", "logs", "x of 1e12 in log B", logs(lambda df: _in_log_b(df, pl.lit(1e12), "px")),
          "reported", "column 'px': NaN or absurd coordinate (|x| > max_abs_coordinate 1e+07) (row 67)"),
     Case("logs-timestamps-backwards", "logs", "rows in reverse time order",
-         logs(lambda df: df.reverse()), "imports", "A"),
+         logs(lambda df: df.reverse()), "imports", "rows out of time order (sorted) 116"),
     Case("logs-duplicate-track-time", "logs", "each (track, time) row twice",
-         logs(lambda df: pl.concat([df, df])), "imports", "A"),
-    Case("logs-heading-degrees-as-rad", "logs", "heading in degrees, mapping says rad",
-         logs(lambda df: df.with_columns(pl.col("h") * 57.29577951308232 + 120.0), mapping=HEADING_RAD),
-         "error", "heading"),
+         logs(lambda df: pl.concat([df, df])), "imports",
+         "duplicate timestamps dropped (first row kept) 120"),
+    Case("logs-heading-degrees-as-rad", "logs", "heading of log B in degrees, mapping says rad",
+         logs(lambda df: df.with_columns(pl.when(pl.col("trip") == "B").then(pl.col("h") * 57.29577951308232 + 120.0)
+                                         .otherwise(pl.col("h")).alias("h")), mapping=HEADING_RAD),
+         "reported", "column 'h': heading beyond +-2.5 pi rad, implausible for radians"),
     Case("logs-geojson-polygon", "logs", "GeoJSON lanes as Polygons", logs(lanes=_geojson(POLYGON)), "error",
-         "Polygon"),
+         "lanes.geojson feature 0: geometry is Polygon, expected a LineString lane centre line"),
     Case("logs-geojson-not-json", "logs", "lanes file that is not JSON", logs(lanes="{ nope"), "error",
-         "lanes.geojson"),
+         "lanes.geojson: not valid JSON"),
     Case("logs-unicode-long-ids", "logs", "unicode, 500+ character track and log ids",
-         logs(lambda df: df.with_columns(pl.col("obj") + LONG_ID, pl.col("trip") + "-ログ")), "imports", LONG_ID),
+         logs(lambda df: df.with_columns(pl.col("obj") + LONG_ID, pl.col("trip") + "-ログ")), "imports",
+         "id:" + LONG_ID),
 ]
 
 
@@ -384,6 +388,8 @@ def test_bad_input(case: Case, tmp_path, capsys, request):
         assert any(case.expect in r for r in rows), rows
         return
     assert case.outcome == "imports"
-    assert len(store) >= 1
-    text = stdout + stderr + "\n".join(rows) + "\n".join(sorted(_all_ids(store)))
-    assert case.expect.lower() in text.lower(), text[-2000:]
+    assert rows == [], "an odd but valid input must import whole"
+    if case.expect.startswith("id:"):  # the odd ids are stored as given
+        assert any(case.expect[3:] in i for i in _all_ids(store)), sorted(_all_ids(store))[:5]
+    else:  # what was odd is counted in the summary
+        assert case.expect in stdout, stdout

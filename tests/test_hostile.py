@@ -18,7 +18,7 @@ import pytest
 import torch
 import zarr
 from conftest import make_scene, store_attrs
-from train_fixtures import TINY, normalized_store
+from train_fixtures import normalized_store
 
 from cli.app import app
 from cli.console import run_guarded
@@ -76,11 +76,10 @@ def test_load_model_refuses_a_pickle_that_would_create_a_file(evil_checkpoint):
 def test_cli_eval_finetune_export_refuse_the_hostile_checkpoint(evil_checkpoint, tmp_path, capsys):
     path, marker = evil_checkpoint
     data = normalized_store(tmp_path / "data", 4)
-    sets = [a for k, v in TINY.items() for a in ("--set", f"{k}={v}")]
     for args in (
         ["eval", "--checkpoint", path, "--dataset", data],
         ["finetune", "--from", path, "--dataset", data, "--out", tmp_path / "ft", "--accelerator", "cpu",
-         "--no-progress", *sets[:0]],
+         "--no-progress"],
         ["export", "--checkpoint", path, "--out", tmp_path / "m.onnx"],
     ):
         code, _, err = run_cli(args, capsys)
