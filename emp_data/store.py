@@ -19,6 +19,7 @@ import hashlib
 import json
 import os
 import shutil
+import weakref
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -104,7 +105,6 @@ class StoreWriter:
         self._pending: list[Scene] = []
         self._pending_states = 0
         self._map_rows: dict[int, tuple[int, int, int, int]] = {}
-        self._map_keepalive: list[MapData] = []
         self.base = {name: 0 for name in TABLES}
         self._parts = 0
         self._closed = False
@@ -194,8 +194,13 @@ class StoreWriter:
                              f"{self.base['scenes']} scenes already written are kept for --resume") from err
 
     def _write_part(self) -> None:
+        known = set(self._map_rows)
         parts = flatten_scenes(self._pending, self.base, self._map_rows)
-        self._map_keepalive.extend(s.map for s in self._pending)
+        for s in self._pending:
+            # a map's rows are remembered only while the map object lives: its id can then not be reused
+            if id(s.map) not in known:
+                known.add(id(s.map))
+                weakref.finalize(s.map, self._map_rows.pop, id(s.map), None)
         arrays: dict[str, np.ndarray] = {}
         for table, cols_list in parts.items():
             cols = concat_columns(cols_list, table)
@@ -617,10 +622,13 @@ class ChunkReader:
             return out
         if rows.min() < 0 or rows.max() >= self.length:
             raise StoreError(f"{self.dir}: row index outside the array of {self.length} rows")
-        chunks = rows // self.chunk
-        for k in np.unique(chunks):
-            sel = chunks == k
-            out[sel] = self._chunk(int(k))[rows[sel] - k * self.chunk]
+        order = np.argsort(rows, kind="stable")
+        sorted_rows = rows[order]
+        chunks = sorted_rows // self.chunk
+        bounds = np.flatnonzero(np.diff(chunks)) + 1
+        for lo, hi in zip(np.r_[0, bounds].tolist(), np.r_[bounds, len(rows)].tolist(), strict=True):
+            k = int(chunks[lo])
+            out[order[lo:hi]] = self._chunk(k)[sorted_rows[lo:hi] - k * self.chunk]
         return out
 
 
