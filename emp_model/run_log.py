@@ -20,7 +20,10 @@ from rich.console import Console
 METRICS_CSV = "metrics.csv"
 STEPS_CSV = "steps.csv"
 SAMPLES_DIR = "samples"
-STEP_FIELDS = ["epoch", "global_step", "loss", "reg_loss", "cls_loss", "others_reg_loss", "lr", "scenarios"]
+STEP_FIELDS = ["epoch", "global_step", "loss", "reg_loss", "cls_loss", "others_reg_loss", "lr", "scenarios",
+               "seconds", "cpu_seconds"]
+# wall and CPU time of the step (CPU time of this process, all threads: less sensitive to a busy machine)
+TIMING_FIELDS = ("seconds", "cpu_seconds", "train_seconds", "scenarios_per_s")  # differ between identical runs
 
 
 def truncate_from_epoch(path: Path, epoch: int) -> None:
@@ -65,10 +68,12 @@ class RunLog(pl.Callback):
         self._samples: list[str] = []
         self._metric_fields: list[str] | None = None
         self._lr = float("nan")
+        self._t_last = self._cpu_last = 0.0
 
     # --- throughput -------------------------------------------------------------------------------------
     def on_train_epoch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        self._t0 = time.perf_counter()
+        self._t0 = self._t_last = time.perf_counter()
+        self._cpu_last = time.process_time()
         self._scenes = 0
         # the lr this epoch trains with (Lightning steps an epoch scheduler right after the last batch)
         self._lr = float(trainer.optimizers[0].param_groups[0]["lr"])
@@ -79,7 +84,11 @@ class RunLog(pl.Callback):
         b = int(batch["x"].shape[0])
         self._scenes += b
         world = trainer.world_size
-        rate = self._scenes * world / max(time.perf_counter() - self._t0, 1e-9)
+        now = time.perf_counter()
+        seconds, self._t_last = now - self._t_last, now  # the whole step: data, forward, backward, update
+        cpu = time.process_time()
+        cpu_seconds, self._cpu_last = cpu - self._cpu_last, cpu
+        rate = self._scenes * world / max(now - self._t0, 1e-9)
         pl_module.log("scen/s", rate, prog_bar=True, logger=False, on_step=True, on_epoch=False, batch_size=b)
         losses = {k: outputs[k].detach() for k in ("loss", "reg_loss", "cls_loss", "others_reg_loss")}
         if world > 1:  # the mean over ranks: what the global batch's loss would be, up to per-rank means
@@ -91,6 +100,8 @@ class RunLog(pl.Callback):
                 global_step=str(trainer.global_step),
                 lr=repr(self._lr),
                 scenarios=str(b * world),
+                seconds=f"{seconds:.6f}",
+                cpu_seconds=f"{cpu_seconds:.6f}",
             )
             self._steps.append(row)
         if self.log_samples:
@@ -104,7 +115,11 @@ class RunLog(pl.Callback):
         if self.log_samples:
             d = self.run_dir / SAMPLES_DIR
             d.mkdir(parents=True, exist_ok=True)
-            with (d / f"rank{trainer.global_rank}.csv").open("a") as f:
+            path = d / f"rank{trainer.global_rank}.csv"
+            new = not path.exists()
+            with path.open("a") as f:
+                if new:
+                    f.write("epoch,global_step,indices\n")
                 f.writelines(self._samples)
             self._samples = []
         if not trainer.is_global_zero:

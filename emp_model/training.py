@@ -24,14 +24,20 @@ import json
 import math
 import os
 import shutil
+import sys
+import warnings
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
-import tomllib
 from rich.console import Console
 
 from emp_data.errors import ConfigError, InputError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # Python 3.10
+    import tomli as tomllib
 
 CONFIG_TOML = "config.toml"
 LINEAGE_JSON = "lineage.json"
@@ -466,7 +472,7 @@ def fit(config: TrainConfig, *, resume: bool = False, overwrite: bool = False,
     from emp_model.datamodule import EMPDataModule
     from emp_model.features import FeatureConfig
     from emp_model.lightning_module import EMPModule
-    from emp_model.run_log import METRICS_CSV, STEPS_CSV, LastCheckpoint, RunLog, truncate_from_epoch
+    from emp_model.run_log import METRICS_CSV, SAMPLES_DIR, STEPS_CSV, LastCheckpoint, RunLog, truncate_from_epoch
 
     config.validate()
     console = console or Console()
@@ -535,8 +541,9 @@ def fit(config: TrainConfig, *, resume: bool = False, overwrite: bool = False,
         (run / CONFIG_TOML).write_text(to_toml(config), encoding="utf-8")
         (run / LINEAGE_JSON).write_text(json.dumps(lineage, indent=2, sort_keys=True) + "\n", encoding="utf-8")
         start_epoch = _checkpoint_epoch(ckpt_path) + 1 if ckpt_path else 0
-        for name in (METRICS_CSV, STEPS_CSV):  # drop the rows of epochs this run redoes
-            truncate_from_epoch(run / name, start_epoch)
+        # drop the rows of the epochs this run redoes (written before a kill, after the last checkpoint)
+        for path in [run / METRICS_CSV, run / STEPS_CSV, *sorted((run / SAMPLES_DIR).glob("rank*.csv"))]:
+            truncate_from_epoch(path, start_epoch)
         for note in notes:
             say(note, highlight=False)
         kind = "EMP-M" if config.decoder == "mlp" else "EMP-D"
@@ -580,7 +587,10 @@ def fit(config: TrainConfig, *, resume: bool = False, overwrite: bool = False,
         check_val_every_n_epoch=config.val_every_n_epochs, log_every_n_steps=config.log_every_n_steps,
         use_distributed_sampler=False, sync_batchnorm=bool(config.sync_batchnorm and world > 1 and on_gpu),
     )
-    trainer.fit(module, datamodule=data, ckpt_path=str(ckpt_path) if ckpt_path else None, weights_only=True)
+    with warnings.catch_warnings():
+        if config.freeze:  # frozen encoders are in eval mode on purpose
+            warnings.filterwarnings("ignore", message=r".*module\(s\) in eval mode.*")
+        trainer.fit(module, datamodule=data, ckpt_path=str(ckpt_path) if ckpt_path else None, weights_only=True)
 
     last = ckpt_dir / "last.ckpt"
     best = Path(best_cb.best_model_path) if best_cb.best_model_path else None

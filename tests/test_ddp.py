@@ -30,11 +30,8 @@ N_TRAIN, N_VAL, GLOBAL_BATCH = 16, 7, 8
 
 def samples(run: Path, rank: int) -> dict[int, list[int]]:
     """global step -> dataset rows that rank trained on."""
-    out = {}
-    for line in (run / "samples" / f"rank{rank}.csv").read_text().splitlines():
-        _epoch, step, idx = line.split(",")
-        out[int(step)] = [int(i) for i in idx.split()]
-    return out
+    return {int(r["global_step"]): [int(i) for i in r["indices"].split()]
+            for r in read_csv(run / "samples" / f"rank{rank}.csv")}
 
 
 @pytest.mark.slow

@@ -23,12 +23,11 @@ from emp_model.checkpoint import check_plain, emp_section, load_model, read_chec
 from emp_model.dataset import make_dataloader
 from emp_model.metrics import MetricAccumulator
 from emp_model.model import EMP, EMPConfig
-from emp_model.run_log import read_csv
+from emp_model.run_log import TIMING_FIELDS, read_csv
 from emp_model.training import TrainConfig, load_toml, resolve_config, to_toml, train
 
 REPO = Path(__file__).resolve().parents[1]
 runner = CliRunner()
-TIMING = {"train_seconds", "scenarios_per_s"}
 
 
 @pytest.fixture(scope="module")
@@ -59,8 +58,13 @@ def assert_same_weights(a: Path, b: Path) -> None:
         assert torch.equal(wa[k], wb[k]), k
 
 
+def untimed(path: Path) -> list[dict[str, str]]:
+    """The rows of a run's CSV without the wall-time columns (which differ between identical runs)."""
+    return [{k: v for k, v in r.items() if k not in TIMING_FIELDS} for r in read_csv(path)]
+
+
 def metric_rows(run: Path) -> list[dict[str, str]]:
-    return [{k: v for k, v in r.items() if k not in TIMING} for r in read_csv(run / "metrics.csv")]
+    return untimed(run / "metrics.csv")
 
 
 # --- a CLI run and what it leaves in RUN_DIR -----------------------------------------------------------------
@@ -144,7 +148,7 @@ def test_one_epoch_then_resume_to_two_equals_two_epochs(stores, tmp_path) -> Non
     # tolerance: none. On CPU with deterministic algorithms the resumed run is bit-identical.
     assert_same_weights(full.last, tmp_path / "part" / "checkpoints" / "last.ckpt")
     assert metric_rows(full.run_dir) == metric_rows(tmp_path / "part")
-    assert read_csv(full.run_dir / "steps.csv") == read_csv(tmp_path / "part" / "steps.csv")
+    assert untimed(full.run_dir / "steps.csv") == untimed(tmp_path / "part" / "steps.csv")
     lr = [float(r["lr"]) for r in read_csv(full.run_dir / "metrics.csv")]
     assert lr == [pytest.approx(5e-4), pytest.approx(1e-3)]
 
@@ -182,7 +186,7 @@ def test_a_run_killed_mid_epoch_resumes_from_last_ckpt_to_the_uninterrupted_resu
     ref = train(TrainConfig.from_dict({**opts, "dataset": str(train_path), "out": str(tmp_path / "ref")}))
     assert_same_weights(ref.last, resumed.last)
     assert metric_rows(ref.run_dir) == metric_rows(run)  # no duplicate or missing epoch rows
-    assert read_csv(ref.run_dir / "steps.csv") == read_csv(run / "steps.csv")
+    assert untimed(ref.run_dir / "steps.csv") == untimed(run / "steps.csv")
 
 
 def test_resume_refuses_changed_settings_and_a_run_dir_is_not_reused_silently(stores, tmp_path) -> None:
