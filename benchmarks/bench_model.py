@@ -119,7 +119,6 @@ def measure(decoder: str, batch: dict, h: int, f: int, args: argparse.Namespace)
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
-    from emp_model.layers import fused_kernels
     from emp_model.loss import emp_loss
     from emp_model.model import EMP, EMPConfig
     from emp_model.optim import build_optimizer
@@ -130,10 +129,13 @@ def measure(decoder: str, batch: dict, h: int, f: int, args: argparse.Namespace)
     r: dict = {"params": model.num_parameters()}
 
     model.eval()
+    # With autograd on (and so without the fused kernels, which the counter would not see): the
+    # counter's module hooks need autograd tensors. Same matmuls as the inference forward.
+    with FlopCounterMode(display=False) as fc:
+        model(batch)
+    r["forward_gflop"] = fc.get_total_flops() / 1e9
     with torch.inference_mode():
-        with fused_kernels(False), FlopCounterMode(display=False) as fc:  # counts aten matmuls
-            out32 = model(batch)
-        r["forward_gflop"] = fc.get_total_flops() / 1e9
+        out32 = model(batch)
         r["forward"] = summary(timed(lambda: model(batch), args.iters, args.warmup))
         r["agent_encoder"] = summary(timed(lambda: model.encode_agents(batch), args.iters, 1))
         if not args.no_bf16:
@@ -261,12 +263,12 @@ def report(res: dict) -> None:
         if "bf16_forward" in r:
             d, b16 = r["bf16_max_abs_diff_m"], r["bf16_forward"]
             print(
-                f"     bf16 autocast forward {fmt_s(b16)} = {fwd['median'] / b16['median']:.2f}x faster\n"
+                f"     bf16 autocast forward {fmt_s(b16)} -> speed-up {fwd['median'] / b16['median']:.2f}x\n"
                 f"                   max |bf16 - fp32|: y_hat {d['y_hat']:.3g} m (|y_hat| up to "
                 f"{r['y_hat_abs_max_m']:.1f} m), y_hat_others {d['y_hat_others']:.3g} m, pi {d['pi']:.3g}"
             )
             bt = r["bf16_train_step"]
-            print(f"     bf16 autocast train step {fmt_s(bt)} = {tr['median'] / bt['median']:.2f}x faster")
+            print(f"     bf16 autocast train step {fmt_s(bt)} -> speed-up {tr['median'] / bt['median']:.2f}x")
 
 
 def main() -> None:
