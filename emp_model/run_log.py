@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import lightning.pytorch as pl
-from lightning.pytorch.callbacks import Checkpoint
+from lightning.pytorch.callbacks import Checkpoint, RichProgressBar
 from rich.console import Console
 
 METRICS_CSV = "metrics.csv"
@@ -182,7 +182,8 @@ class RunLog(pl.Callback):
             if key in row and row[key] == row[key]:
                 parts.append(f"{label} {row[key]:.3f}")
         parts += [f"lr {row['lr']:.2e}", f"{row['scenarios_per_s']:.1f} scen/s", f"{row['train_seconds']:.1f} s"]
-        console = self.console or getattr(trainer.progress_bar_callback, "_console", None) or Console()
+        # through the live progress bar's console when there is one, so the line does not break the bar
+        console = getattr(trainer.progress_bar_callback, "_console", None) or self.console or Console()
         console.print(" | ".join(parts), highlight=False, soft_wrap=True)
 
 
@@ -200,3 +201,12 @@ class LastCheckpoint(Checkpoint):
 
     def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         trainer.save_checkpoint(self.path, weights_only=False)  # every rank calls it; rank 0 writes
+
+
+class EpochProgressBar(RichProgressBar):
+    """Lightning's rich bar (step loss and scenarios/s in its metrics), epochs counted from 1 as in the
+    one-line summaries ("epoch 3/60") instead of Lightning's 0-based "Epoch 2/59"."""
+
+    def _get_train_description(self, current_epoch: int) -> str:
+        total = self.trainer.max_epochs
+        return f"epoch {current_epoch + 1}/{total}" if total and total > 0 else f"epoch {current_epoch + 1}"

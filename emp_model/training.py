@@ -467,12 +467,20 @@ def fit(config: TrainConfig, *, resume: bool = False, overwrite: bool = False,
     """Train (or fine-tune, when config.init_from is set) as `config` says; see the module doc."""
     import lightning.pytorch as pl
     import torch
-    from lightning.pytorch.callbacks import ModelCheckpoint, RichProgressBar
+    from lightning.pytorch.callbacks import ModelCheckpoint
 
     from emp_model.datamodule import EMPDataModule
     from emp_model.features import FeatureConfig
     from emp_model.lightning_module import EMPModule
-    from emp_model.run_log import METRICS_CSV, SAMPLES_DIR, STEPS_CSV, LastCheckpoint, RunLog, truncate_from_epoch
+    from emp_model.run_log import (
+        METRICS_CSV,
+        SAMPLES_DIR,
+        STEPS_CSV,
+        EpochProgressBar,
+        LastCheckpoint,
+        RunLog,
+        truncate_from_epoch,
+    )
 
     config.validate()
     console = console or Console()
@@ -569,7 +577,7 @@ def fit(config: TrainConfig, *, resume: bool = False, overwrite: bool = False,
     callbacks: list[Any] = [RunLog(run, log_samples=config.log_samples, epochs=config.epochs, console=console),
                             best_cb, LastCheckpoint(ckpt_dir / "last.ckpt")]
     if config.progress:
-        callbacks.append(RichProgressBar(leave=False))
+        callbacks.append(EpochProgressBar(leave=False))
     logger: Any = False
     if importlib.util.find_spec("tensorboard") is not None:
         from lightning.pytorch.loggers import TensorBoardLogger
