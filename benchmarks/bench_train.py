@@ -14,8 +14,8 @@ Measured in this run, per decoder, with torch threads set explicitly (--threads,
   warm-up steps (the baseline: the ratio is Lightning's and the run log's overhead);
 Per step both wall time and this process's CPU time (all threads) are taken; the figures are medians
 over the measured steps of --rounds interleaved rounds (M, D, M, D, ...), because other processes on this
-machine stall single steps for seconds. Scenarios per CPU-second depend far less on the load than wall
-throughput; on an idle machine wall throughput is at most --threads times it.
+machine stall single steps for seconds. The CPU-time figure is no cure for a busy machine: OpenMP
+threads spin while they wait for a core, so contention inflates CPU time too; read the wall figures.
 - the loader alone (store read + features + collate), to show how much of a step is data.
 The machine is shared: figures are noisy; compare the ratios within one run.
 """

@@ -189,6 +189,15 @@ def test_a_run_killed_mid_epoch_resumes_from_last_ckpt_to_the_uninterrupted_resu
     assert untimed(ref.run_dir / "steps.csv") == untimed(run / "steps.csv")
 
 
+def test_bf16_mixed_precision_with_a_loader_worker(stores, tmp_path) -> None:
+    run = train(config(stores, tmp_path / "bf16", epochs=1, precision="bf16-mixed", num_workers=1))
+    rows = read_csv(run.run_dir / "metrics.csv")
+    assert len(rows) == 1 and np.isfinite(float(rows[0]["train_loss"])) and float(rows[0]["val_scenarios"]) == 7
+    model, cfg, meta = load_model(run.last)
+    assert meta["train_config"]["precision"] == "bf16-mixed"
+    assert all(p.dtype == torch.float32 for p in model.parameters())  # mixed: fp32 weights, bf16 compute
+
+
 def test_resume_refuses_changed_settings_and_a_run_dir_is_not_reused_silently(stores, tmp_path) -> None:
     train(config(stores, tmp_path / "r", epochs=1))
     with pytest.raises(ConfigError, match="lr = 0.5 differs"):
