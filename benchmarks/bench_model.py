@@ -17,6 +17,7 @@ Usage:
     python benchmarks/bench_model.py                          # all settings, EMP-M and EMP-D
     python benchmarks/bench_model.py --configs thp+keep --iters 10 --ref-iters 3
     python benchmarks/bench_model.py --synthetic              # random scenes of the same size
+    python benchmarks/bench_model.py --repeat 3               # best and spread over 3 rounds
 
 The machine is shared: figures are noisy, so the load average is printed with every run.
 """
@@ -114,8 +115,25 @@ def matmul_rate(dtype_name: str) -> float:
     return 2 * 4096**3 / min(wall) / 1e9, 2 * 4096**3 / min(cpu) / 1e9
 
 
+def interleaved(fns: dict, warmup: int) -> dict:
+    """Time several (fn, iters) in alternation, so that load changes on a shared machine hit them alike.
+    Returns {name: summary}."""
+    for fn, _ in fns.values():
+        for _ in range(warmup):
+            fn()
+    times: dict = {k: ([], []) for k in fns}
+    for i in range(max(n for _, n in fns.values())):
+        for name, (fn, n) in fns.items():
+            if i < n:
+                wall, cpu = timed(fn, 1, 0)
+                times[name][0].extend(wall)
+                times[name][1].extend(cpu)
+    return {k: summary(v) for k, v in times.items()}
+
+
 def measure(decoder: str, batch: dict, h: int, f: int, args: argparse.Namespace) -> dict:
-    """Forward, train step, FLOPs, bf16 and reference timings of one EMP variant."""
+    """Forward, train step, FLOPs, bf16 and reference timings of one EMP variant; the fast model, the
+    reference and the bf16 variant are timed in alternation."""
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
@@ -126,9 +144,13 @@ def measure(decoder: str, batch: dict, h: int, f: int, args: argparse.Namespace)
 
     cfg = EMPConfig(decoder=decoder, history_steps=h, future_steps=f)
     model = EMP(cfg)
+    ref = reference_from(model)
+    bf = EMP(EMPConfig(**{**cfg.to_dict(), "autocast_bf16": True}))
+    bf.load_state_dict(model.state_dict())
     r: dict = {"params": model.num_parameters()}
 
-    model.eval()
+    for m in (model, ref, bf):
+        m.eval()
     # With autograd on (and so without the fused kernels, which the counter would not see): the
     # counter's module hooks need autograd tensors. Same matmuls as the inference forward.
     with FlopCounterMode(display=False) as fc:
@@ -136,42 +158,41 @@ def measure(decoder: str, batch: dict, h: int, f: int, args: argparse.Namespace)
     r["forward_gflop"] = fc.get_total_flops() / 1e9
     with torch.inference_mode():
         out32 = model(batch)
-        r["forward"] = summary(timed(lambda: model(batch), args.iters, args.warmup))
-        r["agent_encoder"] = summary(timed(lambda: model.encode_agents(batch), args.iters, 1))
+        fns = {
+            "forward": (lambda: model(batch), args.iters),
+            "agent_encoder": (lambda: model.encode_agents(batch), args.iters),
+        }
+        if args.ref_iters:
+            fns["ref_forward"] = (lambda: ref(batch), args.ref_iters)
         if not args.no_bf16:
-            bf = EMP(EMPConfig(**{**cfg.to_dict(), "autocast_bf16": True})).eval()
-            bf.load_state_dict(model.state_dict())
             out16 = bf(batch)
-            r["bf16_forward"] = summary(timed(lambda: bf(batch), args.iters, args.warmup))
             r["bf16_max_abs_diff_m"] = {k: (out16[k] - out32[k]).abs().max().item() for k in out32}
             r["y_hat_abs_max_m"] = out32["y_hat"].abs().max().item()
+            fns["bf16_forward"] = (lambda: bf(batch), args.iters)
+        r.update(interleaved(fns, args.warmup))
 
-    model.train()
-    opt = build_optimizer(model)
+    def stepper(m: torch.nn.Module):
+        opt = build_optimizer(m)
 
-    def step(model=model, opt=opt) -> None:
-        opt.zero_grad(set_to_none=True)
-        loss = emp_loss(model(batch), batch)["loss"]
-        loss.backward()
-        opt.step()
+        def step() -> None:
+            opt.zero_grad(set_to_none=True)
+            loss = emp_loss(m(batch), batch)["loss"]
+            loss.backward()
+            opt.step()
 
+        return step
+
+    for m in (model, ref, bf):
+        m.train()
     with FlopCounterMode(display=False) as fc:
-        loss = emp_loss(model(batch), batch)["loss"]
-        loss.backward()
+        emp_loss(model(batch), batch)["loss"].backward()
     r["train_gflop"] = fc.get_total_flops() / 1e9
-    r["train_step"] = summary(timed(step, args.iters, args.warmup))
-    if not args.no_bf16:
-        bf = EMP(EMPConfig(**{**cfg.to_dict(), "autocast_bf16": True})).train()
-        bf.load_state_dict(model.state_dict())
-        r["bf16_train_step"] = summary(timed(lambda bf=bf, o=build_optimizer(bf): step(bf, o), args.iters, 1))
-
+    fns = {"train_step": (stepper(model), args.iters)}
     if args.ref_iters:
-        ref = reference_from(model).eval()
-        with torch.inference_mode():
-            r["ref_forward"] = summary(timed(lambda ref=ref: ref(batch), args.ref_iters, 1))
-        ref.train()
-        ref_opt = build_optimizer(ref)
-        r["ref_train_step"] = summary(timed(lambda ref=ref, o=ref_opt: step(ref, o), args.ref_iters, 1))
+        fns["ref_train_step"] = (stepper(ref), args.ref_iters)
+    if not args.no_bf16:
+        fns["bf16_train_step"] = (stepper(bf), args.iters)
+    r.update(interleaved(fns, args.warmup))
     return r
 
 
@@ -233,7 +254,8 @@ def report(res: dict) -> None:
         f"   4096^3 matmul: {mm['fp32'][0]:.0f} GFLOP/s fp32, {mm['bf16'][0]:.0f} GFLOP/s bf16 (wall); "
         f"{mm['fp32'][1]:.0f} / {mm['bf16'][1]:.0f} by CPU time per thread"
     )
-    peak = mm["fp32"][0]
+    # The uncontended matmul rate: CPU time per thread is what the machine's load does not inflate.
+    peak = max(mm["fp32"])
     for name in ("EMP-M", "EMP-D"):
         if name not in res:
             continue
@@ -244,7 +266,8 @@ def report(res: dict) -> None:
         print(
             f"     forward       {fmt_s(fwd)}\n"
             f"                   {gf:.1f} GFLOP -> {gf / fwd['median']:.0f} GFLOP/s median "
-            f"({gf / fwd['median'] / peak:.0%} of the fp32 matmul rate), {gf / fwd['min']:.0f} best run, "
+            f"({gf / fwd['median'] / peak:.0%} of the {peak:.0f} GFLOP/s fp32 matmul, "
+            f"{gf / fwd['median'] / 180:.0%} of 180), {gf / fwd['min']:.0f} best run, "
             f"{gf / fwd['cpu_median']:.0f} by CPU time"
         )
         share = r["agent_encoder"]["median"] / fwd["median"]
@@ -257,8 +280,10 @@ def report(res: dict) -> None:
         if "ref_forward" in r:
             rf, rt = r["ref_forward"], r["ref_train_step"]
             print(
-                f"     reference     forward {fmt_s(rf)} = {rf['median'] / fwd['median']:.2f}x\n"
-                f"                   train step {fmt_s(rt)} = {rt['median'] / tr['median']:.2f}x"
+                f"     reference     forward {fmt_s(rf)} = {rf['median'] / fwd['median']:.2f}x "
+                f"(CPU time {rf['cpu_median'] / fwd['cpu_median']:.2f}x)\n"
+                f"                   train step {fmt_s(rt)} = {rt['median'] / tr['median']:.2f}x "
+                f"(CPU time {rt['cpu_median'] / tr['cpu_median']:.2f}x)"
             )
         if "bf16_forward" in r:
             d, b16 = r["bf16_max_abs_diff_m"], r["bf16_forward"]
@@ -287,6 +312,7 @@ def main() -> None:
     p.add_argument("--future", type=int, default=60)
     p.add_argument("--no-bf16", action="store_true")
     p.add_argument("--json", type=Path, help="also write the raw results here")
+    p.add_argument("--repeat", type=int, default=1, help="run every setting this many times, round-robin")
     p.add_argument(
         "--passive",
         action="store_true",
@@ -298,26 +324,41 @@ def main() -> None:
     if args.child:
         child(args)
         return
-    results = []
-    for name in args.configs.split(","):
+    names = args.configs.split(",")
+    for name in names:
         if name not in CONFIGS:
             raise SystemExit(f"unknown --configs entry {name!r}; choose from {', '.join(CONFIGS)}")
-        env = {k: v for k, v in os.environ.items() if k != "THP_MEM_ALLOC_ENABLE"}
-        env.update(CONFIGS[name][0])
-        if args.passive:
-            env["OMP_WAIT_POLICY"] = "PASSIVE"
-        env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
-        argv = [a for a in sys.argv[1:]]
-        cmd = [sys.executable, __file__, "--child", name, *argv]
-        print(f"running {name} ...", flush=True)
-        proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
-        line = next((x for x in proc.stdout.splitlines() if x.startswith("RESULT ")), None)
-        if proc.returncode or line is None:
-            sys.stderr.write(proc.stderr)
-            raise SystemExit(f"benchmark child {name} failed (exit {proc.returncode})")
-        res = json.loads(line[len("RESULT ") :])
-        results.append(res)
-        report(res)
+    results = []
+    for round_ in range(args.repeat):  # round-robin, so that every setting sees the machine's moods
+        for name in names:
+            env = {k: v for k, v in os.environ.items() if k != "THP_MEM_ALLOC_ENABLE"}
+            env.update(CONFIGS[name][0])
+            if args.passive:
+                env["OMP_WAIT_POLICY"] = "PASSIVE"
+            env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+            cmd = [sys.executable, __file__, "--child", name, *sys.argv[1:]]
+            print(f"running {name} (round {round_ + 1}/{args.repeat}) ...", flush=True)
+            proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+            line = next((x for x in proc.stdout.splitlines() if x.startswith("RESULT ")), None)
+            if proc.returncode or line is None:
+                sys.stderr.write(proc.stderr)
+                raise SystemExit(f"benchmark child {name} failed (exit {proc.returncode})")
+            res = json.loads(line[len("RESULT ") :])
+            results.append(res)
+            report(res)
+    if args.repeat > 1:
+        print("\n== over all rounds: best / worst median (wall s)")
+        for name in names:
+            runs = [r for r in results if r["config"] == name]
+            for model in ("EMP-M", "EMP-D"):
+                if model not in runs[0]:
+                    continue
+                parts = []
+                for key in ("forward", "train_step", "ref_forward", "ref_train_step"):
+                    if key in runs[0][model]:
+                        med = [r[model][key]["median"] for r in runs]
+                        parts.append(f"{key} {min(med):.3f} / {max(med):.3f}")
+                print(f"   {name:9s} {model}: " + ", ".join(parts))
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
 
