@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, DistributedSampler, Sampler
 
+from emp_model.bucketing import SizeBucketSampler
 from emp_model.dataset import EMPDataset, collate
 
 
@@ -65,6 +66,7 @@ class EMPDataModule(pl.LightningDataModule):
         val_batch_size: int | None = None,
         num_workers: int = 0,
         seed: int = 2333,
+        bucket_by_size: bool = False,
     ) -> None:
         super().__init__()
         self.train_set = IndexedDataset(train)
@@ -73,6 +75,7 @@ class EMPDataModule(pl.LightningDataModule):
         self.val_batch_size = val_batch_size or batch_size
         self.num_workers = num_workers
         self.seed = seed
+        self.bucket_by_size = bucket_by_size
 
     def _ranks(self) -> tuple[int, int]:
         trainer = self.trainer
@@ -92,7 +95,12 @@ class EMPDataModule(pl.LightningDataModule):
     def train_dataloader(self) -> DataLoader:
         rank, world = self._ranks()
         # Lightning calls sampler.set_epoch(epoch) before every epoch: the permutation is seed + epoch.
-        sampler = DistributedSampler(self.train_set, num_replicas=world, rank=rank, shuffle=True, seed=self.seed)
+        sampler: Sampler
+        if self.bucket_by_size:
+            sampler = SizeBucketSampler(self.train_set.scene_sizes(), self.batch_size, rank=rank,
+                                        world_size=world, seed=self.seed)
+        else:
+            sampler = DistributedSampler(self.train_set, num_replicas=world, rank=rank, shuffle=True, seed=self.seed)
         return self._loader(self.train_set, sampler, self.batch_size)
 
     def val_dataloader(self) -> DataLoader | list:

@@ -266,6 +266,13 @@ class EMPDataset(Dataset):
     def __getitem__(self, i: int) -> dict:
         return self.__getitems__([i])[0]
 
+    def scene_sizes(self) -> np.ndarray:
+        """Agents + lanes of each sample's scene, from the store's scenes table (the tokens its scene
+        encoder pads to); for size-bucketed batching."""
+        table = self.store.table("scenes", ["agent_count", "lane_count"])
+        sizes = table.column("agent_count").to_numpy().astype(np.int64) + table.column("lane_count").to_numpy()
+        return sizes[self.indices]
+
     def __getitems__(self, indices: Sequence[int]) -> list[dict]:
         rows = self.indices[np.asarray(indices, dtype=np.int64)]
         return _per_shard(

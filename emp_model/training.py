@@ -83,6 +83,9 @@ class TrainConfig:
     epochs: int = 60
     batch_size: int = 96  # per process: the global batch is batch_size x devices x num_nodes
     val_batch_size: int = 0  # 0 = batch_size
+    # batches of similar agent + lane counts (emp_model/bucketing.py): less padding, same data per epoch;
+    # off = the published uniformly random batches
+    bucket_by_size: bool = False
     lr: float = 1e-3
     min_lr: float = 1e-6  # the published code decays to 1e-6 (the paper says 1e-4)
     weight_decay: float = 1e-4  # none on biases, norms, embeddings
@@ -104,6 +107,9 @@ class TrainConfig:
     num_workers: int = -1  # DataLoader workers; -1 = 0 on CPU, min(6, cores per process - 1) on GPU
     threads: int = 0  # torch CPU threads per process; 0 = torch's default
     deterministic: bool = True  # torch deterministic algorithms (warn-only on GPU)
+    # CPU: glibc keeps freed large blocks for reuse instead of unmapping them; without it every step
+    # page-faults its activations back in (about 20 % of a CPU step, benchmarks/bench_train.py)
+    keep_freed_memory: bool = True
     # --- run control -----------------------------------------------------------------------------------
     limit_train_batches: float = 1.0  # a fraction (float) or a number of batches (int) per epoch
     limit_val_batches: float = 1.0
@@ -275,11 +281,11 @@ def _toml_value(v: Any) -> str:
 _SECTIONS = {
     "data": ("dataset", "val", "out"),
     "model": MODEL_FIELDS,
-    "optimisation": ("epochs", "batch_size", "val_batch_size", "lr", "min_lr", "weight_decay", "warmup_epochs",
-                     "grad_clip", "grad_clip_algorithm", "seed", "mask_missing_focal"),
+    "optimisation": ("epochs", "batch_size", "val_batch_size", "bucket_by_size", "lr", "min_lr", "weight_decay",
+                     "warmup_epochs", "grad_clip", "grad_clip_algorithm", "seed", "mask_missing_focal"),
     "finetune": ("init_from", "freeze"),
     "hardware": ("accelerator", "devices", "num_nodes", "strategy", "precision", "sync_batchnorm", "num_workers",
-                 "threads", "deterministic"),
+                 "threads", "deterministic", "keep_freed_memory"),
     "run": ("limit_train_batches", "limit_val_batches", "val_every_n_epochs", "log_every_n_steps", "progress",
             "log_samples"),
 }
@@ -503,6 +509,10 @@ def fit(config: TrainConfig, *, resume: bool = False, overwrite: bool = False,
 
     if config.threads > 0:
         torch.set_num_threads(config.threads)
+    if config.keep_freed_memory and config.accelerator != "gpu":
+        from emp_model.cpu import keep_freed_memory
+
+        keep_freed_memory()  # process-wide; GPU activations live in CUDA's own caching allocator anyway
     pl.seed_everything(config.seed, workers=True, verbose=False)
 
     future = train_info.future_steps
@@ -542,6 +552,7 @@ def fit(config: TrainConfig, *, resume: bool = False, overwrite: bool = False,
         train_info.store, val_info.store if val_info else None,
         batch_size=config.batch_size, val_batch_size=config.val_batch_size or None,
         num_workers=_resolve_workers(config, on_gpu, world // config.num_nodes), seed=config.seed,
+        bucket_by_size=config.bucket_by_size,
     )
 
     if rank == 0:

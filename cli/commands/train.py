@@ -65,6 +65,9 @@ def register(app: typer.Typer) -> None:
         overwrite: bool = typer.Option(False, "--overwrite", help="Delete a previous run in --out and start over."),
         epochs: int = typer.Option(None, "--epochs", help="Epochs. [default: 60]"),
         batch_size: int = typer.Option(None, "--batch-size", "-b", help="Scenarios per step per process (96)."),
+        bucket_by_size: bool = typer.Option(
+            None, "--bucket-by-size/--random-batches",
+            help="Batch scenes of similar size (less padding, faster on mixed maps). [default: random]"),
         lr: float = typer.Option(None, "--lr", help="Peak learning rate (AdamW). [default: 1e-3]"),
         weight_decay: float = typer.Option(None, "--weight-decay", help="AdamW weight decay. [default: 1e-4]"),
         warmup_epochs: int = typer.Option(None, "--warmup-epochs", help="Linear warm-up epochs. [default: 10]"),
@@ -89,7 +92,8 @@ def register(app: typer.Typer) -> None:
         quiet_lightning()
         explicit = {
             "dataset": dataset, "val": val, "decoder": decoder, "out": out, "epochs": epochs,
-            "batch_size": batch_size, "lr": lr, "weight_decay": weight_decay, "warmup_epochs": warmup_epochs,
+            "batch_size": batch_size, "bucket_by_size": bucket_by_size, "lr": lr, "weight_decay": weight_decay,
+            "warmup_epochs": warmup_epochs,
             "grad_clip": grad_clip, "seed": seed, "dim": dim, "encoder_depth": encoder_depth,
             "accelerator": accelerator, "devices": devices, "num_nodes": num_nodes, "strategy": strategy,
             "precision": precision, "num_workers": num_workers, "threads": threads,
