@@ -10,7 +10,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from emp_data.scene import Columns, MapData, Scene, empty_columns
+from emp_data.scene import Columns, MapData, Scene, empty_columns, focal_motion_summary
 from emp_data.schema import OPTIONAL_DEFAULTS, TABLES
 
 # (table, start column) -> the table its rows point into
@@ -58,6 +58,7 @@ def flatten_scenes(
                 base[table] += _length(getattr(m, table), table)
         lane_start, lane_count, poly_start, poly_count = map_rows[key]
         n_agents = scene.num_agents
+        focal_moved, focal_turn = focal_motion_summary(scene)
         parts["agents"].append(_shifted(scene.agents, "agents", base))
         parts["states"].append(scene.states)
         parts["timestamps"].append({"timestamp_ns": np.asarray(scene.timestamps_ns, dtype=np.int64)})
@@ -83,6 +84,8 @@ def flatten_scenes(
                 "lane_count": np.array([lane_count], dtype=np.int32),
                 "polygon_start": np.array([poly_start], dtype=np.int64),
                 "polygon_count": np.array([poly_count], dtype=np.int32),
+                "focal_displacement": np.array([focal_moved], dtype=np.float32),
+                "focal_heading_change": np.array([focal_turn], dtype=np.float32),
             }
         )
         base["agents"] += n_agents

@@ -8,6 +8,7 @@ windows of one log) are written with one copy of the map.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -277,6 +278,24 @@ class Scene:
             buf[flat] = col[rows]
             out[name] = buf.reshape(a, t)
         return out
+
+
+def focal_motion_summary(scene: Scene) -> tuple[float, float]:
+    """(displacement m, |heading change| rad) of the focal agent from its first to its last valid state;
+    (0, 0) when it has no valid state, (NaN, NaN) without a focal agent. Frame-independent (a rotation or
+    translation of the scene leaves both unchanged)."""
+    f = scene.focal_agent
+    if f < 0 or f >= scene.num_agents:
+        return math.nan, math.nan
+    start = int(scene.agents["state_start"][f])
+    rows = np.flatnonzero(scene.states["valid"][start : start + int(scene.agents["step_count"][f])]) + start
+    if len(rows) == 0:
+        return 0.0, 0.0
+    a, b = int(rows[0]), int(rows[-1])
+    x, y, h = scene.states["x"], scene.states["y"], scene.states["heading"]
+    moved = math.hypot(float(x[b]) - float(x[a]), float(y[b]) - float(y[a]))
+    turn = abs(math.remainder(float(h[b]) - float(h[a]), 2 * math.pi))
+    return moved, turn
 
 
 def agent_summaries(agents: Columns, states: Columns) -> Columns:

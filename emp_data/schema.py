@@ -16,7 +16,7 @@ import numpy as np
 from emp_data.errors import StoreError
 
 SCHEMA_NAME = "emp-scenario"
-SCHEMA_VERSION = "1.1"
+SCHEMA_VERSION = "1.2"
 SCHEMA_MAJOR = 1
 
 # Root attributes every store carries (the writer refuses to create a store without them).
@@ -124,6 +124,13 @@ def _cols(*cols: Column) -> dict[str, Column]:
 # (Added in 1.1; a transform that does not know a column keeps the default meaning.)
 OPTIONAL_DEFAULTS: dict[tuple[str, str], str] = {("states", "motion_valid"): "valid"}
 
+# Summary columns added in 1.2, absent from stores written before: read from such a store as NaN (stats
+# then computes them from the states table instead).
+ADDED_SUMMARIES: dict[tuple[str, str], str] = {
+    ("scenes", "focal_displacement"): "1.2",
+    ("scenes", "focal_heading_change"): "1.2",
+}
+
 # Table name -> columns. Order is the on-disk and Arrow order.
 TABLES: dict[str, dict[str, Column]] = {
     "scenes": _cols(
@@ -147,6 +154,10 @@ TABLES: dict[str, dict[str, Column]] = {
         Column("lane_count", "int32", doc="rows in lanes"),
         Column("polygon_start", "int64", doc="first row in polygons"),
         Column("polygon_count", "int32", doc="rows in polygons"),
+        Column("focal_displacement", "float32", "m",
+               "summary: focal agent's first-to-last valid state distance; 0 with no valid state, NaN without a focal"),
+        Column("focal_heading_change", "float32", "rad",
+               "summary: |wrapped heading change| over the same states, in [0, pi]; NaN without a focal"),
     ),
     "timestamps": _cols(Column("timestamp_ns", "int64", "ns", "exact source timestamp of each step")),
     "agents": _cols(
@@ -212,12 +223,14 @@ TABLES: dict[str, dict[str, Column]] = {
     ),
 }
 
-# Elements per chunk for each table, close to one AV2 scene's rows (~60 agents, ~6k states, ~120
-# lanes, ~4k points): a random scene then decodes about one chunk per column and little it does not use.
+# Elements per chunk for each table, close to one AV2 scene's rows (~6k states, ~4k points): a random
+# scene then decodes about one chunk per column and little it does not use. Agents are the exception:
+# their columns are 1-8 bytes, so 256 rows (one scene) made 1 kB chunks whose per-chunk cost dominated
+# full-column scans (`emp stats`); 2048 rows (16 kB at most) decode in microseconds when a scene needs them.
 CHUNK_ELEMENTS: dict[str, int] = {
     "scenes": 4096,
     "timestamps": 1024,
-    "agents": 256,
+    "agents": 2048,
     "states": 8192,
     "lanes": 256,
     "lane_points": 4096,

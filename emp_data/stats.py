@@ -2,7 +2,8 @@
 
 Everything but the focal-motion split comes from the scenes table and the agents' summary columns
 (valid_steps, path_length, mean/max speed, written at store time), so stats never scan the states
-table. The focal-motion split reads two state rows per scenario (the focal agent's first and last).
+table. The focal-motion split reads the scenes' focal_displacement / focal_heading_change summaries
+(schema 1.2; computed from the states for older stores).
 
 `store_stats` returns one store's numbers as plain JSON data; `stats_document` wraps several stores in
 the stable, versioned document that `emp stats --json` prints (documented in docs/stats.md).
@@ -70,8 +71,35 @@ def agent_summary_table(store: Any) -> pa.Table:
     return pa.table({c: np.concatenate(v) for c, v in cols.items()})
 
 
+def _focal_motion_from_states(shard: Any, scenes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(displacement, |heading change|) of the focal agents of `scenes` from the states table, first to
+    last valid state: for stores written before schema 1.2, which lack the summary columns."""
+    s = shard.scene_table
+    agent_rows = s["agent_start"][scenes].astype(np.int64) + s["focal_agent"][scenes].astype(np.int64)
+    start = take_column(shard, "agents", "state_start", agent_rows).astype(np.int64)
+    count = take_column(shard, "agents", "step_count", agent_rows).astype(np.int64)
+    valid = shard.read_ranges("states", "valid", start, count)
+    owner = np.repeat(np.arange(len(scenes)), count)[valid]
+    local = np.flatnonzero(valid)
+    moved, turn = np.zeros(len(scenes)), np.zeros(len(scenes))
+    if len(local):
+        first = np.full(len(scenes), np.iinfo(np.int64).max)
+        last = np.full(len(scenes), -1)
+        np.minimum.at(first, owner, local)
+        np.maximum.at(last, owner, local)
+        has = last >= 0
+        x = shard.read_ranges("states", "x", start, count)
+        y = shard.read_ranges("states", "y", start, count)
+        h = shard.read_ranges("states", "heading", start, count).astype(np.float64)
+        a, b = first[has], last[has]
+        moved[has] = np.hypot(x[b] - x[a], y[b] - y[a])
+        turn[has] = np.abs(np.angle(np.exp(1j * (h[b] - h[a]))))
+    return moved, turn
+
+
 def focal_motion(store: Any) -> dict[str, Any]:
-    """Counts of scenarios whose focal agent is stationary / goes straight / turns (see thresholds)."""
+    """Counts of scenarios whose focal agent is stationary / goes straight / turns (see thresholds), from
+    the scenes' focal-motion summary columns (first to last valid state of the focal agent)."""
     counts = {"stationary": 0, "straight": 0, "turning": 0}
     with_focal = 0
     for shard in shards_of(store):
@@ -80,21 +108,13 @@ def focal_motion(store: Any) -> dict[str, Any]:
         with_focal += len(has)
         if len(has) == 0:
             continue
-        agent_rows = s["agent_start"][has].astype(np.int64) + s["focal_agent"][has].astype(np.int64)
-        start = take_column(shard, "agents", "state_start", agent_rows).astype(np.int64)
-        count = take_column(shard, "agents", "step_count", agent_rows).astype(np.int64)
-        ok = count > 0
-        first, last = start[ok], start[ok] + count[ok] - 1
-        rows = np.concatenate([first, last])
-        x = take_column(shard, "states", "x", rows)
-        y = take_column(shard, "states", "y", rows)
-        h = take_column(shard, "states", "heading", rows).astype(np.float64)
-        n = len(first)
-        moved = np.hypot(x[n:] - x[:n], y[n:] - y[:n])
-        turn = np.abs(np.angle(np.exp(1j * (h[n:] - h[:n]))))
+        moved = s["focal_displacement"][has].astype(np.float64)
+        turn = s["focal_heading_change"][has].astype(np.float64)
+        if not (np.isfinite(moved).all() and np.isfinite(turn).all()):
+            moved, turn = _focal_motion_from_states(shard, has)
         stationary = moved < STATIONARY_M
         turning = ~stationary & (turn >= np.deg2rad(TURN_DEG))
-        counts["stationary"] += int(stationary.sum()) + int((~ok).sum())
+        counts["stationary"] += int(stationary.sum())
         counts["turning"] += int(turning.sum())
         counts["straight"] += int((~stationary & ~turning).sum())
     return {

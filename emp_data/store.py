@@ -34,6 +34,7 @@ from emp_data.columnar import MAP_TABLES, build_map, concat_columns, flatten_sce
 from emp_data.errors import StoreError
 from emp_data.scene import Columns, MapData, Scene, gather_ranges
 from emp_data.schema import (
+    ADDED_SUMMARIES,
     CHUNK_ELEMENTS,
     CHUNKS_PER_SHARD,
     REQUIRED_ATTRS,
@@ -685,6 +686,7 @@ class ScenarioStore:
         self.path = str(path) if is_url(path) else str(Path(path).absolute())
         self._cache = ChunkCache(cache_bytes)
         self._readers: dict[str, Any] = {}
+        self._absent: dict[str, bool] = {}
         self._num_rows: dict[str, int] = {}
         self._pid = os.getpid()
         self._open()
@@ -772,11 +774,27 @@ class ScenarioStore:
         return f"ScenarioStore({self.path!r}, scenes={len(self)})"
 
     # --- columns ------------------------------------------------------------------------------
+    def _absent_summary(self, table: str, column: str) -> bool:
+        """A summary column added after this store's schema version, so not on disk (read as NaN). A
+        store of that version or newer without it is damaged, and reading it raises."""
+        added = ADDED_SUMMARIES.get((table, column))
+        if added is None:
+            return False
+        key = f"{table}/{column}"
+        if key not in self._absent:
+            def version(v: str) -> tuple[int, ...]:
+                return tuple(int(p) for p in str(v).split(".") if p.isdigit())
+
+            self._absent[key] = version(self.attrs.get("schema_version", "")) < version(added)
+        return self._absent[key]
+
     def column(self, table: str, column: str, start: int | None = None, stop: int | None = None) -> np.ndarray:
         col = TABLES[table][column]
         n = self.num_rows(table)
         start = 0 if start is None else start
         stop = n if stop is None else stop
+        if self._absent_summary(table, column):
+            return np.full(stop - start, np.nan, dtype=col.dtype)
         if col.is_string:
             offsets = self._reader(f"{table}/{column}/offsets").read(start, stop + 1)
             data = self._reader(f"{table}/{column}/data").read(int(offsets[0]), int(offsets[-1]))
@@ -788,6 +806,8 @@ class ScenarioStore:
         n = self.num_rows(table)
         start = 0 if start is None else start
         stop = n if stop is None else stop
+        if self._absent_summary(table, column):
+            return pa.array(np.full(stop - start, np.nan, dtype=col.dtype))
         if col.is_string:
             offsets = self._reader(f"{table}/{column}/offsets").read(start, stop + 1)
             data = self._reader(f"{table}/{column}/data").read(int(offsets[0]), int(offsets[-1]))

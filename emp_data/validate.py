@@ -101,6 +101,8 @@ def _check_tables(store, c: _Collector) -> None:
     # every column of a table has the table's length
     for table, cols in TABLES.items():
         for name, col in cols.items():
+            if store._absent_summary(table, name):  # added in a later minor version: read as NaN
+                continue
             if col.is_string:
                 offsets = store._reader(f"{table}/{name}/offsets").read(0, rows[table] + 1)
                 n_bytes = store._reader(f"{table}/{name}/data").length
@@ -151,6 +153,13 @@ def _check_tables(store, c: _Collector) -> None:
         c.check(f"{col} finite", ~np.isfinite(s[col]), scene)
     c.check("origin_heading in [-pi, pi]", np.abs(s["origin_heading"]) > math.pi + 1e-6, scene)
     c.check("scene ids unique", _duplicates(ids), scene)
+    moved, turn = s["focal_displacement"], s["focal_heading_change"]
+    if np.isfinite(moved).any() or np.isfinite(turn).any():  # all NaN: written before schema 1.2
+        with_focal = focal >= 0
+        c.check("focal_displacement finite and >= 0 with a focal agent",
+                with_focal & ~(np.isfinite(moved) & (moved >= 0)), scene)
+        c.check("focal_heading_change in [0, pi] with a focal agent",
+                with_focal & ~(np.isfinite(turn) & (turn >= 0) & (turn <= math.pi + 1e-6)), scene)
 
     ts = store.column("timestamps", "timestamp_ns")
     if len(ts) > 1:

@@ -48,7 +48,7 @@ FREEZE_CHOICES = ("", "encoders")
 # What a resumed run may change: how and where it runs, and how long; never what it computes.
 RESUME_CHANGEABLE = frozenset(
     {"epochs", "num_workers", "threads", "accelerator", "devices", "num_nodes", "strategy", "progress",
-     "log_samples", "limit_val_batches", "log_every_n_steps", "dataset", "val", "init_from"}
+     "log_samples", "limit_val_batches", "log_every_n_steps", "dataset", "val", "init_from", "keep_freed_memory"}
 )
 MODEL_FIELDS = (
     "decoder", "dim", "encoder_depth", "num_heads", "mlp_ratio", "drop_path", "decoder_depth", "num_modes",
