@@ -65,9 +65,9 @@ def register(app: typer.Typer) -> None:
     @app.command("demo")
     def demo(
         out: Path = typer.Option(Path("emp-demo"), "--out", "-o", help="Folder for everything the demo makes."),
-        minutes: float = typer.Option(4.0, "--minutes", "-m", help="Simulated minutes per training network."),
-        train_steps: int = typer.Option(360, "--train-steps", help="Optimizer steps of EMP-M (batch 32)."),
-        epochs: int = typer.Option(6, "--epochs", help="Epochs the training steps are spread over."),
+        minutes: float = typer.Option(6.0, "--minutes", "-m", help="Simulated minutes per training network."),
+        train_steps: int = typer.Option(600, "--train-steps", help="Optimizer steps of EMP-M (batch 32)."),
+        epochs: int = typer.Option(8, "--epochs", help="Epochs the training steps are spread over."),
         seed: int = typer.Option(0, "--seed", help="Added to every simulation seed (other roads, other traffic)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an earlier demo in --out."),
     ) -> None:
@@ -113,7 +113,7 @@ def register(app: typer.Typer) -> None:
             step(f"{name}: window into 2 s + 3 s scenarios",
                  ["window", str(stores / f"{name}-logs"), "--out", str(stores / f"{name}-windows"), "--history",
                   "2", "--future", "3", "--stride", "2", "--focal", "moving", "--min-motion", "5",
-                  "--max-focal-per-window", "3", *force])
+                  "--max-focal-per-window", "6", *force])
             # 3 s futures cover at most ~50 m: a 60 m region keeps what matters at a third of the lanes
             step(f"{name}: filter (60 m around the focal agent, 5 m off-lane as published)",
                  ["filter", str(stores / f"{name}-windows"), "--out", str(stores / f"{name}-filtered"),
@@ -133,7 +133,10 @@ def register(app: typer.Typer) -> None:
         step(f"train EMP-M on {scenarios:,} training scenarios ({epochs} epochs x {batches} steps of 32)",
              ["train", "--dataset", "demo-train", "--val", "demo-val", "--decoder", "mlp", "--out", str(run_dir),
               "--epochs", str(epochs), "--warmup-epochs", "1", "--batch-size", "32", "--limit-train-batches",
-              str(batches), "--threads", str(max(os.cpu_count() or 1, 1)), *(["--overwrite"] if overwrite else [])])
+              # scenes from three road networks differ 5x in lane count: similar-size batches halve the
+              # padding work (docs/training.md)
+              str(batches), "--bucket-by-size", "--threads", str(max(os.cpu_count() or 1, 1)),
+              *(["--overwrite"] if overwrite else [])])
         ckpt = run_dir / "checkpoints" / "best.ckpt"
         report = step("evaluate on the held-out real city (braunschweig) against constant velocity",
                       ["eval", "--checkpoint", str(ckpt), "--dataset", "demo-test", "--plots", str(out / "plots"),
