@@ -1,12 +1,13 @@
 """Quality on an unseen real city: EMP-M and EMP-D trained on simulated roads vs constant velocity.
 
-Usage: python benchmarks/quality.py [--out bench-out/quality] [--minutes 8] [--train-steps 2400]
+Usage: python benchmarks/quality.py [--out bench-out/quality] [--minutes 8] [--train-steps 1000] [--epochs 10]
 
 Runs `emp demo` at a larger scale (more simulated traffic on the generated training networks, longer
 EMP-M training), then trains EMP-D on the same stores with the same budget and evaluates both on the
 held-out real city (braunschweig), which no training scene comes from. Prints minFDE_6, MR_6 and
 brier-minFDE_6 of both models next to constant velocity, and the relative improvement. Threads: torch
-uses all cores (--threads in `emp train`); the figure to read is quality, not speed.
+uses all cores (--threads in `emp train`); the figure to read is quality, not speed. The defaults fit the
+issue's 30 minutes on 2 idle cores (data ~3 min, each model ~12 min with size-bucketed batches).
 """
 
 from __future__ import annotations
@@ -31,8 +32,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default="bench-out/quality")
     ap.add_argument("--minutes", type=float, default=8.0, help="simulated minutes per training network")
-    ap.add_argument("--train-steps", type=int, default=2400)
-    ap.add_argument("--epochs", type=int, default=16)
+    ap.add_argument("--train-steps", type=int, default=1000)
+    ap.add_argument("--epochs", type=int, default=10)
     args = ap.parse_args()
     out = Path(args.out).absolute()
     env = {**os.environ, "EMP_HOME": str(out / "emp_home")}
@@ -47,7 +48,8 @@ def main() -> None:
     t1 = time.perf_counter()
     emp("train", "--dataset", "demo-train", "--val", "demo-val", "--decoder", "detr", "--out",
         str(out / "runs" / "emp-d"), "--epochs", str(args.epochs), "--warmup-epochs", "1", "--batch-size", "32",
-        "--limit-train-batches", str(int(float(limit))), "--overwrite", "--no-progress", env=env)
+        "--limit-train-batches", str(int(float(limit))), "--bucket-by-size", "--threads", str(os.cpu_count() or 1),
+        "--overwrite", "--no-progress", env=env)
     detr_s = time.perf_counter() - t1
     reports = {}
     for name in ("emp-m", "emp-d"):
@@ -57,7 +59,7 @@ def main() -> None:
         (out / f"eval_test_{name}.json").write_text(text)
     cv = reports["emp-m"]["metrics"]["constant_velocity"]["overall"]
     print(f"\nheld-out city: {reports['emp-m']['scenarios']} scenarios; demo + EMP-M {demo_s / 60:.1f} min, "
-          f"EMP-D {detr_s / 60:.1f} min")
+          f"EMP-D {detr_s / 60:.1f} min, total {(time.perf_counter() - t0) / 60:.1f} min")
     print(f"{'metric':16s} {'const. vel.':>12s} {'EMP-M':>10s} {'vs CV':>8s} {'EMP-D':>10s} {'vs CV':>8s}")
     for key in ("minADE6", "minFDE6", "MR6", "brier-minFDE6", "minFDE1"):
         m = reports["emp-m"]["metrics"]["model"]["overall"][key]

@@ -25,12 +25,14 @@ from rich.table import Table
 from cli.console import console
 from emp_data.errors import EmpError
 
-# (split, network, seed, share of --minutes): training and validation roads are generated, the test
-# city is real and never seen in training.
+# (split, network, seed, share of --minutes): training on two generated networks and one real city
+# (Berlin), validation on another generated network, test on a second real city (Braunschweig) that no
+# training or validation scene comes from. With generated roads alone EMP-M beat constant velocity on
+# generated validation roads but not on the real city (docs/demo.md).
 SPLITS = [
     ("train", "grid", 11, 1.0),
     ("train", "spider", 12, 1.0),
-    ("train", "random", 14, 1.0),
+    ("train", "berlin", 14, 0.5),
     ("val", "random", 13, 0.5),
     ("test", "braunschweig", 15, 0.5),
 ]
