@@ -603,16 +603,22 @@ class ChunkReader:
         ends = starts + counts
         if starts[nonempty].min() < 0 or ends.max() > self.length:
             raise StoreError(f"{self.dir}: a row range lies outside the array of {self.length} rows")
-        # one slice (a view when the range sits in one chunk) per range, one copy into the output
-        pieces = []
+        a, b = starts[nonempty], ends[nonempty]
         chunk = self.chunk
-        for a, b in zip(starts[nonempty].tolist(), ends[nonempty].tolist(), strict=True):
-            k0, k1 = a // chunk, (b - 1) // chunk
-            if k0 == k1:
-                pieces.append(self._chunk(k0)[a - k0 * chunk : b - k0 * chunk])
+        k0, k1 = a // chunk, (b - 1) // chunk
+        # each chunk the ranges touch is fetched once (ranges of small tables share chunks), then one
+        # slice per range and chunk (views) and a single copy into the output
+        span = k1 - k0 + 1
+        needed = np.unique(k0 if (span == 1).all() else gather_ranges(k0, span))
+        got = {k: self._chunk(k) for k in needed.tolist()}
+        pieces = []
+        for lo, hi, c0, c1 in zip(a.tolist(), b.tolist(), k0.tolist(), k1.tolist(), strict=True):
+            if c0 == c1:
+                pieces.append(got[c0][lo - c0 * chunk : hi - c0 * chunk])
             else:
-                joined = np.concatenate([self._chunk(k) for k in range(k0, k1 + 1)])
-                pieces.append(joined[a - k0 * chunk : b - k0 * chunk])
+                pieces.append(got[c0][lo - c0 * chunk :])
+                pieces.extend(got[k] for k in range(c0 + 1, c1))
+                pieces.append(got[c1][: hi - c1 * chunk])
         return pieces[0] if len(pieces) == 1 else np.concatenate(pieces)
 
     def take(self, rows: np.ndarray) -> np.ndarray:
