@@ -16,7 +16,9 @@ Per step both wall time and this process's CPU time (all threads) are taken; the
 over the measured steps of --rounds interleaved rounds (M, D, M, D, ...), because other processes on this
 machine stall single steps for seconds. The CPU-time figure is no cure for a busy machine: OpenMP
 threads spin while they wait for a core, so contention inflates CPU time too; read the wall figures.
+- `emp train --bucket-by-size` (size-bucketed batches, emp_model/bucketing.py), same store and steps;
 - the loader alone (store read + features + collate), to show how much of a step is data.
+All of them with `keep_freed_memory()` (what `emp train` does on CPU by default).
 The machine is shared: figures are noisy; compare the ratios within one run.
 """
 
@@ -75,16 +77,18 @@ def synthetic_store(work: Path, n: int) -> Path:
     return path
 
 
-def lightning_steps(store: Path, decoder: str, work: Path, args) -> list[tuple[float, float]]:
+def lightning_steps(store: Path, decoder: str, work: Path, args, bucket: bool = False) -> list[tuple[float, float]]:
     """(wall s, CPU s) of the measured steps of a real `emp train` run (epoch 1 of 2, from steps.csv)."""
     from emp_model.run_log import read_csv
     from emp_model.training import TrainConfig, fit
 
-    cfg = TrainConfig(dataset=str(store), out=str(work / f"run-{decoder}"), decoder=decoder, epochs=2,
+    run = work / f"run-{decoder}{'-bucket' if bucket else ''}"
+    cfg = TrainConfig(dataset=str(store), out=str(run), decoder=decoder, epochs=2,
                       warmup_epochs=1, batch_size=args.batch_size, limit_train_batches=args.steps,
-                      accelerator="cpu", devices="1", threads=args.threads, num_workers=0, progress=False)
+                      accelerator="cpu", devices="1", threads=args.threads, num_workers=0, progress=False,
+                      bucket_by_size=bucket)
     fit(cfg, overwrite=True)
-    rows = [r for r in read_csv(work / f"run-{decoder}" / "steps.csv") if r["epoch"] == "1"]
+    rows = [r for r in read_csv(run / "steps.csv") if r["epoch"] == "1"]
     return [(float(r["seconds"]), float(r["cpu_seconds"])) for r in rows]
 
 
@@ -155,7 +159,11 @@ def main() -> None:
 
     import torch
 
+    from emp_model.cpu import keep_freed_memory
+
     torch.set_num_threads(args.threads)
+    # what `emp train` does on CPU (keep_freed_memory = true); set here so the bare loop has it too
+    print(f"keep_freed_memory: {keep_freed_memory()}")
     args.work.mkdir(parents=True, exist_ok=True)
     if args.fresh:
         for p in args.work.iterdir():
@@ -186,15 +194,20 @@ def main() -> None:
             plain, agents, lanes = plain_steps(store, decoder, args)
             steps.setdefault((decoder, "plain"), []).extend(plain)
             steps.setdefault((decoder, "lightning"), []).extend(lightning_steps(store, decoder, args.work, args))
+            steps.setdefault((decoder, "bucket"), []).extend(
+                lightning_steps(store, decoder, args.work, args, bucket=True))
             shape = f"{agents:.0f} agents, {lanes:.0f} lanes per scene"
     print(f"\nbatches of {args.batch_size}: {shape}; medians over {args.rounds} x {args.steps} steps each")
     wall = {}
     for decoder, label in (("mlp", "EMP-M"), ("detr", "EMP-D")):
         lw, lc = rates(steps[(decoder, "lightning")], args.batch_size)
         pw, pc = rates(steps[(decoder, "plain")], args.batch_size)
+        bw, bc = rates(steps[(decoder, "bucket")], args.batch_size)
         wall[label] = (lw, lc)
         print(f"{label}: emp train {lw:5.2f} scenarios/s ({lc:5.2f} per CPU-s) | bare torch loop {pw:5.2f} "
               f"scenarios/s ({pc:5.2f} per CPU-s) | emp train / bare: {lw / pw:.2f} wall, {lc / pc:.2f} CPU")
+        print(f"{label}: emp train --bucket-by-size {bw:5.2f} scenarios/s ({bc:5.2f} per CPU-s): "
+              f"{bw / lw:.2f}x the random batches")
     print(f"EMP-D / EMP-M: {wall['EMP-D'][0] / wall['EMP-M'][0]:.2f} wall, "
           f"{wall['EMP-D'][1] / wall['EMP-M'][1]:.2f} CPU")
     print("(shared 2-core machine: noisy; compare ratios within this run)")

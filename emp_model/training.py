@@ -108,7 +108,7 @@ class TrainConfig:
     threads: int = 0  # torch CPU threads per process; 0 = torch's default
     deterministic: bool = True  # torch deterministic algorithms (warn-only on GPU)
     # CPU: glibc keeps freed large blocks for reuse instead of unmapping them; without it every step
-    # page-faults its activations back in (about 20 % of a CPU step, benchmarks/bench_train.py)
+    # page-faults its activations back in (20-30 % of a CPU step, benchmarks/bench_train.py)
     keep_freed_memory: bool = True
     # --- run control -----------------------------------------------------------------------------------
     limit_train_batches: float = 1.0  # a fraction (float) or a number of batches (int) per epoch

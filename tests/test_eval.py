@@ -139,7 +139,7 @@ def test_emp_eval_json_is_stable_and_plots_are_written(store_path, model, tmp_pa
                          "metrics", "horizon", "plots"]
     assert doc["schema"] == "emp-eval/1" and doc["scenarios"] == 9 and doc["ks"] == [1, 6]
     assert doc["model"] == {"label": "EMP-M", "decoder": "mlp", "num_modes": 6, "hz": 10.0, "history_steps": H,
-                            "future_steps": F, "epoch": 0}
+                            "future_steps": F, "epoch": 0, "precision": "fp32"}
     assert doc["dataset"]["scenes"] == 11 and len(doc["dataset"]["content_hash"]) > 8
     assert doc["skipped"] == {"incomplete_future": 1, "unsupervised_type": 1}
     want = evaluate(model, model_dataset(open_store(store_path), model), hz=10.0, batch_size=4)
@@ -179,3 +179,15 @@ def test_eval_refuses_a_store_of_other_lengths_and_a_test_split(tmp_path) -> Non
     assert res.exit_code == 1 and "no ground-truth future" in res.output and "emp predict" in res.output
     assert len(res.output.strip().splitlines()) == 1
 
+
+
+def test_eval_bf16_runs_under_autocast_and_stays_close_to_fp32(store_path, model, tmp_path) -> None:
+    ckpt = save_checkpoint(tmp_path / "m.ckpt", model)
+    args = ["eval", "--checkpoint", str(ckpt), "--dataset", str(store_path), "--device", "cpu", "--json"]
+    fp32, bf16 = (json.loads(runner.invoke(app, a).stdout) for a in (args, [*args, "--bf16"]))
+    assert (fp32["model"]["precision"], bf16["model"]["precision"]) == ("fp32", "bf16-autocast")
+    a, b = fp32["metrics"]["model"]["overall"], bf16["metrics"]["model"]["overall"]
+    assert a != b  # bf16 really ran: some metric moved
+    for name in ("minADE6", "minFDE6", "brier-minFDE6"):
+        assert b[name] == pytest.approx(a[name], rel=0.05), name
+    assert bf16["metrics"]["constant_velocity"] == fp32["metrics"]["constant_velocity"]

@@ -37,6 +37,12 @@ SPLITS = [
     ("test", "braunschweig", 15, 0.5),
 ]
 
+# Scenarios per window: the demo is data-bound (validation error flat after 2-3 epochs while the
+# training loss keeps falling), and more focal agents per window is the cheapest source of new targets.
+FOCAL_PER_WINDOW = 12
+# Validation batches per epoch: bounds the time spent choosing the best checkpoint.
+VAL_BATCHES = 16
+
 
 @dataclass
 class Step:
@@ -115,7 +121,7 @@ def register(app: typer.Typer) -> None:
             step(f"{name}: window into 2 s + 3 s scenarios",
                  ["window", str(stores / f"{name}-logs"), "--out", str(stores / f"{name}-windows"), "--history",
                   "2", "--future", "3", "--stride", "2", "--focal", "moving", "--min-motion", "5",
-                  "--max-focal-per-window", "6", *force])
+                  "--max-focal-per-window", str(FOCAL_PER_WINDOW), *force])
             # 3 s futures cover at most ~50 m: a 60 m region keeps what matters at a third of the lanes
             step(f"{name}: filter (60 m around the focal agent, 5 m off-lane as published)",
                  ["filter", str(stores / f"{name}-windows"), "--out", str(stores / f"{name}-filtered"),
@@ -134,7 +140,8 @@ def register(app: typer.Typer) -> None:
         batches = max(1, min(train_steps // max(epochs, 1), max(scenarios // 32, 1)))
         step(f"train EMP-M on {scenarios:,} training scenarios ({epochs} epochs x {batches} steps of 32)",
              ["train", "--dataset", "demo-train", "--val", "demo-val", "--decoder", "mlp", "--out", str(run_dir),
-              "--epochs", str(epochs), "--warmup-epochs", "1", "--batch-size", "32", "--limit-train-batches",
+              "--epochs", str(epochs), "--warmup-epochs", "1", "--batch-size", "32",
+              "--limit-val-batches", str(VAL_BATCHES), "--limit-train-batches",
               # scenes from three road networks differ 5x in lane count: similar-size batches halve the
               # padding work (docs/training.md)
               str(batches), "--bucket-by-size", "--threads", str(max(os.cpu_count() or 1, 1)),

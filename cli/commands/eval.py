@@ -22,6 +22,8 @@ COMMON_HELP = {
     "batch_size": "Scenarios per forward pass.",
     "workers": "DataLoader worker processes reading the store (0 = in this process).",
     "device": "auto (CUDA when available), cpu, cuda or cuda:N.",
+    "bf16": "Run the model under bf16 autocast (~1.4x faster on CPUs with AMX/AVX-512 bf16; metrics "
+            "within 1 % of fp32, docs/model.md).",
 }
 
 
@@ -29,14 +31,19 @@ def model_label(meta_or_config: dict[str, Any]) -> str:
     return DECODER_LABELS.get(str(meta_or_config.get("decoder")), "EMP")
 
 
-def load_for_dataset(checkpoint: Path, dataset: str, device: str):
-    """(model, config, meta, store, EMPDataset, torch device): the checkpoint checked against the store."""
+def load_for_dataset(checkpoint: Path, dataset: str, device: str, bf16: bool = False):
+    """(model, config, meta, store, EMPDataset, torch device): the checkpoint checked against the store;
+    `bf16` switches the model's forward to bf16 autocast (outputs stay fp32)."""
+    import dataclasses
+
     from emp_data.store import open_store
     from emp_model.checkpoint import load_model
     from emp_model.evaluate import check_compatible, model_dataset, resolve_device
 
     dev = resolve_device(device)
     model, config, meta = load_model(checkpoint, map_location="cpu")
+    if bf16:
+        config = model.cfg = dataclasses.replace(model.cfg, autocast_bf16=True)
     store = open_store(dataset)
     check_compatible(
         {**meta, "history_steps": config.history_steps, "future_steps": config.future_steps},
@@ -69,6 +76,7 @@ def eval_document(result, *, checkpoint: Path, dataset: str, store, config, meta
             "history_steps": config.history_steps,
             "future_steps": config.future_steps,
             "epoch": meta.get("epoch"),
+            "precision": "bf16-autocast" if config.autocast_bf16 else "fp32",
         },
         "scenarios": result.scenarios,
         "skipped": dict(result.skipped),
@@ -142,6 +150,7 @@ def register(app: typer.Typer) -> None:
         batch_size: int = typer.Option(32, "--batch-size", help=COMMON_HELP["batch_size"]),
         workers: int = typer.Option(0, "--workers", help=COMMON_HELP["workers"]),
         device: str = typer.Option("auto", "--device", help=COMMON_HELP["device"]),
+        bf16: bool = typer.Option(False, "--bf16", help=COMMON_HELP["bf16"]),
     ) -> None:
         """Evaluate a checkpoint next to the constant-velocity baseline on the same scenarios.
 
@@ -154,7 +163,7 @@ def register(app: typer.Typer) -> None:
         """
         from emp_model.evaluate import evaluate
 
-        model, config, meta, store, ds, dev = load_for_dataset(checkpoint, dataset, device)
+        model, config, meta, store, ds, dev = load_for_dataset(checkpoint, dataset, device, bf16)
         if store.attrs.get("future_steps") == 0:  # before the progress bar: a refusal is one line
             raise InputError(
                 f"{dataset}: the store has no ground-truth future (future_steps = 0, a test split?): "

@@ -25,6 +25,7 @@ def register(app: typer.Typer) -> None:
         batch_size: int = typer.Option(32, "--batch-size", help=COMMON_HELP["batch_size"]),
         workers: int = typer.Option(0, "--workers", help=COMMON_HELP["workers"]),
         device: str = typer.Option("auto", "--device", help=COMMON_HELP["device"]),
+        bf16: bool = typer.Option(False, "--bf16", help=COMMON_HELP["bf16"]),
     ) -> None:
         """Predict the focal agent of every scenario and write the K modes in the global frame.
 
@@ -42,7 +43,7 @@ def register(app: typer.Typer) -> None:
             raise ConfigError(f"--format {fmt!r}: choose one of {', '.join(FORMATS)}")
         if out.exists() and not overwrite:
             raise ConfigError(f"{out}: already exists (pass --overwrite to replace it)")
-        model, config, meta, store, ds, dev = load_for_dataset(checkpoint, dataset, device)
+        model, config, meta, store, ds, dev = load_for_dataset(checkpoint, dataset, device, bf16)
         hz = store.attrs.get("hz") or meta.get("hz")
         if fmt == "av2":
             check_av2(model, hz)  # before the progress bar: a refusal is one line

@@ -1,0 +1,40 @@
+"""`emp demo`, the README's main job, end to end at a tiny scale: real SUMO, every real stage, a real
+Lightning run of the full-size EMP-M for a few steps, a real evaluation against constant velocity."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from cli.app import app
+
+pytest.importorskip("sumo", reason="the demo needs the sim extra (eclipse-sumo)")
+
+
+@pytest.mark.slow
+def test_tiny_demo_runs_every_stage_and_reports_the_held_out_city(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    res = CliRunner().invoke(app, ["demo", "--out", str(out), "--minutes", "0.4", "--train-steps", "2",
+                                   "--epochs", "1"])
+    assert res.exit_code == 0, res.output
+    # the registry lives inside the demo folder and names the three splits
+    assert any(p.is_file() for p in (out / "emp_home").rglob("*"))
+    for split in ("train", "val", "test"):
+        assert f"demo-{split}" in res.output
+    stores = {p.name for p in (out / "stores").iterdir()}
+    for stage in ("logs", "windows", "filtered", "normalized"):
+        assert f"test-braunschweig-{stage}" in stores and f"train-berlin-{stage}" in stores
+    report = json.loads((out / "eval_test.json").read_text())
+    assert report["scenarios"] > 0
+    model, cv = report["metrics"]["model"]["overall"], report["metrics"]["constant_velocity"]["overall"]
+    for key in ("minFDE6", "MR6", "brier-minFDE6"):
+        assert model[key] is not None and cv[key] is not None and model[key] >= 0
+    plots = list((out / "plots").iterdir())
+    assert plots and all(p.suffix == ".png" for p in plots)
+    ckpt = out / "runs" / "emp-m" / "checkpoints" / "best.ckpt"
+    assert ckpt.is_file()
+    assert "held-out city" in res.output and "everything is in" in res.output
+    assert "bucket_by_size = true" in (out / "runs" / "emp-m" / "config.toml").read_text()
