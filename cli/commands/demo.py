@@ -37,9 +37,9 @@ SPLITS = [
     ("test", "braunschweig", 15, 0.5),
 ]
 
-# Scenarios per window: the demo is data-bound (validation error flat after 2-3 epochs while the
-# training loss keeps falling), and more focal agents per window is the cheapest source of new targets.
-FOCAL_PER_WINDOW = 12
+# Focal agents per window (the ones that moved most): 12 gave twice the scenarios but added slow and
+# stopping agents that neither EMP-M nor constant velocity predicts well in a short run (docs/demo.md).
+FOCAL_PER_WINDOW = 6
 # Validation batches per epoch: bounds the time spent choosing the best checkpoint.
 VAL_BATCHES = 16
 
@@ -73,13 +73,13 @@ def register(app: typer.Typer) -> None:
     @app.command("demo")
     def demo(
         out: Path = typer.Option(Path("emp-demo"), "--out", "-o", help="Folder for everything the demo makes."),
-        minutes: float = typer.Option(6.0, "--minutes", "-m", help="Simulated minutes per training network."),
-        train_steps: int = typer.Option(600, "--train-steps", help="Optimizer steps of EMP-M (batch 32)."),
-        epochs: int = typer.Option(8, "--epochs", help="Epochs the training steps are spread over."),
+        minutes: float = typer.Option(8.0, "--minutes", "-m", help="Simulated minutes per training network."),
+        train_steps: int = typer.Option(400, "--train-steps", help="Optimizer steps of EMP-M (batch 32)."),
+        epochs: int = typer.Option(5, "--epochs", help="Epochs the training steps are spread over."),
         seed: int = typer.Option(0, "--seed", help="Added to every simulation seed (other roads, other traffic)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an earlier demo in --out."),
     ) -> None:
-        """Run the embedded default end to end on this machine's CPU, in about 10 minutes on 2 cores.
+        """Run the embedded default end to end on this machine's CPU, in about 6 minutes on 2 idle cores.
 
         Simulates fleets with SUMO (training and validation on generated roads, test on a real city
         network), imports, windows (2 s history, 3 s future at 10 Hz), filters and normalizes them, trains
