@@ -188,12 +188,12 @@ def test_shard_scan_reads_and_takes_exactly_what_the_store_reader_gives(store):
 def test_shard_scan_across_several_shards(tmp_path):
     from emp_data.sql import ShardScan
 
-    with StoreWriter(tmp_path / "big", store_attrs()) as w:  # > 16,384 agents: two agents shards
-        w.append([make_scene(i, n_agents=90, n_steps=4, n_lanes=1) for i in range(185)])
+    with StoreWriter(tmp_path / "big", store_attrs()) as w:  # > 16,384 lanes (64 chunks of 256): two shards
+        w.append([make_scene(i, n_agents=2, n_steps=4, n_lanes=90) for i in range(185)])
     big = open_store(tmp_path / "big")
-    scan = ShardScan.open(big, "agents", "valid_steps")
+    scan = ShardScan.open(big, "lanes", "centerline_count")
     assert scan.length > scan.shard
-    full = big.column("agents", "valid_steps")
+    full = big.column("lanes", "centerline_count")
     assert np.array_equal(scan.read(), full)
     a, b = scan.shard - 7, scan.shard + 200
     assert b < len(full) and np.array_equal(scan.read(a, b), full[a:b])

@@ -82,9 +82,9 @@ def register(app: typer.Typer) -> None:
         """Run the embedded default end to end on this machine's CPU, in about 6 minutes on 2 idle cores.
 
         Simulates fleets with SUMO (training on two generated networks and Berlin, validation on a third
-        generated network, test on the Braunschweig city network, never seen in training), imports, windows (2 s history, 3 s future at 10 Hz), filters and normalizes them, trains
-        EMP-M, evaluates it on the held-out city next to constant velocity, writes plots, and prints where
-        everything is.
+        generated network, test on the Braunschweig city network, never seen in training), imports,
+        windows (2 s history, 3 s future at 10 Hz), filters and normalizes them, trains EMP-M, evaluates
+        it on the held-out city next to constant velocity, writes plots, and prints where everything is.
 
         Example: emp demo --out emp-demo
         """
