@@ -509,10 +509,6 @@ def fit(config: TrainConfig, *, resume: bool = False, overwrite: bool = False,
 
     if config.threads > 0:
         torch.set_num_threads(config.threads)
-    if config.keep_freed_memory and config.accelerator != "gpu":
-        from emp_model.cpu import keep_freed_memory
-
-        keep_freed_memory()  # process-wide; GPU activations live in CUDA's own caching allocator anyway
     pl.seed_everything(config.seed, workers=True, verbose=False)
 
     future = train_info.future_steps
@@ -544,6 +540,10 @@ def fit(config: TrainConfig, *, resume: bool = False, overwrite: bool = False,
 
     accelerator = _accelerator(config)
     on_gpu = accelerator in ("gpu", "cuda")
+    if config.keep_freed_memory and not on_gpu:
+        from emp_model.cpu import keep_freed_memory
+
+        keep_freed_memory()  # process-wide, before the first step; on GPU CUDA's own allocator does this
     world = _world(config, accelerator)
     strategy = config.strategy
     if strategy == "auto" and world > 1:
