@@ -20,6 +20,9 @@ import sys
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from cli.commands.demo import VAL_BATCHES  # noqa: E402  (EMP-D validates like the demo's EMP-M)
+
 
 def emp(*args: str, capture: bool = False, env: dict | None = None) -> str:
     cmd = [sys.executable, "-m", "cli.app", *args]
@@ -48,7 +51,8 @@ def main() -> None:
     t1 = time.perf_counter()
     emp("train", "--dataset", "demo-train", "--val", "demo-val", "--decoder", "detr", "--out",
         str(out / "runs" / "emp-d"), "--epochs", str(args.epochs), "--warmup-epochs", "1", "--batch-size", "32",
-        "--limit-train-batches", str(int(float(limit))), "--bucket-by-size", "--threads", str(os.cpu_count() or 1),
+        "--limit-train-batches", str(int(float(limit))), "--limit-val-batches", str(VAL_BATCHES), "--bucket-by-size",
+        "--threads", str(os.cpu_count() or 1),
         "--overwrite", "--no-progress", env=env)
     detr_s = time.perf_counter() - t1
     reports = {}
