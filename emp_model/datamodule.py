@@ -23,6 +23,7 @@ from torch.utils.data import DataLoader, DistributedSampler, Sampler
 
 from emp_model.bucketing import SizeBucketSampler
 from emp_model.dataset import EMPDataset, collate
+from emp_model.packing import PackedLoader, packing_collate
 
 
 class IndexedDataset(EMPDataset):
@@ -82,12 +83,12 @@ class EMPDataModule(pl.LightningDataModule):
         return (trainer.global_rank, trainer.world_size) if trainer is not None else (0, 1)
 
     def _loader(self, dataset: IndexedDataset, sampler: Sampler, batch_size: int) -> DataLoader:
-        return DataLoader(
+        return PackedLoader(  # workers send one shared-memory buffer per batch (emp_model/packing.py)
             dataset,
             batch_size=batch_size,
             sampler=sampler,
             num_workers=self.num_workers,
-            collate_fn=collate_indexed,
+            collate_fn=packing_collate(collate_indexed),
             persistent_workers=self.num_workers > 0,
             drop_last=False,
         )

@@ -28,6 +28,7 @@ from emp_model.features import (
     SceneColumns,
     batch_features,
 )
+from emp_model.packing import PackedLoader, packing_collate
 
 # per-agent keys: (trailing shape from the sample, pad value); lanes likewise
 _AGENT_PAD = {
@@ -343,13 +344,14 @@ def make_dataloader(
     dataset = store if isinstance(store, EMPDataset) else EMPDataset(store, config)
     generator = torch.Generator()
     generator.manual_seed(seed)
-    return DataLoader(
+    # workers send one shared-memory buffer per batch (emp_model/packing.py); iteration yields dicts
+    return PackedLoader(
         dataset,
         batch_size=batch_size,
         shuffle=shuffle,
         generator=generator,
         num_workers=num_workers,
-        collate_fn=collate,
+        collate_fn=packing_collate(collate),
         drop_last=drop_last,
         pin_memory=pin_memory,
         persistent_workers=(num_workers > 0) if persistent_workers is None else persistent_workers,
