@@ -20,6 +20,16 @@ LABELS = {"car": 0.45, "lorry": 0.15, "cyclist": 0.15, "walker": 0.15, "tram": 0
 VALUES = '{ car = "vehicle", lorry = "truck", cyclist = "cyclist", walker = "pedestrian" }'
 SIZE = {"car": (4.5, 1.8), "lorry": (12.0, 2.5), "cyclist": (1.8, 0.6), "walker": (0.5, 0.5), "tram": (30.0, 2.6)}
 
+# The smallest mapping that works: the required columns only (log, time in ms, track, x, y).
+MINIMAL_MAPPING = """
+[tracks]
+log_id = "trip"
+timestamp = { column = "t", unit = "ms" }
+track_id = "obj"
+x = "px"
+y = "py"
+"""
+
 MAPPING_PARQUET = """
 [tracks]
 log_id      = "trip"

@@ -28,6 +28,7 @@ import pyarrow as pa
 import pytest
 from av1_fixtures import EGO_UUID, grid_city, map_file_name, straight_track, write_sequence_csv, write_vector_map
 from av2_fixtures import SAMPLE_MAP, SAMPLE_PARQUET, make_copies, nan_at, sample_table, with_column, write_scenario
+from logs_synth import MINIMAL_MAPPING
 
 from cli.app import app
 from cli.console import run_guarded
@@ -161,14 +162,7 @@ def _av1_dangling(path: Path) -> None:
 
 
 # --- fleet logs: a small CSV of two logs (A, B) with two tracks each, and a mapping TOML --------------------
-MAPPING = """
-[tracks]
-log_id = "trip"
-timestamp = { column = "t", unit = "ms" }
-track_id = "obj"
-x = "px"
-y = "py"
-"""
+MAPPING = MINIMAL_MAPPING
 HEADING_RAD = MAPPING + 'heading = { column = "h", unit = "rad" }\n'
 
 

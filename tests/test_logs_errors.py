@@ -9,6 +9,7 @@ import json
 import numpy as np
 import polars as pl
 import pytest
+from logs_synth import MINIMAL_MAPPING
 from typer.testing import CliRunner
 
 from adapters.logs import import_logs
@@ -18,14 +19,7 @@ from adapters.logs_read import Issues
 from cli.app import app
 from emp_data.errors import ConfigError, InputError
 
-GOOD = """
-[tracks]
-log_id = "trip"
-timestamp = { column = "t", unit = "ms" }
-track_id = "obj"
-x = "px"
-y = "py"
-"""
+GOOD = MINIMAL_MAPPING
 
 
 def _log(n: int = 20) -> pl.DataFrame:

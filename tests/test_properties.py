@@ -21,6 +21,7 @@ import numpy as np
 import polars as pl
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
+from logs_synth import MINIMAL_MAPPING
 
 from adapters.logs import import_logs
 from emp_data.errors import EmpError
@@ -32,14 +33,7 @@ from emp_data.validate import validate_store
 SETTINGS = settings(max_examples=25, deadline=None, derandomize=True,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
-MAPPING = """
-[tracks]
-log_id = "trip"
-timestamp = { column = "t", unit = "ms" }
-track_id = "obj"
-x = "px"
-y = "py"
-"""
+MAPPING = MINIMAL_MAPPING
 
 coordinate = st.one_of(
     st.floats(-500.0, 500.0, allow_nan=False),
