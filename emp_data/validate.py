@@ -154,7 +154,7 @@ def _check_tables(store, c: _Collector) -> None:
     c.check("origin_heading in [-pi, pi]", np.abs(s["origin_heading"]) > math.pi + 1e-6, scene)
     c.check("scene ids unique", _duplicates(ids), scene)
     moved, turn = s["focal_displacement"], s["focal_heading_change"]
-    if np.isfinite(moved).any() or np.isfinite(turn).any():  # all NaN: written before schema 1.2
+    if not store._absent_summary("scenes", "focal_displacement"):  # absent (NaN) before schema 1.2
         with_focal = focal >= 0
         c.check("focal_displacement finite and >= 0 with a focal agent",
                 with_focal & ~(np.isfinite(moved) & (moved >= 0)), scene)

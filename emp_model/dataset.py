@@ -270,8 +270,8 @@ class EMPDataset(Dataset):
     def scene_sizes(self) -> np.ndarray:
         """Agents + lanes of each sample's scene, from the store's scenes table (the tokens its scene
         encoder pads to); for size-bucketed batching."""
-        table = self.store.table("scenes", ["agent_count", "lane_count"])
-        sizes = table.column("agent_count").to_numpy().astype(np.int64) + table.column("lane_count").to_numpy()
+        scenes = self.store.scene_table  # held in memory by every store (and shards concatenated)
+        sizes = scenes["agent_count"].astype(np.int64) + scenes["lane_count"]
         return sizes[self.indices]
 
     def __getitems__(self, indices: Sequence[int]) -> list[dict]:
