@@ -425,7 +425,7 @@ def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any]) -> str:
 # Reading
 
 
-_MISSING = np.iinfo(np.uint64).max
+_MISSING = (1 << 64) - 1  # the sharding codec's "chunk not stored" offset and size
 
 
 class StoreDir:
@@ -475,6 +475,44 @@ class StoreDir:
             pass
 
 
+class RangePlan:
+    """Which chunks and which slices of them make the rows [start, start + count) of many ranges.
+
+    Computed once per table and batch: every column of a table has the same chunk size and length, so
+    the index arithmetic (vectorised) is shared and each column only fetches its chunks and slices."""
+
+    def __init__(self, chunk: int, length: int, starts, counts, where: object = "array") -> None:
+        starts = np.asarray(starts, dtype=np.int64)
+        counts = np.asarray(counts, dtype=np.int64)
+        self.chunk, self.length = chunk, length
+        self.needed: list[int] = []
+        self.pieces: list[tuple[int, int, int]] = []
+        if len(counts) == 0:
+            return
+        # (a few numpy calls on ~32 ranges: the per-call overhead, not the arithmetic, is the cost)
+        if counts.min() <= 0:
+            keep = counts > 0
+            if not keep.any():
+                return
+            starts, counts = starts[keep], counts[keep]
+        a, b = starts, starts + counts
+        if a.min() < 0 or b.max() > length:
+            raise StoreError(f"{where}: a row range lies outside the array of {length} rows")
+        k0 = a // chunk
+        k1 = (b - 1) // chunk
+        span = k1 - k0 + 1
+        if span.max() == 1:
+            ks, lo, hi = k0, a - k0 * chunk, b - k0 * chunk
+        else:  # a range across chunk borders becomes one slice per chunk it touches
+            ks = gather_ranges(k0, span)
+            base = ks * chunk
+            lo = np.maximum(np.repeat(a, span), base) - base
+            hi = np.minimum(np.repeat(b, span), base + chunk) - base
+        ks_list = ks.tolist()
+        self.needed = list(dict.fromkeys(ks_list))
+        self.pieces = list(zip(ks_list, lo.tolist(), hi.tolist(), strict=True))
+
+
 class ChunkReader:
     """Rows of one zarr v3 1-D array, decoding sharded blosc chunks directly with an LRU cache."""
 
@@ -501,7 +539,7 @@ class ChunkReader:
         self.compressed = any(c["name"] == "blosc" for c in inner)
         self.fill = meta.get("fill_value", 0)
         self.cache = cache
-        self._indexes: dict[int, np.ndarray] = {}
+        self._indexes: dict[int, list[list[int]]] = {}
         sep = meta.get("chunk_key_encoding", {}).get("configuration", {}).get("separator", "/")
         prefix = f"{rel}/c" + ("/" if sep == "/" else ".")
         self._key = lambda i: prefix + str(i)
@@ -544,7 +582,8 @@ class ChunkReader:
         except Exception:
             pass
 
-    def _shard_index(self, shard: int) -> np.ndarray | None:
+    def _shard_index(self, shard: int) -> list[list[int]] | None:
+        """The shard's (offset, nbytes) per chunk, as Python ints (looked up once per chunk decode)."""
         idx = self._indexes.get(shard)
         if idx is None:
             fd = self._fd(shard)
@@ -555,7 +594,7 @@ class ChunkReader:
             if end < size:
                 raise StoreError(f"{self._key(shard)}: shard file is truncated")
             raw = os.pread(fd, size, end - size)
-            idx = np.frombuffer(raw[:-4], dtype="<u8").reshape(self.per_shard, 2)
+            idx = np.frombuffer(raw[:-4], dtype="<u8").reshape(self.per_shard, 2).tolist()
             self._indexes[shard] = idx
         return idx
 
@@ -566,10 +605,10 @@ class ChunkReader:
             return hit
         shard, within = divmod(k, self.per_shard)
         idx = self._shard_index(shard)
-        if idx is None or idx[within, 0] == _MISSING:
+        if idx is None or idx[within][0] == _MISSING:
             out = np.full(self.chunk, self.fill, dtype=self.dtype)
         else:
-            offset, nbytes = int(idx[within, 0]), int(idx[within, 1])
+            offset, nbytes = idx[within]
             raw = os.pread(self._fds[shard], nbytes, offset)
             if len(raw) != nbytes:
                 raise StoreError(f"{self._key(shard)}: shard file is truncated")
@@ -595,30 +634,25 @@ class ChunkReader:
 
     def read_ranges(self, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
         """The concatenation of rows [start, start + count) for many ranges; each chunk decoded once."""
-        starts = np.asarray(starts, dtype=np.int64)
-        counts = np.asarray(counts, dtype=np.int64)
-        nonempty = counts > 0
-        if not nonempty.any():
+        return self.read_plan(RangePlan(self.chunk, self.length, starts, counts, self.dir))
+
+    def read_plan(self, plan: RangePlan) -> np.ndarray:
+        """Rows of a RangePlan made for this array's chunk size and length (columns of one table share one)."""
+        if plan.chunk != self.chunk or plan.length != self.length:
+            raise StoreError(f"{self.dir}: a range plan for another chunk size or length")
+        if not plan.pieces:
             return np.empty(0, dtype=self.dtype)
-        ends = starts + counts
-        if starts[nonempty].min() < 0 or ends.max() > self.length:
-            raise StoreError(f"{self.dir}: a row range lies outside the array of {self.length} rows")
-        a, b = starts[nonempty], ends[nonempty]
-        chunk = self.chunk
-        k0, k1 = a // chunk, (b - 1) // chunk
-        # each chunk the ranges touch is fetched once (ranges of small tables share chunks), then one
-        # slice per range and chunk (views) and a single copy into the output
-        span = k1 - k0 + 1
-        needed = np.unique(k0 if (span == 1).all() else gather_ranges(k0, span))
-        got = {k: self._chunk(k) for k in needed.tolist()}
-        pieces = []
-        for lo, hi, c0, c1 in zip(a.tolist(), b.tolist(), k0.tolist(), k1.tolist(), strict=True):
-            if c0 == c1:
-                pieces.append(got[c0][lo - c0 * chunk : hi - c0 * chunk])
+        # cache hits inline (a random batch looks up ~1,500 chunks, most of them hits)
+        items, rid, fetch = self.cache._items, id(self), self._chunk
+        got = {}
+        for k in plan.needed:
+            hit = items.get((rid, k))
+            if hit is None:
+                got[k] = fetch(k)
             else:
-                pieces.append(got[c0][lo - c0 * chunk :])
-                pieces.extend(got[k] for k in range(c0 + 1, c1))
-                pieces.append(got[c1][: hi - c1 * chunk])
+                items.move_to_end((rid, k))
+                got[k] = hit
+        pieces = [got[k][lo:hi] for k, lo, hi in plan.pieces]
         return pieces[0] if len(pieces) == 1 else np.concatenate(pieces)
 
     def take(self, rows: np.ndarray) -> np.ndarray:
@@ -911,11 +945,19 @@ class ScenarioStore:
 
     def _read_ranges(self, table: str, starts: np.ndarray, counts: np.ndarray) -> Columns:
         out: Columns = {}
+        plans: dict[tuple[int, int], RangePlan] = {}  # one per chunk size: shared by the table's columns
         for name, col in TABLES[table].items():
             if col.is_string:
                 out[name] = self._read_string_ranges(f"{table}/{name}", starts, counts)
-            else:
-                out[name] = self._reader(f"{table}/{name}").read_ranges(starts, counts)
+                continue
+            reader = self._reader(f"{table}/{name}")
+            if not isinstance(reader, ChunkReader):
+                out[name] = reader.read_ranges(starts, counts)
+                continue
+            key = (reader.chunk, reader.length)
+            if key not in plans:
+                plans[key] = RangePlan(reader.chunk, reader.length, starts, counts, reader.dir)
+            out[name] = reader.read_plan(plans[key])
         return out
 
     def read_ranges(self, table: str, column: str, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:

@@ -215,3 +215,25 @@ def test_sigkill_before_any_store_leaves_nothing_at_final_path(tmp_path):
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert not final.exists()
+
+
+def test_read_ranges_across_chunk_borders_equals_numpy(tmp_path):
+    """Ranges in random order, empty, inside one chunk and across several chunk borders: the batched read
+    equals slicing the whole column, for every states column (they share one range plan per batch)."""
+    scenes = [make_scene(i, n_agents=3 + i % 5, n_steps=40 + i) for i in range(60)]
+    store = write(tmp_path / "s", scenes)
+    n = store.num_rows("states")
+    assert n > 2 * 8192
+    whole = {c: store.column("states", c) for c in ("x", "heading", "valid")}
+    rng = np.random.default_rng(3)
+    starts = rng.integers(0, n - 9000, 40)
+    counts = rng.integers(0, 9000, 40)  # states chunks hold 8,192 rows: many ranges cross one or two borders
+    counts[::7] = 0
+    for col, full in whole.items():
+        want = np.concatenate([full[a : a + c] for a, c in zip(starts, counts, strict=True)])
+        np.testing.assert_array_equal(store.read_ranges("states", col, starts, counts), want)
+    # the scene reader (one plan shared by the table's columns) agrees with single-scene reads
+    for got, i in zip(store.scenes([59, 3, 31, 3]), [59, 3, 31, 3], strict=True):
+        assert_scene_equal(got, scenes[i])
+    with pytest.raises(StoreError, match="outside the array"):
+        store.read_ranges("states", "x", np.array([n - 5]), np.array([6]))
