@@ -1,6 +1,6 @@
 """ScenarioStore write / random-read throughput and bytes per scene on synthetic AV2-sized scenes.
 
-Usage: python benchmarks/bench_store.py [--scenes 2000] [--cache-mb 64]
+Usage: python benchmarks/bench_store.py [--scenes 2000] [--cache-mb 64] [--rounds 5]
 Single process, single thread for numpy work (OMP/MKL threads = 1). The read cache is set smaller than
 the store so random reads really decode chunks (the figure is not a cache-hit rate).
 """
@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import statistics
 import sys
 import tempfile
 import time
@@ -27,6 +28,7 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=2000)
     ap.add_argument("--cache-mb", type=int, default=64)
     ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--rounds", type=int, default=5, help="random-order read passes (the median is printed)")
     args = ap.parse_args()
     import numpy as np
 
@@ -47,14 +49,18 @@ def main() -> None:
         write_s, write_cpu = time.perf_counter() - t0, time.process_time() - c0
         store = ScenarioStore(tmp / "s", cache_bytes=args.cache_mb << 20)
         size = store.size_on_disk()
-        rng = np.random.default_rng(0)
-        order = rng.permutation(len(store))
-        store.scenes(order[:64])  # warm-up: imports, file handles
-        t0, c0 = time.perf_counter(), time.process_time()
-        n = 0
-        for k in range(64, len(order), args.batch):
-            n += len(store.scenes(order[k : k + args.batch]))
-        read_s, read_cpu = time.perf_counter() - t0, time.process_time() - c0
+        store.scenes(np.arange(64))  # warm-up: imports, file handles
+        # Several passes, each over a new random order: this VM's speed drifts by +-15 % from one second
+        # to the next, so one pass is not a figure; the median of the passes is.
+        walls, cpus = [], []
+        for r in range(args.rounds):
+            order = np.random.default_rng(r).permutation(len(store))
+            t0, c0 = time.perf_counter(), time.process_time()
+            n = 0
+            for k in range(0, len(order), args.batch):
+                n += len(store.scenes(order[k : k + args.batch]))
+            walls.append(n / (time.perf_counter() - t0))
+            cpus.append(n / (time.process_time() - c0))
         s0 = scenes[0]
         raw = sum(v.nbytes for v in s0.states.values()) + sum(v.nbytes for v in s0.map.lane_points.values())
         print(f"scenes: {args.scenes} (60 agents x 110 steps, 120 lanes x 20 pts + 2x10 boundary pts); "
@@ -62,8 +68,9 @@ def main() -> None:
         print(f"write:        {args.scenes / write_s:8.0f} scenes/s wall, "
               f"{args.scenes / write_cpu:8.0f} per CPU-second "
               "(parts + commit)")
-        print(f"random read:  {n / read_s:8.0f} scenes/s wall, {n / read_cpu:8.0f} per CPU-second (batches of "
-              f"{args.batch}, one process, cache {args.cache_mb} MB vs store {size / 1e6:.0f} MB)")
+        print(f"random read:  {statistics.median(walls):8.0f} scenes/s wall, {statistics.median(cpus):8.0f} per "
+              f"CPU-second, median of {args.rounds} passes (wall {min(walls):.0f}-{max(walls):.0f}); batches of "
+              f"{args.batch}, one process, cache {args.cache_mb} MB vs store {size / 1e6:.0f} MB")
         print(f"load average during the run: {os.getloadavg()[0]:.1f} (CPU-seconds are the figure on a busy machine)")
         print(f"on disk:      {size / args.scenes / 1e3:8.1f} kB/scene  (raw states+points {raw / 1e3:.0f} kB)")
     finally:

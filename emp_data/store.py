@@ -944,9 +944,15 @@ class ScenarioStore:
         return out
 
     def _read_ranges(self, table: str, starts: np.ndarray, counts: np.ndarray) -> Columns:
+        return self.read_columns(table, list(TABLES[table]), starts, counts)
+
+    def read_columns(self, table: str, columns: Sequence[str], starts: np.ndarray, counts: np.ndarray) -> Columns:
+        """Several columns of one table for many row ranges, each concatenated: `read_ranges` per column,
+        with the chunk arithmetic done once for all of them."""
         out: Columns = {}
         plans: dict[tuple[int, int], RangePlan] = {}  # one per chunk size: shared by the table's columns
-        for name, col in TABLES[table].items():
+        for name in columns:
+            col = TABLES[table][name]
             if col.is_string:
                 out[name] = self._read_string_ranges(f"{table}/{name}", starts, counts)
                 continue

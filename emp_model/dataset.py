@@ -168,11 +168,25 @@ def _as_scenes(cols: SceneColumns) -> list[Scene]:
     return out
 
 
+def _table_reader(store: Any, batched: bool):
+    """read(table, columns, starts, counts) -> {column: concatenated rows}: the store's `read_columns`
+    (one chunk plan for all columns of a table) where it has one, else column by column."""
+    read_columns = getattr(store, "read_columns", None)
+    if batched and read_columns is not None:
+        return read_columns
+    read = _range_reader(store, batched)
+
+    def each_column(table: str, columns: Sequence[str], starts: np.ndarray, counts: np.ndarray) -> dict:
+        return {c: read(table, c, starts, counts) for c in columns}
+
+    return each_column
+
+
 def _read_batch(st: Any, idx: np.ndarray, batched: bool) -> SceneColumns:
-    read = _range_reader(st, batched)
+    read = _table_reader(st, batched)
     sc = st.scene_table
     a0, na = sc["agent_start"][idx].astype(np.int64), sc["agent_count"][idx].astype(np.int64)
-    agents = {c: read("agents", c, a0, na) for c in FEATURE_COLUMNS["agents"]}
+    agents = read("agents", FEATURE_COLUMNS["agents"], a0, na)
     a_off = _offsets(na)
     ss, cnt = agents["state_start"].astype(np.int64), agents["step_count"].astype(np.int64)
     has = na > 0
@@ -180,11 +194,11 @@ def _read_batch(st: Any, idx: np.ndarray, batched: bool) -> SceneColumns:
     s1 = np.zeros(len(idx), dtype=np.int64)
     s0[has] = ss[a_off[:-1][has]]
     s1[has] = ss[a_off[1:][has] - 1] + cnt[a_off[1:][has] - 1]
-    states = {c: read("states", c, s0, s1 - s0) for c in FEATURE_COLUMNS["states"]}
+    states = read("states", FEATURE_COLUMNS["states"], s0, s1 - s0)
     # rows of the concatenated read: each scene's block moves from s0 to its offset in the batch
     agents["state_start"] = ss + np.repeat(_offsets(s1 - s0)[:-1] - s0, na)
     l0, nl = sc["lane_start"][idx].astype(np.int64), sc["lane_count"][idx].astype(np.int64)
-    lanes = {c: read("lanes", c, l0, nl) for c in FEATURE_COLUMNS["lanes"]}
+    lanes = read("lanes", FEATURE_COLUMNS["lanes"], l0, nl)
     # each scene's lane points: the block from its lanes' smallest start to their largest end
     lo = np.full(len(idx), np.iinfo(np.int64).max)
     hi = np.zeros(len(idx), dtype=np.int64)
@@ -196,7 +210,7 @@ def _read_batch(st: Any, idx: np.ndarray, batched: bool) -> SceneColumns:
         np.minimum.at(lo, scene_of_lane[used], a[used])
         np.maximum.at(hi, scene_of_lane[used], b[used])
     lo = np.where(hi > 0, lo, 0)
-    points = {c: read("lane_points", c, lo, hi - lo) for c in FEATURE_COLUMNS["lane_points"]}
+    points = read("lane_points", FEATURE_COLUMNS["lane_points"], lo, hi - lo)
     shift = np.repeat(_offsets(hi - lo)[:-1] - lo, nl)
     for part in ("centerline", "left", "right"):
         lanes[f"{part}_start"] = lanes[f"{part}_start"].astype(np.int64) + shift
