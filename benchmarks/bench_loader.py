@@ -44,10 +44,11 @@ def normalized_sample():
     return normalize_scene(filter_scene(scene, FilterConfig()))
 
 
-def write_store(path: Path, scene, copies: int):
+def write_store(path: Path, scene, copies: int, extra_attrs: dict | None = None):
     from emp_data.store import StoreWriter
 
-    attrs = {"frame": "focal", "hz": 10.0, "history_steps": 50, "future_steps": 60, "source": "av2", "lineage": {}}
+    attrs = {"frame": "focal", "hz": 10.0, "history_steps": 50, "future_steps": 60, "source": "av2", "lineage": {},
+             **(extra_attrs or {})}
     with StoreWriter(path, attrs, overwrite=True) as w:
         for start in range(0, copies, 512):
             batch = []
@@ -155,40 +156,25 @@ def breakdown(store_path: Path, batches: int, seed: int = 0) -> dict[str, float]
     return {k: v / (batches * 32) * 1e6 for k, v in t.items()}
 
 
-# what-if quantisation steps (column name -> step): positions 1 mm, z 1 cm, heading 1e-4 rad, speed 1 cm/s
-QUANTUM = {"x": 1e-3, "y": 1e-3, "z": 1e-2, "heading": 1e-4, "vx": 1e-2, "vy": 1e-2}
-
-
-def column_bytes(scene, quantize: bool = False) -> dict[str, int]:
-    """Each column of the scene compressed alone with the store's codec (no shard index): what the
-    scene costs inside a large store, where the fixed per-array metadata is amortised away.
-
-    ``quantize``: the what-if of storing the float columns as integers of QUANTUM steps, delta-coded,
-    blosc-zstd (the error is half a step)."""
+def column_bytes(scene, cname: str = "lz4") -> dict[str, int]:
+    """Each column of the scene compressed alone with the store's codec (blosc `cname`, byte shuffle, no
+    shard index): what the scene costs inside a large store, where the fixed per-array metadata is
+    amortised away."""
     from numcodecs import Blosc
 
     from emp_data.store import BLOSC
     from emp_data.strings import encode_strings
 
-    codec = Blosc(cname=BLOSC["cname"], clevel=BLOSC["clevel"], shuffle=Blosc.SHUFFLE)
-    zstd = Blosc(cname="zstd", clevel=5, shuffle=Blosc.SHUFFLE)
+    codec = Blosc(cname=cname, clevel=BLOSC["clevel"], shuffle=Blosc.SHUFFLE)
     tables = {"agents": scene.agents, "states": scene.states, **vars(scene.map)}
     out: dict[str, int] = {}
     for name, cols in tables.items():
         total = 0
-        for col, v in cols.items():
+        for v in cols.values():
             v = np.asarray(v)
             if v.dtype == object:
                 data, offsets = encode_strings(v)
                 total += len(codec.encode(data)) + len(codec.encode(offsets))
-            elif (
-                quantize
-                and v.dtype.kind == "f"
-                and col in QUANTUM
-                and name in ("states", "lane_points", "polygon_points")
-            ):
-                steps = np.round(v.astype(np.float64) / QUANTUM[col]).astype(np.int64)
-                total += len(zstd.encode(np.diff(steps, prepend=0).astype(np.int32)))
             else:
                 total += len(codec.encode(np.ascontiguousarray(v)))
         out[name] = total
@@ -256,11 +242,20 @@ def main() -> None:
             f"{est / PUBLISHED_PT_BYTES:4.2f} x published .pt;  by table: "
             + ", ".join(f"{k} {v:,d}" for k, v in per_table.items() if v > 200)
         )
-        q = sum(column_bytes(scene, quantize=True).values())
+        from emp_data.transforms.quantize import COMPRESSION, quantize_scene
+
+        mm = quantize_scene(scene, "mm")
+        per_mm = column_bytes(mm, COMPRESSION["mm"])
+        q = sum(per_mm.values())
+        err = max(float(np.abs(mm.states[c].astype(np.float64) - scene.states[c]).max()) for c in ("x", "y"))
         print(
-            f"  what-if, float columns as integers (1 mm, z 1 cm, 1e-4 rad, 1 cm/s), delta + zstd: {q:,d} B = "
-            f"{q / PUBLISHED_PT_BYTES:4.2f} x published .pt"
+            f"  --precision mm (emp normalize: 1/1024 m grid, zstd), inside a large store: {q:,d} B = "
+            f"{q / PUBLISHED_PT_BYTES:4.2f} x published .pt, {q / est:4.2f} x exact; largest position change "
+            f"{err * 1e3:.2f} mm;  by table: " + ", ".join(f"{k} {v:,d}" for k, v in per_mm.items() if v > 200)
         )
+        one_mm = work / "one-mm.zarr"
+        write_store(one_mm, mm, 1, {"precision": "mm", "compression": COMPRESSION["mm"]})
+        print(f"  --precision mm, one-scenario store, chunk data: {dir_bytes(one_mm, data_only=True):,d} B")
         many = work / "many.zarr"
         t0 = time.perf_counter()
         store = write_store(many, scene, args.copies)

@@ -85,6 +85,9 @@ class StoreWriter:
             raise StoreError(f"{path}: store attributes miss {', '.join(missing)}")
         self.final = Path(path).absolute()
         self.attrs = {**default_attrs(), **attrs}
+        compression = self.attrs.get("compression", BLOSC["cname"])
+        if compression not in COMPRESSORS:
+            raise StoreError(f"{path}: compression {compression!r}: choose one of {', '.join(COMPRESSORS)}")
         self.overwrite = overwrite
         try:
             self.final.parent.mkdir(parents=True, exist_ok=True)
@@ -310,10 +313,13 @@ def _chunk_for(table: str, path: str) -> int:
 
 # lz4 with byte shuffle: ~2.7x on trajectories, 2 GB/s to compress and 4 GB/s to decode, where
 # zstd-3 gains 7 % in size but is 10x slower to write and 3x slower to read (measured on AV2 columns).
+# zstd is the choice of stores whose floats were rounded to a grid (attrs "compression": "zstd", written
+# by `emp normalize --precision mm`): on their zeroed low bytes it saves 3x what lz4 does.
 BLOSC = {"cname": "lz4", "clevel": 5, "shuffle": "shuffle"}
+COMPRESSORS = ("lz4", "zstd")
 
 
-def _encode_shard(block: np.ndarray, chunk: int, per_shard: int) -> bytes:
+def _encode_shard(block: np.ndarray, chunk: int, per_shard: int, cname: str = BLOSC["cname"]) -> bytes:
     """One zarr v3 `sharding_indexed` shard: blosc chunks, then the (offset, nbytes) index and its crc32c.
 
     Written here rather than through zarr-python, whose per-call machinery costs ~15x the compression
@@ -331,7 +337,7 @@ def _encode_shard(block: np.ndarray, chunk: int, per_shard: int) -> bytes:
         if len(part) < chunk:  # edge chunks are stored at full shape, padded with the fill value
             part = np.concatenate([part, np.zeros(chunk - len(part), dtype=block.dtype)])
         raw = np.ascontiguousarray(part).astype(part.dtype.newbyteorder("<"), copy=False)
-        enc = blosc.compress(raw, BLOSC["cname"].encode(), BLOSC["clevel"], blosc.SHUFFLE)
+        enc = blosc.compress(raw, cname.encode(), BLOSC["clevel"], blosc.SHUFFLE)
         index[k] = (offset, len(enc))
         pieces.append(enc)
         offset += len(enc)
@@ -343,14 +349,14 @@ def _encode_shard(block: np.ndarray, chunk: int, per_shard: int) -> bytes:
 class _ShardWriter:
     """Writes consecutive shard-aligned blocks of one array as shard files."""
 
-    def __init__(self, shard_dir: Path, chunk: int, step: int) -> None:
-        self.dir, self.chunk, self.step = shard_dir, chunk, step
+    def __init__(self, shard_dir: Path, chunk: int, step: int, cname: str) -> None:
+        self.dir, self.chunk, self.step, self.cname = shard_dir, chunk, step, cname
         self.written = 0
         shard_dir.mkdir(parents=True, exist_ok=True)
 
     def write(self, block: np.ndarray) -> None:
         for start in range(0, len(block), self.step):
-            data = _encode_shard(block[start : start + self.step], self.chunk, CHUNKS_PER_SHARD)
+            data = _encode_shard(block[start : start + self.step], self.chunk, CHUNKS_PER_SHARD, self.cname)
             (self.dir / str((self.written + start) // self.step)).write_bytes(data)
         self.written += len(block)
 
@@ -360,6 +366,7 @@ def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any]) -> str:
     from zarr.codecs import BloscCodec
 
     hasher = hashlib.blake2b(digest_size=16)
+    cname = attrs.get("compression", BLOSC["cname"])
     root = zarr.open_group(str(target), mode="w", zarr_format=3)
     lengths: dict[str, int] = {}
     opened = [np.load(p, allow_pickle=False) for p in parts]
@@ -368,7 +375,7 @@ def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any]) -> str:
             is_offsets = path.endswith("/offsets")
             chunk = _chunk_for(table, path)
             step = chunk * CHUNKS_PER_SHARD
-            out = _ShardWriter(target / path / "c", chunk, step)
+            out = _ShardWriter(target / path / "c", chunk, step, cname)
             hasher.update(path.encode())
             buffer: list[np.ndarray] = []
             buffered = 0
@@ -401,7 +408,7 @@ def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any]) -> str:
                 dtype=dtype,
                 chunks=(chunk,),
                 shards=(step,),
-                compressors=[BloscCodec(cname=BLOSC["cname"], clevel=BLOSC["clevel"], shuffle=BLOSC["shuffle"])],
+                compressors=[BloscCodec(cname=cname, clevel=BLOSC["clevel"], shuffle=BLOSC["shuffle"])],
                 fill_value=0,
             )
             if not path.endswith("/data"):

@@ -71,6 +71,7 @@ def validate_store(path: str) -> ValidationReport:
     try:
         _check_attrs(store, c)
         _check_tables(store, c)
+        _check_precision(store, c)
     except EmpError as err:
         c.violations.append(Violation("arrays readable", 1, str(err)))
     except (IndexError, ValueError) as err:  # ranges so broken that a later check cannot even index
@@ -94,6 +95,21 @@ def _check_attrs(store, c: _Collector) -> None:
     for name, table in CODE_TABLES.items():
         got = a.get("code_tables", {}).get(name)
         c.check(f"code table {name} matches schema v1", got != table, lambda _i, got=got: f"{got!r}")
+
+
+def _check_precision(store, c: _Collector) -> None:
+    """A store that declares a rounding grid (`emp normalize --precision mm`) holds values on it."""
+    from emp_data.transforms.quantize import PRECISIONS, off_grid
+
+    name = store.attrs.get("precision", "exact")
+    c.check("precision is known", name not in PRECISIONS, lambda _i: f"precision={name!r}")
+    for table, steps in PRECISIONS.get(name, {}).items():
+        for column, step in steps.items():
+            c.check(
+                f"{table}.{column} on the {name} grid ({step:g})",
+                off_grid(store.column(table, column), step),
+                lambda i, t=table, col=column, step=step: f"{t} row {i}: {col} is not a multiple of {step:g}",
+            )
 
 
 def _check_tables(store, c: _Collector) -> None:

@@ -17,6 +17,11 @@ def register(app: typer.Typer) -> None:
         frame: str = typer.Option("focal", help="Target frame; 'focal' is the only one."),
         name: str = typer.Option(None, help=NAME_HELP),
         overwrite: bool = typer.Option(False, help="Replace an existing output store."),
+        precision: str = typer.Option(
+            "exact", help="'exact' keeps every float as computed; 'mm' rounds positions to 1/1024 m, velocities "
+            "to 1/128 m/s, headings to 1/4096 rad, z to 1/128 m and compresses with zstd: about a third of "
+            "the bytes, for training stores (docs/transforms.md).",
+        ),
     ) -> None:
         """Rotate and translate every scene into the focal agent's frame at the current step.
 
@@ -26,12 +31,19 @@ def register(app: typer.Typer) -> None:
         is left alone (nothing is written).
 
         Example: emp normalize fleet-filtered --out fleet-normalized --name fleet-train
+
+        Example (compact training store): emp normalize fleet-filtered --out fleet-mm --precision mm
         """
         from emp_data.store import open_store
         from emp_data.transforms.normalize import normalize_scene
+        from emp_data.transforms.quantize import COMPRESSION, precision_grid, quantize_scene
 
         if frame != "focal":
             raise ConfigError(f"--frame {frame!r}: only 'focal' is supported")
+        try:
+            precision_grid(precision)
+        except ConfigError as err:
+            raise ConfigError(f"--precision: {err}") from None
         store = open_store(src)
         if store.attrs.get("frame") == "focal":
             console.print(
@@ -42,9 +54,14 @@ def register(app: typer.Typer) -> None:
 
         def transform(scenes):
             for scene in scenes:
-                yield normalize_scene(scene)
+                yield quantize_scene(normalize_scene(scene), precision)
 
+        config: dict = {"frame": frame}
+        attrs: dict = {"frame": "focal"}
+        if precision != "exact":  # (exact stores stay byte-identical to those written before the option)
+            config["precision"] = precision
+            attrs.update(precision=precision, compression=COMPRESSION[precision])
         run_shaping(
-            src, out, command="normalize", config={"frame": frame}, transform=transform,
-            attrs={"frame": "focal"}, name=name, overwrite=overwrite,
+            src, out, command="normalize", config=config, transform=transform,
+            attrs=attrs, name=name, overwrite=overwrite,
         )

@@ -19,7 +19,9 @@ from emp_data.scene import Scene
 from emp_data.store import ScenarioStore, StoreWriter, open_store
 
 # Attributes a derived store takes over from its parent (the writer adds schema, code tables, counts).
-INHERITED_ATTRS = ("frame", "hz", "history_steps", "future_steps", "source", "projection")
+# precision and compression too: a store cut from a rounded one holds the same rounded values.
+INHERITED_ATTRS = ("frame", "hz", "history_steps", "future_steps", "source", "projection", "precision",
+                   "compression")
 WRITE_BATCH = 512  # scenes handed to the writer at a time (its part size)
 
 Transform = Callable[[Iterable[Scene]], Iterator[Scene]]
