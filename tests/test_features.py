@@ -390,3 +390,4 @@ def test_real_sample_features_match_the_published_extractor_computed_with_av2(av
         np.testing.assert_allclose(f[key], ref[key], rtol=1e-6, atol=2e-5, err_msg=key)
     np.testing.assert_allclose(f["origin"], ref["origin"], rtol=1e-7)
     np.testing.assert_allclose(f["theta"], ref["theta"], atol=1e-6)
+
