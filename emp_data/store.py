@@ -23,12 +23,14 @@ import weakref
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import polars as pl
 import pyarrow as pa
 from numcodecs import blosc
+
+if TYPE_CHECKING:
+    import polars as pl
 
 from emp_data.columnar import MAP_TABLES, build_map, concat_columns, flatten_scenes
 from emp_data.errors import StoreError
@@ -739,8 +741,6 @@ class ScenarioStore:
         self._open()
 
     def _open(self) -> None:
-        import zarr
-
         where = self.path
         self._local = not is_url(where)
         if self._local:
@@ -755,6 +755,8 @@ class ScenarioStore:
                 raise StoreError(f"{where}: not a zarr v3 group")
             attrs = dict(meta.get("attributes") or {})
         else:
+            import zarr  # only remote stores go through zarr-python (~0.1 s to import)
+
             try:
                 self._group = zarr.open_group(where, mode="r", zarr_format=3)
                 attrs = dict(self._group.attrs)
@@ -880,6 +882,8 @@ class ScenarioStore:
             yield from t.to_batches()
 
     def polars(self, name: str, columns: Sequence[str] | None = None) -> pl.DataFrame:
+        import polars as pl  # (imported here: 0.13 s that most commands opening a store never need)
+
         return pl.from_arrow(self.table(name, columns))
 
     # --- scenes -------------------------------------------------------------------------------

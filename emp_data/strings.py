@@ -20,7 +20,11 @@ def encode_strings(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def decode_strings(data: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """Object array of str from bytes and offsets (offsets may start at any value)."""
     arrow = strings_to_arrow(data, offsets)
-    return np.asarray(arrow.to_numpy(zero_copy_only=False), dtype=object)
+    # to_pylist, not to_numpy: pyarrow's to_numpy of strings imports pandas (0.25 s on the first call of
+    # every CLI command that opens a store) for ~1.4x less time per string than this
+    out = np.empty(len(arrow), dtype=object)
+    out[:] = arrow.to_pylist()
+    return out
 
 
 def strings_to_arrow(data: np.ndarray, offsets: np.ndarray) -> pa.LargeStringArray:
