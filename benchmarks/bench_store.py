@@ -1,6 +1,6 @@
 """ScenarioStore write / random-read throughput and bytes per scene on synthetic AV2-sized scenes.
 
-Usage: python benchmarks/bench_store.py [--scenes 2000] [--cache-mb 64] [--rounds 5]
+Usage: python benchmarks/bench_store.py [--scenes 2000] [--cache-mb 64] [--rounds 5] [--shared-maps]
 Single process, single thread for numpy work (OMP/MKL threads = 1). The read cache is set smaller than
 the store so random reads really decode chunks (the figure is not a cache-hit rate).
 """
@@ -8,6 +8,7 @@ the store so random reads really decode chunks (the figure is not a cache-hit ra
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import shutil
 import statistics
@@ -29,6 +30,8 @@ def main() -> None:
     ap.add_argument("--cache-mb", type=int, default=64)
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--rounds", type=int, default=5, help="random-order read passes (the median is printed)")
+    ap.add_argument("--shared-maps", action="store_true",
+                    help="50 maps shared by all scenes (fleet-log-like) instead of one map per scene (AV2-like)")
     args = ap.parse_args()
     import numpy as np
 
@@ -39,7 +42,11 @@ def main() -> None:
         gen = time.perf_counter() - t0
         scenes = [template[i % 50] for i in range(args.scenes)]
         for i, s in enumerate(scenes):  # distinct ids, shared arrays: generation is not what we time
-            scenes[i] = type(s)(**{**s.__dict__, "scene_id": f"{i:08d}"})
+            # AV2 stores one map per scenario: by default every scene gets its own map object, so the
+            # writer stores 2,000 maps (it stores a map object once, however many scenes share it).
+            # --shared-maps: the 50 templates' maps shared, as windowed fleet logs share one log's map.
+            m = s.map if args.shared_maps else copy.copy(s.map)
+            scenes[i] = type(s)(**{**s.__dict__, "scene_id": f"{i:08d}", "map": m})
         attrs = {"frame": "global", "hz": 10.0, "history_steps": 50, "future_steps": 60, "source": "bench",
                  "lineage": {}}
         t0, c0 = time.perf_counter(), time.process_time()
@@ -63,7 +70,8 @@ def main() -> None:
             cpus.append(n / (time.process_time() - c0))
         s0 = scenes[0]
         raw = sum(v.nbytes for v in s0.states.values()) + sum(v.nbytes for v in s0.map.lane_points.values())
-        print(f"scenes: {args.scenes} (60 agents x 110 steps, 120 lanes x 20 pts + 2x10 boundary pts); "
+        maps = "50 maps shared by all scenes" if args.shared_maps else "one map per scene, as in AV2"
+        print(f"scenes: {args.scenes} (60 agents x 110 steps, 120 lanes x 20 pts + 2x10 boundary pts; {maps}); "
               f"generated 50 templates in {gen:.1f} s")
         print(f"write:        {args.scenes / write_s:8.0f} scenes/s wall, "
               f"{args.scenes / write_cpu:8.0f} per CPU-second "
