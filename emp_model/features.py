@@ -329,25 +329,30 @@ def _lane_features(cols: SceneColumns, cfg: FeatureConfig) -> tuple[dict[str, np
     counts = np.concatenate([left_n[ts], right_n[ts], center_n[cl]])
     xyz = [cols.lane_points[c] for c in POINT_COLUMNS]
     res = resample_polylines(xyz, starts.astype(np.int64), counts, p, out_dims=2)
-    positions = np.empty((len(two_sided), p, 2))
-    positions[ts] = (res[: len(ts)] + res[len(ts) : 2 * len(ts)]) / 2.0
-    positions[cl] = res[2 * len(ts) :]
+    if len(cl) == 0:  # every lane has both boundaries (AV2, most maps): no scatter needed
+        positions = (res[: len(ts)] + res[len(ts) :]) / 2.0
+    else:
+        positions = np.empty((len(two_sided), p, 2))
+        positions[ts] = (res[: len(ts)] + res[len(ts) : 2 * len(ts)]) / 2.0
+        positions[cl] = res[2 * len(ts) :]
 
     a, c = p // 2 - 1, p // 2  # points 9 and 10 of 20
-    centers = positions[:, a : c + 1].mean(axis=1)
+    centers = (positions[:, a] + positions[:, c]) / 2.0  # (the mean of the two, to the last bit)
     d = positions[:, c] - positions[:, a]
     angles = np.arctan2(d[:, 1], d[:, 0])
     box = cfg.lane_box_m
     mask = (np.abs(positions[..., 0]) > box) | (np.abs(positions[..., 1]) > box)
     keep = ~mask.all(axis=1)
-    positions = np.where(mask[..., None], 0.0, positions)
+    positions[mask] = 0.0
     scene_of_lane = np.repeat(np.arange(b), n_lanes)
     per_scene = np.bincount(scene_of_lane[keep], minlength=b)
+    if not keep.all():  # (fancy indexing copies: skipped when every lane is kept)
+        positions, centers, angles, mask = positions[keep], centers[keep], angles[keep], mask[keep]
     features = {
-        "lane_positions": positions[keep].astype(np.float32),
-        "lane_centers": centers[keep].astype(np.float32),
-        "lane_angles": angles[keep].astype(np.float32),
-        "lane_padding_mask": mask[keep],
+        "lane_positions": positions.astype(np.float32),
+        "lane_centers": centers.astype(np.float32),
+        "lane_angles": angles.astype(np.float32),
+        "lane_padding_mask": mask,
     }
     return features, ranges_to_offsets(np.append(per_scene, 0)).tolist()
 
