@@ -136,3 +136,18 @@ def test_model_features_from_the_mm_store_are_within_a_millimetre(real_stores):
             assert a[key].shape == b[key].shape
             assert 0 < np.abs(a[key] - b[key]).max() <= 1e-3, key
         np.testing.assert_array_equal(a["x_padding_mask"], b["x_padding_mask"])
+
+
+def test_an_exact_normalized_store_can_be_made_compact(real_stores, capsys):
+    code, _, err = run_emp(["normalize", real_stores / "exact", "--out", real_stores / "exact-to-mm",
+                            "--precision", "mm"], capsys)
+    assert code == 0, err
+    got, want = open_store(real_stores / "exact-to-mm"), open_store(real_stores / "mm")
+    assert got.attrs["precision"] == "mm"
+    for table, steps in MM.items():
+        for column in steps:
+            np.testing.assert_array_equal(got.column(table, column), want.column(table, column))
+    # asking again (or asking for exact) is a no-op that writes nothing
+    code, out, _ = run_emp(["normalize", real_stores / "exact-to-mm", "--out", real_stores / "again",
+                            "--precision", "mm"], capsys)
+    assert code == 0 and "nothing to do" in out and not (real_stores / "again").exists()

@@ -45,10 +45,13 @@ def register(app: typer.Typer) -> None:
         except ConfigError as err:
             raise ConfigError(f"--precision: {err}") from None
         store = open_store(src)
-        if store.attrs.get("frame") == "focal":
+        have = store.attrs.get("precision", "exact")
+        if store.attrs.get("frame") == "focal" and (precision == have or precision == "exact"):
+            # (an exact copy of a rounded store cannot restore the bits; a rounded copy of an exact
+            # normalized store can be made, and is: normalize_scene leaves focal-frame scenes unchanged)
             console.print(
-                f"{store.path} is already in the focal frame (attrs frame = 'focal'): nothing to do, "
-                f"nothing written", highlight=False,
+                f"{store.path} is already in the focal frame (attrs frame = 'focal', precision {have}): "
+                f"nothing to do, nothing written", highlight=False,
             )
             return
 
