@@ -151,3 +151,12 @@ def test_an_exact_normalized_store_can_be_made_compact(real_stores, capsys):
     code, out, _ = run_emp(["normalize", real_stores / "exact-to-mm", "--out", real_stores / "again",
                             "--precision", "mm"], capsys)
     assert code == 0 and "nothing to do" in out and not (real_stores / "again").exists()
+
+
+def test_datasets_info_shows_the_precision(real_stores, capsys):
+    import json
+
+    for name, want in (("mm", "mm"), ("exact", "exact")):
+        code, out, err = run_emp(["datasets", "info", real_stores / name, "--json"], capsys)
+        assert code == 0, err
+        assert json.loads(out)["precision"] == want

@@ -73,6 +73,7 @@ def register(app: typer.Typer) -> None:
             "history_steps": a.get("history_steps"),
             "future_steps": a.get("future_steps"),
             "source": a.get("source"),
+            "precision": a.get("precision", "exact"),  # `emp normalize --precision`
             "counts": a.get("counts"),
             "lineage": a.get("lineage"),
             "size_bytes": store.size_on_disk(),
