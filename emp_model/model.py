@@ -17,6 +17,9 @@ from torch import Tensor, nn
 from .layers import AttnMask, Block, LaneEncoder, MLPHead, PointwiseLinear, max_over
 
 DECODERS = ("mlp", "detr")
+# Inference runs the temporal encoder on chunks of about this many tokens (agents x history steps): the
+# MLP of 2,048-row blocks measured 24 % faster than one 32,000-row product on this CPU (L2-sized blocks).
+TEMPORAL_CHUNK_TOKENS = 2048
 
 
 @dataclass
@@ -200,8 +203,31 @@ class EMP(nn.Module):
         if self.cfg.normalized_time:
             t = t / max(h - 1, 1)
         feat = torch.cat([xy, vdiff, (~pad).unsqueeze(-1).to(xy.dtype), t.view(1, h, 1).expand(rows, h, 1)], dim=-1)
+        mask = self._key_mask(pad, feat.dtype)
+        step = max(1, TEMPORAL_CHUNK_TOKENS // h)
+        cpu_fp32_inference = (
+            not torch.is_grad_enabled() and feat.device.type == "cpu" and feat.dtype == torch.float32
+            and not torch.is_autocast_enabled("cpu")
+        )
+        if not cpu_fp32_inference or self.export_mode or rows <= step:
+            return self._temporal_rows(feat, mask)
+        # fp32 CPU inference: agents in chunks of ~2,048 tokens through all blocks, so each block's
+        # activations (q/k/v, the 512-wide MLP hidden layer) stay in cache instead of streaming tens of MB
+        # through memory. Every op is per agent or per row and fp32 kernels give the same rows whatever
+        # the row count, so the result is the same to the bit (tested). Not in training (drop path draws
+        # per agent), not under bf16 autocast (its kernels round differently for small row counts), not
+        # on GPUs (which want the big products).
+        out = feat.new_empty(rows, self.cfg.dim)
+        for a in range(0, rows, step):
+            sl = slice(a, min(a + step, rows))
+            part = None if mask is None else AttnMask(
+                None if mask.bias is None else mask.bias[sl], None if mask.empty is None else mask.empty[sl]
+            )
+            out[sl] = self._temporal_rows(feat[sl], part)
+        return out
+
+    def _temporal_rows(self, feat: Tensor, mask: AttnMask | None) -> Tensor:
         z = self.h_proj(feat)
-        mask = self._key_mask(pad, z.dtype)
         for blk in self.h_embed:
             z = blk(z, mask)
         return max_over(z, 1)

@@ -481,3 +481,26 @@ def test_a_few_training_steps_reduce_the_loss():
         torch.nn.utils.clip_grad_norm_(model.parameters(), 3.0)
         opt.step()
     assert loss.item() < 0.6 * first
+
+
+@pytest.mark.parametrize("decoder", ["mlp", "detr"])
+@pytest.mark.parametrize("bf16", [False, True])
+def test_chunked_temporal_inference_is_bit_identical(decoder, bf16, monkeypatch):
+    """fp32 CPU inference runs the temporal encoder on agent chunks (cache-sized blocks); the outputs must
+    equal one pass over all agents exactly, with batch padding, partly observed agents and several chunks
+    that have no padded step at all (their attention masks are slices of the one mask). Under bf16
+    autocast chunking is off (its kernels round differently for small row counts): equal too."""
+    import emp_model.model as model_module
+
+    batch = random_batch(6, 14, 9, 20, 12, seed=4)
+    model = EMP(EMPConfig(decoder=decoder, history_steps=20, future_steps=12, autocast_bf16=bf16)).eval()
+    rows = int((~batch["x_padding_mask"][:, :, :20].all(-1)).sum())
+    with torch.inference_mode():
+        monkeypatch.setattr(model_module, "TEMPORAL_CHUNK_TOKENS", 10**9)
+        whole = model(batch)
+        monkeypatch.setattr(model_module, "TEMPORAL_CHUNK_TOKENS", 3 * 20)  # 3 agents per chunk
+        assert rows > 3 * 5  # so the batch really is cut into many chunks
+        chunked = model(batch)
+    for key in whole:
+        assert torch.equal(whole[key], chunked[key]), key
+    assert all(torch.isfinite(v).all() for v in chunked.values())
