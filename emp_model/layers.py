@@ -29,6 +29,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+# fp32 CPU inference works through the lane encoder in chunks of about this many points (lanes x 20):
+# its per-point activations then stay in cache (see LaneEncoder._forward_inference)
+LANE_CHUNK_POINTS = 2048
+
 _FUSED_OK: bool | None = None
 _FUSED_ENABLED = True
 
@@ -356,19 +360,35 @@ class LaneEncoder(nn.Module):
         return max_over(h.view(n_lanes, n_points, -1), 1)
 
     def _forward_inference(self, x: Tensor) -> Tensor:
-        """Eval-mode BatchNorm is affine: fold it into the preceding layer, ReLU into the GEMM epilogue."""
-        lp = torch.ops.mkldnn._linear_pointwise
-        n_lanes, n_points, _ = x.shape
+        """Eval-mode BatchNorm is affine: fold it into the preceding layer, ReLU into the GEMM epilogue.
+
+        Lanes go through in chunks of ~2,048 points, so the 256- and 512-wide per-point activations stay
+        in cache (as the temporal encoder's chunks do); every step is per point or per lane, so the
+        chunking changes at most the rounding (none on the real AV2 batch)."""
         lin1, bn1, _, lin2 = self.first_conv
         lin3, bn2, _, lin4 = self.second_conv
         w1, b1 = _fold_bn(lin1.weight, lin1.bias, bn1)
+        w3, b3 = _fold_bn(lin3.weight, lin3.bias, bn2)
+        c = lin2.weight.shape[0]
+        w3_point, w3_lane = w3[:, c:].contiguous(), w3[:, :c]
+        n_lanes, n_points, _ = x.shape
+        step = max(1, LANE_CHUNK_POINTS // max(n_points, 1))
+        if n_lanes <= step:
+            return self._inference_rows(x, w1, b1, w3_point, w3_lane, b3)
+        out = x.new_empty(n_lanes, lin4.weight.shape[0])
+        for a in range(0, n_lanes, step):
+            out[a : a + step] = self._inference_rows(x[a : a + step], w1, b1, w3_point, w3_lane, b3)
+        return out
+
+    def _inference_rows(self, x: Tensor, w1: Tensor, b1: Tensor, w3_point: Tensor, w3_lane: Tensor, b3: Tensor):
+        lp = torch.ops.mkldnn._linear_pointwise
+        lin2, lin4 = self.first_conv[3], self.second_conv[3]
+        n_lanes, n_points, _ = x.shape
         f = lp(x.reshape(n_lanes * n_points, -1), w1, b1, "relu", [], "")
         f = lp(f, lin2.weight, lin2.bias, "none", [], "")
-        c = f.shape[1]
-        g = f.view(n_lanes, n_points, c).amax(dim=1)
-        w3, b3 = _fold_bn(lin3.weight, lin3.bias, bn2)
-        h = lp(f, w3[:, c:].contiguous(), b3, "none", [], "").view(n_lanes, n_points, -1)
-        h = h.add_(F.linear(g, w3[:, :c]).unsqueeze(1)).relu_()
+        g = f.view(n_lanes, n_points, -1).amax(dim=1)
+        h = lp(f, w3_point, b3, "none", [], "").view(n_lanes, n_points, -1)
+        h = h.add_(F.linear(g, w3_lane).unsqueeze(1)).relu_()
         out = lp(h.view(n_lanes * n_points, -1), lin4.weight, lin4.bias, "none", [], "")
         return out.view(n_lanes, n_points, -1).amax(dim=1)
 

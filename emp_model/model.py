@@ -213,10 +213,11 @@ class EMP(nn.Module):
             return self._temporal_rows(feat, mask)
         # fp32 CPU inference: agents in chunks of ~2,048 tokens through all blocks, so each block's
         # activations (q/k/v, the 512-wide MLP hidden layer) stay in cache instead of streaming tens of MB
-        # through memory. Every op is per agent or per row and fp32 kernels give the same rows whatever
-        # the row count, so the result is the same to the bit (tested). Not in training (drop path draws
-        # per agent), not under bf16 autocast (its kernels round differently for small row counts), not
-        # on GPUs (which want the big products).
+        # through memory. Every op is per agent or per row, so only rounding can differ: on the real AV2
+        # batch the outputs are identical to the bit, in general within float rounding (oneDNN may pick
+        # another kernel for a short last chunk; tested to 1e-5). Not in training (drop path draws per
+        # agent), not under bf16 autocast (its kernels round visibly differently for few rows), not on
+        # GPUs (which want the big products).
         out = feat.new_empty(rows, self.cfg.dim)
         for a in range(0, rows, step):
             sl = slice(a, min(a + step, rows))
