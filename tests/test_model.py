@@ -216,7 +216,13 @@ def test_lane_encoder_equals_conv1d_pointnet(training):
 @pytest.mark.parametrize("mode", ["inference", "eval_autograd", "train"])
 def test_model_equals_straightforward_reference(decoder, mode):
     """Same weights -> same outputs (1e-5) and gradients as the published-style implementation,
-    in inference (fused kernels), eval with autograd, and training (same drop-path draws)."""
+    in inference (fused kernels), eval with autograd, and training (same drop-path draws).
+
+    The weights are seeded: the test used to take them from whatever the global RNG held, so its
+    gradients depended on the tests run before it. Over 30 random initialisations the largest gradient
+    difference was ~2e-7 of the largest gradient in the median but up to 7e-5 for one EMP-D init: where
+    two max-pooled values nearly tie, rounding can move the argmax (the gradient's destination)."""
+    torch.manual_seed(0)
     cfg = small_cfg(decoder, drop_path=0.5 if mode == "train" else 0.2)
     model = EMP(cfg)
     ref = reference_from(model)
@@ -345,6 +351,7 @@ def test_deviation_options_change_what_they_say():
 
 
 def test_bf16_autocast_option_stays_close_to_fp32():
+    torch.manual_seed(0)  # weights independent of the tests run before
     b = random_batch(4, 6, 8, 12, 9, seed=13)
     fp32 = EMP(small_cfg("mlp", drop_path=0.5)).eval()
     bf16 = EMP(small_cfg("mlp", autocast_bf16=True, drop_path=0.5)).eval()
