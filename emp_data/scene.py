@@ -280,6 +280,35 @@ class Scene:
         return out
 
 
+def first_last_motion(
+    x: np.ndarray, y: np.ndarray, heading: np.ndarray, valid: np.ndarray, starts: np.ndarray, counts: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per row range [start, start + count) of state columns: (displacement m, |wrapped heading change|
+    rad) from its first to its last valid state; (0, 0) for a range without a valid state. Vectorised
+    over the ranges; the focal-motion summaries (written per scene, and recomputed by `emp stats` for
+    stores older than schema 1.2) both come from here."""
+    starts = np.asarray(starts, dtype=np.int64)
+    counts = np.asarray(counts, dtype=np.int64)
+    moved, turn = np.zeros(len(counts)), np.zeros(len(counts))
+    rows = gather_ranges(starts, counts)
+    ok = np.asarray(valid)[rows]
+    if not ok.any():
+        return moved, turn
+    owner = np.repeat(np.arange(len(counts)), counts)[ok]
+    rows = rows[ok]
+    first = np.full(len(counts), np.iinfo(np.int64).max)
+    last = np.full(len(counts), -1)
+    np.minimum.at(first, owner, rows)
+    np.maximum.at(last, owner, rows)
+    has = last >= 0
+    a, b = first[has], last[has]
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    h = np.asarray(heading, dtype=np.float64)
+    moved[has] = np.hypot(x[b] - x[a], y[b] - y[a])
+    turn[has] = np.abs(np.angle(np.exp(1j * (h[b] - h[a]))))
+    return moved, turn
+
+
 def focal_motion_summary(scene: Scene) -> tuple[float, float]:
     """(displacement m, |heading change| rad) of the focal agent from its first to its last valid state;
     (0, 0) when it has no valid state, (NaN, NaN) without a focal agent. Frame-independent (a rotation or
@@ -287,15 +316,12 @@ def focal_motion_summary(scene: Scene) -> tuple[float, float]:
     f = scene.focal_agent
     if f < 0 or f >= scene.num_agents:
         return math.nan, math.nan
-    start = int(scene.agents["state_start"][f])
-    rows = np.flatnonzero(scene.states["valid"][start : start + int(scene.agents["step_count"][f])]) + start
-    if len(rows) == 0:
-        return 0.0, 0.0
-    a, b = int(rows[0]), int(rows[-1])
-    x, y, h = scene.states["x"], scene.states["y"], scene.states["heading"]
-    moved = math.hypot(float(x[b]) - float(x[a]), float(y[b]) - float(y[a]))
-    turn = abs(math.remainder(float(h[b]) - float(h[a]), 2 * math.pi))
-    return moved, turn
+    st = scene.states
+    moved, turn = first_last_motion(
+        st["x"], st["y"], st["heading"], st["valid"], scene.agents["state_start"][f : f + 1],
+        scene.agents["step_count"][f : f + 1],
+    )
+    return float(moved[0]), float(turn[0])
 
 
 def agent_summaries(agents: Columns, states: Columns) -> Columns:

@@ -18,6 +18,7 @@ import numpy as np
 import pyarrow as pa
 
 from emp_data.errors import StoreError
+from emp_data.scene import first_last_motion, ranges_to_offsets
 from emp_data.schema import LaneType, ObjectType, TrackCategory
 from emp_data.sql import StoreSQL, read_column, shards_of, take_column
 
@@ -78,23 +79,9 @@ def _focal_motion_from_states(shard: Any, scenes: np.ndarray) -> tuple[np.ndarra
     agent_rows = s["agent_start"][scenes].astype(np.int64) + s["focal_agent"][scenes].astype(np.int64)
     start = take_column(shard, "agents", "state_start", agent_rows).astype(np.int64)
     count = take_column(shard, "agents", "step_count", agent_rows).astype(np.int64)
-    valid = shard.read_ranges("states", "valid", start, count)
-    owner = np.repeat(np.arange(len(scenes)), count)[valid]
-    local = np.flatnonzero(valid)
-    moved, turn = np.zeros(len(scenes)), np.zeros(len(scenes))
-    if len(local):
-        first = np.full(len(scenes), np.iinfo(np.int64).max)
-        last = np.full(len(scenes), -1)
-        np.minimum.at(first, owner, local)
-        np.maximum.at(last, owner, local)
-        has = last >= 0
-        x = shard.read_ranges("states", "x", start, count)
-        y = shard.read_ranges("states", "y", start, count)
-        h = shard.read_ranges("states", "heading", start, count).astype(np.float64)
-        a, b = first[has], last[has]
-        moved[has] = np.hypot(x[b] - x[a], y[b] - y[a])
-        turn[has] = np.abs(np.angle(np.exp(1j * (h[b] - h[a]))))
-    return moved, turn
+    cols = {c: shard.read_ranges("states", c, start, count) for c in ("x", "y", "heading", "valid")}
+    # the reads are concatenated: each focal agent's rows start where the previous one's end
+    return first_last_motion(cols["x"], cols["y"], cols["heading"], cols["valid"], ranges_to_offsets(count), count)
 
 
 def focal_motion(store: Any) -> dict[str, Any]:
