@@ -81,7 +81,7 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0, "--seed", help="Added to every simulation seed (other roads, other traffic)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an earlier demo in --out."),
     ) -> None:
-        """Run the embedded default end to end on this machine's CPU, in about 6 minutes on 2 idle cores.
+        """Run the embedded default end to end on this machine's CPU, in 6-8 minutes on 2 idle cores.
 
         Simulates fleets with SUMO (training on two generated networks and Berlin, validation on a third
         generated network, test on the Braunschweig city network, never seen in training), imports,
