@@ -98,18 +98,32 @@ def _check_attrs(store, c: _Collector) -> None:
 
 
 def _check_precision(store, c: _Collector) -> None:
-    """A store that declares a rounding grid (`emp normalize --precision mm`) holds values on it."""
-    from emp_data.transforms.quantize import PRECISIONS, off_grid
+    """A store that declares a rounding grid (`emp normalize --precision mm`) must name a known one; the
+    values are checked against it where each table's columns are read anyway (`_check_grid`)."""
+    from emp_data.transforms.quantize import PRECISIONS
 
     name = store.attrs.get("precision", "exact")
     c.check("precision is known", name not in PRECISIONS, lambda _i: f"precision={name!r}")
-    for table, steps in PRECISIONS.get(name, {}).items():
-        for column, step in steps.items():
-            c.check(
-                f"{table}.{column} on the {name} grid ({step:g})",
-                off_grid(store.column(table, column), step),
-                lambda i, t=table, col=column, step=step: f"{t} row {i}: {col} is not a multiple of {step:g}",
-            )
+
+
+def _grid(store) -> dict[str, dict[str, float]]:
+    """{table: {column: step}} of the store's declared precision ({} for exact or unknown)."""
+    from emp_data.transforms.quantize import PRECISIONS
+
+    return PRECISIONS.get(store.attrs.get("precision", "exact"), {})
+
+
+def _check_grid(store, c: _Collector, table: str, cols: dict, first_row: int = 0) -> None:
+    """The rounded columns of `table` among `cols` (rows from `first_row` on) lie on the store's grid."""
+    from emp_data.transforms.quantize import off_grid
+
+    name = store.attrs.get("precision", "exact")
+    for column, step in _grid(store).get(table, {}).items():
+        c.check(
+            f"{table}.{column} on the {name} grid ({step:g})",
+            off_grid(cols[column], step),
+            lambda i, col=column, step=step: f"{table} row {first_row + i}: {col} is not a multiple of {step:g}",
+        )
 
 
 def _check_tables(store, c: _Collector) -> None:
@@ -264,6 +278,7 @@ def _check_agents(store, c: _Collector, s, rows, scene) -> None:
         speed = np.hypot(st["vx"].astype(np.float64), st["vy"].astype(np.float64))
         c.check(f"states speed below {SPEED_BOUND:.0f} m/s", v & (speed > SPEED_BOUND), state)
         c.check("states.motion_valid only where valid", st["motion_valid"] & ~v, state)
+        _check_grid(store, c, "states", st, lo)
         c.check(
             "states are zero where not valid",
             ~v & ((st["x"] != 0) | (st["y"] != 0) | (st["heading"] != 0) | (st["vx"] != 0) | (st["vy"] != 0)),
@@ -288,6 +303,10 @@ def _check_map(store, c: _Collector, s, rows, scene) -> None:
     pts = {name: store.column("lane_points", name) for name in ("x", "y", "z")}
     for name in ("x", "y", "z"):
         c.check(f"lane_points.{name} finite", ~np.isfinite(pts[name]), lambda i: f"lane point row {i}")
+    _check_grid(store, c, "lane_points", pts)
+    if "polygon_points" in _grid(store):  # (read only for a rounded store: nothing else checks them)
+        ppts = {name: store.column("polygon_points", name) for name in _grid(store)["polygon_points"]}
+        _check_grid(store, c, "polygon_points", ppts)
     c.check(
         "lane_points within +-1e7 m",
         (np.abs(pts["x"]) > COORD_BOUND) | (np.abs(pts["y"]) > COORD_BOUND),
