@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, RandomSampler
 
 from emp_data.errors import ConfigError
 from emp_data.scene import MapData, Scene
@@ -351,18 +351,24 @@ def make_dataloader(
     pin_memory: bool = False,
     persistent_workers: bool | None = None,
 ) -> DataLoader:
-    """A DataLoader of collated EMP batches; the same seed gives the same order (per epoch).
+    """A DataLoader of collated EMP batches; the same seed gives the same order, epoch by epoch, with any
+    number of workers.
 
     >>> loader = make_dataloader("data/av2-train-norm", batch_size=32, shuffle=True, seed=2333, num_workers=2)
     """
     dataset = store if isinstance(store, EMPDataset) else EMPDataset(store, config)
+    # The order has a generator of its own: torch also draws worker seeds from the loader's generator,
+    # a different number of times with and without workers, which would make epoch 2's order depend on
+    # num_workers if the two shared one.
+    order = torch.Generator()
+    order.manual_seed(seed)
     generator = torch.Generator()
     generator.manual_seed(seed)
-    # workers send one shared-memory buffer per batch (emp_model/packing.py); iteration yields dicts
+    # workers send one buffer per batch (emp_model/packing.py); iteration yields dicts
     return PackedLoader(
         dataset,
         batch_size=batch_size,
-        shuffle=shuffle,
+        sampler=RandomSampler(dataset, generator=order) if shuffle else None,
         generator=generator,
         num_workers=num_workers,
         collate_fn=packing_collate(collate),

@@ -61,3 +61,24 @@ def test_two_workers_give_the_in_process_batches_through_one_shared_segment(stor
         storages = {v.untyped_storage().data_ptr() for v in b.values() if torch.is_tensor(v) and v.numel()}
         assert len(storages) == 1
         assert b["x"].untyped_storage().is_shared()
+
+
+def test_every_epoch_has_the_in_process_order_with_workers_even_after_an_epoch_cut_short(store: Path) -> None:
+    """The order comes from its own generator: torch draws worker seeds from the loader's generator a
+    different number of times with and without workers, which used to change epoch 2's order."""
+    inproc = make_dataloader(store, batch_size=4, shuffle=True, seed=9, num_workers=0)
+    workers = make_dataloader(store, batch_size=4, shuffle=True, seed=9, num_workers=2)
+    orders = []
+    for epoch in range(3):
+        if epoch == 1:  # cut short (persistent workers discard the rest of the epoch)
+            for loader in (inproc, workers):
+                for k, _batch in enumerate(loader):
+                    if k == 1:
+                        break
+            continue
+        expected, got = list(inproc), list(workers)
+        for a, b in zip(expected, got, strict=True):
+            assert_same_batch(a, b)
+        orders += [[b["scenario_id"] for b in expected], [b["scenario_id"] for b in got]]
+    assert orders[0] == orders[1] and orders[2] == orders[3]
+    assert orders[0] != orders[2]  # a new order each epoch
