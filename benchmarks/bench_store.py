@@ -68,6 +68,29 @@ def main() -> None:
                 n += len(store.scenes(order[k : k + args.batch]))
             walls.append(n / (time.perf_counter() - t0))
             cpus.append(n / (time.process_time() - c0))
+        # Where a random read's time goes: the same passes with every chunk already decoded in the cache
+        # (a cache larger than the store, warmed) leave only the assembly (slicing the batch's rows out of
+        # decoded chunks, strings, Scene and map objects); the rest of a cold pass is reading and decoding.
+        hot = ScenarioStore(tmp / "s", cache_bytes=1 << 40)
+        for k in range(0, len(hot), args.batch):
+            hot.scenes(np.arange(k, min(k + args.batch, len(hot))))
+        warm = _decode_count(hot)
+        hot_rates = []
+        for r in range(args.rounds):
+            order = np.random.default_rng(100 + r).permutation(len(hot))
+            c0 = time.process_time()
+            for k in range(0, len(order), args.batch):
+                hot.scenes(order[k : k + args.batch])
+            hot_rates.append(len(order) / (time.process_time() - c0))
+        if _decode_count(hot) != warm:
+            raise SystemExit("the warmed cache decoded chunks again: the assembly figure would be wrong")
+        cold = ScenarioStore(tmp / "s", cache_bytes=args.cache_mb << 20)
+        cold.scenes(np.arange(64))
+        before = _decode_count(cold)
+        order = np.random.default_rng(0).permutation(len(cold))
+        for k in range(0, len(order), args.batch):
+            cold.scenes(order[k : k + args.batch])
+        per_scene_decodes = (_decode_count(cold) - before) / len(order)
         s0 = scenes[0]
         raw = sum(v.nbytes for v in s0.states.values()) + sum(v.nbytes for v in s0.map.lane_points.values())
         maps = "50 maps shared by all scenes" if args.shared_maps else "one map per scene, as in AV2"
@@ -79,10 +102,19 @@ def main() -> None:
         print(f"random read:  {statistics.median(walls):8.0f} scenes/s wall, {statistics.median(cpus):8.0f} per "
               f"CPU-second, median of {args.rounds} passes (wall {min(walls):.0f}-{max(walls):.0f}); batches of "
               f"{args.batch}, one process, cache {args.cache_mb} MB vs store {size / 1e6:.0f} MB")
+        cpu_us, hot_us = 1e6 / statistics.median(cpus), 1e6 / statistics.median(hot_rates)
+        print(f"  per scene:  {cpu_us:.0f} us CPU = {hot_us:.0f} us assembly (all chunks cached: "
+              f"{statistics.median(hot_rates):.0f} scenes/s) + {cpu_us - hot_us:.0f} us reading and decoding "
+              f"{per_scene_decodes:.1f} chunks ({(cpu_us - hot_us) / per_scene_decodes:.1f} us per chunk)")
         print(f"load average during the run: {os.getloadavg()[0]:.1f} (CPU-seconds are the figure on a busy machine)")
         print(f"on disk:      {size / args.scenes / 1e3:8.1f} kB/scene  (raw states+points {raw / 1e3:.0f} kB)")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _decode_count(store) -> int:
+    """Chunks decoded so far: every decode adds one entry to the store's chunk cache, evicted or not."""
+    return store._cache.puts
 
 
 if __name__ == "__main__":

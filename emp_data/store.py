@@ -712,6 +712,7 @@ class ChunkCache:
     def __init__(self, max_bytes: int = 256 << 20) -> None:
         self.max_bytes = max_bytes
         self.bytes = 0
+        self.puts = 0  # chunks decoded into the cache over its life (benchmarks report decodes per scene)
         self._items: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
 
     def get(self, key):
@@ -722,6 +723,7 @@ class ChunkCache:
 
     def put(self, key, value: np.ndarray) -> None:
         self._items[key] = value
+        self.puts += 1
         self.bytes += value.nbytes
         while self.bytes > self.max_bytes and len(self._items) > 1:
             _, old = self._items.popitem(last=False)
