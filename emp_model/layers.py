@@ -17,6 +17,8 @@ agree to 1e-5), but is written for speed on CPU:
 - Inference (no autograd, fp32 on CPU) uses oneDNN's fused linear kernels: bias, GELU, ReLU and the
   residual add happen in the GEMM epilogue, eval-mode BatchNorm is folded into the layer before it.
   `fused_kernels(False)` turns them off (tests compare both paths with the reference).
+- Training on CPU (fp32) runs the big MLPs forward and backward in row chunks with their own backward
+  (emp_model/chunked_mlp.py): the same outputs, the hidden activations stay in cache.
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from emp_model.chunked_mlp import chunked_mlp, use_chunked_mlp
 
 # fp32 CPU inference works through the lane encoder in chunks of about this many points (lanes x 20):
 # its per-point activations then stay in cache (see LaneEncoder._forward_inference)
@@ -257,6 +261,9 @@ class Mlp(nn.Module):
             hidden = torch.ops.mkldnn._linear_pointwise(
                 x.reshape(-1, x.shape[-1]), self.fc1.weight, self.fc1.bias, "gelu", [], "none"
             )
+        elif use_chunked_mlp(x):  # fp32 CPU training: forward and backward in cache-sized row chunks
+            out = chunked_mlp(x, self.fc1.weight, self.fc1.bias, self.fc2.weight, self.fc2.bias)
+            return out if residual is None else out + residual
         else:
             hidden = self.act(self.fc1(x))
         if residual is not None:

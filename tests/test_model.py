@@ -213,21 +213,28 @@ def test_lane_encoder_equals_conv1d_pointnet(training):
 
 
 @pytest.mark.parametrize("decoder", ["mlp", "detr"])
-@pytest.mark.parametrize("mode", ["inference", "eval_autograd", "train"])
-def test_model_equals_straightforward_reference(decoder, mode):
+@pytest.mark.parametrize("mode", ["inference", "eval_autograd", "train", "train_chunked_mlp"])
+def test_model_equals_straightforward_reference(decoder, mode, monkeypatch):
     """Same weights -> same outputs (1e-5) and gradients as the published-style implementation,
-    in inference (fused kernels), eval with autograd, and training (same drop-path draws).
+    in inference (fused kernels), eval with autograd, and training (same drop-path draws);
+    "train_chunked_mlp" makes the MLP chunks small so that every big MLP trains through
+    emp_model/chunked_mlp.py (at the production size it only takes batches of > 4,096 tokens).
 
     The weights are seeded: the test used to take them from whatever the global RNG held, so its
     gradients depended on the tests run before it. Over 30 random initialisations the largest gradient
     difference was ~2e-7 of the largest gradient in the median but up to 7e-5 for one EMP-D init: where
     two max-pooled values nearly tie, rounding can move the argmax (the gradient's destination)."""
+    import emp_model.chunked_mlp as chunked_module
+
     torch.manual_seed(0)
-    cfg = small_cfg(decoder, drop_path=0.5 if mode == "train" else 0.2)
+    training = mode.startswith("train")
+    cfg = small_cfg(decoder, drop_path=0.5 if training else 0.2)
     model = EMP(cfg)
     ref = reference_from(model)
-    model.train(mode == "train")
-    ref.train(mode == "train")
+    model.train(training)
+    ref.train(training)
+    if mode == "train_chunked_mlp":
+        monkeypatch.setattr(chunked_module, "MLP_CHUNK_ROWS", 16)
     # min_lanes=1: the published EMP-D gives NaN for a scene without lanes (all keys masked)
     b = random_batch(6, 7, 9, cfg.history_steps, cfg.future_steps, seed=3, min_lanes=1)
     if mode == "inference":
@@ -518,3 +525,35 @@ def test_chunked_inference_equals_one_pass(decoder, bf16, monkeypatch):
         else:
             torch.testing.assert_close(chunked[key], whole[key], rtol=0, atol=1e-5)
     assert all(torch.isfinite(v).all() for v in chunked.values())
+
+
+def test_chunked_mlp_equals_linear_gelu_linear_forward_and_backward():
+    """The training MLP's own chunked backward: outputs and input gradients as autograd's through
+    nn.Linear -> GELU -> nn.Linear, weight and bias gradients to 1e-5 of their size (summed chunk by
+    chunk), a short last chunk, and no input gradient when the input does not need one."""
+    from emp_model.chunked_mlp import chunked_mlp
+
+    torch.manual_seed(0)
+    fc1, fc2 = torch.nn.Linear(24, 96), torch.nn.Linear(96, 24)
+    x0 = torch.randn(5, 203, 24)
+    grad_y = torch.randn(5, 203, 24)
+    grads = []
+    for chunked in (False, True):
+        x = x0.clone().requires_grad_()
+        for p in (*fc1.parameters(), *fc2.parameters()):
+            p.grad = None
+        if chunked:
+            y = chunked_mlp(x, fc1.weight, fc1.bias, fc2.weight, fc2.bias, chunk=64)
+        else:
+            y = fc2(F.gelu(fc1(x)))
+        y.backward(grad_y)
+        grads.append((y.detach(), x.grad, [p.grad.clone() for p in (*fc1.parameters(), *fc2.parameters())]))
+    (y_a, dx_a, dw_a), (y_b, dx_b, dw_b) = grads
+    assert y_b.shape == (5, 203, 24)
+    torch.testing.assert_close(y_b, y_a, rtol=0, atol=1e-6)
+    torch.testing.assert_close(dx_b, dx_a, rtol=0, atol=1e-6)
+    for a, b in zip(dw_a, dw_b, strict=True):
+        assert (a - b).abs().max() <= 1e-5 * a.abs().max()
+    frozen = chunked_mlp(x0, fc1.weight, fc1.bias, fc2.weight, fc2.bias, chunk=64)
+    frozen.sum().backward()  # only the weights need gradients
+    assert fc1.weight.grad is not None
