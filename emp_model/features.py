@@ -236,36 +236,26 @@ def _agent_features(
     n = len(kept)
     per_scene = np.bincount(scene_of_agent[kept], minlength=b)
 
-    # dense [n, steps] buffers of the kept agents (steps beyond the window are ignored)
-    counts = step_count[kept]
-    rows = gather_ranges(state_start[kept], counts)
-    agent_of_row = np.repeat(np.arange(n), counts)
-    step_of_row = np.repeat(first_step[kept], counts) + (
-        np.arange(len(rows)) - np.repeat(ranges_to_offsets(counts), counts)
-    )
-    # only valid states inside the window are scattered; every other cell stays 0 / missing
-    use = (step_of_row >= 0) & (step_of_row < steps)
-    use[use] = st["valid"][rows[use]]
-    rows, flat = rows[use], (agent_of_row * steps + step_of_row)[use]
-    valid = np.zeros(n * steps, dtype=bool)
-    valid[flat] = True
-    valid = valid.reshape(n, steps)
-    pos = np.zeros(n * steps * 2)
-    pos[2 * flat] = st["x"][rows]
-    pos[2 * flat + 1] = st["y"][rows]
-    pos = pos.reshape(n, steps, 2)
-    heading = np.zeros(n * steps, dtype=np.float32)
-    h = st["heading"][rows]
-    if not (np.abs(h) < np.pi).all():  # normalized stores are already wrapped; wrap like the extractor
-        h = (h.astype(np.float64) + np.pi) % (2 * np.pi) - np.pi
-    heading[flat] = h
-    heading = heading.reshape(n, steps)
-    speed = np.zeros(n * steps, dtype=np.float32)
+    # dense [n, steps] buffers of the kept agents, gathered cell by cell: each agent's states are one
+    # run of rows from its first step, so cell (a, t) is row state_start + t - first_step when that lies
+    # inside the run (steps beyond the window are never read). Cells without a valid state stay 0.
+    kept_first = first_step[kept][:, None]
+    off = np.arange(steps)[None, :] - kept_first
+    inside = (off >= 0) & (off < step_count[kept][:, None])
+    cell_row = np.where(inside, state_start[kept][:, None] + off, 0)
+    valid = inside & st["valid"][cell_row] if len(st["valid"]) else inside
+    # x and y as two [n, steps] planes: every later step is a plain 2-D elementwise pass (a mask
+    # broadcast over an interleaved [n, steps, 2] array costs several times as much)
+    px = np.where(valid, st["x"][cell_row], 0.0)
+    py = np.where(valid, st["y"][cell_row], 0.0)
+    h = st["heading"][cell_row]
+    if not (np.abs(h[valid]) < np.pi).all():  # normalized stores are already wrapped; wrap like the extractor
+        h = ((h.astype(np.float64) + np.pi) % (2 * np.pi) - np.pi).astype(np.float32)
+    heading = np.where(valid, h, np.float32(0.0))
     # |v| of float32 components: squares and their sum are exact-or-once-rounded in float64, then one
     # sqrt and the cast, which is how glibc's hypotf computes it (bit-identical, 3x faster than np.hypot)
-    vx, vy = st["vx"][rows].astype(np.float64), st["vy"][rows].astype(np.float64)
-    speed[flat] = np.sqrt(vx * vx + vy * vy)
-    speed = speed.reshape(n, steps)
+    vx, vy = st["vx"][cell_row].astype(np.float64), st["vy"][cell_row].astype(np.float64)
+    speed = np.where(valid, np.sqrt(vx * vx + vy * vy).astype(np.float32), np.float32(0.0))
 
     a_type = ag["object_type"][kept].astype(np.int64)
     pad = ~valid
@@ -278,15 +268,17 @@ def _agent_features(
     # published zeroing: 0 at t = 0 and wherever t or t-1 is missing
     gap = pad[:, : hist - 1] | pad[:, 1:hist]
     x = np.zeros((n, hist, 2), dtype=np.float32)
-    step = pos[:, 1:hist] - pos[:, : hist - 1]
-    step[gap] = 0.0  # (masked assignment: one pass, where np.where broadcasting the mask took three)
-    x[:, 1:] = step
+    x[:, 1:, 0] = np.where(gap, 0.0, px[:, 1:hist] - px[:, : hist - 1])
+    x[:, 1:, 1] = np.where(gap, 0.0, py[:, 1:hist] - py[:, : hist - 1])
     vdiff = np.zeros((n, hist), dtype=np.float32)
     vdiff[:, 1:] = speed[:, 1:hist] - speed[:, : hist - 1]
     vdiff[:, 1:][gap] = 0.0
-    centers = pos[:, cur]
-    y = (pos[:, hist:] - centers[:, None]).astype(np.float32)
-    y[pad[:, hist:]] = 0.0
+    centers = np.stack([px[:, cur], py[:, cur]], axis=1)
+    # the future relative to the current position, rounded to float32 once (as the extractor does)
+    no_step = pad[:, hist:]
+    y = np.empty((n, fut, 2), dtype=np.float32)
+    y[..., 0] = np.where(no_step, 0.0, px[:, hist:] - centers[:, 0:1])
+    y[..., 1] = np.where(no_step, 0.0, py[:, hist:] - centers[:, 1:2])
     attr = np.stack([a_type, ag["category"][kept].astype(np.int64), combined_type(a_type)], axis=1)
 
     features = {
