@@ -93,6 +93,11 @@ class TrainConfig:
     grad_clip: float = 3.0  # 0 = off
     grad_clip_algorithm: str = "norm"
     seed: int = 2333
+    # exponential moving average of the weights, its decay growing to this (emp_model/weight_averaging.py);
+    # 0 = off (published).
+    # With it, validation, best.ckpt and the final weights are the average; short runs at the published
+    # lr 1e-3 then stop depending on where the last steps happened to land (docs/training.md)
+    ema_decay: float = 0.0
     mask_missing_focal: bool = False  # loss deviation for gappy user logs (off = published)
     # --- fine-tuning -----------------------------------------------------------------------------------
     init_from: str = ""  # checkpoint to start from (emp finetune --from)
@@ -156,6 +161,8 @@ class TrainConfig:
             raise bad("lr", "must be > 0")
         if not 0 <= self.drop_path < 1:
             raise bad("drop_path", "must be in [0, 1)")
+        if not 0 <= self.ema_decay < 1:
+            raise bad("ema_decay", "must be in [0, 1) (0 = no weight averaging)")
         if self.grad_clip_algorithm not in ("norm", "value"):
             raise bad("grad_clip_algorithm", "choose norm or value")
         if self.precision not in PRECISIONS:
@@ -282,7 +289,7 @@ _SECTIONS = {
     "data": ("dataset", "val", "out"),
     "model": MODEL_FIELDS,
     "optimisation": ("epochs", "batch_size", "val_batch_size", "bucket_by_size", "lr", "min_lr", "weight_decay",
-                     "warmup_epochs", "grad_clip", "grad_clip_algorithm", "seed", "mask_missing_focal"),
+                     "warmup_epochs", "grad_clip", "grad_clip_algorithm", "seed", "mask_missing_focal", "ema_decay"),
     "finetune": ("init_from", "freeze"),
     "hardware": ("accelerator", "devices", "num_nodes", "strategy", "precision", "sync_batchnorm", "num_workers",
                  "threads", "deterministic", "keep_freed_memory"),
@@ -587,6 +594,12 @@ def fit(config: TrainConfig, *, resume: bool = False, overwrite: bool = False,
     )
     callbacks: list[Any] = [RunLog(run, log_samples=config.log_samples, epochs=config.epochs, console=console),
                             best_cb, LastCheckpoint(ckpt_dir / "last.ckpt")]
+    if config.ema_decay > 0:
+        from emp_model.weight_averaging import GrowingDecayEMA
+
+        # updated after every optimiser step; validation and every checkpoint's state_dict hold the
+        # average, the trained weights ride along for --resume (emp_model/weight_averaging.py)
+        callbacks.append(GrowingDecayEMA(config.ema_decay))
     if config.progress:
         callbacks.append(EpochProgressBar(leave=False))
     logger: Any = False

@@ -271,3 +271,79 @@ def test_checkpoints_hold_only_plain_data_and_foreign_pickles_are_refused(tmp_pa
     torch.save({"state_dict": {}}, tmp_path / "other.ckpt")
     with pytest.raises(InputError, match="not an EMP checkpoint"):
         load_model(tmp_path / "other.ckpt")
+
+
+def test_ema_decay_checkpoints_hold_the_average_of_the_trained_weights_and_resume_exactly(stores, tmp_path) -> None:
+    """ema_decay > 0: validation and every checkpoint's weights are the moving average of the weights
+    (emp_model/weight_averaging.py); the trained weights ride along in the checkpoint, and a resumed run
+    continues both exactly."""
+    opts = {"encoder_depth": 2, "drop_path": 0.2, "ema_decay": 0.5}
+    plain = train(config(stores, tmp_path / "plain", **{**opts, "ema_decay": 0.0}))
+    full = train(config(stores, tmp_path / "ema", **opts))
+    # the same training (the average does not feed back): the trained weights are the plain run's
+    ckpt = torch.load(full.last, map_location="cpu", weights_only=True)
+    trained = {k.removeprefix("model."): v for k, v in ckpt["current_model_state"].items() if k.startswith("model.")}
+    plain_w = weights(plain.last)
+    for k, v in plain_w.items():
+        assert torch.equal(trained[k], v), k
+    # the loaded model is the average: between the weights of the last steps, not equal to them
+    averaged = weights(full.last)
+    moved = [k for k, v in averaged.items() if v.is_floating_point() and not torch.equal(v, plain_w[k])]
+    assert moved, "the checkpoint holds the trained weights, not their average"
+    assert untimed(plain.run_dir / "steps.csv") == untimed(full.run_dir / "steps.csv")
+    assert metric_rows(plain.run_dir) != metric_rows(full.run_dir)  # validated with the average
+    # resume: one epoch, then on to two, equals two epochs (the average included)
+    train(config(stores, tmp_path / "part", epochs=1, **opts))
+    code, out = cli("train", "--out", str(tmp_path / "part"), "--resume", "--epochs", "2", "--no-progress")
+    assert code == 0, out
+    assert_same_weights(full.last, tmp_path / "part" / "checkpoints" / "last.ckpt")
+    assert metric_rows(full.run_dir) == metric_rows(tmp_path / "part")
+    with pytest.raises(ConfigError, match="ema_decay"):
+        TrainConfig.from_dict({**tiny_options(ema_decay=1.5), "dataset": "x", "out": "y"}).validate()
+
+
+def test_growing_decay_ema_is_the_hand_computed_average_of_every_step(tmp_path) -> None:
+    """GrowingDecayEMA in a real Lightning fit: after step t the average is d_t * average + (1 - d_t) *
+    weights with d_t = min(decay, (1 + t) / (10 + t)), starting from the weights after step 1."""
+    import lightning.pytorch as pl
+
+    from emp_model.weight_averaging import GrowingDecayEMA, step_decay
+
+    class Toy(pl.LightningModule):
+        def __init__(self) -> None:
+            super().__init__()
+            self.net = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4), torch.nn.Linear(4, 1))
+
+        def training_step(self, batch, _idx):
+            x, y = batch
+            return torch.nn.functional.mse_loss(self.net(x), y)
+
+        def configure_optimizers(self):
+            return torch.optim.SGD(self.parameters(), lr=0.1)
+
+    class Record(pl.Callback):
+        def __init__(self) -> None:
+            self.seen: list[dict[str, torch.Tensor]] = []
+
+        def on_train_batch_end(self, trainer, pl_module, *args) -> None:
+            self.seen.append({k: v.detach().clone() for k, v in pl_module.net.state_dict().items()})
+
+    torch.manual_seed(0)
+    data = torch.utils.data.TensorDataset(torch.randn(64, 3), torch.randn(64, 1))
+    loader = torch.utils.data.DataLoader(data, batch_size=8)
+    record, ema = Record(), GrowingDecayEMA(0.9)
+    toy = Toy()
+    trainer = pl.Trainer(max_epochs=2, accelerator="cpu", devices=1, callbacks=[record, ema], logger=False,
+                         enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+                         default_root_dir=str(tmp_path))
+    trainer.fit(toy, loader)
+    assert len(record.seen) == 16
+    expected = dict(record.seen[0])
+    for t, w in enumerate(record.seen[1:], start=2):
+        d = step_decay(0.9, t)
+        expected = {k: (e * d + w[k] * (1 - d)) if e.is_floating_point() else w[k] for k, e in expected.items()}
+    got = toy.net.state_dict()  # after fit the module holds the average (Lightning's on_train_end)
+    for k, v in expected.items():
+        torch.testing.assert_close(got[k], v, rtol=1e-6, atol=1e-7, msg=k)
+    assert step_decay(0.9, 1) == pytest.approx(2 / 11) and step_decay(0.9, 10**6) == 0.9
+    assert not torch.allclose(got["0.weight"], record.seen[-1]["0.weight"])
