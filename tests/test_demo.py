@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 from typer.testing import CliRunner
 
 from cli.app import app
@@ -37,4 +38,7 @@ def test_tiny_demo_runs_every_stage_and_reports_the_held_out_city(tmp_path: Path
     ckpt = out / "runs" / "emp-m" / "checkpoints" / "best.ckpt"
     assert ckpt.is_file()
     assert "held-out city" in res.output and "everything is in" in res.output
-    assert "bucket_by_size = true" in (out / "runs" / "emp-m" / "config.toml").read_text()
+    run_config = (out / "runs" / "emp-m" / "config.toml").read_text()
+    assert "bucket_by_size = true" in run_config and "ema_decay = 0.99" in run_config
+    # the checkpoint holds the moving average; the trained weights ride along
+    assert "current_model_state" in torch.load(ckpt, map_location="cpu", weights_only=True)
