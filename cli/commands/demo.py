@@ -148,8 +148,9 @@ def register(app: typer.Typer) -> None:
               # padding work (docs/training.md)
               str(batches), "--bucket-by-size", "--threads", str(max(os.cpu_count() or 1, 1)),
               # a moving average of the weights: 400 steps at lr 1e-3 otherwise end wherever the last steps
-              # land (the held-out minFDE6 of one seed moved from -15 % to +25 % vs constant velocity with
-              # a change in the last bits of the gradients); with it, -6 % to -9 % over three seeds
+              # land (three training seeds gave +25 %, -15 %, -9 % held-out minFDE6 vs constant velocity,
+              # and a change in the last bits of the gradients moved the default seed from -6 % to +25 %);
+              # with it: -6 %, -9 %, -2 % (docs/demo.md)
               "--set", "ema_decay=0.99",
               *(["--overwrite"] if overwrite else [])])
         ckpt = run_dir / "checkpoints" / "best.ckpt"
