@@ -9,9 +9,10 @@ pre-activation of each chunk for the backward, and the backward recomputes the c
 does all four of its products there, accumulating the weight gradients chunk by chunk.
 
 The outputs are the published MLP's: every output row depends on its own input row only, so the chunks
-compute the same numbers (a test holds them to 1e-6 of nn.Linear/GELU, and they are equal to the bit on
-the real batch). The weight gradients are sums over rows, taken chunk by chunk rather than in one
-product, so they differ from autograd's in the last bits (tested to 1e-5 relative).
+compute the same numbers (a test holds outputs and input gradients to 1e-6 of nn.Linear/GELU; the whole
+model's training outputs on the real AV2 batch are equal to the bit). The weight gradients are sums over
+rows, taken chunk by chunk rather than in one product, so they differ from autograd's in the last bits
+(tested to 1e-5 relative; within 4e-7 on the real batch).
 """
 
 from __future__ import annotations
