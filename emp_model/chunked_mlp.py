@@ -21,6 +21,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from emp_model.cpu import plain_cpu_fp32
+
 MLP_CHUNK_ROWS = 2048
 
 
@@ -74,8 +76,6 @@ def use_chunked_mlp(x: Tensor) -> bool:
     """Worth it and exact: training on CPU in fp32, with more rows than two chunks."""
     return (
         torch.is_grad_enabled()
-        and x.device.type == "cpu"
-        and x.dtype == torch.float32
-        and not torch.is_autocast_enabled("cpu")
+        and plain_cpu_fp32(x)
         and x.numel() // max(x.shape[-1], 1) > 2 * MLP_CHUNK_ROWS
     )

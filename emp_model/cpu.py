@@ -1,4 +1,4 @@
-"""CPU memory settings that matter for EMP's speed on CPU (see docs/model.md, "Speed").
+"""CPU specifics of EMP's speed: memory settings (see docs/model.md, "Speed") and where the CPU paths apply.
 
 EMP's temporal encoder works on tensors of tens of MB (640 agents x 50 steps x 512 features). glibc
 returns such blocks to the kernel on free (they are mmap'ed) and the next step page-faults them back in,
@@ -9,6 +9,9 @@ which costs as much as the matrix products. Two process-wide remedies, both opt-
   fault maps 2 MB instead of 4 kB.
 - `keep_freed_memory()`: tells glibc (mallopt) to serve large blocks from the heap and never trim it,
   so freed blocks are reused without faults. The process keeps its peak memory.
+
+`plain_cpu_fp32(x)` is the one test of where the CPU-only code paths (fused kernels, cache-sized chunks,
+the chunked MLP backward) apply.
 """
 
 from __future__ import annotations
@@ -17,8 +20,16 @@ import ctypes
 import ctypes.util
 import os
 
+import torch
+
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_MAX = -4
+
+
+def plain_cpu_fp32(x: torch.Tensor) -> bool:
+    """x is an fp32 CPU tensor outside bf16 autocast: where the cache-sized chunking and the fused
+    oneDNN kernels of the model apply (inference) and the chunked MLP backward (training)."""
+    return x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_autocast_enabled("cpu")
 
 
 def thp_enabled() -> bool:

@@ -32,6 +32,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from emp_model.chunked_mlp import chunked_mlp, use_chunked_mlp
+from emp_model.cpu import plain_cpu_fp32
 
 # fp32 CPU inference works through the lane encoder in chunks of about this many points (lanes x 20):
 # its per-point activations then stay in cache (see LaneEncoder._forward_inference)
@@ -79,9 +80,7 @@ def _fused(x: Tensor) -> bool:
     return (
         _FUSED_ENABLED
         and not torch.is_grad_enabled()
-        and x.device.type == "cpu"
-        and x.dtype == torch.float32
-        and not torch.is_autocast_enabled("cpu")
+        and plain_cpu_fp32(x)
         and fused_ops_available()
     )
 
@@ -118,6 +117,10 @@ class AttnMask:
         masked = key_padding_mask & ~empty[:, None] if has_empty else key_padding_mask
         bias = torch.zeros(masked.shape, dtype=dtype, device=masked.device).masked_fill_(masked, float("-inf"))
         return AttnMask(bias[:, None, None, :], empty if has_empty else None)
+
+    def rows(self, sl: slice) -> AttnMask:
+        """The mask of a contiguous block of rows (views: the chunks of the inference encoder)."""
+        return AttnMask(None if self.bias is None else self.bias[sl], None if self.empty is None else self.empty[sl])
 
     def select(self, idx: Tensor) -> AttnMask:
         """The mask of a subset of rows (the samples drop path keeps)."""

@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass, fields
 import torch
 from torch import Tensor, nn
 
+from .cpu import plain_cpu_fp32
 from .layers import AttnMask, Block, LaneEncoder, MLPHead, PointwiseLinear, max_over
 
 DECODERS = ("mlp", "detr")
@@ -205,10 +206,7 @@ class EMP(nn.Module):
         feat = torch.cat([xy, vdiff, (~pad).unsqueeze(-1).to(xy.dtype), t.view(1, h, 1).expand(rows, h, 1)], dim=-1)
         mask = self._key_mask(pad, feat.dtype)
         step = max(1, TEMPORAL_CHUNK_TOKENS // h)
-        cpu_fp32_inference = (
-            not torch.is_grad_enabled() and feat.device.type == "cpu" and feat.dtype == torch.float32
-            and not torch.is_autocast_enabled("cpu")
-        )
+        cpu_fp32_inference = not torch.is_grad_enabled() and plain_cpu_fp32(feat)
         if not cpu_fp32_inference or self.export_mode or rows <= step:
             return self._temporal_rows(feat, mask)
         # fp32 CPU inference: agents in chunks of ~2,048 tokens through all blocks, so each block's
@@ -221,10 +219,7 @@ class EMP(nn.Module):
         out = feat.new_empty(rows, self.cfg.dim)
         for a in range(0, rows, step):
             sl = slice(a, min(a + step, rows))
-            part = None if mask is None else AttnMask(
-                None if mask.bias is None else mask.bias[sl], None if mask.empty is None else mask.empty[sl]
-            )
-            out[sl] = self._temporal_rows(feat[sl], part)
+            out[sl] = self._temporal_rows(feat[sl], None if mask is None else mask.rows(sl))
         return out
 
     def _temporal_rows(self, feat: Tensor, mask: AttnMask | None) -> Tensor:
