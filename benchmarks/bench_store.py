@@ -60,6 +60,7 @@ def main() -> None:
         # Several passes, each over a new random order: this VM's speed drifts by +-15 % from one second
         # to the next, so one pass is not a figure; the median of the passes is.
         walls, cpus = [], []
+        decodes_before = _decode_count(store)
         for r in range(args.rounds):
             order = np.random.default_rng(r).permutation(len(store))
             t0, c0 = time.perf_counter(), time.process_time()
@@ -68,6 +69,7 @@ def main() -> None:
                 n += len(store.scenes(order[k : k + args.batch]))
             walls.append(n / (time.perf_counter() - t0))
             cpus.append(n / (time.process_time() - c0))
+        per_scene_decodes = (_decode_count(store) - decodes_before) / (args.rounds * len(store))
         # Where a random read's time goes: the same passes with every chunk already decoded in the cache
         # (a cache larger than the store, warmed) leave only the assembly (slicing the batch's rows out of
         # decoded chunks, strings, Scene and map objects); the rest of a cold pass is reading and decoding.
@@ -84,13 +86,6 @@ def main() -> None:
             hot_rates.append(len(order) / (time.process_time() - c0))
         if _decode_count(hot) != warm:
             raise SystemExit("the warmed cache decoded chunks again: the assembly figure would be wrong")
-        cold = ScenarioStore(tmp / "s", cache_bytes=args.cache_mb << 20)
-        cold.scenes(np.arange(64))
-        before = _decode_count(cold)
-        order = np.random.default_rng(0).permutation(len(cold))
-        for k in range(0, len(order), args.batch):
-            cold.scenes(order[k : k + args.batch])
-        per_scene_decodes = (_decode_count(cold) - before) / len(order)
         s0 = scenes[0]
         raw = sum(v.nbytes for v in s0.states.values()) + sum(v.nbytes for v in s0.map.lane_points.values())
         maps = "50 maps shared by all scenes" if args.shared_maps else "one map per scene, as in AV2"
