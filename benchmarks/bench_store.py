@@ -1,6 +1,9 @@
 """ScenarioStore write / random-read throughput and bytes per scene on synthetic AV2-sized scenes.
 
 Usage: python benchmarks/bench_store.py [--scenes 2000] [--cache-mb 64] [--rounds 5] [--shared-maps]
+
+Besides the rates it prints the floor of a random pass: the same preads and blosc decodes replayed with
+nothing else, so that what the reader itself costs above them can be read off.
 Single process, single thread for numpy work (OMP/MKL threads = 1). The read cache is set smaller than
 the store so random reads really decode chunks (the figure is not a cache-hit rate).
 """
@@ -86,6 +89,7 @@ def main() -> None:
             hot_rates.append(len(order) / (time.process_time() - c0))
         if _decode_count(hot) != warm:
             raise SystemExit("the warmed cache decoded chunks again: the assembly figure would be wrong")
+        floor_read, floor_decode, reads_per_scene = _io_floor(tmp / "s", args)
         s0 = scenes[0]
         raw = sum(v.nbytes for v in s0.states.values()) + sum(v.nbytes for v in s0.map.lane_points.values())
         maps = "50 maps shared by all scenes" if args.shared_maps else "one map per scene, as in AV2"
@@ -101,10 +105,62 @@ def main() -> None:
         print(f"  per scene:  {cpu_us:.0f} us CPU = {hot_us:.0f} us assembly (all chunks cached: "
               f"{statistics.median(hot_rates):.0f} scenes/s) + {cpu_us - hot_us:.0f} us reading and decoding "
               f"{per_scene_decodes:.1f} chunks ({(cpu_us - hot_us) / per_scene_decodes:.1f} us per chunk)")
+        print(f"  floor:      the same pass's {reads_per_scene:.1f} preads per scene replayed alone: "
+              f"{floor_read:.0f} us; with their blosc decodes: {floor_decode:.0f} us "
+              "(no cache, no slicing, no Scene objects)")
         print(f"load average during the run: {os.getloadavg()[0]:.1f} (CPU-seconds are the figure on a busy machine)")
         print(f"on disk:      {size / args.scenes / 1e3:8.1f} kB/scene  (raw states+points {raw / 1e3:.0f} kB)")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _io_floor(path: Path, args: argparse.Namespace) -> tuple[float, float, float]:
+    """CPU us per scene of only the reads and decodes a random pass makes, replayed without the reader.
+
+    The preads of one cold pass are recorded (the store module's `os` is wrapped for that pass only),
+    then replayed: once reading only, once reading and decoding every blosc chunk. What the real pass
+    costs above the second figure is the reader's own work (cache, slicing, copying, Scene objects).
+    """
+    import numpy as np
+    from numcodecs import blosc
+
+    import emp_data.store as store_module
+    from emp_data.schema import CHUNKS_PER_SHARD
+
+    reads: list[tuple[int, int, int]] = []
+
+    class RecordingOs:
+        def __getattr__(self, name):
+            return getattr(os, name)
+
+        @staticmethod
+        def pread(fd: int, n: int, offset: int) -> bytes:
+            reads.append((fd, n, offset))
+            return os.pread(fd, n, offset)
+
+    store = ScenarioStore(path, cache_bytes=args.cache_mb << 20)
+    store.scenes(np.arange(64))
+    order = np.random.default_rng(1000).permutation(len(store))
+    reads.clear()
+    store_module.os = RecordingOs()
+    try:
+        for k in range(0, len(order), args.batch):
+            store.scenes(order[k : k + args.batch])
+    finally:
+        store_module.os = os
+    index_bytes = CHUNKS_PER_SHARD * 16 + 4  # a shard's chunk index (read once per shard, not a blosc chunk)
+
+    def replay(decode: bool) -> float:
+        c0 = time.process_time()
+        for fd, n, offset in reads:
+            raw = os.pread(fd, n, offset)
+            if decode and n != index_bytes:
+                blosc.decompress(raw)
+        return (time.process_time() - c0) / len(order) * 1e6
+
+    read_only = statistics.median(replay(False) for _ in range(3))
+    with_decode = statistics.median(replay(True) for _ in range(3))
+    return read_only, with_decode, len(reads) / len(order)
 
 
 def _decode_count(store) -> int:
