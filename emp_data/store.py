@@ -19,6 +19,7 @@ import hashlib
 import json
 import os
 import shutil
+import struct
 import weakref
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
@@ -435,6 +436,7 @@ def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any]) -> str:
 
 
 _MISSING = (1 << 64) - 1  # the sharding codec's "chunk not stored" offset and size
+_unpack_pair = struct.Struct("<QQ").unpack_from  # one (offset, nbytes) entry of a shard index
 
 
 class StoreDir:
@@ -484,6 +486,69 @@ class StoreDir:
             pass
 
 
+def _file_budget() -> int:
+    """How many shard files one store keeps open: a quarter of the process's soft limit on open files.
+
+    A training store of AV2's size has tens of thousands of shard files and a random epoch touches all
+    of them; holding one descriptor per file ran out of descriptors at Linux's usual soft limit of 1,024
+    ("Too many open files") after a few thousand scenes. Where the hard limit allows, the soft limit is
+    first raised towards it (up to 65,536), as large-file readers do, so that big stores rarely reopen.
+    """
+    try:
+        import resource
+
+        soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+        want = 65536 if hard == resource.RLIM_INFINITY else min(hard, 65536)
+        if soft != resource.RLIM_INFINITY and soft < want:
+            try:
+                resource.setrlimit(resource.RLIMIT_NOFILE, (want, hard))
+                soft = want
+            except (ValueError, OSError):
+                pass
+    except ImportError:  # not a POSIX system
+        return 128
+    if soft == resource.RLIM_INFINITY:
+        soft = 65536
+    return max(16, int(soft) // 4)
+
+
+class OpenFiles:
+    """The shard files a store's readers have open, at most `limit`; the least recently used is closed
+    first and opened again (through the store folder's descriptor) when it is next needed."""
+
+    def __init__(self, root: StoreDir, limit: int | None = None) -> None:
+        self.root = root
+        self.limit = _file_budget() if limit is None else max(1, limit)
+        self.opened = 0  # files opened over the object's life (a benchmark's and a test's figure)
+        self._fds: OrderedDict[str, int] = OrderedDict()
+
+    def fd(self, rel: str) -> int:
+        """An open descriptor of the file `rel` of the store (FileNotFoundError when it is not there)."""
+        fd = self._fds.get(rel)
+        if fd is not None:
+            self._fds.move_to_end(rel)
+            return fd
+        while len(self._fds) >= self.limit:
+            os.close(self._fds.popitem(last=False)[1])
+        fd = self.root.open(rel)
+        self.opened += 1
+        self._fds[rel] = fd
+        return fd
+
+    def __len__(self) -> int:
+        return len(self._fds)
+
+    def close(self) -> None:
+        while self._fds:
+            os.close(self._fds.popitem()[1])
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
 class RangePlan:
     """Which chunks and which slices of them make the rows [start, start + count) of many ranges.
 
@@ -525,7 +590,7 @@ class RangePlan:
 class ChunkReader:
     """Rows of one zarr v3 1-D array, decoding sharded blosc chunks directly with an LRU cache."""
 
-    def __init__(self, root: StoreDir, rel: str, cache: ChunkCache) -> None:
+    def __init__(self, root: StoreDir, rel: str, cache: ChunkCache, files: OpenFiles | None = None) -> None:
         try:
             meta = json.loads(root.read_bytes(f"{rel}/zarr.json"))
         except FileNotFoundError as err:
@@ -548,11 +613,11 @@ class ChunkReader:
         self.compressed = any(c["name"] == "blosc" for c in inner)
         self.fill = meta.get("fill_value", 0)
         self.cache = cache
-        self._indexes: dict[int, list[list[int]]] = {}
+        self._indexes: dict[int, bytes] = {}
         sep = meta.get("chunk_key_encoding", {}).get("configuration", {}).get("separator", "/")
         prefix = f"{rel}/c" + ("/" if sep == "/" else ".")
         self._key = lambda i: prefix + str(i)
-        self._fds: dict[int, int] = {}
+        self.files = OpenFiles(root) if files is None else files
         self._check_claimed_length()
 
     def _check_claimed_length(self) -> None:
@@ -566,44 +631,32 @@ class ChunkReader:
                 f"{self.dir}: metadata claims {self.length:,} rows but the data files hold at most {capacity:,}"
             )
 
-    def _fd(self, shard: int) -> int | None:
-        fd = self._fds.get(shard)
-        if fd is None:
-            try:
-                fd = self.root.open(self._key(shard))
-            except FileNotFoundError as err:
-                # our writer writes every shard of an array, so a missing one is damage (or the store
-                # was replaced and the old folder deleted under this reader), never "all fill values"
-                raise StoreError(
-                    f"{self.dir}: shard {shard} is missing (store damaged, or replaced while open: reopen it)"
-                ) from err
-            self._fds[shard] = fd
-        return fd
-
-    def close(self) -> None:
-        for fd in self._fds.values():
-            os.close(fd)
-        self._fds = {}
-
-    def __del__(self) -> None:
+    def _fd(self, shard: int) -> int:
         try:
-            self.close()
-        except Exception:
-            pass
+            return self.files.fd(self._key(shard))
+        except FileNotFoundError as err:
+            # our writer writes every shard of an array, so a missing one is damage (or the store
+            # was replaced and the old folder deleted under this reader), never "all fill values"
+            raise StoreError(
+                f"{self.dir}: shard {shard} is missing (store damaged, or replaced while open: reopen it)"
+            ) from err
 
-    def _shard_index(self, shard: int) -> list[list[int]] | None:
-        """The shard's (offset, nbytes) per chunk, as Python ints (looked up once per chunk decode)."""
+    def _shard_index(self, shard: int) -> bytes:
+        """The shard's index: (offset, nbytes) as little-endian uint64 pairs, one per chunk.
+
+        Kept as the raw bytes (16 per chunk) and unpacked per decode: as lists of Python ints it took
+        ~150 bytes per chunk, ~0.5 GB per process for an AV2-sized store read in random order."""
         idx = self._indexes.get(shard)
         if idx is None:
             fd = self._fd(shard)
-            if fd is None:
-                return None
             size = self.per_shard * 16 + 4  # (offset, nbytes) uint64 pairs + crc32c
             end = os.fstat(fd).st_size
             if end < size:
                 raise StoreError(f"{self._key(shard)}: shard file is truncated")
             raw = os.pread(fd, size, end - size)
-            idx = np.frombuffer(raw[:-4], dtype="<u8").reshape(self.per_shard, 2).tolist()
+            if len(raw) != size:
+                raise StoreError(f"{self._key(shard)}: shard file is truncated")
+            idx = raw[:-4]
             self._indexes[shard] = idx
         return idx
 
@@ -613,12 +666,11 @@ class ChunkReader:
         if hit is not None:
             return hit
         shard, within = divmod(k, self.per_shard)
-        idx = self._shard_index(shard)
-        if idx is None or idx[within][0] == _MISSING:
+        offset, nbytes = _unpack_pair(self._shard_index(shard), 16 * within)
+        if offset == _MISSING:
             out = np.full(self.chunk, self.fill, dtype=self.dtype)
         else:
-            offset, nbytes = idx[within]
-            raw = os.pread(self._fds[shard], nbytes, offset)
+            raw = os.pread(self._fd(shard), nbytes, offset)
             if len(raw) != nbytes:
                 raise StoreError(f"{self._key(shard)}: shard file is truncated")
             if self.compressed:
@@ -733,9 +785,14 @@ class ChunkCache:
 class ScenarioStore:
     """A schema-v1 store opened for reading. Scenes by index, tables as Arrow / polars."""
 
-    def __init__(self, path: str | os.PathLike, cache_bytes: int = 256 << 20) -> None:
+    def __init__(
+        self, path: str | os.PathLike, cache_bytes: int = 256 << 20, max_open_files: int | None = None
+    ) -> None:
+        """`max_open_files`: shard files kept open at once (default: a quarter of the process's limit on
+        open files, after raising its soft limit towards the hard one; see `OpenFiles`)."""
         self.path = str(path) if is_url(path) else str(Path(path).absolute())
         self._cache = ChunkCache(cache_bytes)
+        self._max_open_files = max_open_files
         self._readers: dict[str, Any] = {}
         self._absent: dict[str, bool] = {}
         self._num_rows: dict[str, int] = {}
@@ -747,6 +804,7 @@ class ScenarioStore:
         self._local = not is_url(where)
         if self._local:
             self._dir = StoreDir(where)
+            self._files = OpenFiles(self._dir, self._max_open_files)
             try:
                 meta = json.loads(self._dir.read_bytes("zarr.json"))
             except FileNotFoundError as err:
@@ -774,11 +832,13 @@ class ScenarioStore:
             self._pid = os.getpid()
             self._readers = {}
             self._cache = ChunkCache(self._cache.max_bytes)
+            if self._local:  # dropping the inherited descriptors closes this process's copies only
+                self._files = OpenFiles(self._dir, self._files.limit)
         r = self._readers.get(path)
         if r is None:
             try:
                 if self._local:
-                    r = ChunkReader(self._dir, path, self._cache)
+                    r = ChunkReader(self._dir, path, self._cache, self._files)
                 else:
                     r = ZarrReader(self._group[path])
             except (OSError, KeyError, ValueError) as err:

@@ -237,3 +237,45 @@ def test_read_ranges_across_chunk_borders_equals_numpy(tmp_path):
         assert_scene_equal(got, scenes[i])
     with pytest.raises(StoreError, match="outside the array"):
         store.read_ranges("states", "x", np.array([n - 5]), np.array([6]))
+
+
+def test_random_reads_keep_a_bounded_number_of_shard_files_open(tmp_path):
+    """Every shard file used to stay open: an AV2-sized store read in random order ran out of file
+    descriptors at Linux's usual limit of 1,024. Now at most `max_open_files` are open at once, the least
+    recently used is closed and reopened when needed, and what is read does not change."""
+    scenes = [make_scene(i, n_agents=5 + i % 7, n_lanes=1 + i % 4) for i in range(40)]
+    reference = write(tmp_path / "s", scenes)
+    shard_files = sum(len(files) for folder, _, files in os.walk(tmp_path / "s") if folder.endswith("/c"))
+    assert shard_files > 30
+    small = ScenarioStore(tmp_path / "s", max_open_files=3)
+    order = np.random.default_rng(0).permutation(len(scenes))
+    for k in range(0, len(order), 4):
+        for i, got in zip(order[k : k + 4], small.scenes(order[k : k + 4]), strict=True):
+            assert_scene_equal(got, scenes[i])
+        assert len(small._files) <= 3
+    assert small._files.opened > shard_files  # files were closed and opened again, not kept
+    for i in range(len(scenes)):
+        assert_scene_equal(small[i], reference[i])
+
+
+def test_a_process_with_a_low_open_file_limit_reads_a_store_of_many_files(tmp_path):
+    """The real failure: a process whose limit on open files is below the store's file count."""
+    scenes = [make_scene(i, n_agents=4, n_lanes=2) for i in range(12)]
+    write(tmp_path / "s", scenes)
+    shard_files = sum(len(files) for folder, _, files in os.walk(tmp_path / "s") if folder.endswith("/c"))
+    limit = 32
+    assert shard_files > limit
+    script = textwrap.dedent(f"""
+        import resource, numpy as np
+        resource.setrlimit(resource.RLIMIT_NOFILE, ({limit}, {limit}))
+        from emp_data.store import ScenarioStore
+        store = ScenarioStore({str(tmp_path / "s")!r})
+        order = np.random.default_rng(1).permutation(len(store))
+        ids = [s.scene_id for k in range(0, len(order), 3) for s in store.scenes(order[k : k + 3])]
+        print(len(ids), len(set(ids)), store._files.limit)
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    n, distinct, budget = map(int, proc.stdout.split())
+    assert (n, distinct) == (len(scenes), len(scenes))
+    assert budget < limit  # room is left for the process's other files
