@@ -1004,7 +1004,7 @@ class ScenarioStore:
                     agents=ag,
                     states={name: col[s_off[k] : s_off[k + 1]] for name, col in states.items()},
                     timestamps_ns=times[t_off[k] : t_off[k + 1]],
-                    map=maps[(int(s["lane_start"][i]), int(s["polygon_start"][i]))],
+                    map=maps[self._map_key(i)],
                     log_id=str(s["log_id"][i]),
                     city=str(s["city"][i]),
                     split=str(s["split"][i]),
@@ -1066,10 +1066,18 @@ class ScenarioStore:
         boundary[pos[1:-1]] = True  # each later range's leading offset repeats the previous range's end
         return decode_strings(data, rel[~boundary])
 
-    def _read_maps(self, idx: np.ndarray) -> dict[tuple[int, int], MapData]:
+    def _map_key(self, i: int) -> tuple[int, int, int, int]:
+        """What identifies scene i's map: its lane and polygon ranges. The counts belong to it: a scene
+        without lanes or polygons has an empty map that starts where the next map starts."""
+        s = self.scene_table
+        return (int(s["lane_start"][i]), int(s["lane_count"][i]), int(s["polygon_start"][i]),
+                int(s["polygon_count"][i]))
+
+    def _read_maps(self, idx: np.ndarray) -> dict[tuple[int, int, int, int], MapData]:
         """The distinct maps of a batch of scenes, every map table read in one ranged pass."""
         s = self.scene_table
-        keys = np.stack([s["lane_start"][idx], s["polygon_start"][idx]], axis=1).astype(np.int64)
+        keys = np.stack([s["lane_start"][idx], s["lane_count"][idx], s["polygon_start"][idx],
+                         s["polygon_count"][idx]], axis=1).astype(np.int64)
         keys, first = np.unique(keys, axis=0, return_index=True)
         scene_rows = idx[first]
         l0, nl = s["lane_start"][scene_rows].astype(np.int64), s["lane_count"][scene_rows].astype(np.int64)
@@ -1094,7 +1102,7 @@ class ScenarioStore:
             tables = {"lanes": cut(lanes, lane_off), "polygons": cut(polys, poly_off),
                       "lane_points": cut(points, pt_off), "lane_links": cut(links, lk_off),
                       "polygon_points": cut(ppoints, pp_off)}
-            out[(int(keys[m, 0]), int(keys[m, 1]))] = build_map(tables, base)
+            out[tuple(int(v) for v in keys[m])] = build_map(tables, base)
         return out
 
     @staticmethod
@@ -1140,7 +1148,7 @@ class ScenarioStore:
         agents["state_start"] = starts - s0
         t0, nt = int(s["step_start"][i]), int(s["num_steps"][i])
         timestamps = self.column("timestamps", "timestamp_ns", t0, t0 + nt)
-        map_key = (int(s["lane_start"][i]), int(s["polygon_start"][i]))
+        map_key = self._map_key(i)
         m = maps.get(map_key) if maps is not None else None
         if m is None:
             m = self._read_map(i)

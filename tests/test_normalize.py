@@ -113,3 +113,22 @@ def test_normalize_cli_frame_origins_round_trip_and_second_run_is_a_no_op(tmp_pa
     code, out, _ = run_emp(["normalize", "normed", "--out", tmp_path / "n2"], capsys)
     assert code == 0 and "already in the focal frame" in out and "nothing written" in out
     assert not (tmp_path / "n2").exists()
+
+
+def test_normalize_keeps_the_map_of_a_scene_after_a_scene_without_one(tmp_path, capsys):
+    """A scene without lanes or polygons (a radius filter can leave one) followed by a scene with its own
+    map: the transforms read their input with iter_scenes, which used to hand the second scene the first
+    one's empty map, so `emp normalize` wrote it without its lanes."""
+    from conftest import make_scene, store_attrs
+    from test_window import run_emp
+
+    from emp_data.store import StoreWriter, open_store
+
+    scenes = [make_scene(0, n_lanes=0), make_scene(1, n_lanes=4), make_scene(2, n_lanes=0), make_scene(3, n_lanes=2)]
+    with StoreWriter(tmp_path / "src", store_attrs()) as w:
+        w.append(scenes)
+    code, _, err = run_emp(["normalize", tmp_path / "src", "--out", tmp_path / "n"], capsys)
+    assert code == 0, err
+    norm = open_store(tmp_path / "n")
+    assert [s.map.num_lanes for s in norm.iter_scenes()] == [0, 4, 0, 2]
+    assert norm.attrs["counts"]["lanes"] == 6

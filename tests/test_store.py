@@ -279,3 +279,19 @@ def test_a_process_with_a_low_open_file_limit_reads_a_store_of_many_files(tmp_pa
     n, distinct, budget = map(int, proc.stdout.split())
     assert (n, distinct) == (len(scenes), len(scenes))
     assert budget < limit  # room is left for the process's other files
+
+
+def test_a_scene_without_a_map_does_not_hide_the_next_scenes_map(tmp_path):
+    """A scene with no lanes and no polygons has an empty map that starts at the row where the next
+    scene's map starts. Maps were told apart by their start rows only, so batch reads and iter_scenes gave
+    the next scene the empty map and its lanes were silently lost."""
+    scenes = [make_scene(0, n_lanes=0), make_scene(1, n_lanes=3), make_scene(2, n_lanes=0), make_scene(3, n_lanes=0),
+              make_scene(4, n_lanes=2)]
+    store = write(tmp_path / "s", scenes)
+    for i, got in enumerate(store.scenes(np.arange(len(scenes)))):
+        assert_scene_equal(got, scenes[i])
+    for i, got in enumerate(store.iter_scenes()):
+        assert_scene_equal(got, scenes[i])
+    for i in range(len(scenes)):
+        assert_scene_equal(store[i], scenes[i])
+    assert [s.map.num_lanes for s in store.scenes([4, 1, 0])] == [2, 3, 0]
