@@ -372,53 +372,51 @@ def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any]) -> str:
     cname = attrs.get("compression", BLOSC["cname"])
     root = zarr.open_group(str(target), mode="w", zarr_format=3)
     lengths: dict[str, int] = {}
-    opened = [np.load(p, allow_pickle=False) for p in parts]
-    try:
-        for table, _name, path, dtype in _array_names():
-            is_offsets = path.endswith("/offsets")
-            chunk = _chunk_for(table, path)
-            step = chunk * CHUNKS_PER_SHARD
-            out = _ShardWriter(target / path / "c", chunk, step, cname)
-            hasher.update(path.encode())
-            buffer: list[np.ndarray] = []
-            buffered = 0
-            shift = 0
-            for k, z in enumerate(opened):
+    for table, _name, path, dtype in _array_names():
+        is_offsets = path.endswith("/offsets")
+        chunk = _chunk_for(table, path)
+        step = chunk * CHUNKS_PER_SHARD
+        out = _ShardWriter(target / path / "c", chunk, step, cname)
+        hasher.update(path.encode())
+        buffer: list[np.ndarray] = []
+        buffered = 0
+        shift = 0
+        for k, part in enumerate(parts):
+            # each part is opened for one array at a time: holding all of them open ran out of file
+            # descriptors on stores of more than ~1,000 parts (~500,000 scenes, or long fleet logs)
+            with np.load(part, allow_pickle=False) as z:
                 a = z[path]
-                if is_offsets:
-                    # parts store 0-based offsets with n+1 entries: chain them into one
-                    a = a if k == 0 else a[1:] + shift
-                    if len(a):
-                        shift = int(a[-1])
-                a = np.ascontiguousarray(a.astype(dtype, copy=False))
-                hasher.update(a.tobytes())
-                buffer.append(a)
-                buffered += len(a)
-                if buffered >= step:
-                    joined = np.concatenate(buffer)
-                    cut = (len(joined) // step) * step
-                    out.write(joined[:cut])
-                    buffer, buffered = [joined[cut:]], len(joined) - cut
-            if is_offsets and out.written == 0 and buffered == 0:
-                buffer, buffered = [np.zeros(1, dtype=np.int64)], 1
-                hasher.update(buffer[0].tobytes())
-            if buffered:
-                out.write(np.concatenate(buffer))
-            written = out.written
-            root.create_array(
-                path,
-                shape=(written,),
-                dtype=dtype,
-                chunks=(chunk,),
-                shards=(step,),
-                compressors=[BloscCodec(cname=cname, clevel=BLOSC["clevel"], shuffle=BLOSC["shuffle"])],
-                fill_value=0,
-            )
-            if not path.endswith("/data"):
-                lengths[table] = written - 1 if is_offsets else written
-    finally:
-        for z in opened:
-            z.close()
+            if is_offsets:
+                # parts store 0-based offsets with n+1 entries: chain them into one
+                a = a if k == 0 else a[1:] + shift
+                if len(a):
+                    shift = int(a[-1])
+            a = np.ascontiguousarray(a.astype(dtype, copy=False))
+            hasher.update(a.tobytes())
+            buffer.append(a)
+            buffered += len(a)
+            if buffered >= step:
+                joined = np.concatenate(buffer)
+                cut = (len(joined) // step) * step
+                out.write(joined[:cut])
+                buffer, buffered = [joined[cut:]], len(joined) - cut
+        if is_offsets and out.written == 0 and buffered == 0:
+            buffer, buffered = [np.zeros(1, dtype=np.int64)], 1
+            hasher.update(buffer[0].tobytes())
+        if buffered:
+            out.write(np.concatenate(buffer))
+        written = out.written
+        root.create_array(
+            path,
+            shape=(written,),
+            dtype=dtype,
+            chunks=(chunk,),
+            shards=(step,),
+            compressors=[BloscCodec(cname=cname, clevel=BLOSC["clevel"], shuffle=BLOSC["shuffle"])],
+            fill_value=0,
+        )
+        if not path.endswith("/data"):
+            lengths[table] = written - 1 if is_offsets else written
     final_attrs = json.loads(json.dumps(attrs))
     final_attrs["counts"] = {t: lengths.get(t, 0) for t in TABLES}
     lineage = dict(final_attrs.get("lineage") or {})

@@ -295,3 +295,28 @@ def test_a_scene_without_a_map_does_not_hide_the_next_scenes_map(tmp_path):
     for i in range(len(scenes)):
         assert_scene_equal(store[i], scenes[i])
     assert [s.map.num_lanes for s in store.scenes([4, 1, 0])] == [2, 3, 0]
+
+
+def test_a_store_of_more_parts_than_the_open_file_limit_commits(tmp_path):
+    """The commit held every part file open at once: a store of more parts than the process's limit on
+    open files (~1,000 parts at Linux's usual 1,024: ~500,000 scenes) failed at the very end."""
+    script = textwrap.dedent(f"""
+        import resource, sys
+        sys.path.insert(0, {str(REPO / "tests")!r})
+        resource.setrlimit(resource.RLIMIT_NOFILE, (48, 48))
+        import emp_data.store as store_module
+        from conftest import make_scene, store_attrs
+        store_module.PART_SCENES = 1  # one part file per scene
+        scenes = [make_scene(i, n_agents=3, n_lanes=1) for i in range(60)]
+        with store_module.StoreWriter({str(tmp_path / "s")!r}, store_attrs()) as w:
+            for s in scenes:
+                w.append([s])
+        print(len(store_module.ScenarioStore({str(tmp_path / "s")!r})))
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split() == ["60"]
+    store = ScenarioStore(tmp_path / "s")
+    expected = [make_scene(i, n_agents=3, n_lanes=1) for i in range(60)]
+    for i in (0, 17, 59):
+        assert_scene_equal(store[i], expected[i])
