@@ -20,6 +20,7 @@ import json
 import os
 import shutil
 import struct
+import threading
 import weakref
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
@@ -479,6 +480,8 @@ class StoreDir:
 
     def __del__(self) -> None:
         try:
+            if _shared_pool is not None:
+                _shared_pool.forget(self)
             os.close(self.fd)
         except Exception:
             pass
@@ -511,40 +514,74 @@ def _file_budget() -> int:
 
 
 class OpenFiles:
-    """The shard files a store's readers have open, at most `limit`; the least recently used is closed
-    first and opened again (through the store folder's descriptor) when it is next needed."""
+    """Shard files open for reading, at most `limit` of them; the oldest is closed first and opened again
+    (through its store folder's descriptor) when it is next needed.
 
-    def __init__(self, root: StoreDir, limit: int | None = None) -> None:
-        self.root = root
+    The limit on open files is the process's, so one pool serves every store a process reads
+    (`shared_open_files`): a dataset imported in shards opens one store per shard. A reader keeps the
+    descriptors it was given in a dict of its own, so that a hit costs one dict lookup; the pool takes a
+    descriptor out of that dict when it closes the file. A store folder's end closes its files (`forget`).
+    (A forked process, a DataLoader worker, keeps using its copies of the descriptors: pread has no file
+    position to share, and closing a copy leaves the parent's file open.)
+    """
+
+    def __init__(self, limit: int | None = None) -> None:
         self.limit = _file_budget() if limit is None else max(1, limit)
-        self.opened = 0  # files opened over the object's life (a benchmark's and a test's figure)
-        self._fds: OrderedDict[str, int] = OrderedDict()
+        self.opened = 0  # files opened over the pool's life (a benchmark's and a test's figure)
+        self._entries: OrderedDict[tuple[int, str], tuple[int, dict[int, int], int]] = OrderedDict()
+        # held from taking a descriptor to the end of its read: a thread that opened a file meanwhile
+        # could close it, and its number could already name another file
+        self.lock = threading.RLock()
 
-    def fd(self, rel: str) -> int:
-        """An open descriptor of the file `rel` of the store (FileNotFoundError when it is not there)."""
-        fd = self._fds.get(rel)
-        if fd is not None:
-            self._fds.move_to_end(rel)
-            return fd
-        while len(self._fds) >= self.limit:
-            os.close(self._fds.popitem(last=False)[1])
-        fd = self.root.open(rel)
+    def open(self, root: StoreDir, rel: str, owner: dict[int, int], slot: int) -> int:
+        """Open the file `rel` of the store at `root` and put its descriptor in owner[slot], from where the
+        pool removes it when it closes the file (FileNotFoundError if the file is not there)."""
+        key = (id(root), rel)
+        if key in self._entries:  # a reader made again for the same array (after a fork) replaces the old
+            self._close(key)
+        while len(self._entries) >= self.limit:
+            self._close(next(iter(self._entries)))
+        fd = root.open(rel)
         self.opened += 1
-        self._fds[rel] = fd
+        self._entries[key] = (fd, owner, slot)
+        owner[slot] = fd
         return fd
 
+    def _close(self, key: tuple[int, str]) -> None:
+        fd, owner, slot = self._entries.pop(key)
+        owner.pop(slot, None)
+        os.close(fd)
+
+    def forget(self, root: StoreDir) -> None:
+        """Close the files of a store folder that is going away (before its id can be reused)."""
+        with self.lock:
+            for key in [key for key in self._entries if key[0] == id(root)]:
+                self._close(key)
+
     def __len__(self) -> int:
-        return len(self._fds)
+        return len(self._entries)
 
     def close(self) -> None:
-        while self._fds:
-            os.close(self._fds.popitem()[1])
+        with self.lock:
+            while self._entries:
+                self._close(next(iter(self._entries)))
 
     def __del__(self) -> None:
         try:
             self.close()
         except Exception:
             pass
+
+
+_shared_pool: OpenFiles | None = None
+
+
+def shared_open_files() -> OpenFiles:
+    """The process's pool of open shard files (made on first use: it reads the limit on open files)."""
+    global _shared_pool
+    if _shared_pool is None:
+        _shared_pool = OpenFiles()
+    return _shared_pool
 
 
 class RangePlan:
@@ -615,7 +652,8 @@ class ChunkReader:
         sep = meta.get("chunk_key_encoding", {}).get("configuration", {}).get("separator", "/")
         prefix = f"{rel}/c" + ("/" if sep == "/" else ".")
         self._key = lambda i: prefix + str(i)
-        self.files = OpenFiles(root) if files is None else files
+        self.files = shared_open_files() if files is None else files
+        self._fds: dict[int, int] = {}  # shard -> open descriptor, while the pool keeps the file open
         self._check_claimed_length()
 
     def _check_claimed_length(self) -> None:
@@ -630,8 +668,11 @@ class ChunkReader:
             )
 
     def _fd(self, shard: int) -> int:
+        fd = self._fds.get(shard)
+        if fd is not None:
+            return fd
         try:
-            return self.files.fd(self._key(shard))
+            return self.files.open(self.root, self._key(shard), self._fds, shard)
         except FileNotFoundError as err:
             # our writer writes every shard of an array, so a missing one is damage (or the store
             # was replaced and the old folder deleted under this reader), never "all fill values"
@@ -646,12 +687,11 @@ class ChunkReader:
         ~150 bytes per chunk, ~0.5 GB per process for an AV2-sized store read in random order."""
         idx = self._indexes.get(shard)
         if idx is None:
-            fd = self._fd(shard)
             size = self.per_shard * 16 + 4  # (offset, nbytes) uint64 pairs + crc32c
-            end = os.fstat(fd).st_size
-            if end < size:
-                raise StoreError(f"{self._key(shard)}: shard file is truncated")
-            raw = os.pread(fd, size, end - size)
+            with self.files.lock:
+                fd = self._fd(shard)
+                end = os.fstat(fd).st_size
+                raw = os.pread(fd, size, end - size) if end >= size else b""
             if len(raw) != size:
                 raise StoreError(f"{self._key(shard)}: shard file is truncated")
             idx = raw[:-4]
@@ -668,7 +708,8 @@ class ChunkReader:
         if offset == _MISSING:
             out = np.full(self.chunk, self.fill, dtype=self.dtype)
         else:
-            raw = os.pread(self._fd(shard), nbytes, offset)
+            with self.files.lock:  # no other thread may close the descriptor between the two
+                raw = os.pread(self._fd(shard), nbytes, offset)
             if len(raw) != nbytes:
                 raise StoreError(f"{self._key(shard)}: shard file is truncated")
             if self.compressed:
@@ -781,13 +822,17 @@ class ChunkCache:
 
 
 class ScenarioStore:
-    """A schema-v1 store opened for reading. Scenes by index, tables as Arrow / polars."""
+    """A schema-v1 store opened for reading. Scenes by index, tables as Arrow / polars.
+
+    One object per thread: its chunk cache is not locked. Objects of one process share its pool of open
+    shard files (`shared_open_files`), which is safe across threads.
+    """
 
     def __init__(
         self, path: str | os.PathLike, cache_bytes: int = 256 << 20, max_open_files: int | None = None
     ) -> None:
-        """`max_open_files`: shard files kept open at once (default: a quarter of the process's limit on
-        open files, after raising its soft limit towards the hard one; see `OpenFiles`)."""
+        """`max_open_files`: a pool of open shard files of its own for this store, of that size; by default
+        the store shares the process's pool (a quarter of its limit on open files, see `OpenFiles`)."""
         self.path = str(path) if is_url(path) else str(Path(path).absolute())
         self._cache = ChunkCache(cache_bytes)
         self._max_open_files = max_open_files
@@ -802,7 +847,8 @@ class ScenarioStore:
         self._local = not is_url(where)
         if self._local:
             self._dir = StoreDir(where)
-            self._files = OpenFiles(self._dir, self._max_open_files)
+            # a pool of its own only when asked for a limit; otherwise the process's one
+            self._files = shared_open_files() if self._max_open_files is None else OpenFiles(self._max_open_files)
             try:
                 meta = json.loads(self._dir.read_bytes("zarr.json"))
             except FileNotFoundError as err:
@@ -830,8 +876,6 @@ class ScenarioStore:
             self._pid = os.getpid()
             self._readers = {}
             self._cache = ChunkCache(self._cache.max_bytes)
-            if self._local:  # dropping the inherited descriptors closes this process's copies only
-                self._files = OpenFiles(self._dir, self._files.limit)
         r = self._readers.get(path)
         if r is None:
             try:
@@ -841,7 +885,9 @@ class ScenarioStore:
                     r = ZarrReader(self._group[path])
             except (OSError, KeyError, ValueError) as err:
                 raise StoreError(f"{self.path}: array {path} is missing or unreadable: {err}") from err
-            self._readers[path] = r
+            # (setdefault: of two threads making the same reader, both use the first; a second one that
+            # was used and dropped could hand its id, and so its cached chunks, to another column's reader)
+            r = self._readers.setdefault(path, r)
         return r
 
     def num_rows(self, table: str) -> int:

@@ -258,27 +258,35 @@ def test_random_reads_keep_a_bounded_number_of_shard_files_open(tmp_path):
         assert_scene_equal(small[i], reference[i])
 
 
-def test_a_process_with_a_low_open_file_limit_reads_a_store_of_many_files(tmp_path):
-    """The real failure: a process whose limit on open files is below the store's file count."""
-    scenes = [make_scene(i, n_agents=4, n_lanes=2) for i in range(12)]
-    write(tmp_path / "s", scenes)
-    shard_files = sum(len(files) for folder, _, files in os.walk(tmp_path / "s") if folder.endswith("/c"))
+def test_a_process_with_a_low_open_file_limit_reads_stores_of_many_files(tmp_path):
+    """The real failure: a process whose limit on open files is below the stores' file count, reading
+    several stores at once (a dataset imported in shards is one store per shard): the budget is the
+    process's, shared by its stores."""
+    paths = []
+    for k in range(4):
+        write(tmp_path / f"s{k}", [make_scene(100 * k + i, n_agents=4, n_lanes=2) for i in range(12)])
+        paths.append(str(tmp_path / f"s{k}"))
+    shard_files = sum(len(files) for folder, _, files in os.walk(tmp_path / "s0") if folder.endswith("/c"))
     limit = 32
-    assert shard_files > limit
+    assert shard_files > limit // 2
     script = textwrap.dedent(f"""
         import resource, numpy as np
         resource.setrlimit(resource.RLIMIT_NOFILE, ({limit}, {limit}))
-        from emp_data.store import ScenarioStore
-        store = ScenarioStore({str(tmp_path / "s")!r})
-        order = np.random.default_rng(1).permutation(len(store))
-        ids = [s.scene_id for k in range(0, len(order), 3) for s in store.scenes(order[k : k + 3])]
-        print(len(ids), len(set(ids)), store._files.limit)
+        from emp_data.store import ScenarioStore, shared_open_files
+        stores = [ScenarioStore(p) for p in {paths!r}]
+        orders = [np.random.default_rng(j).permutation(len(store)) for j, store in enumerate(stores)]
+        ids = []
+        for k in range(0, 12, 3):  # the stores in turn, three random scenes at a time
+            for store, order in zip(stores, orders):
+                ids += [s.scene_id for s in store.scenes(order[k : k + 3])]
+        print(len(ids), len(set(ids)), shared_open_files().limit, shared_open_files().opened)
     """)
     proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    n, distinct, budget = map(int, proc.stdout.split())
-    assert (n, distinct) == (len(scenes), len(scenes))
+    n, distinct, budget, opened = map(int, proc.stdout.split())
+    assert (n, distinct) == (48, 48)
     assert budget < limit  # room is left for the process's other files
+    assert opened > budget  # the stores' files did not all fit: some were closed and opened again
 
 
 def test_a_scene_without_a_map_does_not_hide_the_next_scenes_map(tmp_path):
@@ -320,3 +328,38 @@ def test_a_store_of_more_parts_than_the_open_file_limit_commits(tmp_path):
     expected = [make_scene(i, n_agents=3, n_lanes=1) for i in range(60)]
     for i in (0, 17, 59):
         assert_scene_equal(store[i], expected[i])
+
+
+def test_threads_reading_through_a_small_shared_file_pool_read_the_right_bytes(tmp_path):
+    """Stores of one process share its pool of open files. With a pool smaller than the files in use, one
+    thread's open closes files another thread may be about to read: a descriptor is held under the pool's
+    lock from its lookup to the end of its read. (One ScenarioStore per thread, as documented.)"""
+    import threading
+
+    from emp_data.store import shared_open_files
+
+    scenes = [make_scene(i, n_agents=3 + i % 5, n_lanes=1 + i % 3) for i in range(24)]
+    write(tmp_path / "s", scenes)
+    pool = shared_open_files()
+    limit, opened = pool.limit, pool.opened
+    pool.limit = 2  # the process's own pool, made small: every read reopens files
+    errors: list[BaseException] = []
+
+    def read(seed: int) -> None:
+        try:
+            store = ScenarioStore(tmp_path / "s", cache_bytes=1 << 16)
+            for i in np.random.default_rng(seed).permutation(len(scenes)):
+                assert_scene_equal(store[int(i)], scenes[int(i)])
+        except BaseException as err:  # noqa: BLE001 - handed to the main thread
+            errors.append(err)
+
+    try:
+        threads = [threading.Thread(target=read, args=(seed,)) for seed in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        pool.limit = limit
+    assert not errors, errors[0]
+    assert pool.opened - opened > 4 * 24
