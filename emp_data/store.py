@@ -488,7 +488,7 @@ class StoreDir:
 
 
 def _file_budget() -> int:
-    """How many shard files one store keeps open: a quarter of the process's soft limit on open files.
+    """How many shard files the process's pool keeps open: a quarter of its soft limit on open files.
 
     A training store of AV2's size has tens of thousands of shard files and a random epoch touches all
     of them; holding one descriptor per file ran out of descriptors at Linux's usual soft limit of 1,024
@@ -535,7 +535,8 @@ class OpenFiles:
 
     def open(self, root: StoreDir, rel: str, owner: dict[int, int], slot: int) -> int:
         """Open the file `rel` of the store at `root` and put its descriptor in owner[slot], from where the
-        pool removes it when it closes the file (FileNotFoundError if the file is not there)."""
+        pool removes it when it closes the file (FileNotFoundError if the file is not there). Call it with
+        `lock` held, and keep holding it while the descriptor is used."""
         key = (id(root), rel)
         if key in self._entries:  # a reader made again for the same array (after a fork) replaces the old
             self._close(key)
