@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import errno
+import os
+import sys
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -23,7 +26,19 @@ from typer.core import TyperGroup
 
 from emp_data.errors import EmpError
 
-console = Console()
+
+class _Console(Console):
+    def on_broken_pipe(self) -> None:
+        """`emp stats | head -1`: rich points stdout at /dev/null and exits 1; a reader that went away is
+        not our failure, so exit as a process ended by SIGPIPE does (128 + 13), quietly."""
+        try:
+            super().on_broken_pipe()
+        except SystemExit:
+            pass
+        raise SystemExit(141)
+
+
+console = _Console()
 err_console = Console(stderr=True)
 
 
@@ -85,18 +100,41 @@ def run_guarded(fn: Callable[[], object]) -> int:
     except KeyboardInterrupt:
         err_console.print("interrupted")
         return 130
+    except BrokenPipeError:
+        return _stdout_closed()
+    except OSError as e:
+        if e.errno == errno.EPIPE:
+            return _stdout_closed()
+        return _unexpected(e)
     except EmpError as e:
         if state.debug:
             err_console.print(traceback.format_exc(), highlight=False, markup=False)
         err_console.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
         return e.exit_code
     except Exception as e:  # a bug or an unexpected environment problem: still one line
-        if state.debug:
-            err_console.print(traceback.format_exc(), highlight=False, markup=False)
-        else:
-            err_console.print(
-                f"[bold red]error:[/] {escape(f'{type(e).__name__}: {e}')} (run with --debug for the traceback)",
-                highlight=False,
-                soft_wrap=True,
-            )
-        return 1
+        return _unexpected(e)
+
+
+def _unexpected(e: BaseException) -> int:
+    if state.debug:
+        err_console.print(traceback.format_exc(), highlight=False, markup=False)
+    else:
+        err_console.print(
+            f"[bold red]error:[/] {escape(f'{type(e).__name__}: {e}')} (run with --debug for the traceback)",
+            highlight=False,
+            soft_wrap=True,
+        )
+    return 1
+
+
+def _stdout_closed() -> int:
+    """The reader of our output went away (`emp stats ... | head -1`): not an error, nothing to say.
+
+    stdout is pointed at /dev/null so that the interpreter's last flush does not fail again; the exit
+    code is the shell's for a process ended by SIGPIPE (128 + 13), as other command-line tools give."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+    return 141

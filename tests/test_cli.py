@@ -54,3 +54,23 @@ def test_errors_are_one_line_and_debug_shows_traceback(tmp_path):
     debug = subprocess.run([sys.executable, "-m", "cli.app", "--debug", "validate", str(missing)],
                            capture_output=True, text=True)
     assert debug.returncode == 1 and "Traceback" in debug.stderr
+
+
+def test_a_reader_that_stops_early_is_not_an_error(tmp_path):
+    """`emp query ... --format csv | head -2`: the closed pipe ends the command quietly, with the exit
+    code of a process ended by SIGPIPE, not with an error line."""
+    from conftest import make_scene, store_attrs
+
+    from emp_data.store import StoreWriter
+
+    with StoreWriter(tmp_path / "s", store_attrs()) as w:
+        w.append([make_scene(i, n_agents=8, n_steps=60) for i in range(30)])  # ~1 MB of CSV, > a pipe
+    cmd = [sys.executable, "-m", "cli.app", "query", str(tmp_path / "s"), "SELECT * FROM states", "--format", "csv"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    first = proc.stdout.readline()
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    proc.wait(timeout=120)
+    assert first.startswith(b'"x","y"')
+    assert proc.returncode == 141, err
+    assert "error" not in err.lower(), err

@@ -12,7 +12,7 @@ from cli.console import console
 
 def register(app: typer.Typer) -> None:
     sub = typer.Typer(
-        help="Register, list, inspect and forget datasets (a name for one store or several shard stores).",
+        help="Register, list, inspect and remove datasets (a name for one store or several shard stores).",
         no_args_is_help=True,
     )
     app.add_typer(sub, name="datasets")
