@@ -20,7 +20,9 @@ class MultiStore:
     def __init__(self, shards: list[ScenarioStore]) -> None:
         check_compatible(shards)
         self.shards = shards
-        self.path = ",".join(s.path for s in shards)
+        # for messages: a dataset of 700 shards must not make a 20 kB "one-line" error
+        paths = [s.path for s in shards]
+        self.path = ",".join(paths) if len(paths) <= 3 else f"{paths[0]}, ... {paths[-1]} ({len(paths)} shards)"
         self._offsets = np.cumsum([0] + [len(s) for s in shards])
         first = dict(shards[0].attrs)
         counts: dict[str, int] = {}

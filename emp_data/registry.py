@@ -89,6 +89,13 @@ def register_dataset(name: str, paths: list[str], *, replace: bool = False) -> d
     if not paths:
         raise ConfigError("give at least one store path")
     norm = [_normalise_path(p) for p in paths]
+    seen: dict[str, str] = {}
+    for given, path in zip(paths, norm, strict=True):
+        key = path if "://" in path else os.path.realpath(path)  # the same folder named twice, or by a link
+        if key in seen:
+            raise ConfigError(f"{given}: the same store as {seen[key]}; a dataset names each store once "
+                              "(twice would read every scene of it twice)")
+        seen[key] = str(given)
     stores = [ScenarioStore(p) for p in norm]
     check_compatible(stores)
     with _RegistryLock():
@@ -116,6 +123,20 @@ def check_compatible(stores: list) -> None:
                     f"{other.path}: {key} is {other.attrs.get(key)!r} but {first.path} has "
                     f"{first.attrs.get(key)!r}; shards of one dataset must share their settings"
                 )
+        # the shaping steps (window, filter, normalize and their settings) too: a filtered shard next to
+        # an unfiltered one would make one dataset of two kinds of scene
+        mine, theirs = first.attrs.get("shaping", {}), other.attrs.get("shaping", {})
+        if mine != theirs:
+            raise StoreError(
+                f"{other.path}: shaped by {_shaping_text(theirs)} but {first.path} by {_shaping_text(mine)}; "
+                "shards of one dataset must have been shaped alike"
+            )
+
+
+def _shaping_text(shaping: dict) -> str:
+    if not shaping:
+        return "nothing (as imported)"
+    return ", then ".join(f"emp {command} {json.dumps(config, sort_keys=True)}" for command, config in shaping.items())
 
 
 def remove_dataset(name: str) -> dict[str, Any]:

@@ -90,3 +90,26 @@ def test_corrupted_registry_is_a_clear_error_and_paths_still_work(tmp_path):
     # commands given a path do not need the registry
     assert run("validate", str(path)).exit_code == 0
     assert resolve_paths(str(path)) == [str(path)]
+
+
+def test_a_dataset_names_each_store_once_and_its_shards_are_shaped_alike(tmp_path, monkeypatch):
+    """The same store twice made a dataset that read every scene twice; a filtered shard next to an
+    unfiltered one made one dataset of two kinds of scene. Both are refused, naming the stores."""
+    from emp_data.errors import StoreError
+    from emp_data.transforms.driver import run_transform
+
+    monkeypatch.setenv("EMP_HOME", str(tmp_path / "home"))
+    for k in range(2):
+        with StoreWriter(tmp_path / f"s{k}", store_attrs()) as w:
+            w.append([make_scene(10 * k + i) for i in range(3)])
+    with pytest.raises(ConfigError, match="the same store as"):
+        register_dataset("dup", [str(tmp_path / "s0"), str(tmp_path / "s1"), str(tmp_path / "s0")])
+    (tmp_path / "link").symlink_to(tmp_path / "s1")
+    with pytest.raises(ConfigError, match="the same store as"):
+        register_dataset("dup", [str(tmp_path / "s1"), str(tmp_path / "link")])
+    run_transform(tmp_path / "s1", tmp_path / "s1-shaped", command="demo-shape", config={"k": 1},
+                  transform=lambda scenes: scenes)
+    with pytest.raises(StoreError, match="shaped by .*emp demo-shape.* but .* by nothing"):
+        register_dataset("mixed", [str(tmp_path / "s0"), str(tmp_path / "s1-shaped")])
+    entry = register_dataset("ok", [str(tmp_path / "s0"), str(tmp_path / "s1")])
+    assert len(entry["paths"]) == 2
