@@ -14,6 +14,7 @@ too slow for reading 32 random scenes per training step. Remote (fsspec URL) sto
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import hashlib
 import json
@@ -438,6 +439,17 @@ _MISSING = (1 << 64) - 1  # the sharding codec's "chunk not stored" offset and s
 _unpack_pair = struct.Struct("<QQ").unpack_from  # one (offset, nbytes) entry of a shard index
 
 
+def _os_error_text(err: OSError) -> str:
+    """An OS error in words; running out of descriptors says which limit and how to raise it."""
+    if err.errno in (errno.EMFILE, errno.ENFILE):
+        import resource
+
+        soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+        return (f"too many open files (this process may have {soft:,}, at most {hard:,}): raise the limit "
+                "with `ulimit -n`, or read fewer stores at once")
+    return str(err.strerror or err)
+
+
 class StoreDir:
     """A store folder opened once: every later file is opened relative to this descriptor.
 
@@ -450,7 +462,7 @@ class StoreDir:
         try:
             self.fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
         except OSError as err:
-            raise StoreError(f"{path}: cannot open the store folder: {err.strerror or err}") from err
+            raise StoreError(f"{path}: cannot open the store folder: {_os_error_text(err)}") from err
 
     def open(self, rel: str) -> int:
         try:
@@ -458,7 +470,7 @@ class StoreDir:
         except FileNotFoundError:
             raise
         except OSError as err:
-            raise StoreError(f"{self.path}/{rel}: {err.strerror or err}") from err
+            raise StoreError(f"{self.path}/{rel}: {_os_error_text(err)}") from err
 
     def read_bytes(self, rel: str) -> bytes:
         fd = self.open(rel)
@@ -473,8 +485,12 @@ class StoreDir:
             fd = os.open(rel, os.O_RDONLY | os.O_DIRECTORY, dir_fd=self.fd)
         except FileNotFoundError:
             return []
+        except OSError as err:
+            raise StoreError(f"{self.path}/{rel}: {_os_error_text(err)}") from err
         try:
-            return os.listdir(fd)
+            return os.listdir(fd)  # (which opens one more descriptor of its own)
+        except OSError as err:
+            raise StoreError(f"{self.path}/{rel}: {_os_error_text(err)}") from err
         finally:
             os.close(fd)
 

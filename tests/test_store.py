@@ -363,3 +363,26 @@ def test_threads_reading_through_a_small_shared_file_pool_read_the_right_bytes(t
         pool.limit = limit
     assert not errors, errors[0]
     assert pool.opened - opened > 4 * 24
+
+
+def test_running_out_of_file_descriptors_is_named_with_the_limit(tmp_path):
+    """More stores open at once than the process's limit allows: the error says so and how to raise it,
+    instead of calling an array 'missing or unreadable'."""
+    paths = []
+    for k in range(40):
+        write(tmp_path / f"s{k}", [make_scene(k)])
+        paths.append(str(tmp_path / f"s{k}"))
+    script = textwrap.dedent(f"""
+        import resource
+        resource.setrlimit(resource.RLIMIT_NOFILE, (32, 32))
+        from emp_data.errors import StoreError
+        from emp_data.store import ScenarioStore
+        try:
+            stores = [ScenarioStore(p) for p in {paths!r}]
+        except StoreError as err:
+            print(err)
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "too many open files (this process may have 32, at most 32)" in proc.stdout
+    assert "ulimit -n" in proc.stdout and "missing" not in proc.stdout
