@@ -7,7 +7,7 @@ stopping at the first problem, so one run shows everything that is wrong with a 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -44,19 +44,28 @@ class ValidationReport:
 class _Collector:
     def __init__(self) -> None:
         self.violations: list[Violation] = []
-        self.checks = 0
+        self._names: set[str] = set()
+
+    @property
+    def checks(self) -> int:
+        return len(self._names)
 
     def check(self, name: str, bad: np.ndarray | bool, describe) -> None:
-        """Record a violation when any element of `bad` is True; `describe(i)` names the first one."""
-        self.checks += 1
+        """Record a violation when any element of `bad` is True; `describe(i)` names the first one.
+
+        A check run block by block (states, lane points) is one check: its counts add up, and the first
+        block with a violation names the first row."""
+        self._names.add(name)
         bad = np.asarray(bad)
-        if bad.ndim == 0:
-            if bool(bad):
-                self.violations.append(Violation(name, 1, describe(0)))
+        count = (1 if bool(bad) else 0) if bad.ndim == 0 else int(bad.sum())
+        if not count:
             return
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            self.violations.append(Violation(name, int(bad.sum()), describe(i)))
+        for k, v in enumerate(self.violations):
+            if v.check == name:
+                self.violations[k] = replace(v, count=v.count + count)
+                return
+        first = 0 if bad.ndim == 0 else int(np.flatnonzero(bad)[0])
+        self.violations.append(Violation(name, count, describe(first)))
 
 
 def validate_store(path: str) -> ValidationReport:
@@ -64,7 +73,8 @@ def validate_store(path: str) -> ValidationReport:
     from emp_data.store import ScenarioStore
 
     try:
-        store = ScenarioStore(path)
+        # one pass over every table: a chunk is not asked for twice, so a big cache would only hold memory
+        store = ScenarioStore(path, cache_bytes=16 << 20)
     except EmpError as err:
         return ValidationReport(str(path), 0, [Violation("store opens", 1, str(err))], 1)
     c = _Collector()
@@ -300,18 +310,27 @@ def _check_map(store, c: _Collector, s, rows, scene) -> None:
         st = lanes[f"{prefix}_start"].astype(np.int64)
         ct = lanes[f"{prefix}_count"].astype(np.int64)
         c.check(f"lane {prefix} ranges in bounds", (st < 0) | (ct < 0) | (st + ct > rows[target]), lane)
-    pts = {name: store.column("lane_points", name) for name in ("x", "y", "z")}
-    for name in ("x", "y", "z"):
-        c.check(f"lane_points.{name} finite", ~np.isfinite(pts[name]), lambda i: f"lane point row {i}")
-    _check_grid(store, c, "lane_points", pts)
+    # lane points, in blocks like the states (an AV2-sized store has ~5,000 per scene)
+    for lo in range(0, rows["lane_points"], STATE_BLOCK):
+        hi = min(lo + STATE_BLOCK, rows["lane_points"])
+        pts = {name: store.column("lane_points", name, lo, hi) for name in ("x", "y", "z")}
+
+        def lane_point(i: int, lo=lo) -> str:
+            return f"lane point row {lo + i}"
+
+        for name in ("x", "y", "z"):
+            c.check(f"lane_points.{name} finite", ~np.isfinite(pts[name]), lane_point)
+        _check_grid(store, c, "lane_points", pts, lo)
+        c.check(
+            "lane_points within +-1e7 m",
+            (np.abs(pts["x"]) > COORD_BOUND) | (np.abs(pts["y"]) > COORD_BOUND),
+            lane_point,
+        )
     if "polygon_points" in _grid(store):  # (read only for a rounded store: nothing else checks them)
-        ppts = {name: store.column("polygon_points", name) for name in _grid(store)["polygon_points"]}
-        _check_grid(store, c, "polygon_points", ppts)
-    c.check(
-        "lane_points within +-1e7 m",
-        (np.abs(pts["x"]) > COORD_BOUND) | (np.abs(pts["y"]) > COORD_BOUND),
-        lambda i: f"lane point row {i}",
-    )
+        for lo in range(0, rows["polygon_points"], STATE_BLOCK):
+            hi = min(lo + STATE_BLOCK, rows["polygon_points"])
+            ppts = {name: store.column("polygon_points", name, lo, hi) for name in _grid(store)["polygon_points"]}
+            _check_grid(store, c, "polygon_points", ppts, lo)
     links = {name: store.column("lane_links", name) for name in ("kind", "target")}
     kinds = np.array(sorted(CODE_TABLES["link_kind"].values()))
     c.check("lane link kinds known", ~np.isin(links["kind"], kinds), lambda i: f"lane link row {i}")

@@ -128,3 +128,31 @@ def test_cli_exit_codes(valid_store):
     bad = runner.invoke(app, ["validate", str(valid_store)])
     assert bad.exit_code == 1
     assert "lane_type codes known" in bad.output
+
+
+def test_block_by_block_checks_report_one_violation_with_the_total_count(valid_store, monkeypatch):
+    """States and lane points are checked in blocks so that a big store is never read whole (lane points
+    were read whole: ~0.16 MB per AV2-sized scene). A violation found in several blocks is still one
+    line with the total count, naming the first row."""
+    import emp_data.validate as validate_module
+
+    group = zarr.open_group(str(valid_store), mode="r")
+    n_points = group["lane_points/x"].shape[0]
+    assert n_points > 300
+    edit(valid_store, "lane_points/x", set_at(5, np.nan))
+    edit(valid_store, "lane_points/x", set_at(n_points - 2, np.inf))
+    valid = np.flatnonzero(np.asarray(group["states/valid"][:]))
+    first, last = int(valid[0]), int(valid[-1])
+    assert last - first > 200  # in different blocks of 64
+    edit(valid_store, "states/heading", set_at(first, 5.0))
+    edit(valid_store, "states/heading", set_at(last, -5.0))
+    whole = validate_store(str(valid_store))
+    monkeypatch.setattr(validate_module, "STATE_BLOCK", 64)  # many blocks on this small store
+    blocked = validate_store(str(valid_store))
+    for report in (whole, blocked):
+        [v] = [v for v in report.violations if v.check == "lane_points.x finite"]
+        assert v.count == 2 and v.example == "lane point row 5"
+        [v] = [v for v in report.violations if v.check == "states.heading in [-pi, pi]"]
+        assert v.count == 2 and v.example == f"state row {first}"
+    assert [str(v) for v in blocked.violations] == [str(v) for v in whole.violations]
+    assert blocked.checks_run == whole.checks_run
