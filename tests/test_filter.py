@@ -206,3 +206,54 @@ def test_filter_cli_writes_what_filter_scene_gives_and_prints_rule_counts(tmp_pa
     assert files_bytes(tmp_path / "f1") == files_bytes(tmp_path / "f2")
     code, _, err = run_emp(["filter", tmp_path / "src", "--out", tmp_path / "f3", "--radius", "far"], capsys)
     assert code == 1 and "--radius: expected metres or 'off'" in err
+
+
+def test_a_long_straight_lane_through_the_region_is_kept_by_its_segments():
+    """Maps with long straight segments (SUMO, OpenStreetMap, many fleet maps) have lanes whose only
+    points lie far outside the region while the lane runs right under the focal agent. The vertex test
+    ("points", the published waypoint test) dropped them; the default segment test keeps them."""
+    sparse = MapData.from_lanes(
+        ["through", "beside", "beyond"],
+        # (the focal agent is at y' = 20: "beside" passes 140 m from it, "beyond" 160 m)
+        [_lane((-300.0, 0.0), (300.0, 0.0)), _lane((-300.0, 160.0), (300.0, 160.0)),
+         _lane((-300.0, 180.0), (300.0, 180.0))],
+        [0, 0, 0], [False] * 3,
+    )
+    scene = _scene()
+    scene = Scene(**{**scene.__dict__, "map": sparse})
+    for shape, kept in (("box", ["through", "beside"]), ("circle", ["through", "beside"])):
+        out = filter_scene(scene, FilterConfig(lane_shape=shape, max_lane_distance=None))
+        assert list(out.map.lanes["lane_id"]) == kept, shape
+        assert filter_scene(scene, FilterConfig(lane_shape=shape, lane_test="points", max_lane_distance=None)
+                            ).map.num_lanes == 0
+    # the off-lane rule then measures to the kept lane: "near" (0.5 m from "through") stays
+    out = filter_scene(scene, FilterConfig())
+    assert "near" in _kept(out) and "offlane" not in _kept(out)
+
+
+@pytest.mark.parametrize("shape", ["box", "circle"])
+def test_segment_region_test_agrees_with_dense_sampling(shape):
+    """Random segments around a rotated focal frame: the exact segment test against 4,001 samples per
+    segment (segments whose samples pass within 0.2 m of the region's edge are ambiguous and skipped)."""
+    from emp_data.transforms.filter import _segments_in_region
+
+    rng = np.random.default_rng(7)
+    n, radius, heading = 4000, 60.0, 0.6
+    p0 = CENTER + rng.uniform(-200, 200, (n, 2))
+    p1 = p0 + rng.uniform(-250, 250, (n, 2)) * (rng.random((n, 1)) < 0.95)  # some zero-length segments
+    points = {"x": np.r_[p0[:, 0], p1[:, 0]], "y": np.r_[p0[:, 1], p1[:, 1]]}
+    segments = (np.arange(n), np.arange(n) + n, np.arange(n))
+    box = np.c_[np.minimum(p0, p1), np.maximum(p0, p1)][:, [0, 1, 2, 3]]
+    got = _segments_in_region(points, segments, box, *CENTER, heading, radius, shape)
+    t = np.linspace(0.0, 1.0, 4001)
+    c, s = np.cos(heading), np.sin(heading)
+    xs = p0[:, :1] + t * (p1[:, :1] - p0[:, :1]) - CENTER[0]
+    ys = p0[:, 1:] + t * (p1[:, 1:] - p0[:, 1:]) - CENTER[1]
+    if shape == "box":
+        level = np.maximum(np.abs(c * xs + s * ys), np.abs(-s * xs + c * ys))
+    else:
+        level = np.hypot(xs, ys)
+    inside = (level <= radius).any(axis=1)
+    clear = inside | (level.min(axis=1) > radius + 0.2)
+    assert clear.mean() > 0.99 and 0.1 < inside.mean() < 0.9
+    np.testing.assert_array_equal(got[clear], inside[clear])

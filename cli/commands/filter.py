@@ -36,6 +36,10 @@ def register(app: typer.Typer) -> None:
         lane_shape: str = typer.Option(
             "box", help="Lane region: box (|x'|,|y'| <= r in the focal frame, the published rule) or circle."
         ),
+        lane_test: str = typer.Option(
+            "segments", help="Lane region test: segments (any part of a polyline) or points (its vertices only, "
+            "the published waypoint test; drops long straight lanes whose ends are outside)."
+        ),
         types: str = typer.Option(None, help="Keep only these object types, e.g. vehicle,bus,cyclist."),
         min_history_steps: int = typer.Option(
             0, help="Drop agents with fewer valid states than this up to the current step."
@@ -63,6 +67,7 @@ def register(app: typer.Typer) -> None:
             radius=parse_distance(radius, "--radius"),
             lane_radius=parse_distance(lane_radius, "--lane-radius"),
             lane_shape=lane_shape,
+            lane_test=lane_test,
             types=parse_types(types, "--types"),
             min_history_steps=min_history_steps,
             max_lane_distance=parse_distance(max_lane_distance, "--max-lane-distance"),

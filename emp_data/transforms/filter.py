@@ -9,10 +9,16 @@ removed by any rule, since a scenario without its focal agent is meaningless):
 3. `radius`: agents whose position at the current step is farther than `radius` metres (L2) from
    the focal agent's.
 4. `min_history_steps`: agents with fewer valid states than this at steps 0..current_step.
-5. `lane_radius` (lanes and polygons): a lane is kept when ANY of its points (centre line, left or
-   right boundary) lies inside the region around the focal agent's position at the current step.
-   `lane_shape="box"` (default) is the published rule: the square |dx'|, |dy'| <= lane_radius in the
-   focal frame (x' along the focal heading); `"circle"` is the L2 disc. Polygons use the same test.
+5. `lane_radius` (lanes and polygons): a lane is kept when ANY part of its polylines (centre line,
+   left or right boundary) lies inside the region around the focal agent's position at the current
+   step. `lane_shape="box"` (default) is the published region: the square |dx'|, |dy'| <= lane_radius
+   in the focal frame (x' along the focal heading); `"circle"` is the L2 disc. Polygons use the same
+   test (their edges, the closing one included). `lane_test="segments"` (default) tests the polylines'
+   segments; `"points"` tests only their vertices, which is the published waypoint test. On AV2's
+   densely sampled lanes the two agree but for a segment crossing the region's edge between two
+   vertices outside it; on maps with long straight segments (SUMO's and OpenStreetMap's networks, many
+   fleet maps) the vertex test dropped the very lane the focal agent drives on: in the demo's generated
+   grid and spider networks 37-46 % of the scenes were left with no lane at all.
 6. `max_lane_distance`: agents whose position at the current step is farther than this from every
    kept lane's centre line (distance to the polyline's segments; the published code measures to 20
    resampled centre-line points, so it can only be larger by half a sample spacing). Skipped, and
@@ -42,6 +48,7 @@ from emp_data.transforms.select import (
 
 AGENT_RULES = ("types", "not_observed_at_current", "radius", "min_history", "off_lane")
 LANE_SHAPES = ("box", "circle")
+LANE_TESTS = ("segments", "points")
 
 
 @dataclass(frozen=True)
@@ -49,6 +56,7 @@ class FilterConfig:
     radius: float | None = 150.0
     lane_radius: float | None = 150.0
     lane_shape: str = "box"
+    lane_test: str = "segments"
     types: tuple[int, ...] | None = None
     min_history_steps: int = 0
     max_lane_distance: float | None = 5.0
@@ -61,6 +69,8 @@ class FilterConfig:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 0, got {v}")
         if self.lane_shape not in LANE_SHAPES:
             raise ConfigError(f"--lane-shape must be one of {', '.join(LANE_SHAPES)}, got {self.lane_shape!r}")
+        if self.lane_test not in LANE_TESTS:
+            raise ConfigError(f"--lane-test must be one of {', '.join(LANE_TESTS)}, got {self.lane_test!r}")
         if self.min_history_steps < 0:
             raise ConfigError("--min-history-steps must be >= 0")
 
@@ -117,11 +127,36 @@ class _MapIndex:
         rows, owner = lane_point_parts(m)
         self.lane_rows, self.lane_owner = rows, owner
         self.lane_box = _boxes(m.lane_points["x"][rows], m.lane_points["y"][rows], owner, m.num_lanes)
+        self.lane_segments = _segments(m.lane_points, [m.lanes[f"{p}_start"] for p in ("centerline", "left", "right")],
+                                       [m.lanes[f"{p}_count"] for p in ("centerline", "left", "right")], closed=False)
         prow, powner = polygon_point_rows(m)
         self.poly_rows, self.poly_owner = prow, powner
         self.poly_box = _boxes(
             m.polygon_points["x"][prow], m.polygon_points["y"][prow], powner, len(m.polygons["polygon_id"])
         )
+        self.poly_segments = _segments(m.polygon_points, [m.polygons["point_start"]], [m.polygons["point_count"]],
+                                       closed=True)
+
+
+def _segments(points, starts: list, counts: list, closed: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(a, b, owner): the point rows of every segment of the given polylines (one set of polylines per
+    (starts, counts) pair, one polyline per owner in each), the closing edge of a ring when `closed`, and a
+    one-point polyline as a zero-length segment."""
+    a_all, b_all, o_all = [], [], []
+    for st, ct in zip(starts, counts, strict=True):
+        st, ct = np.asarray(st, dtype=np.int64), np.asarray(ct, dtype=np.int64)
+        rows = gather_ranges(st, ct)
+        owner = np.repeat(np.arange(len(ct)), ct)
+        same = owner[1:] == owner[:-1]
+        a_all += [rows[:-1][same]]
+        b_all += [rows[1:][same]]
+        o_all += [owner[:-1][same]]
+        one = ct == 1 if not closed else ct >= 1
+        firsts, lasts = st[one], st[one] + ct[one] - 1
+        a_all += [lasts]  # a ring's closing edge (last -> first); for a one-point line, a point
+        b_all += [firsts]
+        o_all += [np.flatnonzero(one)]
+    return np.concatenate(a_all), np.concatenate(b_all), np.concatenate(o_all)
 
 
 def _boxes(x: np.ndarray, y: np.ndarray, owner: np.ndarray, n: int) -> np.ndarray:
@@ -172,17 +207,69 @@ def _in_region(
     return np.bincount(o[inside], minlength=n) > 0
 
 
-def lanes_in_region(scene: Scene, cx: float, cy: float, heading: float, radius: float, shape: str) -> np.ndarray:
-    """Mask over the scene's lanes: any point inside the region (see the module docstring)."""
+def lanes_in_region(
+    scene: Scene, cx: float, cy: float, heading: float, radius: float, shape: str, test: str = "segments"
+) -> np.ndarray:
+    """Mask over the scene's lanes: any segment (test="segments") or any point ("points") of a lane's
+    polylines inside the region (see the module docstring)."""
     idx = map_index(scene.map)
     pts = scene.map.lane_points
-    return _in_region(pts["x"], pts["y"], idx.lane_rows, idx.lane_owner, idx.lane_box, cx, cy, heading, radius, shape)
+    if test == "points":
+        return _in_region(pts["x"], pts["y"], idx.lane_rows, idx.lane_owner, idx.lane_box, cx, cy, heading,
+                          radius, shape)
+    return _segments_in_region(pts, idx.lane_segments, idx.lane_box, cx, cy, heading, radius, shape)
 
 
-def polygons_in_region(scene: Scene, cx: float, cy: float, heading: float, radius: float, shape: str) -> np.ndarray:
+def polygons_in_region(
+    scene: Scene, cx: float, cy: float, heading: float, radius: float, shape: str, test: str = "segments"
+) -> np.ndarray:
     idx = map_index(scene.map)
     pts = scene.map.polygon_points
-    return _in_region(pts["x"], pts["y"], idx.poly_rows, idx.poly_owner, idx.poly_box, cx, cy, heading, radius, shape)
+    if test == "points":
+        return _in_region(pts["x"], pts["y"], idx.poly_rows, idx.poly_owner, idx.poly_box, cx, cy, heading,
+                          radius, shape)
+    return _segments_in_region(pts, idx.poly_segments, idx.poly_box, cx, cy, heading, radius, shape)
+
+
+def _segments_in_region(
+    points, segments: tuple[np.ndarray, np.ndarray, np.ndarray], box: np.ndarray,
+    cx: float, cy: float, heading: float, radius: float, shape: str,
+) -> np.ndarray:
+    """Mask over owners: any of their segments meets the region (a disc, or the square |x'|, |y'| <= r in
+    the focal frame)."""
+    n = len(box)
+    a, b, owner = segments
+    reach = radius if shape == "circle" else radius * (abs(np.cos(heading)) + abs(np.sin(heading)))
+    with np.errstate(invalid="ignore"):
+        near = (box[:, 0] <= cx + reach) & (box[:, 2] >= cx - reach) & (box[:, 1] <= cy + reach) & (
+            box[:, 3] >= cy - reach
+        )
+    if not near.any() or len(owner) == 0:
+        return np.zeros(n, dtype=bool)
+    sel = near[owner]
+    a, b, o = a[sel], b[sel], owner[sel]
+    x0, y0 = points["x"][a] - cx, points["y"][a] - cy
+    ex, ey = points["x"][b] - cx - x0, points["y"][b] - cy - y0
+    if shape == "circle":  # the segment's closest point to the centre is within the radius
+        len2 = ex * ex + ey * ey
+        with np.errstate(invalid="ignore", divide="ignore"):
+            t = np.clip(np.where(len2 > 0, -(x0 * ex + y0 * ey) / np.where(len2 > 0, len2, 1.0), 0.0), 0.0, 1.0)
+        meets = (x0 + t * ex) ** 2 + (y0 + t * ey) ** 2 <= radius * radius
+    else:  # clip the segment, in the focal frame, against the square (Liang-Barsky)
+        c, s = np.cos(heading), np.sin(heading)
+        px, py = c * x0 + s * y0, -s * x0 + c * y0
+        dx, dy = c * ex + s * ey, -s * ex + c * ey
+        lo, hi = np.zeros(len(px)), np.ones(len(px))
+        ok = np.ones(len(px), dtype=bool)
+        for p, q in ((-dx, px + radius), (dx, radius - px), (-dy, py + radius), (dy, radius - py)):
+            parallel = p == 0
+            ok &= ~(parallel & (q < 0))
+            with np.errstate(invalid="ignore", divide="ignore"):
+                r = np.where(parallel, 0.0, q / np.where(parallel, 1.0, p))
+            lo = np.where(~parallel & (p < 0), np.maximum(lo, r), lo)
+            hi = np.where(~parallel & (p > 0), np.minimum(hi, r), hi)
+        meets = ok & (lo <= hi)
+    return np.bincount(o[meets], minlength=n) > 0
 
 
 def _inside(x, y, cx, cy, heading, radius, shape) -> np.ndarray:
@@ -261,8 +348,8 @@ def filter_scene(scene: Scene, config: FilterConfig, report: FilterReport | None
     lane_keep = np.ones(m.num_lanes, dtype=bool)
     poly_keep = np.ones(len(m.polygons["polygon_id"]), dtype=bool)
     if config.lane_radius is not None:
-        lane_keep = lanes_in_region(scene, cx, cy, ch, config.lane_radius, config.lane_shape)
-        poly_keep = polygons_in_region(scene, cx, cy, ch, config.lane_radius, config.lane_shape)
+        lane_keep = lanes_in_region(scene, cx, cy, ch, config.lane_radius, config.lane_shape, config.lane_test)
+        poly_keep = polygons_in_region(scene, cx, cy, ch, config.lane_radius, config.lane_shape, config.lane_test)
     kept_lanes = np.flatnonzero(lane_keep)
     if config.max_lane_distance is not None:
         if len(kept_lanes) == 0:
