@@ -124,10 +124,15 @@ def register(app: typer.Typer) -> None:
                  ["window", str(stores / f"{name}-logs"), "--out", str(stores / f"{name}-windows"), "--history",
                   "2", "--future", "3", "--stride", "2", "--focal", "moving", "--min-motion", "5",
                   "--max-focal-per-window", str(FOCAL_PER_WINDOW), *force])
-            # 3 s futures cover at most ~50 m: a 60 m region keeps what matters at a third of the lanes
+            # 3 s futures cover at most ~50 m: a 60 m region keeps what matters at a third of the lanes.
+            # --lane-test points (the published vertex test): SUMO's lanes are single straight segments
+            # of up to a few hundred metres, which the published lane features (20 points resampled over
+            # the whole lane, centred on its middle) turn into tokens centred far from the agent; the
+            # vertex test keeps the short lanes near junctions instead (docs/demo.md: +5 % vs +31 %
+            # minFDE6 against constant velocity). Splitting long lanes at import is the real fix.
             step(f"{name}: filter (60 m around the focal agent, 5 m off-lane as published)",
                  ["filter", str(stores / f"{name}-windows"), "--out", str(stores / f"{name}-filtered"),
-                  "--radius", "60", "--lane-radius", "60", *force])
+                  "--radius", "60", "--lane-radius", "60", "--lane-test", "points", *force])
             step(f"{name}: normalize into the focal frame",
                  ["normalize", str(stores / f"{name}-filtered"), "--out", str(stores / f"{name}-normalized"),
                   *force])
