@@ -32,6 +32,7 @@ MapData object, so scenes that shared a map still share it.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -127,18 +128,26 @@ class _MapIndex:
         rows, owner = lane_point_parts(m)
         self.lane_rows, self.lane_owner = rows, owner
         self.lane_box = _boxes(m.lane_points["x"][rows], m.lane_points["y"][rows], owner, m.num_lanes)
-        self.lane_segments = _segments(m.lane_points, [m.lanes[f"{p}_start"] for p in ("centerline", "left", "right")],
-                                       [m.lanes[f"{p}_count"] for p in ("centerline", "left", "right")], closed=False)
         prow, powner = polygon_point_rows(m)
         self.poly_rows, self.poly_owner = prow, powner
         self.poly_box = _boxes(
             m.polygon_points["x"][prow], m.polygon_points["y"][prow], powner, len(m.polygons["polygon_id"])
         )
-        self.poly_segments = _segments(m.polygon_points, [m.polygons["point_start"]], [m.polygons["point_count"]],
-                                       closed=True)
+
+    # built on first use: the vertex test (--lane-test points) never needs them
+    @cached_property
+    def lane_segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        parts = ("centerline", "left", "right")
+        m = self.map
+        return _segments([m.lanes[f"{p}_start"] for p in parts], [m.lanes[f"{p}_count"] for p in parts], closed=False)
+
+    @cached_property
+    def poly_segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        m = self.map
+        return _segments([m.polygons["point_start"]], [m.polygons["point_count"]], closed=True)
 
 
-def _segments(points, starts: list, counts: list, closed: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _segments(starts: list, counts: list, closed: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(a, b, owner): the point rows of every segment of the given polylines (one set of polylines per
     (starts, counts) pair, one polyline per owner in each), the closing edge of a ring when `closed`, and a
     one-point polyline as a zero-length segment."""
@@ -188,17 +197,22 @@ def map_index(m: MapData) -> _MapIndex:
     return idx
 
 
+def _near(box: np.ndarray, cx: float, cy: float, heading: float, radius: float, shape: str) -> np.ndarray:
+    """Bounding-box prefilter over owners: the region lies inside the axis-aligned square of half-size
+    `reach` around the centre, so an owner whose box misses that square cannot meet the region."""
+    reach = radius if shape == "circle" else radius * (abs(np.cos(heading)) + abs(np.sin(heading)))
+    with np.errstate(invalid="ignore"):
+        return (box[:, 0] <= cx + reach) & (box[:, 2] >= cx - reach) & (box[:, 1] <= cy + reach) & (
+            box[:, 3] >= cy - reach
+        )
+
+
 def _in_region(
     px: np.ndarray, py: np.ndarray, rows: np.ndarray, owner: np.ndarray, box: np.ndarray,
     cx: float, cy: float, heading: float, radius: float, shape: str,
 ) -> np.ndarray:
     n = len(box)
-    # Bounding-box prefilter: the region lies inside the axis-aligned square of half-size `reach`.
-    reach = radius if shape == "circle" else radius * (abs(np.cos(heading)) + abs(np.sin(heading)))
-    with np.errstate(invalid="ignore"):
-        near = (box[:, 0] <= cx + reach) & (box[:, 2] >= cx - reach) & (box[:, 1] <= cy + reach) & (
-            box[:, 3] >= cy - reach
-        )
+    near = _near(box, cx, cy, heading, radius, shape)
     if not near.any():
         return np.zeros(n, dtype=bool)
     sel = near[owner]
@@ -239,11 +253,7 @@ def _segments_in_region(
     the focal frame)."""
     n = len(box)
     a, b, owner = segments
-    reach = radius if shape == "circle" else radius * (abs(np.cos(heading)) + abs(np.sin(heading)))
-    with np.errstate(invalid="ignore"):
-        near = (box[:, 0] <= cx + reach) & (box[:, 2] >= cx - reach) & (box[:, 1] <= cy + reach) & (
-            box[:, 3] >= cy - reach
-        )
+    near = _near(box, cx, cy, heading, radius, shape)
     if not near.any() or len(owner) == 0:
         return np.zeros(n, dtype=bool)
     sel = near[owner]
