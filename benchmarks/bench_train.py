@@ -16,7 +16,7 @@ Per step both wall time and this process's CPU time (all threads) are taken; the
 over the measured steps of --rounds interleaved rounds (M, D, M, D, ...), because other processes on this
 machine stall single steps for seconds. The CPU-time figure is no cure for a busy machine: OpenMP
 threads spin while they wait for a core, so contention inflates CPU time too; read the wall figures.
-- `emp train --bucket-by-size` (size-bucketed batches, emp_model/bucketing.py), same store and steps;
+- `emp train --bucket-by-size` (size-bucketed batches, emp_model/samplers.py), same store and steps;
 - the loader alone (store read + features + collate), to show how much of a step is data.
 All of them with `keep_freed_memory()` (what `emp train` does on CPU by default).
 The machine is shared: figures are noisy; compare the ratios within one run.

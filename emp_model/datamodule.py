@@ -1,29 +1,23 @@
 """Lightning data module: EMP batches from normalized stores, split across DDP ranks.
 
-Samplers are built here, not by Lightning (`use_distributed_sampler=False`), so that
-
-- the training order is a function of (seed, epoch) only: a resumed run sees the same order as an
-  uninterrupted one, and a single process sees the same global batches as W ranks with 1/W of the batch
-  each (rank r takes every W-th index of the same permutation);
-- validation is split without padding (`ShardSampler`), so every scenario is counted exactly once and
-  the metrics are exact scenario means on any number of ranks.
+The samplers (emp_model/samplers.py) are built here, not by Lightning (`use_distributed_sampler=False`):
+the order is a function of (seed, epoch) only, and validation is split across ranks without padding.
 
 Batches carry ``index`` (the dataset rows they hold), for the per-rank sample log.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import lightning.pytorch as pl
-import numpy as np
 import torch
 from torch.utils.data import DataLoader, DistributedSampler, Sampler
 
-from emp_model.bucketing import SizeBucketSampler
 from emp_model.dataset import EMPDataset, collate
 from emp_model.packing import PackedLoader, packing_collate
+from emp_model.samplers import ShardSampler, SizeBucketSampler
 
 
 class IndexedDataset(EMPDataset):
@@ -40,19 +34,6 @@ def collate_indexed(samples: Sequence[dict]) -> dict[str, Any]:
     batch = collate(samples)
     batch["index"] = torch.tensor([s["index"] for s in samples], dtype=torch.int64)
     return batch
-
-
-class ShardSampler(Sampler[int]):
-    """Rank r of W gets rows r, r+W, r+2W, ... in order: disjoint, complete, no padding."""
-
-    def __init__(self, n: int, rank: int = 0, world_size: int = 1) -> None:
-        self.n, self.rank, self.world_size = n, rank, world_size
-
-    def __iter__(self) -> Iterator[int]:
-        return iter(range(self.rank, self.n, self.world_size))
-
-    def __len__(self) -> int:
-        return len(range(self.rank, self.n, self.world_size))
 
 
 class EMPDataModule(pl.LightningDataModule):
@@ -110,9 +91,3 @@ class EMPDataModule(pl.LightningDataModule):
         rank, world = self._ranks()
         return self._loader(self.val_set, ShardSampler(len(self.val_set), rank, world), self.val_batch_size)
 
-
-def epoch_order(n: int, seed: int, epoch: int) -> np.ndarray:
-    """The training permutation of an epoch (what DistributedSampler draws), for tests and logs."""
-    g = torch.Generator()
-    g.manual_seed(seed + epoch)
-    return torch.randperm(n, generator=g).numpy()

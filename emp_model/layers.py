@@ -1,24 +1,21 @@
 """EMP building blocks: attention, the pre-norm transformer block, drop path, the PointNet lane encoder.
 
-Every layer here computes exactly what the published layer computes (emp_model/reference.py holds
-straightforward versions built from nn.MultiheadAttention / Conv1d, and tests/test_model.py checks the two
-agree to 1e-5), but is written for speed on CPU:
+Every layer computes what the published layer computes (emp_model/reference.py holds straightforward
+versions built from nn.MultiheadAttention / Conv1d, and tests/test_model.py checks the two agree to
+1e-5). The layers are written plainly; where a CPU kernel can do a step faster (fused oneDNN ops in
+inference, the chunked MLP in training) the layer asks the active kernel set (emp_model/cpu_kernels.py)
+first, and `use_kernels(None)` runs everything as plain PyTorch. Two choices are the layers' own, not
+kernels, because they change the work, not the result:
 
 - `Attention` keeps nn.MultiheadAttention's parameters (`in_proj_weight`, `in_proj_bias`, `out_proj`) and
-  runs one fused q/k/v projection plus `F.scaled_dot_product_attention`. The key padding mask is turned
-  into an additive bias once per encoder (`AttnMask`), not once per block.
-- Rows whose keys are all masked (a scene with no lanes in EMP-D's lane attention) get a zero attention
-  context instead of NaN.
+  runs one q/k/v projection plus `F.scaled_dot_product_attention`. The key padding mask is turned into an
+  additive bias once per encoder (`AttnMask`), not once per block. Rows whose keys are all masked (a
+  scene with no lanes in EMP-D's lane attention) get a zero attention context instead of NaN.
 - `DropPath` is stochastic depth per sample, as timm's; `residual()` skips the branch for the dropped
   samples instead of computing it and multiplying by zero, which is the same result with less work.
 - `LaneEncoder` is the PointNet-style encoder with 1x1 convolutions written as Linear layers over
-  (lanes x points) rows: the same maths and BatchNorm statistics, no [B, C, P] transposes, and the
-  concat of the global feature is done as a split matmul (global part once per lane, not per point).
-- Inference (no autograd, fp32 on CPU) uses oneDNN's fused linear kernels: bias, GELU, ReLU and the
-  residual add happen in the GEMM epilogue, eval-mode BatchNorm is folded into the layer before it.
-  `fused_kernels(False)` turns them off (tests compare both paths with the reference).
-- Training on CPU (fp32) runs the big MLPs forward and backward in row chunks with their own backward
-  (emp_model/chunked_mlp.py): the same outputs, the hidden activations stay in cache.
+  (lanes x points) rows, and the concat of the global feature done as a split matmul (global part once
+  per lane, not per point): the same maths and BatchNorm statistics.
 """
 
 from __future__ import annotations
@@ -31,69 +28,33 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from emp_model.chunked_mlp import chunked_mlp, use_chunked_mlp
-from emp_model.cpu import plain_cpu_fp32
+from emp_model.cpu_kernels import CpuKernels
 
-# fp32 CPU inference works through the lane encoder in chunks of about this many points (lanes x 20):
-# its per-point activations then stay in cache (see LaneEncoder._forward_inference)
-LANE_CHUNK_POINTS = 2048
-
-_FUSED_OK: bool | None = None
-_FUSED_ENABLED = True
-
-
-def fused_ops_available() -> bool:
-    """Whether oneDNN's fused linear ops (bias + GELU / + residual in the GEMM epilogue) work here.
-
-    They are what torch.compile's CPU backend emits; used eagerly for fp32 CPU inference only, and
-    checked once against the plain ops so that a build without them (or a changed op) falls back."""
-    global _FUSED_OK
-    if _FUSED_OK is None:
-        try:
-            lp = torch.ops.mkldnn._linear_pointwise
-            g = torch.Generator().manual_seed(0)
-            x, w, b = torch.randn(6, 8, generator=g), torch.randn(16, 8, generator=g), torch.randn(16, generator=g)
-            r = torch.randn(6, 16, generator=g)
-            ok_gelu = torch.allclose(lp(x, w, b, "gelu", [], "none"), F.gelu(F.linear(x, w, b)), atol=1e-5)
-            ok_add = torch.allclose(lp.binary(x, r, w, b, "add"), F.linear(x, w, b) + r, atol=1e-5)
-            _FUSED_OK = bool(ok_gelu and ok_add)
-        except (AttributeError, RuntimeError, NotImplementedError):
-            _FUSED_OK = False
-    return _FUSED_OK
+# The kernel set the layers ask first (None = plain PyTorch). Any object with CpuKernels' methods works.
+_KERNELS: CpuKernels | None = CpuKernels()
 
 
 @contextlib.contextmanager
-def fused_kernels(enabled: bool) -> Iterator[None]:
-    """Switch the fused inference kernels on or off inside the block (tests, FLOP counting: the
-    flop counter sees aten matmuls, not oneDNN's fused ops)."""
-    global _FUSED_ENABLED
-    before = _FUSED_ENABLED
-    _FUSED_ENABLED = enabled
+def use_kernels(kernels: CpuKernels | None) -> Iterator[None]:
+    """Run the layers with another kernel set inside the block (None = plain PyTorch only)."""
+    global _KERNELS
+    before = _KERNELS
+    _KERNELS = kernels
     try:
         yield
     finally:
-        _FUSED_ENABLED = before
+        _KERNELS = before
 
 
-def _fused(x: Tensor) -> bool:
-    """Use the fused inference kernels: no autograd, fp32 on CPU, no autocast."""
-    return (
-        _FUSED_ENABLED
-        and not torch.is_grad_enabled()
-        and plain_cpu_fp32(x)
-        and fused_ops_available()
-    )
+def _linear(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+    out = _KERNELS.linear(x, weight, bias) if _KERNELS is not None else None
+    return F.linear(x, weight, bias) if out is None else out
 
 
-def _linear_residual(x: Tensor, layer: nn.Linear, res: Tensor) -> Tensor:
-    """layer(x) + res, with the add in the GEMM epilogue when fused kernels apply."""
-    if _fused(x):
-        d = res.shape[-1]
-        y = torch.ops.mkldnn._linear_pointwise.binary(
-            x.reshape(-1, x.shape[-1]), res.reshape(-1, d), layer.weight, layer.bias, "add"
-        )
-        return y.view(res.shape)
-    return layer(x) + res
+def _linear_add(x: Tensor, layer: nn.Linear, res: Tensor) -> Tensor:
+    """layer(x) + res."""
+    out = _KERNELS.linear_add(x, layer, res) if _KERNELS is not None else None
+    return layer(x) + res if out is None else out
 
 
 @dataclass
@@ -225,10 +186,7 @@ class Attention(nn.Module):
         w, b = self.in_proj_weight, self.in_proj_bias
         if k is None:
             # One projection for q, k and v; the head split is a view, SDPA reads the strides.
-            if _fused(q):  # bias in the GEMM epilogue instead of a copy pass
-                qkv = torch.ops.mkldnn._linear_pointwise(q.reshape(n * lq, dim), w, b, "none", [], "")
-            else:
-                qkv = F.linear(q, w, b)
+            qkv = _linear(q, w, b)
             qh, kh, vh = qkv.view(n, lq, 3, h, d).permute(2, 0, 3, 1, 4).unbind(0)
         else:
             if v is None:
@@ -245,7 +203,7 @@ class Attention(nn.Module):
         if mask is not None and mask.empty is not None:
             ctx = ctx.masked_fill(mask.empty[:, None, None], 0.0)
         if residual is not None:
-            return _linear_residual(ctx, self.out_proj, residual)
+            return _linear_add(ctx, self.out_proj, residual)
         return self.out_proj(ctx)
 
 
@@ -259,19 +217,12 @@ class Mlp(nn.Module):
         self.fc2 = nn.Linear(hidden, dim)
 
     def forward(self, x: Tensor, residual: Tensor | None = None) -> Tensor:
-        """fc2(GELU(fc1(x))) (+ residual). Fused kernels: GELU in fc1's epilogue, the add in fc2's."""
-        if _fused(x):
-            hidden = torch.ops.mkldnn._linear_pointwise(
-                x.reshape(-1, x.shape[-1]), self.fc1.weight, self.fc1.bias, "gelu", [], "none"
-            )
-        elif use_chunked_mlp(x):  # fp32 CPU training: forward and backward in cache-sized row chunks
-            out = chunked_mlp(x, self.fc1.weight, self.fc1.bias, self.fc2.weight, self.fc2.bias)
-            return out if residual is None else out + residual
-        else:
-            hidden = self.act(self.fc1(x))
-        if residual is not None:
-            return _linear_residual(hidden, self.fc2, residual)
-        return self.fc2(hidden).view(*x.shape[:-1], -1)
+        """fc2(GELU(fc1(x))) (+ residual)."""
+        out = _KERNELS.mlp(x, self.fc1, self.fc2, residual) if _KERNELS is not None else None
+        if out is not None:
+            return out
+        out = self.fc2(self.act(self.fc1(x)))
+        return out if residual is None else out + residual
 
 
 class Block(nn.Module):
@@ -356,8 +307,10 @@ class LaneEncoder(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         """x [L, P, in_dim] -> [L, D]. BatchNorm statistics are over all L*P points (as published)."""
-        if not self.training and _fused(x):
-            return self._forward_inference(x)
+        if not self.training and _KERNELS is not None:
+            out = _KERNELS.lane_encoder(x, self.first_conv, self.second_conv)
+            if out is not None:
+                return out
         n_lanes, n_points, _ = x.shape
         f = self.first_conv(x.reshape(n_lanes * n_points, -1))  # [L*P, 256]
         c = f.shape[1]
@@ -368,45 +321,6 @@ class LaneEncoder(nn.Module):
         h = F.linear(f, lin.weight[:, c:], lin.bias) + F.linear(g, lin.weight[:, :c]).unsqueeze(1)
         h = self.second_conv[1:](h.view(n_lanes * n_points, -1))
         return max_over(h.view(n_lanes, n_points, -1), 1)
-
-    def _forward_inference(self, x: Tensor) -> Tensor:
-        """Eval-mode BatchNorm is affine: fold it into the preceding layer, ReLU into the GEMM epilogue.
-
-        Lanes go through in chunks of ~2,048 points, so the 256- and 512-wide per-point activations stay
-        in cache (as the temporal encoder's chunks do); every step is per point or per lane, so the
-        chunking changes at most the rounding (none on the real AV2 batch)."""
-        lin1, bn1, _, lin2 = self.first_conv
-        lin3, bn2, _, lin4 = self.second_conv
-        w1, b1 = _fold_bn(lin1.weight, lin1.bias, bn1)
-        w3, b3 = _fold_bn(lin3.weight, lin3.bias, bn2)
-        c = lin2.weight.shape[0]
-        w3_point, w3_lane = w3[:, c:].contiguous(), w3[:, :c]
-        n_lanes, n_points, _ = x.shape
-        step = max(1, LANE_CHUNK_POINTS // max(n_points, 1))
-        if n_lanes <= step:
-            return self._inference_rows(x, w1, b1, w3_point, w3_lane, b3)
-        out = x.new_empty(n_lanes, lin4.weight.shape[0])
-        for a in range(0, n_lanes, step):
-            out[a : a + step] = self._inference_rows(x[a : a + step], w1, b1, w3_point, w3_lane, b3)
-        return out
-
-    def _inference_rows(self, x: Tensor, w1: Tensor, b1: Tensor, w3_point: Tensor, w3_lane: Tensor, b3: Tensor):
-        lp = torch.ops.mkldnn._linear_pointwise
-        lin2, lin4 = self.first_conv[3], self.second_conv[3]
-        n_lanes, n_points, _ = x.shape
-        f = lp(x.reshape(n_lanes * n_points, -1), w1, b1, "relu", [], "")
-        f = lp(f, lin2.weight, lin2.bias, "none", [], "")
-        g = f.view(n_lanes, n_points, -1).amax(dim=1)
-        h = lp(f, w3_point, b3, "none", [], "").view(n_lanes, n_points, -1)
-        h = h.add_(F.linear(g, w3_lane).unsqueeze(1)).relu_()
-        out = lp(h.view(n_lanes * n_points, -1), lin4.weight, lin4.bias, "none", [], "")
-        return out.view(n_lanes, n_points, -1).amax(dim=1)
-
-
-def _fold_bn(weight: Tensor, bias: Tensor, bn: nn.BatchNorm1d) -> tuple[Tensor, Tensor]:
-    """Weight and bias of Linear followed by eval-mode BatchNorm as one Linear."""
-    scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
-    return weight * scale[:, None], (bias - bn.running_mean) * scale + bn.bias
 
 
 class MLPHead(nn.Sequential):

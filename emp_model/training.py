@@ -83,7 +83,7 @@ class TrainConfig:
     epochs: int = 60
     batch_size: int = 96  # per process: the global batch is batch_size x devices x num_nodes
     val_batch_size: int = 0  # 0 = batch_size
-    # batches of similar agent + lane counts (emp_model/bucketing.py): less padding, same data per epoch;
+    # batches of similar agent + lane counts (emp_model/samplers.py): less padding, same data per epoch;
     # off = the published uniformly random batches
     bucket_by_size: bool = False
     lr: float = 1e-3

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from train_fixtures import normalized_store, tiny_options
 
-from emp_model.bucketing import SizeBucketSampler, bucketed_order
-from emp_model.datamodule import EMPDataModule, epoch_order
+from emp_model.datamodule import EMPDataModule
 from emp_model.run_log import read_csv
+from emp_model.samplers import SizeBucketSampler, bucketed_order, epoch_order
 from emp_model.training import TrainConfig, load_toml, train
 
 

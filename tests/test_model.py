@@ -10,7 +10,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from emp_model.layers import Attention, AttnMask, LaneEncoder, fused_kernels, fused_ops_available
+from emp_model.cpu_kernels import fused_kernels, fused_ops_available
+from emp_model.layers import Attention, AttnMask, LaneEncoder, use_kernels
 from emp_model.loss import emp_loss
 from emp_model.model import EMP, EMPConfig
 from emp_model.optim import build_optimizer, parameter_groups, warmup_cosine_lr, warmup_cosine_scheduler
@@ -172,6 +173,12 @@ def test_fused_kernels_are_available_and_used_here():
             attn(x, residual=x)
     names = {e.name for e in prof.events()}
     assert "mkldnn::_linear_pointwise" in names
+    with torch.inference_mode(), use_kernels(None):  # the kernel set swapped out: plain PyTorch only
+        with torch.profiler.profile() as prof:
+            plain = attn(x, residual=x)
+    assert "mkldnn::_linear_pointwise" not in {e.name for e in prof.events()}
+    with torch.inference_mode():
+        assert (plain - attn(x, residual=x)).abs().max() < TOL
 
 
 def test_attention_with_every_key_masked_gives_zero_context_not_nan():
@@ -242,10 +249,13 @@ def test_model_equals_straightforward_reference(decoder, mode, monkeypatch):
             out = model(b)
             with fused_kernels(False):
                 plain = model(b)
+            with use_kernels(None):
+                no_kernels = model(b)
         with torch.no_grad():
             ref_out = ref(b)
         assert_outputs_close(out, ref_out)
         assert_outputs_close(plain, ref_out)
+        assert_outputs_close(no_kernels, ref_out)
         return
     torch.manual_seed(11)
     out = model(b)
@@ -505,7 +515,7 @@ def test_chunked_inference_equals_one_pass(decoder, bf16, monkeypatch):
     batch padding, partly observed agents and a short last chunk (oneDNN may pick another kernel for few
     rows, so exact equality is not promised; on the real AV2 batch it is exact). Under bf16 autocast
     chunking is off: equal exactly."""
-    import emp_model.layers as layers_module
+    import emp_model.cpu_kernels as kernels_module
     import emp_model.model as model_module
 
     batch = random_batch(8, 30, 70, 50, 12, seed=4)
@@ -513,11 +523,11 @@ def test_chunked_inference_equals_one_pass(decoder, bf16, monkeypatch):
     agents = int((~batch["x_padding_mask"][:, :, :50].all(-1)).sum())
     lanes = int((~batch["lane_key_padding_mask"]).sum())
     assert agents * 50 > 2 * model_module.TEMPORAL_CHUNK_TOKENS  # several agent chunks
-    assert lanes * 20 > 2 * layers_module.LANE_CHUNK_POINTS  # several lane chunks
+    assert lanes * 20 > 2 * kernels_module.LANE_CHUNK_POINTS  # several lane chunks
     with torch.inference_mode():
         chunked = model(batch)
         monkeypatch.setattr(model_module, "TEMPORAL_CHUNK_TOKENS", 10**9)
-        monkeypatch.setattr(layers_module, "LANE_CHUNK_POINTS", 10**9)
+        monkeypatch.setattr(kernels_module, "LANE_CHUNK_POINTS", 10**9)
         whole = model(batch)
     for key in whole:
         if bf16:

@@ -1,12 +1,19 @@
-"""Size-bucketed training order: batches of scenes with similar agent + lane counts.
+"""The training and validation orders: which dataset rows each rank takes, as a function of (seed, epoch).
 
+Samplers are built by the data module, not by Lightning (`use_distributed_sampler=False`), so that
+
+- the training order is a function of (seed, epoch) only: a resumed run sees the same order as an
+  uninterrupted one, and a single process sees the same global batches as W ranks with 1/W of the batch
+  each (rank r takes every W-th index of the same permutation, `epoch_order`);
+- validation is split without padding (`ShardSampler`), so every scenario is counted exactly once and
+  the metrics are exact scenario means on any number of ranks.
+
+Size-bucketed training order (`SizeBucketSampler`): batches of scenes with similar agent + lane counts.
 A batch is padded to its largest scene. The agent encoder skips padded agents, but the scene encoder
 attends over every padded token and, as published, the lane encoder's BatchNorm runs over padded lanes
 too, so one 160-lane scene makes a batch of 40-lane scenes cost as much as 32 large ones. Mixed road
-networks are the worst case (benchmarks/bench_train.py prints the padding and the speed-up).
-
-The order is still a function of (seed, epoch) only, and keeps the data module's rule that W ranks with
-batch B see the same global batches as one process with batch W*B:
+networks are the worst case (benchmarks/bench_train.py prints the padding and the speed-up). It keeps
+the rule above:
 
 1. the epoch's permutation, exactly the one DistributedSampler draws (`epoch_order`);
 2. cut into pools of `pool_batches` global batches; each pool sorted by scene size (stable), so a
@@ -26,10 +33,28 @@ import torch
 from torch.utils.data import Sampler
 
 
+def epoch_order(n: int, seed: int, epoch: int) -> np.ndarray:
+    """The training permutation of an epoch (what DistributedSampler draws)."""
+    g = torch.Generator()
+    g.manual_seed(seed + epoch)
+    return torch.randperm(n, generator=g).numpy()
+
+
+class ShardSampler(Sampler[int]):
+    """Rank r of W gets rows r, r+W, r+2W, ... in order: disjoint, complete, no padding."""
+
+    def __init__(self, n: int, rank: int = 0, world_size: int = 1) -> None:
+        self.n, self.rank, self.world_size = n, rank, world_size
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(range(self.rank, self.n, self.world_size))
+
+    def __len__(self) -> int:
+        return len(range(self.rank, self.n, self.world_size))
+
+
 def bucketed_order(sizes: np.ndarray, global_batch: int, seed: int, epoch: int, pool_batches: int = 50) -> np.ndarray:
     """The epoch's order of all rows (before the split across ranks); see the module docstring."""
-    from emp_model.datamodule import epoch_order
-
     if global_batch < 1 or pool_batches < 1:
         raise ValueError("global_batch and pool_batches must be at least 1")
     sizes = np.asarray(sizes)
