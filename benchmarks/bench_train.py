@@ -100,7 +100,7 @@ def plain_steps(store: Path, decoder: str, args) -> tuple[list[tuple[float, floa
     from emp_model.loss import emp_loss
     from emp_model.model import EMP, EMPConfig
     from emp_model.optim import build_optimizer
-    from emp_model.training import inspect_dataset
+    from emp_model.training_data import inspect_dataset
 
     info = inspect_dataset(str(store), "bench")
     torch.manual_seed(0)

@@ -2,8 +2,9 @@
 
 - Loss: `loss.emp_loss` (reg + cls + others). Per-epoch train losses are exact scenario means
   (sum of batch loss x batch size over all ranks / scenarios), not means of batch means.
-- Optimiser: AdamW with the published parameter groups (`optim.parameter_groups`), per-epoch warm-up +
-  cosine (`optim.warmup_cosine_scheduler`); gradient clipping is the Trainer's (norm 3.0 as published).
+- Optimiser: AdamW with the published parameter groups (`optim.parameter_groups`); the schedule is the
+  published per-epoch warm-up + cosine or the per-step one over the run's steps (emp_model/schedules.py);
+  gradient clipping is the Trainer's (norm 3.0 as published).
 - Validation: `metrics.MetricAccumulator` (minADE/minFDE/MR/brier at k = 1, 6) merged across ranks at
   the epoch end, logged as val_minFDE6 etc.: exact means over the validation scenarios on any number
   of ranks (the published code logs a mean of batch means).
@@ -26,7 +27,8 @@ from emp_model.checkpoint import check_plain, emp_section
 from emp_model.loss import emp_loss
 from emp_model.metrics import MetricAccumulator
 from emp_model.model import EMP, EMPConfig
-from emp_model.optim import parameter_groups, warmup_cosine_scheduler
+from emp_model.optim import parameter_groups
+from emp_model.schedules import step_warmup_cosine_scheduler, warmup_cosine_scheduler
 
 # What `--freeze encoders` freezes: the temporal agent encoder, the lane encoder, the scene encoder
 # (positional embedding, blocks, final norm) and the type embeddings. The heads (dense predictor and
@@ -61,6 +63,10 @@ class EMPModule(pl.LightningModule):
         epochs: int = 60,
         seed: int = 2333,
         mask_missing_focal: bool = False,
+        schedule: str = "epoch",
+        warmup_fraction: float = 0.1,
+        cls_target: str = "best-mode",
+        cls_temperature: float = 1.0,
         freeze: tuple[str, ...] = (),
         model: EMP | None = None,
     ) -> None:
@@ -70,6 +76,11 @@ class EMPModule(pl.LightningModule):
         self.lr, self.min_lr, self.weight_decay = lr, min_lr, weight_decay
         self.warmup_epochs, self.epochs, self.seed = warmup_epochs, epochs, seed
         self.mask_missing_focal = mask_missing_focal
+        if schedule not in ("epoch", "step"):
+            raise ValueError(f"schedule must be 'epoch' or 'step', got {schedule!r}")
+        self.schedule, self.warmup_fraction = schedule, warmup_fraction
+        self.loss_options = {"mask_missing_focal": mask_missing_focal, "cls_target": cls_target,
+                             "cls_temperature": cls_temperature}
         unknown = sorted(set(freeze) - set(FREEZABLE))
         if unknown:
             raise ValueError(f"cannot freeze {', '.join(unknown)}: choose from {', '.join(FREEZABLE)}")
@@ -109,6 +120,14 @@ class EMPModule(pl.LightningModule):
             if params:
                 groups.append({**g, "params": params})
         optimizer = torch.optim.AdamW(groups, lr=self.lr)
+        if self.schedule == "step":
+            # the steps this run makes: epochs x batches per epoch (after limit_train_batches), capped by
+            # max_steps; on resume the same number, so the lr continues where it was
+            total = int(self.trainer.estimated_stepping_batches)
+            scheduler = step_warmup_cosine_scheduler(optimizer, lr=self.lr, min_lr=self.min_lr, total_steps=total,
+                                                     warmup_fraction=self.warmup_fraction)
+            return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step",
+                                                             "frequency": 1}}
         scheduler = warmup_cosine_scheduler(
             optimizer, lr=self.lr, min_lr=self.min_lr, warmup_epochs=self.warmup_epochs, epochs=self.epochs
         )
@@ -134,7 +153,7 @@ class EMPModule(pl.LightningModule):
 
     def training_step(self, batch: dict, batch_idx: int) -> dict[str, torch.Tensor]:
         out = self.model(batch)
-        losses = emp_loss(out, batch, mask_missing_focal=self.mask_missing_focal)
+        losses = emp_loss(out, batch, **self.loss_options)
         b = int(batch["x"].shape[0])
         self._accumulate(self._train_sums, losses, b)
         self.log("loss", losses["loss"].detach(), prog_bar=True, on_step=True, on_epoch=False, batch_size=b)
@@ -172,7 +191,7 @@ class EMPModule(pl.LightningModule):
         self.val_metrics.update(
             out["y_hat"].float(), out["pi"].float(), batch["y"][:, 0], types=batch["x_attr"][:, 0, 0]
         )
-        losses = emp_loss({k: v.float() for k, v in out.items()}, batch, mask_missing_focal=self.mask_missing_focal)
+        losses = emp_loss({k: v.float() for k, v in out.items()}, batch, **self.loss_options)
         self._accumulate(self._val_sums, losses, int(batch["x"].shape[0]))
 
     def _merged_metrics(self) -> MetricAccumulator:

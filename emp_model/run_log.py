@@ -67,7 +67,7 @@ class RunLog(pl.Callback):
         self._steps: list[dict[str, str]] = []
         self._samples: list[str] = []
         self._metric_fields: list[str] | None = None
-        self._lr = float("nan")
+        self._lr = self._epoch_lr = float("nan")
         self._t_last = self._cpu_last = 0.0
 
     # --- throughput -------------------------------------------------------------------------------------
@@ -75,7 +75,12 @@ class RunLog(pl.Callback):
         self._t0 = self._t_last = time.perf_counter()
         self._cpu_last = time.process_time()
         self._scenes = 0
-        # the lr this epoch trains with (Lightning steps an epoch scheduler right after the last batch)
+        # the lr this epoch starts with (Lightning steps an epoch scheduler right after the last batch)
+        self._epoch_lr = self._lr = float(trainer.optimizers[0].param_groups[0]["lr"])
+
+    def on_train_batch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: Any,
+                             batch_idx: int) -> None:
+        # the lr this step trains with (a per-step schedule changes it after every optimiser step)
         self._lr = float(trainer.optimizers[0].param_groups[0]["lr"])
 
     def on_train_batch_end(
@@ -128,7 +133,7 @@ class RunLog(pl.Callback):
         row: dict[str, Any] = {
             "epoch": trainer.current_epoch,
             "global_step": trainer.global_step,
-            "lr": self._lr,
+            "lr": self._epoch_lr,
             **pl_module.train_epoch,
             "train_seconds": seconds,
             "scenarios_per_s": pl_module.train_epoch.get("train_scenarios", 0.0) / max(seconds, 1e-9),
@@ -175,6 +180,7 @@ class RunLog(pl.Callback):
             parts.append(f"loss {row['train_loss']:.4f}")
         for key, label in (
             ("val_minFDE6", "val minFDE6"),
+            ("val_minFDE1", "minFDE1"),
             ("val_MR6", "MR6"),
             ("val_brier-minFDE6", "brier6"),
             ("val_minADE6", "minADE6"),

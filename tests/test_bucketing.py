@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 from train_fixtures import normalized_store, tiny_options
 
+from emp_model.config import TrainConfig, load_toml
 from emp_model.datamodule import EMPDataModule
 from emp_model.run_log import read_csv
 from emp_model.samplers import SizeBucketSampler, bucketed_order, epoch_order
-from emp_model.training import TrainConfig, load_toml, train
+from emp_model.training import train
 
 
 def mixed_sizes(n: int, seed: int = 0) -> np.ndarray:

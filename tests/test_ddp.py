@@ -19,10 +19,11 @@ import torch
 from train_fixtures import normalized_store, tiny_options
 
 from emp_model.checkpoint import load_model
+from emp_model.config import TrainConfig
 from emp_model.dataset import make_dataloader
 from emp_model.metrics import MetricAccumulator
 from emp_model.run_log import read_csv
-from emp_model.training import TrainConfig, train
+from emp_model.training import train
 
 REPO = Path(__file__).resolve().parents[1]
 N_TRAIN, N_VAL, GLOBAL_BATCH = 16, 7, 8

@@ -13,16 +13,11 @@ from typer.testing import CliRunner
 from cli.app import app
 from emp_data.errors import ConfigError
 from emp_model.checkpoint import load_model
+from emp_model.config import FINETUNE_DEFAULTS, TrainConfig, load_toml
+from emp_model.finetuning import finetune_config, initial_weights
 from emp_model.lightning_module import ENCODER_MODULES, ENCODER_PARAMETERS
-from emp_model.training import (
-    FINETUNE_DEFAULTS,
-    TrainConfig,
-    finetune_config,
-    initial_weights,
-    inspect_dataset,
-    load_toml,
-    train,
-)
+from emp_model.training import train
+from emp_model.training_data import inspect_dataset
 
 runner = CliRunner()
 ENCODER_PREFIXES = tuple(f"{m}." for m in ENCODER_MODULES) + ENCODER_PARAMETERS

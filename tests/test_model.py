@@ -14,8 +14,9 @@ from emp_model.cpu_kernels import fused_kernels, fused_ops_available
 from emp_model.layers import Attention, AttnMask, LaneEncoder, use_kernels
 from emp_model.loss import emp_loss
 from emp_model.model import EMP, EMPConfig
-from emp_model.optim import build_optimizer, parameter_groups, warmup_cosine_lr, warmup_cosine_scheduler
+from emp_model.optim import build_optimizer, parameter_groups
 from emp_model.reference import RefLaneEncoder, reference_from
+from emp_model.schedules import warmup_cosine_lr, warmup_cosine_scheduler
 from emp_model.testing import random_batch
 
 SMALL = dict(dim=32, encoder_depth=2, num_heads=4, decoder_depth=2)

@@ -20,11 +20,12 @@ from cli.app import app
 from emp_data.errors import ConfigError, InputError
 from emp_data.store import StoreWriter, open_store
 from emp_model.checkpoint import check_plain, emp_section, load_model, read_checkpoint, save_model
+from emp_model.config import TrainConfig, load_toml, resolve_config, to_toml
 from emp_model.dataset import make_dataloader
 from emp_model.metrics import MetricAccumulator
 from emp_model.model import EMP, EMPConfig
 from emp_model.run_log import TIMING_FIELDS, read_csv
-from emp_model.training import TrainConfig, load_toml, resolve_config, to_toml, train
+from emp_model.training import train
 
 REPO = Path(__file__).resolve().parents[1]
 runner = CliRunner()

@@ -47,8 +47,8 @@ def register(app: typer.Typer) -> None:
         no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar."),
         set_: list[str] = typer.Option(None, "--set", help="Any other option as KEY=VALUE, repeatable."),
     ) -> None:
+        from emp_model.finetuning import finetune_config
         from emp_model.training import finetune as run_finetune
-        from emp_model.training import finetune_config
 
         quiet_lightning()
         explicit = {

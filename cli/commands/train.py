@@ -87,7 +87,8 @@ def register(app: typer.Typer) -> None:
         no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar (one line per epoch only)."),
         set_: list[str] = typer.Option(None, "--set", help="Any other option as KEY=VALUE (see config.toml)."),
     ) -> None:
-        from emp_model.training import fit, resolve_config
+        from emp_model.config import resolve_config
+        from emp_model.training import fit
 
         quiet_lightning()
         explicit = {
