@@ -28,7 +28,7 @@ from emp_model.loss import emp_loss
 from emp_model.metrics import MetricAccumulator
 from emp_model.model import EMP, EMPConfig
 from emp_model.optim import parameter_groups
-from emp_model.schedules import step_warmup_cosine_scheduler, warmup_cosine_scheduler
+from emp_model.schedules import step_warmup_cosine_lr, step_warmup_cosine_scheduler, warmup_cosine_scheduler
 
 # What `--freeze encoders` freezes: the temporal agent encoder, the lane encoder, the scene encoder
 # (positional embedding, blocks, final norm) and the type embeddings. The heads (dense predictor and
@@ -79,6 +79,7 @@ class EMPModule(pl.LightningModule):
         if schedule not in ("epoch", "step"):
             raise ValueError(f"schedule must be 'epoch' or 'step', got {schedule!r}")
         self.schedule, self.warmup_fraction = schedule, warmup_fraction
+        self.total_steps = 0  # of the per-step schedule, set when the optimiser is configured
         self.loss_options = {"mask_missing_focal": mask_missing_focal, "cls_target": cls_target,
                              "cls_temperature": cls_temperature}
         unknown = sorted(set(freeze) - set(FREEZABLE))
@@ -123,9 +124,9 @@ class EMPModule(pl.LightningModule):
         if self.schedule == "step":
             # the steps this run makes: epochs x batches per epoch (after limit_train_batches), capped by
             # max_steps; on resume the same number, so the lr continues where it was
-            total = int(self.trainer.estimated_stepping_batches)
-            scheduler = step_warmup_cosine_scheduler(optimizer, lr=self.lr, min_lr=self.min_lr, total_steps=total,
-                                                     warmup_fraction=self.warmup_fraction)
+            self.total_steps = int(self.trainer.estimated_stepping_batches)
+            scheduler = step_warmup_cosine_scheduler(optimizer, lr=self.lr, min_lr=self.min_lr,
+                                                     total_steps=self.total_steps, warmup_fraction=self.warmup_fraction)
             return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step",
                                                              "frequency": 1}}
         scheduler = warmup_cosine_scheduler(
@@ -135,6 +136,15 @@ class EMPModule(pl.LightningModule):
 
     def forward(self, batch: dict) -> dict:
         return self.model(batch)
+
+    def on_train_start(self) -> None:
+        if self.schedule == "step" and self.global_step > 0:
+            # Resumed: the optimiser's lr was saved under the total steps of the interrupted run; a resume
+            # may change epochs or max_steps, so the next step takes its lr from this run's schedule.
+            lr = step_warmup_cosine_lr(self.global_step, lr=self.lr, min_lr=self.min_lr,
+                                       total_steps=self.total_steps, warmup_fraction=self.warmup_fraction)
+            for group in self.trainer.optimizers[0].param_groups:
+                group["lr"] = lr
 
     # --- training ---------------------------------------------------------------------------------------
     def on_train_epoch_start(self) -> None:

@@ -11,8 +11,9 @@ HELP = (
     "Fine-tune an EMP checkpoint on another normalized store. The architecture comes from the checkpoint; "
     "the dataset must have the checkpoint's rate (hz) and history length (clear error otherwise). A "
     "different future horizon re-initialises the output heads' last layers (and says so). --freeze "
-    "encoders trains only the heads (dense predictor and decoder). Defaults: lr 1e-4, 10 epochs, 1 "
-    "warm-up epoch; every `emp train` option is accepted through --set or --config.\n\n"
+    "encoders trains only the heads (dense predictor and decoder). Defaults: lr 1e-4, 10 epochs, the "
+    "per-step schedule (warm-up over 10 % of the steps, cosine to min_lr at the last step), the "
+    "checkpoint's drop path; every `emp train` option is accepted through --set or --config.\n\n"
     "RUN_DIR has the layout of `emp train` (config.toml, lineage.json with the base checkpoint, "
     "checkpoints/, metrics.csv); --resume continues it.\n\n"
     "Examples:\n\n"
@@ -36,7 +37,13 @@ def register(app: typer.Typer) -> None:
         overwrite: bool = typer.Option(False, "--overwrite", help="Delete a previous run in --out and start over."),
         lr: float = typer.Option(None, "--lr", help="Peak learning rate. [default: 1e-4]"),
         epochs: int = typer.Option(None, "--epochs", help="Epochs. [default: 10]"),
-        warmup_epochs: int = typer.Option(None, "--warmup-epochs", help="Warm-up epochs. [default: 1]"),
+        warmup_epochs: int = typer.Option(None, "--warmup-epochs", help="Warm-up epochs (--schedule epoch). [1]"),
+        schedule: str = typer.Option(None, "--schedule", help="step (per optimiser step) or epoch (published). [step]"),
+        warmup_fraction: float = typer.Option(None, "--warmup-fraction", help="Warm-up share of the steps. [0.1]"),
+        max_steps: int = typer.Option(None, "--max-steps", help="Stop after this many optimiser steps (-1 = none)."),
+        limit_train_batches: str = typer.Option(None, "--limit-train-batches", help="Batches (int) or fraction."),
+        drop_path: float = typer.Option(None, "--drop-path", help="Drop path. [default: the checkpoint's]"),
+        best_by: str = typer.Option(None, "--best-by", help="minFDE6 | brier-minFDE6 | minFDE1 | ... [minFDE6]"),
         batch_size: int = typer.Option(None, "--batch-size", "-b", help="Scenarios per step per process (96)."),
         seed: int = typer.Option(None, "--seed", help="Random seed. [default: 2333]"),
         accelerator: str = typer.Option(None, "--accelerator", help="auto | cpu | gpu."),
@@ -53,7 +60,9 @@ def register(app: typer.Typer) -> None:
         quiet_lightning()
         explicit = {
             "init_from": from_, "dataset": dataset, "val": val, "out": out, "freeze": freeze, "lr": lr,
-            "epochs": epochs, "warmup_epochs": warmup_epochs, "batch_size": batch_size, "seed": seed,
+            "epochs": epochs, "warmup_epochs": warmup_epochs, "schedule": schedule, "warmup_fraction": warmup_fraction,
+            "max_steps": max_steps, "limit_train_batches": limit_train_batches, "drop_path": drop_path,
+            "best_by": best_by, "batch_size": batch_size, "seed": seed,
             "accelerator": accelerator, "devices": devices, "precision": precision, "num_workers": num_workers,
             "threads": threads, "progress": False if no_progress else None,
         }
