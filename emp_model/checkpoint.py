@@ -88,18 +88,30 @@ def read_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> dict[
         ckpt = torch.load(p, map_location=map_location, weights_only=True)
     except Exception as err:  # torch raises UnpicklingError / RuntimeError / EOFError with long texts
         text = str(err)
-        foreign = re.search(r"Unsupported global: GLOBAL (\S+)", text)
+        # torch names the refused global in one of several wordings ("Unsupported global: GLOBAL
+        # pathlib.PosixPath", "Trying to load unsupported GLOBAL posix.system whose module posix is blocked")
+        foreign = re.search(r"GLOBAL ([\w.]+)", text)
         if foreign:
             raise InputError(
-                f"{p}: refusing to load: the file holds a Python object ({foreign.group(1)}) that is not plain data; "
-                "EMP checkpoints hold only tensors, dicts, lists, str, int, float and bool"
+                f"{p}: refusing to load: the file holds a Python object (global {foreign.group(1)}) that is not plain "
+                "data; EMP checkpoints hold only tensors, dicts, lists, str, int, float and bool"
             ) from err
-        detail = re.search(r"WeightsUnpickler error: ([^\n]+)", text)
-        first = detail.group(1) if detail else (text.strip().splitlines() or [type(err).__name__])[0]
-        raise InputError(f"{p}: not a readable checkpoint ({type(err).__name__}: {first[:160]})") from err
+        detail = _unpickler_detail(text)[:160]
+        raise InputError(f"{p}: not a readable checkpoint ({type(err).__name__}: {detail})") from err
     if not isinstance(ckpt, dict):
         raise InputError(f"{p}: not an EMP checkpoint (the file holds a {type(ckpt).__name__}, not a dict)")
     return ckpt
+
+
+def _unpickler_detail(text: str) -> str:
+    """The line of torch's load error that says what went wrong (not its boilerplate about weights_only)."""
+    detail = re.search(r"WeightsUnpickler error: ([^\n]+)", text)
+    if detail:
+        return detail.group(1)
+    boilerplate = ("Weights only load failed", "Check the documentation", "Please file an issue", "Re-running")
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    specific = [line for line in lines if not line.startswith(boilerplate)]
+    return (specific or lines or ["(no message)"])[0]
 
 
 def checkpoint_info(ckpt: dict[str, Any], path: str | os.PathLike = "checkpoint") -> tuple[EMPConfig, dict]:

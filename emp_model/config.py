@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import sys
 from pathlib import Path
 from typing import Any, Literal
@@ -191,6 +192,12 @@ class TrainConfig(BaseModel):
     def _together(self) -> TrainConfig:
         if self.dim % self.num_heads:
             raise ValueError(f"dim = {self.dim}: must be divisible by num_heads ({self.num_heads})")
+        from emp_model.model import EMPConfig  # the model's own size bounds, before anything is built
+
+        try:
+            EMPConfig(**self.model_kwargs())
+        except ValueError as err:
+            raise ValueError(str(err).replace("EMPConfig.", "")) from None
         if self.freeze and not self.init_from:
             raise ValueError(f"freeze = {self.freeze!r}: freezing needs trained weights: use emp finetune --from "
                              "CHECKPOINT")
@@ -240,7 +247,9 @@ def build_config(base: dict[str, Any], given: dict[str, Any], *, sources: dict[s
         if first.get("loc"):
             key = str(first["loc"][0])
             raise ConfigError(f"{sources.get(key, 'config')}: {key} = {data.get(key)!r}: {msg}") from None
-        raise ConfigError(msg) from None
+        named = re.match(r"(\w+) = ", msg)  # a check of several options names the one it blames first
+        where = sources.get(named.group(1)) if named else None
+        raise ConfigError(f"{where}: {msg}" if where else msg) from None
 
 
 def parse_devices(devices: str) -> int | str | list[int]:

@@ -21,6 +21,15 @@ DECODERS = ("mlp", "detr")
 # Inference runs the temporal encoder on chunks of about this many tokens (agents x history steps): the
 # MLP of 2,048-row blocks measured 24 % faster than one 32,000-row product on this CPU (L2-sized blocks).
 TEMPORAL_CHUNK_TOKENS = 2048
+# Sizes a config may ask for, checked before anything is built: a checkpoint's config is data from a
+# file, and an absurd dim would otherwise end in a raw allocation error of hundreds of GB. The published
+# EMP has 4 blocks of width 128 and about 2 M parameters; these bounds are generous by orders of magnitude.
+SIZE_BOUNDS = {
+    "dim": (1, 4096), "encoder_depth": (1, 64), "num_heads": (1, 256), "decoder_depth": (1, 64),
+    "num_modes": (1, 64), "history_steps": (1, 10_000), "future_steps": (1, 10_000),
+}
+RATE_BOUNDS = {"mlp_ratio": (1e-3, 64.0), "drop_path": (0.0, 1.0)}
+MAX_PARAMETERS = 1_000_000_000  # 4 GB of fp32 weights
 
 
 @dataclass
@@ -46,11 +55,35 @@ class EMPConfig:
     def __post_init__(self) -> None:
         if self.decoder not in DECODERS:
             raise ValueError(f"EMPConfig.decoder must be one of {DECODERS}, got {self.decoder!r}")
-        for name in ("dim", "encoder_depth", "num_heads", "num_modes", "history_steps", "future_steps"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"EMPConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name, (low, high) in SIZE_BOUNDS.items():
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise ValueError(f"EMPConfig.{name} must be an integer, got {v!r}")
+            if not low <= v <= high:
+                raise ValueError(f"EMPConfig.{name} = {v} is outside the sane range [{low}, {high}]")
+        for name, (low, high) in RATE_BOUNDS.items():
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not low <= v < high:
+                raise ValueError(f"EMPConfig.{name} = {v!r} is outside [{low}, {high})")
         if self.dim % self.num_heads:
             raise ValueError(f"EMPConfig.dim {self.dim} is not divisible by num_heads {self.num_heads}")
+        n = self.estimated_parameters()
+        if n > MAX_PARAMETERS:
+            raise ValueError(
+                f"the model config (dim {self.dim}, encoder_depth {self.encoder_depth}, mlp_ratio {self.mlp_ratio:g}, "
+                f"decoder_depth {self.decoder_depth}) would build about {n / 1e6:,.0f} M parameters "
+                f"({4 * n / 1e9:,.1f} GB); at most {MAX_PARAMETERS / 1e6:,.0f} M are allowed"
+            )
+
+    def estimated_parameters(self) -> int:
+        """About how many parameters EMP has with this config (blocks and heads; within a few %)."""
+        d, f = self.dim, self.future_steps
+        hidden = int(d * self.mlp_ratio)
+        block = 4 * d * d + 2 * d * hidden  # attention (in + out projections) + MLP
+        blocks = 2 * self.encoder_depth + (2 * self.decoder_depth if self.decoder == "detr" else 0)
+        lanes = 3 * 128 + 128 * 256 + 512 * 256 + 256 * d
+        heads = (d * 256 + 256 * 2 * f) + 2 * (d * 256 + 256 * d + d * 2 * f)
+        return blocks * block + lanes + heads + self.num_modes * d
 
     def to_dict(self) -> dict:
         return asdict(self)
