@@ -124,3 +124,44 @@ def test_incompatible_rate_history_or_architecture_is_a_clear_error(base, tmp_pa
     code, out = cli("finetune", "--from", str(tmp_path / "nope.ckpt"), "--dataset", str(five_hz),
                     *cpu_args(tmp_path / "ft"))
     assert code == 1 and "no such checkpoint file" in out
+
+
+def test_end_to_end_finetune_loads_the_checkpoint_checks_its_horizon_and_trains(base, fleet, tmp_path) -> None:
+    """`emp finetune` with its defaults (per-step schedule): the base weights are the starting point, the
+    horizon is the checkpoint's, the lr follows the per-step schedule by hand, and the loss on the new
+    data goes down."""
+    import math
+
+    from emp_model.dataset import make_dataloader
+    from emp_model.loss import emp_loss
+    from emp_model.run_log import read_csv
+
+    def mean_loss(model) -> float:
+        total, n = 0.0, 0
+        with torch.no_grad():
+            for batch in make_dataloader(fleet, batch_size=4, shuffle=False):
+                b = int(batch["x"].shape[0])
+                total += float(emp_loss(model(batch), batch)["loss"]) * b
+                n += b
+        return total / n
+
+    base_model, base_cfg, base_meta = load_model(base)
+    run = tmp_path / "ft"
+    code, out = cli("finetune", "--from", str(base), "--dataset", str(fleet), "--epochs", "3", "--lr", "2e-3",
+                    *cpu_args(run))
+    assert code == 0, out
+    assert "fine-tuning EMP-M" in out and "per-step warm-up + cosine" in out
+    model, cfg, meta = load_model(run / "checkpoints" / "last.ckpt")
+    # the horizon and architecture are the checkpoint's (checked against the dataset before training)
+    assert (cfg.history_steps, cfg.future_steps, meta["hz"]) == (base_cfg.history_steps, base_cfg.future_steps, 10.0)
+    assert cfg.drop_path == base_cfg.drop_path == 0.2  # drop path defaults to the checkpoint's
+    lineage = json.loads((run / "lineage.json").read_text())
+    assert lineage["init_from"]["reinitialised"] == [] and lineage["init_from"]["future_steps"] == 14
+    # 8 scenes, batch 4: 2 steps per epoch, T = 6; warm-up round(0.1 * 6) = 1 step, cosine over 1..5
+    lrs = [float(r["lr"]) for r in read_csv(run / "steps.csv")]
+    min_lr = TrainConfig.from_dict(load_toml(run / "config.toml")).min_lr
+    hand = [2e-3] + [min_lr + 0.5 * (2e-3 - min_lr) * (1 + math.cos(math.pi * k / 4)) for k in range(5)]
+    assert lrs == pytest.approx(hand, rel=1e-9)
+    # it trained: the weights moved and the loss on the fine-tuning data went down
+    assert not torch.equal(base_model.state_dict()["h_proj.weight"], model.state_dict()["h_proj.weight"])
+    assert mean_loss(model) < mean_loss(base_model)
