@@ -79,8 +79,9 @@ def synthetic_store(work: Path, n: int) -> Path:
 
 def lightning_steps(store: Path, decoder: str, work: Path, args, bucket: bool = False) -> list[tuple[float, float]]:
     """(wall s, CPU s) of the measured steps of a real `emp train` run (epoch 1 of 2, from steps.csv)."""
+    from emp_model.config import TrainConfig
     from emp_model.run_log import read_csv
-    from emp_model.training import TrainConfig, fit
+    from emp_model.training import fit
 
     run = work / f"run-{decoder}{'-bucket' if bucket else ''}"
     cfg = TrainConfig(dataset=str(store), out=str(run), decoder=decoder, epochs=2,
