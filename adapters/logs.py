@@ -34,6 +34,7 @@ from emp_data.errors import InputError
 from emp_data.lineage import make_lineage
 from emp_data.scene import MapData
 from emp_data.store import ScenarioStore, StoreWriter
+from emp_data.transforms.lanes import LaneSplitReport, check_max_lane_length, split_map
 
 SOURCE = "logs"
 
@@ -78,13 +79,16 @@ def inputs_digest(tasks: list[LogTask]) -> str:
     return h.hexdigest()
 
 
-def store_attrs(plan: LogsPlan, tracks: str, map_path: str | Path | None) -> dict:
+def store_attrs(
+    plan: LogsPlan, tracks: str, map_path: str | Path | None, max_lane_length: float | None = None
+) -> dict:
     m = plan.mapping
     config = {
         "tracks": str(tracks),
         "mapping": m.to_dict(),
         "mapping_file": m.path,
         "map": None if map_path is None else str(map_path),
+        "max_lane_length": max_lane_length,
         # which rows of which files make each log: a changed input never resumes an old partial store
         "inputs_digest": inputs_digest(plan.tasks),
     }
@@ -177,6 +181,7 @@ def import_logs(
     on_progress: Callable[[int, int], None] | None = None,
     plan: LogsPlan | None = None,
     log: Callable[[str], None] = lambda message: None,
+    max_lane_length: float | None = None,
 ) -> tuple[ScenarioStore, ImportReport]:
     """Import fleet logs into a new store at `out`; returns it and the run's report.
 
@@ -184,7 +189,10 @@ def import_logs(
     again resumes after the last durable scene (`resume=False` starts over). `on_progress(rows_done,
     rows_total)` is called after each log; `plan` is `plan_import(...)`'s result when the caller made it
     already (to fail before drawing a progress bar); `log` gets one-line notes such as "resuming: ...".
+    `max_lane_length` cuts the map's longer lanes into chained pieces (emp_data.transforms.lanes; None:
+    the map as given; `emp import logs` uses 30 m unless --max-lane-length off).
     """
+    check_max_lane_length(max_lane_length)
     report = ImportReport(strict=strict)
     if plan is None:
         plan = plan_import(tracks, mapping_path, strict)
@@ -194,8 +202,13 @@ def import_logs(
         map_issues = Issues(strict=strict)
         shared_map = load_lanes(map_path, plan.mapping, plan.projection, map_issues)
         _merge(report, map_issues, "")
+        if max_lane_length is not None:
+            split = LaneSplitReport()
+            shared_map = split_map(shared_map, max_lane_length, split)
+            report.count("lanes in the map file", split.lanes_in)
+            report.count(f"lanes longer than {max_lane_length:g} m, split into pieces", split.lanes_split)
         report.count("lanes", shared_map.num_lanes)
-    attrs = store_attrs(plan, tracks, map_path)
+    attrs = store_attrs(plan, tracks, map_path, max_lane_length)
     writer = StoreWriter(out, attrs, overwrite=overwrite, resume=resume)
     journal_path = writer.partial / JOURNAL
     start, replayed = _resume_point(journal_path, writer.scenes_written) if resume else (0, [])

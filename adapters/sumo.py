@@ -44,8 +44,10 @@ from adapters.sumo_networks import (
     needs_walking_areas,
     resolve_network,
 )
+from adapters.sumo_noise import NoiseConfig, add_noise
 from adapters.sumo_pose import body_pose, smooth_walker_jumps
 from emp_data.errors import ConfigError, InputError
+from emp_data.transforms.lanes import check_max_lane_length
 
 # Timestamps are logger-style epoch milliseconds; the recording starts on a Monday morning (UTC).
 EPOCH_MS = 1_717_401_600_000  # 2024-06-03T08:00:00Z
@@ -140,6 +142,8 @@ def simulate(
     density: float = 1.0,
     overwrite: bool = False,
     fcd_format: str = "parquet",
+    noise: NoiseConfig | None = None,
+    max_lane_length: float | None = None,
 ) -> SimulationResult:
     """Simulate `minutes` of traffic on `network` and write the fleet log into `out_dir`.
 
@@ -147,10 +151,15 @@ def simulate(
     network's name (see adapters.sumo_networks.SHIPPED_NETWORKS) or a path to a .net.xml(.gz) file.
     The first `warmup_s` seconds fill the empty network and are not recorded; the recording is cut into
     logs of `log_minutes`. fcd_format "xml" reads SUMO's XML FCD instead of its Parquet FCD (for SUMO
-    builds without Parquet support).
+    builds without Parquet support). `noise` adds perception errors to the tracks (adapters/sumo_noise.py;
+    None: SUMO's exact tracks; `emp simulate` uses NoiseConfig() unless --noise off) and
+    `max_lane_length` cuts longer lanes into pieces (None: SUMO's lanes; `emp simulate`: 30 m).
     """
     check_options(minutes, seed, hz, log_minutes, warmup_s, density)
     check_network_name(network)
+    check_max_lane_length(max_lane_length)
+    if noise is not None:
+        noise.check()
     if fcd_format not in ("parquet", "xml"):
         raise ConfigError(f"fcd_format must be 'parquet' or 'xml', got {fcd_format!r}")
     report = progress or (lambda stage, done, total: None)
@@ -203,7 +212,10 @@ def simulate(
     if tracks.height == 0:
         raise InputError(f"network {net_info.path}: no road user was on the network during the recording "
                          f"({minutes:g} min after {warmup_s:g} s of warm-up); record longer or raise --density")
-    lanes_summary = write_lanes_geojson(net, _tmp(out_dir / "lanes.geojson"), net_info.name)
+    noise_summary = None
+    if noise is not None:
+        tracks, noise_summary = add_noise(tracks, noise, seed, hz)
+    lanes_summary = write_lanes_geojson(net, _tmp(out_dir / "lanes.geojson"), net_info.name, max_lane_length)
     tracks.write_parquet(_tmp(out_dir / "tracks.parquet"), compression="zstd", statistics=True)
     write_mapping(_tmp(out_dir / "mapping.toml"), hz=hz, class_values=CLASS_VALUES, lane_type_values=LANE_TYPE_VALUES)
     objects = _objects_per_class(tracks)
@@ -234,6 +246,7 @@ def simulate(
         "trips_without_destination": demand.unplaced,
         "sumo_statistics": _sumo_statistics(work / "stats.xml"),
         "walker_jumps_smoothed": walker_jumps,
+        "noise": None if noise is None else {"config": noise.as_dict(), **noise_summary.as_dict()},
         "lanes": {
             "features": lanes_summary.lanes,
             "by_type": lanes_summary.by_type,
@@ -241,6 +254,7 @@ def simulate(
             "walkingareas_omitted": lanes_summary.walkingareas_omitted,
             "links_to_omitted": lanes_summary.links_to_omitted,
             "bbox": list(lanes_summary.bbox),
+            "split": lanes_summary.split,
         },
         "columns": {
             "log": "log id (network, seed and a running number per log_minutes of recording)",

@@ -73,6 +73,7 @@ class LaneSummary:
     walkingareas_omitted: int = 0
     links_to_omitted: int = 0
     bbox: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    split: dict | None = None  # lane splitting's counts (None: not split)
 
 
 def lane_features(net: Any) -> tuple[list[dict], LaneSummary]:
@@ -149,9 +150,16 @@ def lane_features(net: Any) -> tuple[list[dict], LaneSummary]:
     return features, summary
 
 
-def write_lanes_geojson(net: Any, path: Path, name: str) -> LaneSummary:
-    """Write lanes.geojson, one feature per line (diffable, and still one JSON document)."""
+def write_lanes_geojson(net: Any, path: Path, name: str, max_lane_length: float | None = None) -> LaneSummary:
+    """Write lanes.geojson, one feature per line (diffable, and still one JSON document); lanes longer
+    than `max_lane_length` are cut into pieces (adapters/sumo_lane_split.py)."""
     features, summary = lane_features(net)
+    if max_lane_length is not None:
+        from adapters.sumo_lane_split import split_lane_features
+
+        features, report = split_lane_features(features, max_lane_length)
+        summary.lanes = len(features)
+        summary.split = {"max_lane_length": max_lane_length, **report.as_dict()}
     with open(path, "w", encoding="utf-8") as f:
         f.write('{"type":"FeatureCollection","name":' + json.dumps(name) + ",")
         # GeoJSON's default CRS is WGS84; ours is the SUMO network's local metric frame, so say it.

@@ -32,6 +32,7 @@ COMMAND_MODULES = [
     "cli.commands.demo",
     "cli.commands.import_",
     "cli.commands.simulate",
+    "cli.commands.split_lanes",
     "cli.commands.window",
     "cli.commands.filter",
     "cli.commands.normalize",

@@ -17,7 +17,8 @@ HELP = (
     "motion); speed in m/s, km/h, mph or vx/vy (absent: derived); object types through a value table. Tracks are "
     "resampled to \\[resample] hz (default 10) without interpolating across gaps longer than max_gap. Files: "
     "Parquet, CSV, Arrow IPC / Feather, NDJSON; a glob or a folder reads many. Problems are reported in a status "
-    "table next to the store (--strict: fatal). See docs/adapters.md, 'Fleet logs'.\n\n"
+    "table next to the store (--strict: fatal). Map lanes longer than 30 m are cut into chained pieces "
+    "(--max-lane-length). See docs/adapters.md, 'Fleet logs'.\n\n"
     "Example:\n\n"
     "emp import logs --tracks 'logs/*.parquet' --mapping mapping.toml --map lanes.geojson --out stores/fleet\n\n"
     "Dry-run a mapping on the first rows (prints what each column becomes, writes nothing):\n\n"
@@ -37,6 +38,11 @@ def register(import_app: typer.Typer) -> None:
         check_rows: int = typer.Option(10, "--check-rows", min=1, help="Rows --check reads."),
         workers: int = typer.Option(1, "--workers", min=1, help="Worker processes converting logs in parallel."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store at --out."),
+        max_lane_length: str = typer.Option(
+            "30", "--max-lane-length",
+            help="Cut map lanes longer than this (m) into chained pieces, AV2's lane scale (docs/transforms.md); "
+            "'off' keeps the lanes as given.",
+        ),
         resume: bool = typer.Option(
             True,
             "--resume/--no-resume",
@@ -48,7 +54,10 @@ def register(import_app: typer.Typer) -> None:
             return
         if out is None:
             raise typer.BadParameter("--out is required (or use --check to dry-run the mapping)", param_hint="--out")
-        _run_import(tracks, mapping, map_path, out, strict, workers, overwrite, resume)
+        from emp_data.transforms.lanes import parse_max_lane_length
+
+        max_length = parse_max_lane_length(max_lane_length)
+        _run_import(tracks, mapping, map_path, out, strict, workers, overwrite, resume, max_length)
 
 
 def _run_import(
@@ -60,6 +69,7 @@ def _run_import(
     workers: int,
     overwrite: bool,
     resume: bool,
+    max_lane_length: float | None = None,
 ) -> None:
     from adapters.logs import import_logs, plan_import
 
@@ -83,6 +93,7 @@ def _run_import(
             on_progress=on_progress,
             plan=plan,
             log=lambda message: err_console.print(message, highlight=False),
+            max_lane_length=max_lane_length,
         )
     report.write(out)
     size = sum(f.stat().st_size for f in Path(out).rglob("*") if f.is_file())

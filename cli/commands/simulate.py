@@ -19,8 +19,12 @@ HELP = (
     "Writes DIR/tracks.parquet, DIR/lanes.geojson, DIR/mapping.toml and DIR/meta.json: exactly what "
     "`emp import logs` takes. The same --seed gives byte-identical files; other seeds (and the networks "
     "they generate) give other roads. Real city networks that SUMO ships: emp simulate --list-networks\n\n"
+    "By default the tracks carry perception errors calibrated on real AV2 tracks (position and heading "
+    "noise, dropped frames, id switches, late appearance; --noise) and lanes longer than 30 m are cut "
+    "into pieces (--max-lane-length).\n\n"
     "Example:\n\n"
     "    emp simulate --out sim/grid3 --network grid --minutes 5 --seed 3\n\n"
+    "    emp simulate --out sim/clean --network grid --noise off --max-lane-length off\n\n"
     "    emp import logs --tracks sim/grid3/tracks.parquet --mapping sim/grid3/mapping.toml "
     "--map sim/grid3/lanes.geojson --out stores/grid3"
 )
@@ -52,10 +56,23 @@ def register(app: typer.Typer) -> None:
         log_minutes: float = typer.Option(5.0, "--log-minutes", help="Cut the recording into logs of this length."),
         warmup: float = typer.Option(60.0, "--warmup", help="Unrecorded seconds that fill the empty network first."),
         density: float = typer.Option(1.0, "--density", help="Traffic demand factor (1 = moderate city traffic)."),
+        noise: str = typer.Option(
+            "default", "--noise",
+            help="Perception errors in the tracks, calibrated on real AV2 tracks (docs/simulate.md): default, "
+            "off (SUMO's exact tracks), or default changed by key=value pairs, e.g. "
+            "'position_m=0.3,drop_share=0.05'. Seeded by --seed.",
+        ),
+        max_lane_length: str = typer.Option(
+            "30", "--max-lane-length",
+            help="Cut lanes longer than this (m) into chained pieces in lanes.geojson (AV2's lane scale, "
+            "docs/transforms.md); 'off' keeps SUMO's lanes.",
+        ),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace a simulation already in --out."),
         list_networks: bool = typer.Option(False, "--list-networks", help="List the networks and exit."),
     ) -> None:
         from adapters.sumo import check_options, simulate
+        from adapters.sumo_noise import parse_noise
+        from emp_data.transforms.lanes import parse_max_lane_length
         from adapters.sumo_networks import GENERATORS, available_networks, check_network_name
 
         if list_networks:
@@ -74,6 +91,8 @@ def register(app: typer.Typer) -> None:
             raise ConfigError("--out DIR is required (the folder the simulated fleet log goes to)")
         # Bad options fail here, in one line, before any progress bar is drawn.
         check_options(minutes, seed, hz, log_minutes, warmup, density)
+        noise_config = parse_noise(noise)
+        max_length = parse_max_lane_length(max_lane_length)
         check_network_name(network)
         _require_sumo()
 
@@ -92,5 +111,24 @@ def register(app: typer.Typer) -> None:
                     bar.update(task, description=stage, completed=done, total=total)
 
             result = simulate(out, network, minutes, seed, hz, report, log_minutes=log_minutes,
-                              warmup_s=warmup, density=density, overwrite=overwrite)
+                              warmup_s=warmup, density=density, overwrite=overwrite, noise=noise_config,
+                              max_lane_length=max_length)
         console.print(result.summary(), highlight=False, soft_wrap=True)
+        _print_noise_and_split(result.meta)
+
+
+def _print_noise_and_split(meta_path: Path) -> None:
+    import json
+
+    meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    split = meta["lanes"].get("split")
+    if split:
+        console.print(f"lane splitting at {split['max_lane_length']:g} m: {split['lanes_in']:,} lanes -> "
+                      f"{split['pieces_out']:,} pieces ({split['lanes_split']:,} split)", highlight=False)
+    noise = meta.get("noise")
+    if noise:
+        console.print(
+            f"perception noise: {noise['tracks_in']:,} tracks -> {noise['tracks_out']:,} "
+            f"({noise['id_switches']:,} id switches, {noise['late_tracks']:,} appear late, {noise['occlusions']:,} "
+            f"occlusions), {noise['rows_in'] - noise['rows_out']:,} of {noise['rows_in']:,} rows missing "
+            f"({noise['dropped_frames']:,} dropped frames)", highlight=False)
