@@ -28,6 +28,15 @@ def test_tiny_demo_runs_every_stage_and_reports_the_held_out_city(tmp_path: Path
     stores = {p.name for p in (out / "stores").iterdir()}
     for stage in ("logs", "windows", "filtered", "normalized"):
         assert f"test-braunschweig-{stage}" in stores and f"train-berlin-{stage}" in stores
+    # simulated with the default perception noise and lanes split to AV2's scale, filtered with the
+    # segment lane test
+    meta = json.loads((out / "sim" / "train-grid" / "meta.json").read_text())
+    assert meta["noise"]["config"]["position_m"] > 0 and meta["noise"]["rows_out"] < meta["noise"]["rows_in"]
+    assert meta["lanes"]["split"]["max_lane_length"] == 30.0 and meta["lanes"]["split"]["lanes_split"] > 0
+    from emp_data.store import open_store
+
+    filtered = open_store(out / "stores" / "test-braunschweig-filtered")
+    assert filtered.attrs["shaping"]["filter"]["lane_test"] == "segments"
     report = json.loads((out / "eval_test.json").read_text())
     assert report["scenarios"] > 0
     model, cv = report["metrics"]["model"]["overall"], report["metrics"]["constant_velocity"]["overall"]

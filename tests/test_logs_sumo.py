@@ -33,7 +33,7 @@ def test_simulated_fleet_imports_end_to_end(sim, tmp_path):
         app,
         [
             "import", "logs", "--tracks", str(sim.tracks), "--mapping", str(sim.mapping),
-            "--map", str(sim.lanes), "--out", str(out),
+            "--map", str(sim.lanes), "--out", str(out), "--max-lane-length", "off",
         ],
     )  # fmt: skip
     assert res.exit_code == 0, res.output

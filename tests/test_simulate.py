@@ -335,7 +335,10 @@ def test_emp_import_logs_reads_the_simulation_as_written(sims, tmp_path, capsys)
     assert agents.height == t.select("log", "object_id").unique().height
     expected = {int(ObjectType.parse(CLASS_VALUES[c])) for c in t.get_column("class").unique()}
     assert set(agents.get_column("object_type").unique().to_list()) == expected
-    assert store.polars("lanes").height == result.lane_count  # one map, stored once for both logs
+    # one map, stored once for both logs, its lanes longer than 30 m cut into pieces (the default)
+    from adapters.sumo_lane_split import split_lane_features
+
+    assert store.polars("lanes").height == len(split_lane_features(lanes(result), 30.0)[0]) > result.lane_count
     links = store.polars("lane_links")
     assert (links.get_column("target") >= 0).all()  # every successor / neighbour id resolved
 

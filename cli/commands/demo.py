@@ -1,7 +1,8 @@
 """`emp demo`: the embedded default, end to end, with the same commands a user types.
 
-Simulated fleets (SUMO) on generated road networks give the training and validation data, a real city
-network SUMO ships gives the held-out test city. Each split goes through `emp simulate`, `emp import
+Simulated fleets (SUMO, with the default perception noise and lanes split to AV2's scale) on generated
+road networks give the training and validation data, a real city network SUMO ships gives the held-out
+test city. Each split goes through `emp simulate`, `emp import
 logs`, `emp window`, `emp filter`, `emp normalize`; EMP-M trains on the CPU for a few minutes and `emp
 eval` compares it with constant velocity on the unseen city. Every step prints the command it runs, so
 the demo doubles as a tutorial. The registry is kept inside the demo folder, not the user's.
@@ -115,8 +116,10 @@ def register(app: typer.Typer) -> None:
             sim = out / "sim" / name
             stores = out / "stores"
             step(f"{name}: simulate {minutes * share:g} min on '{network}'",
+                 # the default perception noise (calibrated on AV2's tracks) and lanes cut into pieces of at
+                 # most 30 m (AV2's lane scale): docs/simulate.md, docs/transforms.md
                  ["simulate", "--out", str(sim), "--network", network, "--minutes", f"{minutes * share:g}",
-                  "--seed", str(net_seed + seed), *force])
+                  "--seed", str(net_seed + seed), "--noise", "default", "--max-lane-length", "30", *force])
             step(f"{name}: import the fleet log",
                  ["import", "logs", "--tracks", str(sim / "tracks.parquet"), "--mapping", str(sim / "mapping.toml"),
                   "--map", str(sim / "lanes.geojson"), "--out", str(stores / f"{name}-logs"), *force])
@@ -125,14 +128,11 @@ def register(app: typer.Typer) -> None:
                   "2", "--future", "3", "--stride", "2", "--focal", "moving", "--min-motion", "5",
                   "--max-focal-per-window", str(FOCAL_PER_WINDOW), *force])
             # 3 s futures cover at most ~50 m: a 60 m region keeps what matters at a third of the lanes.
-            # --lane-test points (the published vertex test): SUMO's lanes are single straight segments
-            # of up to a few hundred metres, which the published lane features (20 points resampled over
-            # the whole lane, centred on its middle) turn into tokens centred far from the agent; the
-            # vertex test keeps the short lanes near junctions instead (docs/demo.md: +5 % vs +31 %
-            # minFDE6 against constant velocity). Splitting long lanes at import is the real fix.
+            # The segment lane test (the default): with lanes split into pieces of at most 30 m, every
+            # kept lane token is centred within the region plus half a piece (docs/demo.md).
             step(f"{name}: filter (60 m around the focal agent, 5 m off-lane as published)",
                  ["filter", str(stores / f"{name}-windows"), "--out", str(stores / f"{name}-filtered"),
-                  "--radius", "60", "--lane-radius", "60", "--lane-test", "points", *force])
+                  "--radius", "60", "--lane-radius", "60", "--lane-test", "segments", *force])
             step(f"{name}: normalize into the focal frame",
                  ["normalize", str(stores / f"{name}-filtered"), "--out", str(stores / f"{name}-normalized"),
                   *force])

@@ -71,9 +71,9 @@ def register(app: typer.Typer) -> None:
         list_networks: bool = typer.Option(False, "--list-networks", help="List the networks and exit."),
     ) -> None:
         from adapters.sumo import check_options, simulate
+        from adapters.sumo_networks import GENERATORS, available_networks, check_network_name
         from adapters.sumo_noise import parse_noise
         from emp_data.transforms.lanes import parse_max_lane_length
-        from adapters.sumo_networks import GENERATORS, available_networks, check_network_name
 
         if list_networks:
             install = _require_sumo()
