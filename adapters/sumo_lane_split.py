@@ -13,7 +13,7 @@ import numpy as np
 
 from emp_data.scene import MapData
 from emp_data.schema import LinkKind
-from emp_data.transforms.lanes import LaneSplitReport, split_map_with_source
+from emp_data.transforms.lanes import LaneSplitReport, links_by_kind, split_map_with_source
 
 _LINKS = {LinkKind.SUCCESSOR: "next", LinkKind.PREDECESSOR: "prev", LinkKind.LEFT_NEIGHBOUR: "left",
           LinkKind.RIGHT_NEIGHBOUR: "right"}
@@ -39,14 +39,15 @@ def split_lane_features(features: list[dict], max_lane_length: float) -> tuple[l
     split, source = split_map_with_source(m, max_lane_length, report)
     if split is m:
         return features, report
+    new_links = links_by_kind(split)
     out = []
     for i in range(split.num_lanes):
         p = dict(props[source[i]])
         p["id"] = str(split.lanes["lane_id"][i])
         p["source_id"] = props[source[i]]["id"]
-        p["next"] = split.links_of(i, LinkKind.SUCCESSOR)
-        p["prev"] = split.links_of(i, LinkKind.PREDECESSOR)
-        sides = {key: split.links_of(i, kind) for kind, key in _LINKS.items() if key in ("left", "right")}
+        p["next"] = new_links[LinkKind.SUCCESSOR][i]
+        p["prev"] = new_links[LinkKind.PREDECESSOR][i]
+        sides = {key: new_links[kind][i] for kind, key in _LINKS.items() if key in ("left", "right")}
         for key, ids in sides.items():
             p[key] = None if not ids else ids[0] if len(ids) == 1 else ids
         p["neighbours"] = sides["left"] + sides["right"]

@@ -22,6 +22,14 @@ os.environ.setdefault("POLARS_MAX_THREADS", "2")
 SAMPLE = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "av2"
 
 
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or platform.machine()
+
+
 def av2_scene():
     from adapters.av2 import convert_av2, find_av2_inputs
 
@@ -29,6 +37,22 @@ def av2_scene():
     if not items:
         raise SystemExit(f"no AV2 sample under {SAMPLE}")
     return convert_av2(items[0])[0]
+
+
+def network_lane_lengths(network: str, seed: int, tmp: Path):
+    """Centre-line lengths of a SUMO network's lanes as `emp simulate` writes them, unsplit."""
+    import numpy as np
+
+    from adapters.sumo import _read_net
+    from adapters.sumo_env import find_sumo, import_sumolib
+    from adapters.sumo_lanes import lane_features
+    from adapters.sumo_networks import resolve_network
+    from emp_data.transforms.lanes import polyline_length
+
+    install = find_sumo()
+    net = _read_net(import_sumolib(install), resolve_network(network, seed, tmp, install).path)
+    features, _ = lane_features(net)
+    return np.array([polyline_length(np.asarray(f["geometry"]["coordinates"], dtype=float)) for f in features])
 
 
 def simulated_scenes(tmp: Path, noise, minutes: float, seed: int) -> list:
@@ -54,6 +78,7 @@ def main() -> None:
     parser.add_argument("--simulate", action="store_true", help="also measure a short SUMO run, clean and noisy")
     parser.add_argument("--minutes", type=float, default=2.0)
     parser.add_argument("--seed", type=int, default=5)
+    parser.add_argument("--networks", default="", help="also SUMO networks' lane lengths, e.g. grid,braunschweig")
     args = parser.parse_args()
 
     import numpy as np
@@ -61,7 +86,7 @@ def main() -> None:
     from adapters.sumo_noise import NoiseConfig, measure_tracks
     from emp_data.transforms.lanes import DEFAULT_MAX_LANE_LENGTH, lane_lengths, piece_counts
 
-    print(f"CPU: {platform.processor() or platform.machine()}")
+    print(f"CPU: {cpu_model()}")
     scene = av2_scene()
     lengths = lane_lengths(scene.map)
     q = np.quantile(lengths, [0.1, 0.5, 0.9])
@@ -70,6 +95,14 @@ def main() -> None:
     k = piece_counts(lengths, DEFAULT_MAX_LANE_LENGTH)
     print(f"  split at the default {DEFAULT_MAX_LANE_LENGTH:g} m: {int((k > 1).sum())} of {len(lengths)} "
           f"segments would be cut ({int(k.sum())} pieces)")
+    for network in [n for n in args.networks.split(",") if n]:
+        with tempfile.TemporaryDirectory(prefix="emp-calibrate-") as tmp:
+            ln = network_lane_lengths(network, args.seed, Path(tmp))
+        q = np.quantile(ln, [0.5, 0.9])
+        k = piece_counts(ln, DEFAULT_MAX_LANE_LENGTH)
+        print(f"SUMO '{network}' (seed {args.seed}): {len(ln)} lanes, median {q[0]:.1f}, p90 {q[1]:.1f}, "
+              f"max {ln.max():.1f} m; at {DEFAULT_MAX_LANE_LENGTH:g} m {int((k > 1).sum())} lanes split into "
+              f"{int(k[k > 1].sum())} pieces, {int(k.sum())} lanes after")
     header = (f"{'tracks':<22} {'parked':>6} {'jitter_m':>9} {'step_m':>9} {'hstep_deg':>9} {'moving':>6} "
               f"{'dv_mps':>9} {'dv_pos':>9} {'median_s':>8} {'gaps/min':>7}")
     print(header)

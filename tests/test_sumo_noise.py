@@ -130,6 +130,17 @@ def test_noisy_simulation_is_seeded_and_imports_with_its_problems_counted(tmp_pa
     b = simulate(tmp_path / "b", "grid", 0.4, 6, **kw)
     for name in ("tracks.parquet", "lanes.geojson", "meta.json"):
         assert (a.out_dir / name).read_bytes() == (b.out_dir / name).read_bytes(), name
+    # the split lanes.geojson is a consistent lane graph: every link names a feature, prev inverts next
+    import json
+
+    features = json.loads(a.lanes.read_text())["features"]
+    props = {f["properties"]["id"]: f["properties"] for f in features}
+    assert len(props) == len(features) == a.lane_count
+    assert any("#" in lane for lane in props) and all(len(f["geometry"]["coordinates"]) >= 2 for f in features)
+    for lane, p in props.items():
+        assert set(p["next"]) <= set(props) and set(p["prev"]) <= set(props) and set(p["neighbours"]) <= set(props)
+        assert all(lane in props[n]["prev"] for n in p["next"])
+        assert all(lane in props[q]["next"] for q in p["prev"])
     tracks = pl.read_parquet(a.tracks)
     fragments = tracks.filter(pl.col("object_id").str.contains("~")).get_column("object_id").n_unique()
     assert fragments > 0

@@ -34,7 +34,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from emp_data.errors import ConfigError, InputError
-from emp_data.scene import MapData, Scene
+from emp_data.scene import MapData, Scene, gather_ranges
 from emp_data.schema import LinkKind
 
 # The default piece length: AV2's own lane segments on the real sample have a median of 19.3 m, a 90th
@@ -93,19 +93,18 @@ def polyline_length(points: np.ndarray) -> float:
 
 
 def lane_lengths(m: MapData) -> np.ndarray:
-    """Centre-line length of every lane (m)."""
-    return np.array([polyline_length(m.polyline(i)) for i in range(m.num_lanes)])
+    """Centre-line length of every lane (m), vectorised over the point table."""
+    counts = m.lanes["centerline_count"].astype(np.int64)
+    rows = gather_ranges(m.lanes["centerline_start"], counts)
+    owner = np.repeat(np.arange(m.num_lanes), counts)
+    x, y = m.lane_points["x"][rows], m.lane_points["y"][rows]
+    same = owner[1:] == owner[:-1]
+    seg = np.hypot(np.diff(x), np.diff(y))[same]
+    return np.bincount(owner[1:][same], weights=seg, minlength=m.num_lanes).astype(np.float64)
 
 
 def piece_counts(lengths: np.ndarray, max_lane_length: float) -> np.ndarray:
     return np.maximum(1, np.ceil(np.asarray(lengths) / max_lane_length - _SLACK)).astype(np.int64)
-
-
-def _points3(m: MapData, lane: int, which: str) -> np.ndarray:
-    start, count = int(m.lanes[f"{which}_start"][lane]), int(m.lanes[f"{which}_count"][lane])
-    sl = slice(start, start + count)
-    p = m.lane_points
-    return np.stack([p["x"][sl], p["y"][sl], p["z"][sl].astype(np.float64)], axis=1)
 
 
 def _arc(points: np.ndarray) -> np.ndarray:
@@ -158,8 +157,7 @@ def split_map_with_source(
     check_max_lane_length(max_lane_length, "max_lane_length")
     report = report if report is not None else LaneSplitReport()
     n = m.num_lanes
-    centers = [_points3(m, i, "centerline") for i in range(n)]
-    lengths = np.array([polyline_length(c) for c in centers])
+    lengths = lane_lengths(m)
     k = piece_counts(lengths, max_lane_length)
     report.maps += 1
     report.lanes_in += n
@@ -180,21 +178,37 @@ def split_map_with_source(
         dup = next(p for p in flat_ids if p in seen or seen.add(p))
         raise InputError(f"lane splitting: piece id {dup!r} is already a lane id of the map; rename that lane")
     index_of = {lid: i for i, lid in enumerate(ids)}
+    pts = np.stack([m.lane_points["x"], m.lane_points["y"], m.lane_points["z"].astype(np.float64)], axis=1)
 
-    new_centers, lefts, rights, types, inter = [], [], [], [], []
+    def part(i: int, which: str) -> np.ndarray:
+        start = int(m.lanes[f"{which}_start"][i])
+        return pts[start : start + int(m.lanes[f"{which}_count"][i])]
+
+    old_links = links_by_kind(m)
+    new_centers, lefts, rights = [], [], []
     links: dict[LinkKind, list[list[str]]] = {kind: [] for kind in LinkKind}
-    fractions = [np.linspace(0.0, 1.0, int(k[i]) + 1) for i in range(n)]
+    whole = np.array([0.0, 1.0])
+    fractions = [whole if k[i] == 1 else np.linspace(0.0, 1.0, int(k[i]) + 1) for i in range(n)]
+    centers = _LazyCenters(part)
     for i in range(n):
+        succ = [_end_piece(t, index_of, piece_ids, first=True) for t in old_links[LinkKind.SUCCESSOR][i]]
+        pred = [_end_piece(t, index_of, piece_ids, first=False) for t in old_links[LinkKind.PREDECESSOR][i]]
+        if k[i] == 1:  # kept whole: its own points, its links renamed to the pieces they now reach
+            new_centers.append(part(i, "centerline"))
+            lefts.append(part(i, "left"))
+            rights.append(part(i, "right"))
+            links[LinkKind.SUCCESSOR].append(succ)
+            links[LinkKind.PREDECESSOR].append(pred)
+            for side in SIDES:
+                links[side].append(_side_pieces(i, old_links[side][i], centers, lengths, fractions, index_of,
+                                                piece_ids)[0])
+            continue
         frac = fractions[i]
         new_centers += cut_polyline(centers[i], frac)
-        lefts += cut_polyline(_points3(m, i, "left"), frac)
-        rights += cut_polyline(_points3(m, i, "right"), frac)
-        types += [int(m.lanes["lane_type"][i])] * int(k[i])
-        inter += [bool(m.lanes["is_intersection"][i])] * int(k[i])
-        succ = [_end_piece(t, index_of, piece_ids, first=True) for t in m.links_of(i, LinkKind.SUCCESSOR)]
-        pred = [_end_piece(t, index_of, piece_ids, first=False) for t in m.links_of(i, LinkKind.PREDECESSOR)]
+        lefts += cut_polyline(part(i, "left"), frac)
+        rights += cut_polyline(part(i, "right"), frac)
         own = piece_ids[i]
-        side_targets = {side: _side_pieces(i, side, m, centers, lengths, fractions, index_of, piece_ids)
+        side_targets = {side: _side_pieces(i, old_links[side][i], centers, lengths, fractions, index_of, piece_ids)
                         for side in SIDES}
         for j in range(int(k[i])):
             links[LinkKind.SUCCESSOR].append([own[j + 1]] if j + 1 < k[i] else succ)
@@ -202,10 +216,37 @@ def split_map_with_source(
             for side in SIDES:
                 links[side].append(side_targets[side][j])
     return MapData.from_lanes(
-        flat_ids, new_centers, types, inter, lefts, rights, links,
+        flat_ids, new_centers, m.lanes["lane_type"][source], m.lanes["is_intersection"][source], lefts, rights,
+        links,
         polygons=[(str(m.polygons["polygon_id"][q]), int(m.polygons["kind"][q]), _polygon(m, q))
                   for q in range(len(m.polygons["polygon_id"]))],
     ), source
+
+
+class _LazyCenters:
+    """Centre lines by lane index, read from the point table on first use."""
+
+    def __init__(self, part) -> None:
+        self.part = part
+        self.cache: dict[int, np.ndarray] = {}
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        if i not in self.cache:
+            self.cache[i] = self.part(i, "centerline")
+        return self.cache[i]
+
+
+def links_by_kind(m: MapData) -> dict[LinkKind, list[list[str]]]:
+    """Every lane's link target ids by kind, in one pass over the link table."""
+    out: dict[LinkKind, list[list[str]]] = {kind: [[] for _ in range(m.num_lanes)] for kind in LinkKind}
+    owner = np.repeat(np.arange(m.num_lanes), m.lanes["link_count"].astype(np.int64))
+    rows = gather_ranges(m.lanes["link_start"], m.lanes["link_count"])
+    kinds = m.lane_links["kind"][rows].tolist()
+    targets = m.lane_links["target_id"][rows].tolist()
+    by_code = {int(kind): kind for kind in LinkKind}
+    for i, kind, target in zip(owner.tolist(), kinds, targets, strict=True):
+        out[by_code[kind]][i].append(str(target))
+    return out
 
 
 def _polygon(m: MapData, q: int) -> np.ndarray:
@@ -223,22 +264,23 @@ def _end_piece(target: str, index_of: dict[str, int], piece_ids: list[list[str]]
 
 
 def _side_pieces(
-    i: int, side: LinkKind, m: MapData, centers: list[np.ndarray], lengths: np.ndarray,
-    fractions: list[np.ndarray], index_of: dict[str, int], piece_ids: list[list[str]],
+    i: int, targets: list[str], centers: _LazyCenters, lengths: np.ndarray, fractions: list[np.ndarray],
+    index_of: dict[str, int], piece_ids: list[list[str]],
 ) -> list[list[str]]:
-    """For each piece of lane i, the pieces of its `side` neighbour lanes that overlap it."""
+    """For each piece of lane i, the pieces of the neighbour lanes `targets` (one side) that overlap it."""
     pieces = len(fractions[i]) - 1
     out: list[list[str]] = [[] for _ in range(pieces)]
-    for target in m.links_of(i, side):
+    for target in targets:
         t = index_of.get(target)
         if t is None or len(piece_ids[t]) == 1:
             for row in out:
                 row.append(target if t is None else piece_ids[t][0])
             continue
-        s = _arc(centers[i])
+        line = centers[i]
+        s = _arc(line)
         cuts = fractions[i] * s[-1]
-        ends = np.stack([np.interp(cuts, s, centers[i][:, d]) for d in range(2)], axis=1)
-        mids = np.stack([np.interp((cuts[:-1] + cuts[1:]) / 2, s, centers[i][:, d]) for d in range(2)], axis=1)
+        ends = np.stack([np.interp(cuts, s, line[:, d]) for d in range(2)], axis=1)
+        mids = np.stack([np.interp((cuts[:-1] + cuts[1:]) / 2, s, line[:, d]) for d in range(2)], axis=1)
         u_ends, u_mid = _project(ends, centers[t]), _project(mids, centers[t])
         bounds = fractions[t] * lengths[t]
         for j in range(pieces):
