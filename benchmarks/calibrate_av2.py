@@ -113,7 +113,8 @@ def main() -> None:
                                                                              args.seed))))
             print(row("emp simulate, noise", measure_tracks(simulated_scenes(Path(tmp), NoiseConfig(),
                                                                              args.minutes, args.seed))))
-    print("parked: vehicles within 2 m of their median position, >= 20 states, mean speed < 0.5 m/s; "
+    print("parked: 110-step windows (AV2's scenario length) of a vehicle with >= 20 states, all within 2 m of "
+          "their median position, mean speed < 0.5 m/s; "
           "jitter_m: median RMS distance from that median; step_m / hstep_deg: median RMS step-to-step "
           "displacement / heading change; dv_mps: RMS step-to-step change of the reported speed of moving "
           "vehicles (> 2 m/s), dv_pos: the same of the speed from positions; median_s: median track "
