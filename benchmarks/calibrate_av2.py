@@ -46,11 +46,15 @@ def network_lane_lengths(network: str, seed: int, tmp: Path):
     from adapters.sumo import _read_net
     from adapters.sumo_env import find_sumo, import_sumolib
     from adapters.sumo_lanes import lane_features
-    from adapters.sumo_networks import resolve_network
+    from adapters.sumo_networks import add_walking_areas, needs_walking_areas, resolve_network
     from emp_data.transforms.lanes import polyline_length
 
     install = find_sumo()
-    net = _read_net(import_sumolib(install), resolve_network(network, seed, tmp, install).path)
+    sumolib = import_sumolib(install)
+    info = resolve_network(network, seed, tmp, install)
+    net = _read_net(sumolib, info.path)
+    if needs_walking_areas(net):  # as emp simulate does: its lanes.geojson comes from the rebuilt network
+        net = _read_net(sumolib, add_walking_areas(info, tmp, install).path)
     features, _ = lane_features(net)
     return np.array([polyline_length(np.asarray(f["geometry"]["coordinates"], dtype=float)) for f in features])
 
