@@ -71,8 +71,8 @@ def test_measured_statistics_are_in_the_configured_range():
     clean = measure_tracks([_scene(t)])
     assert clean.parked_jitter_m == 0 and clean.speed_step_mps == 0
     stats = measure_tracks([_scene(noisy)])
-    # parked: the smooth noise's RMS about the median within 11 s windows (0.68 sigma per axis of two
-    # axes, from the process' spectrum; tests/test_sumo_noise.py checks the process itself below)
+    # parked: within AV2's ranges around its measured values (the defaults were fitted to them on a SUMO
+    # run: docs/simulate.md); a change of the model or of the measurement that moves them fails here
     assert stats.parked_vehicles > 100
     assert 0.10 < stats.parked_jitter_m < 0.20  # AV2: 0.153
     assert 0.012 < stats.parked_step_m < 0.035  # AV2: 0.023
@@ -83,17 +83,15 @@ def test_measured_statistics_are_in_the_configured_range():
     drop_expected = cfg.drop_share * t.height
     assert abs(summary.dropped_frames - drop_expected) < 5 * np.sqrt(drop_expected)
     assert abs(summary.late_tracks - cfg.late_share * 300) < 5 * np.sqrt(300 * 0.3 * 0.7)
-    minutes = 300 * 1.0
-    assert 0 < summary.id_switches < 3 * cfg.id_switches_per_min * minutes
-    assert summary.tracks_out == summary.tracks_in + summary.id_switches - _lost_fragments(noisy, summary)
+    switches_expected = cfg.id_switches_per_min * 300 * 1.0  # 300 tracks of one minute
+    assert abs(summary.id_switches - switches_expected) < 5 * np.sqrt(switches_expected)
+    # each switch continues the track under a new id (unless an occlusion swallowed the whole fragment)
+    renamed = noisy.filter(pl.col("object_id").str.contains("~")).get_column("object_id").n_unique()
+    assert 0.9 * summary.id_switches <= renamed <= summary.id_switches
+    assert summary.tracks_out == noisy.select("log", "object_id").unique().height == 300 + renamed
     assert summary.rows_out == noisy.height < t.height
     assert noisy.get_column("speed").min() >= 0
     assert ((noisy.get_column("angle") >= 0) & (noisy.get_column("angle") < 360)).all()
-
-
-def _lost_fragments(noisy: pl.DataFrame, summary) -> int:
-    """Fragments whose every frame was removed (a switch inside an occlusion): few, but possible."""
-    return summary.tracks_in + summary.id_switches - noisy.select("log", "object_id").unique().height
 
 
 def test_smooth_noise_is_unit_variance_and_stationary_from_the_first_step():
