@@ -149,6 +149,9 @@ def test_noisy_simulation_is_seeded_and_imports_with_its_problems_counted(tmp_pa
     agents = store.polars("agents")
     assert agents.height == tracks.select("log", "object_id").unique().height
     assert report.skipped == 0
+    # the occlusions longer than max_gap (0.5 s) are counted as invalid steps, not dropped rows
+    assert report.counters["steps invalid inside a track (gaps, jumps)"] > 0
+    assert not any(k.startswith("rows dropped") for k in report.counters)
     # the pieces from emp simulate are not split again
     assert report.counters["lanes longer than 30 m, split into pieces"] == 0
     assert len(store.column("lanes", "lane_id")) == a.lane_count
