@@ -1,9 +1,12 @@
-"""The dataset registry: names for stores (or groups of shard stores that read as one).
+"""The dataset registry: a table of names for stores (or groups of shard stores that read as one).
 
 Kept as a small JSON file, `$EMP_HOME/registry.json` (default: `$XDG_CONFIG_HOME/emp` or `~/.config/emp`).
 Names are restricted to a safe alphabet, so a name can never be used to escape a folder. Removing a
 name forgets it and never deletes data. A corrupted registry file gives a clear error naming the file,
 and only commands that need a registered name are affected: paths always work without it.
+
+This module knows names and paths only. Opening the stores behind a name, checking that shards agree
+and registering with those checks is `emp_data.datasets`.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from typing import Any
 
 from emp_data.errors import ConfigError, StoreError
 
-NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")  # used with fullmatch: no trailing newline
 
 
 def emp_home() -> Path:
@@ -31,8 +34,24 @@ def registry_file() -> Path:
     return emp_home() / "registry.json"
 
 
+def _home_for_writing() -> Path:
+    home = emp_home()
+    if home.exists() and not home.is_dir():
+        raise ConfigError(f"{home}: EMP_HOME (where the dataset registry lives) is a file, not a folder; "
+                          "point EMP_HOME at a folder")
+    try:
+        home.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConfigError(f"{home}: cannot create the folder of the dataset registry: {err.strerror or err}") from err
+    return home
+
+
+def is_valid_name(name: str) -> bool:
+    return isinstance(name, str) and NAME_PATTERN.fullmatch(name) is not None and ".." not in name
+
+
 def check_name(name: str) -> str:
-    if not NAME_PATTERN.match(name) or ".." in name:
+    if not is_valid_name(name):
         raise ConfigError(
             f"invalid dataset name {name!r}: use letters, digits, '.', '_' and '-' (no '/' or '..'), "
             "starting with a letter or digit, at most 128 characters"
@@ -42,6 +61,8 @@ def check_name(name: str) -> str:
 
 def load_registry() -> dict[str, Any]:
     path = registry_file()
+    if path.parent.exists() and not path.parent.is_dir():
+        raise ConfigError(f"{path.parent}: EMP_HOME (where the dataset registry lives) is a file, not a folder")
     if not path.exists():
         return {"datasets": {}}
     try:
@@ -51,23 +72,34 @@ def load_registry() -> dict[str, Any]:
     if not isinstance(data, dict) or not isinstance(data.get("datasets"), dict):
         raise ConfigError(f"{path}: the dataset registry is corrupted (no 'datasets' table); fix or delete it")
     for name, entry in data["datasets"].items():
-        if not isinstance(entry, dict) or not isinstance(entry.get("paths"), list):
-            raise ConfigError(f"{path}: the dataset registry entry {name!r} is corrupted (no 'paths' list)")
+        paths = entry.get("paths") if isinstance(entry, dict) else None
+        if not isinstance(paths, list) or not paths or not all(isinstance(p, str) and p for p in paths):
+            raise ConfigError(f"{path}: the dataset registry entry {name!r} is corrupted ('paths' must be a "
+                              f"non-empty list of store paths, found {paths!r}); fix the entry or "
+                              f"`emp datasets remove {name}`")
     return data
 
 
 def _save(data: dict[str, Any]) -> None:
-    path = registry_file()
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Write the registry to a temporary file, fsync it, then rename it over the old one (and fsync the
+    folder): a crash leaves the old registry or the new one, never an empty file."""
+    path = _home_for_writing() / "registry.json"
     tmp = path.with_name(f".registry.json.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True), encoding="utf-8")
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write(json.dumps(data, indent=2, sort_keys=True))
+        f.flush()
+        os.fsync(f.fileno())
     os.replace(tmp, path)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 class _RegistryLock:
     def __enter__(self):
-        lock = registry_file().with_name(".registry.lock")
-        lock.parent.mkdir(parents=True, exist_ok=True)
+        lock = _home_for_writing() / ".registry.lock"
         self.f = open(lock, "a+")  # noqa: SIM115
         fcntl.flock(self.f.fileno(), fcntl.LOCK_EX)
         return self
@@ -77,18 +109,15 @@ class _RegistryLock:
         self.f.close()
 
 
-def _normalise_path(p: str) -> str:
+def normalise_path(p: str) -> str:
     return p if "://" in p else str(Path(p).expanduser().absolute())
 
 
-def register_dataset(name: str, paths: list[str], *, replace: bool = False) -> dict[str, Any]:
-    """Register `name` for one store or several shard stores; checks they open and agree on settings."""
-    from emp_data.store import ScenarioStore
-
-    check_name(name)
+def distinct_paths(paths: list[str]) -> list[str]:
+    """The normalised paths, refusing one store named twice (directly or through a link)."""
     if not paths:
         raise ConfigError("give at least one store path")
-    norm = [_normalise_path(p) for p in paths]
+    norm = [normalise_path(p) for p in paths]
     seen: dict[str, str] = {}
     for given, path in zip(paths, norm, strict=True):
         key = path if "://" in path else os.path.realpath(path)  # the same folder named twice, or by a link
@@ -96,8 +125,17 @@ def register_dataset(name: str, paths: list[str], *, replace: bool = False) -> d
             raise ConfigError(f"{given}: the same store as {seen[key]}; a dataset names each store once "
                               "(twice would read every scene of it twice)")
         seen[key] = str(given)
-    stores = [ScenarioStore(p) for p in norm]
-    check_compatible(stores)
+    return norm
+
+
+def register_dataset(name: str, paths: list[str], *, replace: bool = False) -> dict[str, Any]:
+    """Enter `name` -> `paths` in the table. The paths are not opened here: `emp_data.datasets.
+    register_dataset` opens them and checks that they agree first (what `emp datasets add` uses)."""
+    check_name(name)
+    norm = distinct_paths(paths)
+    for p in norm:
+        if "://" not in p and not Path(p).is_dir():
+            raise StoreError(f"{p}: no such store")
     with _RegistryLock():
         data = load_registry()
         if name in data["datasets"] and not replace:
@@ -109,34 +147,6 @@ def register_dataset(name: str, paths: list[str], *, replace: bool = False) -> d
         data["datasets"][name] = entry
         _save(data)
     return entry
-
-
-SETTINGS_KEYS = ("schema_version", "frame", "hz", "history_steps", "future_steps")
-
-
-def check_compatible(stores: list) -> None:
-    first = stores[0]
-    for other in stores[1:]:
-        for key in SETTINGS_KEYS:
-            if first.attrs.get(key) != other.attrs.get(key):
-                raise StoreError(
-                    f"{other.path}: {key} is {other.attrs.get(key)!r} but {first.path} has "
-                    f"{first.attrs.get(key)!r}; shards of one dataset must share their settings"
-                )
-        # the shaping steps (window, filter, normalize and their settings) too: a filtered shard next to
-        # an unfiltered one would make one dataset of two kinds of scene
-        mine, theirs = first.attrs.get("shaping", {}), other.attrs.get("shaping", {})
-        if mine != theirs:
-            raise StoreError(
-                f"{other.path}: shaped by {_shaping_text(theirs)} but {first.path} by {_shaping_text(mine)}; "
-                "shards of one dataset must have been shaped alike"
-            )
-
-
-def _shaping_text(shaping: dict) -> str:
-    if not shaping:
-        return "nothing (as imported)"
-    return ", then ".join(f"emp {command} {json.dumps(config, sort_keys=True)}" for command, config in shaping.items())
 
 
 def remove_dataset(name: str) -> dict[str, Any]:
@@ -164,13 +174,26 @@ def looks_like_path(s: str) -> bool:
     return "://" in s or os.sep in s or s.startswith(".") or Path(s).exists()
 
 
+def registered_paths(name: str) -> list[str] | None:
+    """The paths registered for `name`, or None (also when the registry cannot be read: a path never
+    needs it)."""
+    if not is_valid_name(name):
+        return None
+    try:
+        entry = load_registry()["datasets"].get(name)
+    except ConfigError:
+        return None
+    return None if entry is None else list(entry["paths"])
+
+
 def resolve_paths(name_or_path: str) -> list[str]:
-    """Store paths for a registered name, a local path or an fsspec URL."""
+    """Store paths for a registered name, a local path or an fsspec URL. A local folder wins over a
+    registered name it shadows; `emp_data.datasets.open_store` says so."""
     if looks_like_path(name_or_path):
         if "://" not in name_or_path and not Path(name_or_path).exists():
             raise StoreError(f"{name_or_path}: no such store")
-        return [_normalise_path(name_or_path)]
-    if not NAME_PATTERN.match(name_or_path):
+        return [normalise_path(name_or_path)]
+    if not is_valid_name(name_or_path):
         raise ConfigError(f"{name_or_path!r} is neither an existing store path nor a valid dataset name")
     data = load_registry()
     if name_or_path not in data["datasets"]:

@@ -33,23 +33,11 @@ from typing import Any
 import duckdb
 import numpy as np
 import pyarrow as pa
-from numcodecs import blosc
 
+from emp_data.columnar import REFERENCES
 from emp_data.errors import InputError, StoreError
 from emp_data.schema import CHUNK_ELEMENTS, CHUNKS_PER_SHARD, TABLES
-
-REFERENCES = {
-    ("scenes", "agent_start"): "agents",
-    ("scenes", "step_start"): "timestamps",
-    ("scenes", "lane_start"): "lanes",
-    ("scenes", "polygon_start"): "polygons",
-    ("agents", "state_start"): "states",
-    ("lanes", "centerline_start"): "lane_points",
-    ("lanes", "left_start"): "lane_points",
-    ("lanes", "right_start"): "lane_points",
-    ("lanes", "link_start"): "lane_links",
-    ("polygons", "point_start"): "polygon_points",
-}
+from emp_data.storage.codec import ArrayMeta, check_schema_dtype, decode_shard, parse_meta
 
 DERIVED: dict[str, dict[str, pa.DataType]] = {
     "scenes": {"scene_index": pa.int64()},
@@ -81,77 +69,44 @@ def shards_of(store: Any) -> list[Any]:
 
 
 class ShardScan:
-    """Sequential reads of one local zarr v3 array in the sharded layout StoreWriter writes (inner
-    codecs: bytes, optionally blosc; index at the end): one read per shard file and no chunk cache,
-    about twice as fast as chunk-by-chunk reads for scans. `open` gives None for any other layout
-    (a remote store, another writer) and callers fall back to `store.column`."""
+    """Sequential reads of one local array of a store: one read per shard file and no chunk cache, about
+    twice as fast as chunk-by-chunk reads for scans. The bytes are decoded (and their checksums checked)
+    by `emp_data.storage.codec`, as the store reader does. `open` gives None where the store is remote
+    or the array's layout is not one the codec reads, and callers fall back to `store.column`."""
 
-    _MISSING = np.iinfo(np.uint64).max
-
-    def __init__(self, path: str, meta: dict) -> None:
-        self.path = path
-        self.length = int(meta["shape"][0])
-        self.dtype = np.dtype(meta["data_type"]).newbyteorder("<")
-        conf = meta["codecs"][0]["configuration"]
-        self.shard = int(meta["chunk_grid"]["configuration"]["chunk_shape"][0])
-        self.chunk = int(conf["chunk_shape"][0])
-        self.per_shard = self.shard // self.chunk
-        self.compressed = len(conf["codecs"]) == 2
-        self.fill = meta.get("fill_value", 0) or 0
-        sep = meta.get("chunk_key_encoding", {}).get("configuration", {}).get("separator", "/")
-        self._prefix = os.path.join(path, "c") + ("/" if sep == "/" else ".")
+    def __init__(self, store_path: str, rel: str, meta: ArrayMeta) -> None:
+        self.store_path, self.rel, self.meta = store_path, rel, meta
+        self.path = os.path.join(store_path, rel)
+        self.length, self.dtype, self.chunk, self.shard = meta.length, meta.dtype, meta.chunk, meta.shard
+        self.per_shard = meta.per_shard
+        self._prefix = os.path.join(self.path, meta.key_prefix)
 
     @classmethod
     def open(cls, store: Any, table: str, column: str) -> ShardScan | None:
         root = str(getattr(store, "path", ""))
         if "://" in root or not root:
             return None
-        path = os.path.join(root, table, column)
+        rel = f"{table}/{column}"
+        where = f"{root}: array {rel} ({os.path.join(root, rel, 'zarr.json')})"
         try:
-            with open(os.path.join(path, "zarr.json"), encoding="utf-8") as f:
-                meta = json.load(f)
-            codecs = meta["codecs"]
-            conf = codecs[0]["configuration"]
-            inner = [c["name"] for c in conf["codecs"]]
-            ok = (
-                len(codecs) == 1 and codecs[0]["name"] == "sharding_indexed"
-                and conf.get("index_location", "end") == "end"
-                and inner in (["bytes"], ["bytes", "blosc"])
-                and conf["codecs"][0].get("configuration", {}).get("endian", "little") == "little"
-                and [c["name"] for c in conf.get("index_codecs", [])] == ["bytes", "crc32c"]
-                and len(meta["shape"]) == 1
-            )
-        except (OSError, ValueError, KeyError, TypeError, IndexError):
-            return None
-        return cls(path, meta) if ok else None
+            with open(os.path.join(root, rel, "zarr.json"), encoding="utf-8") as f:
+                meta = parse_meta(json.load(f), where)
+        except (OSError, ValueError, StoreError):
+            return None  # the store reader gives the message (it checked the same metadata at open)
+        check_schema_dtype(meta, rel, where)
+        return cls(root, rel, meta)
+
+    def _where(self, s: int) -> str:
+        return f"{self.store_path}: array {self.rel} ({self._prefix}{s})"
 
     def _shard_chunks(self, s: int, wanted: np.ndarray | None = None) -> dict[int, np.ndarray]:
         """Decoded chunks (index within the shard -> values) of shard `s`, all or only `wanted`."""
         try:
             with open(self._prefix + str(s), "rb") as f:
                 buf = f.read()
-        except FileNotFoundError:
-            buf = b""
-        n_index = self.per_shard * 16 + 4
-        if len(buf) < n_index:
-            if buf:
-                raise StoreError(f"{self._prefix}{s}: shard file is truncated")
-            index = [(self._MISSING, 0)] * self.per_shard
-        else:
-            index = np.frombuffer(buf, "<u8", count=2 * self.per_shard, offset=len(buf) - n_index)
-            index = index.reshape(self.per_shard, 2).tolist()
-        view = memoryview(buf)
-        out = {}
-        for k in range(self.per_shard) if wanted is None else wanted.tolist():
-            off, nbytes = index[k]
-            if off == self._MISSING:
-                out[k] = np.full(self.chunk, self.fill, dtype=self.dtype)
-                continue
-            if off + nbytes > len(buf):
-                raise StoreError(f"{self._prefix}{s}: chunk {k} lies outside the shard file")
-            raw = blosc.decompress(view[off : off + nbytes]) if self.compressed else view[off : off + nbytes]
-            out[k] = np.frombuffer(raw, dtype=self.dtype)
-        return out
+        except FileNotFoundError as err:  # our writer writes every shard: a missing one is damage
+            raise StoreError(f"{self._where(s)}: the shard file is missing") from err
+        return decode_shard(buf, self.meta, self._where(s), None if wanted is None else wanted.tolist())
 
     def read(self, start: int = 0, stop: int | None = None) -> np.ndarray:
         stop = self.length if stop is None else stop

@@ -74,7 +74,8 @@ def validate_store(path: str) -> ValidationReport:
 
     try:
         # one pass over every table: a chunk is not asked for twice, so a big cache would only hold memory
-        store = ScenarioStore(path, cache_bytes=16 << 20)
+        # (the scene-level opening checks are left to the invariants below, so each gets its own name)
+        store = ScenarioStore(path, cache_bytes=16 << 20, check_scenes=False)
     except EmpError as err:
         return ValidationReport(str(path), 0, [Violation("store opens", 1, str(err))], 1)
     c = _Collector()
@@ -188,6 +189,10 @@ def _check_tables(store, c: _Collector) -> None:
     focal = s["focal_agent"].astype(np.int64)
     c.check("current_step within the scene", (cur < -1) | (cur >= np.maximum(num_steps, 0)), scene)
     c.check("focal_agent within the scene's agents", (focal < -1) | (focal >= agent_count), scene)
+    for table, count_col in (("agents", "agent_count"), ("timestamps", "num_steps")):
+        total = int(s[count_col].astype(np.int64).sum())
+        c.check(f"scenes' {count_col} add up to the {table} table", total != rows[table],
+                lambda _i, t=total, table=table: f"the scenes hold {t:,} {table} rows, the table {rows[table]:,}")
     c.check("hz positive and finite", ~np.isfinite(s["hz"]) | (s["hz"] <= 0), scene)
     for col in ("origin_x", "origin_y", "origin_heading"):
         c.check(f"{col} finite", ~np.isfinite(s[col]), scene)

@@ -84,22 +84,6 @@ def _shard_of(store: Any, indices: np.ndarray) -> tuple[list[Any], np.ndarray, n
     return list(shards), k, indices - offsets[k]
 
 
-def _range_reader(store: Any, batched: bool = True):
-    """read(table, column, starts, counts) -> the concatenated rows of many ranges.
-
-    Uses the store's public batched `read_ranges` when it has one (each chunk decoded once per batch),
-    else one public `store.column` call per range."""
-    read_ranges = getattr(store, "read_ranges", None)
-    if batched and read_ranges is not None:
-        return read_ranges
-
-    def read_each(table: str, column: str, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
-        parts = [store.column(table, column, int(a), int(a + n)) for a, n in zip(starts, counts, strict=True)]
-        return np.concatenate(parts) if parts else store.column(table, column, 0, 0)
-
-    return read_each
-
-
 def _offsets(counts: np.ndarray) -> np.ndarray:
     out = np.zeros(len(counts) + 1, dtype=np.int64)
     np.cumsum(counts, out=out[1:])
@@ -168,52 +152,13 @@ def _as_scenes(cols: SceneColumns) -> list[Scene]:
     return out
 
 
-def _table_reader(store: Any, batched: bool):
-    """read(table, columns, starts, counts) -> {column: concatenated rows}: the store's `read_columns`
-    (one chunk plan for all columns of a table) where it has one, else column by column."""
-    read_columns = getattr(store, "read_columns", None)
-    if batched and read_columns is not None:
-        return read_columns
-    read = _range_reader(store, batched)
-
-    def each_column(table: str, columns: Sequence[str], starts: np.ndarray, counts: np.ndarray) -> dict:
-        return {c: read(table, c, starts, counts) for c in columns}
-
-    return each_column
-
-
 def _read_batch(st: Any, idx: np.ndarray, batched: bool) -> SceneColumns:
-    read = _table_reader(st, batched)
+    # the store's batched range reader: each scene's agents, their states, its lanes and their points,
+    # with the start columns pointing into the batch's concatenated rows
+    rows = st.scene_rows(idx, FEATURE_COLUMNS, batched=batched)
     sc = st.scene_table
-    a0, na = sc["agent_start"][idx].astype(np.int64), sc["agent_count"][idx].astype(np.int64)
-    agents = read("agents", FEATURE_COLUMNS["agents"], a0, na)
-    a_off = _offsets(na)
-    ss, cnt = agents["state_start"].astype(np.int64), agents["step_count"].astype(np.int64)
-    has = na > 0
-    s0 = np.zeros(len(idx), dtype=np.int64)
-    s1 = np.zeros(len(idx), dtype=np.int64)
-    s0[has] = ss[a_off[:-1][has]]
-    s1[has] = ss[a_off[1:][has] - 1] + cnt[a_off[1:][has] - 1]
-    states = read("states", FEATURE_COLUMNS["states"], s0, s1 - s0)
-    # rows of the concatenated read: each scene's block moves from s0 to its offset in the batch
-    agents["state_start"] = ss + np.repeat(_offsets(s1 - s0)[:-1] - s0, na)
-    l0, nl = sc["lane_start"][idx].astype(np.int64), sc["lane_count"][idx].astype(np.int64)
-    lanes = read("lanes", FEATURE_COLUMNS["lanes"], l0, nl)
-    # each scene's lane points: the block from its lanes' smallest start to their largest end
-    lo = np.full(len(idx), np.iinfo(np.int64).max)
-    hi = np.zeros(len(idx), dtype=np.int64)
-    scene_of_lane = np.repeat(np.arange(len(idx)), nl)
-    for part in ("centerline", "left", "right"):
-        a = lanes[f"{part}_start"].astype(np.int64)
-        b = a + lanes[f"{part}_count"].astype(np.int64)
-        used = b > a
-        np.minimum.at(lo, scene_of_lane[used], a[used])
-        np.maximum.at(hi, scene_of_lane[used], b[used])
-    lo = np.where(hi > 0, lo, 0)
-    points = read("lane_points", FEATURE_COLUMNS["lane_points"], lo, hi - lo)
-    shift = np.repeat(_offsets(hi - lo)[:-1] - lo, nl)
-    for part in ("centerline", "left", "right"):
-        lanes[f"{part}_start"] = lanes[f"{part}_start"].astype(np.int64) + shift
+    agents, states, lanes, points = (rows[t].columns for t in ("agents", "states", "lanes", "lane_points"))
+    na, nl = np.diff(rows["agents"].offsets), np.diff(rows["lanes"].offsets)
     return SceneColumns(
         scene_id=[str(v) for v in sc["scene_id"][idx]],
         city=[str(v) for v in sc["city"][idx]],

@@ -28,14 +28,14 @@ from logs_synth import fleet_log, write_parquet_ms_compass_kmh
 from train_fixtures import normalized_store, tiny_options
 from typer.testing import CliRunner
 
-import emp_data.store as store_module
+import emp_data.storage.writer as store_module
 from cli.app import app
 from emp_data.validate import validate_store
 
 REPO = Path(__file__).resolve().parents[1]
 PART = 2
 # the real entry point, with small parts (the only difference from `python -m cli.app`)
-LAUNCH = (f"import sys, emp_data.store as s; s.PART_SCENES = {PART}; sys.argv = ['emp', *sys.argv[1:]]; "
+LAUNCH = (f"import sys, emp_data.storage.writer as s; s.PART_SCENES = {PART}; sys.argv = ['emp', *sys.argv[1:]]; "
           "from cli.app import main; main()")
 SEEDS = (11, 12, 13)
 # training: with deterministic CPU kernels a resumed run is bit-identical; the stated tolerance is 1e-6

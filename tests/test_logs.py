@@ -312,7 +312,7 @@ def test_two_workers_write_the_same_store_as_one(tmp_path, log_df):
 
 
 def test_interrupted_import_resumes_without_duplicates(tmp_path, monkeypatch):
-    import emp_data.store as store_module
+    import emp_data.storage.writer as store_module
 
     monkeypatch.setattr(store_module, "PART_SCENES", 2)  # a durable part every 2 logs, as with 512 big ones
     df = fleet_log(seed=5, n_logs=7, n_tracks=3, duration_s=4.0)

@@ -312,7 +312,7 @@ def test_a_store_of_more_parts_than_the_open_file_limit_commits(tmp_path):
         import resource, sys
         sys.path.insert(0, {str(REPO / "tests")!r})
         resource.setrlimit(resource.RLIMIT_NOFILE, (48, 48))
-        import emp_data.store as store_module
+        import emp_data.storage.writer as store_module
         from conftest import make_scene, store_attrs
         store_module.PART_SCENES = 1  # one part file per scene
         scenes = [make_scene(i, n_agents=3, n_lanes=1) for i in range(60)]

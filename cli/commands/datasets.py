@@ -27,7 +27,7 @@ def register(app: typer.Typer) -> None:
 
         Example: emp datasets add av2-train stores/av2-train-0 stores/av2-train-1
         """
-        from emp_data.registry import register_dataset
+        from emp_data.datasets import register_dataset
 
         entry = register_dataset(name, paths, replace=replace)
         console.print(f"registered [bold]{name}[/] -> {', '.join(entry['paths'])}", highlight=False)

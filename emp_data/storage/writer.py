@@ -1,0 +1,389 @@
+"""StoreWriter: the atomic, resumable writer of a scenario store.
+
+`StoreWriter` appends scenes into numbered *parts* inside a hidden partial folder next to the final
+path (``.<name>.partial/``). A part is written to a temporary file and renamed, so after a crash the
+folder holds only whole parts: re-running with ``resume=True`` keeps them and reports how many scenes are
+durable. `commit()` streams the parts into the zarr group in one pass (shard-aligned writes through
+`codec.encode_shard`, so the bytes do not depend on how the work was split or interrupted), computes the
+content hash and renames the group into place. A lock (in a lock folder under EMP_HOME, removed when the
+writer ends) keeps two writers off the same path.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+import weakref
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from emp_data.columnar import concat_columns, flatten_scenes
+from emp_data.errors import StoreError
+from emp_data.registry import emp_home
+from emp_data.scene import Scene
+from emp_data.schema import CHUNKS_PER_SHARD, REQUIRED_ATTRS, SCHEMA_NAME, SCHEMA_VERSION, TABLES
+from emp_data.storage.codec import BLOSC, COMPRESSORS, chunk_for, encode_shard, store_arrays, zarr_compressors
+from emp_data.storage.reader import ScenarioStore, is_url
+from emp_data.strings import encode_strings
+
+PART_SCENES = 512  # scenes per part file: the unit of resume
+PART_STATES = 4_000_000  # ... or fewer scenes when they are long (fleet logs): parts stay ~100 MB
+
+
+def partial_dir(final: Path) -> Path:
+    return final.parent / f".{final.name}.partial"
+
+
+def lock_path(final: Path) -> Path:
+    """Where the writer of `final` keeps its lock: a folder of locks under EMP_HOME, so that no lock file
+    is left beside a store (the name is a hash of the store's real path, so two spellings of one path
+    share a lock). Where EMP_HOME cannot be written, the system's temporary folder serves."""
+    key = hashlib.blake2b(os.path.realpath(final).encode(), digest_size=12).hexdigest()
+    for base in (emp_home() / "locks", Path(tempfile.gettempdir()) / f"emp-locks-{os.getuid()}"):
+        try:
+            base.mkdir(parents=True, exist_ok=True)
+        except OSError:
+            continue
+        if os.access(base, os.W_OK):
+            return base / f"{final.name[:64]}-{key}.lock"
+    raise StoreError(f"{final}: no folder for the writer's lock ({emp_home() / 'locks'} cannot be created)")
+
+
+def default_attrs() -> dict[str, Any]:
+    from emp_data.schema import CODE_TABLES
+
+    return {
+        "schema": SCHEMA_NAME,
+        "schema_version": SCHEMA_VERSION,
+        "units": {"length": "m", "angle": "rad", "time": "s", "speed": "m/s"},
+        "code_tables": CODE_TABLES,
+    }
+
+
+class StoreWriter:
+    """Append scenes, then `commit()`; see the module doc for the crash and resume guarantees."""
+
+    def __init__(
+        self, path: str | os.PathLike, attrs: dict[str, Any], *, overwrite: bool = False, resume: bool = False
+    ) -> None:
+        if is_url(path):
+            raise StoreError(f"{path}: writing to URLs is not supported; write locally and upload the folder")
+        missing = [k for k in REQUIRED_ATTRS if k not in attrs]
+        if missing:
+            raise StoreError(f"{path}: store attributes miss {', '.join(missing)}")
+        self.final = Path(path).absolute()
+        self.attrs = {**default_attrs(), **attrs}
+        compression = self.attrs.get("compression", BLOSC["cname"])
+        if compression not in COMPRESSORS:
+            raise StoreError(f"{path}: compression {compression!r}: choose one of {', '.join(COMPRESSORS)}")
+        self.overwrite = overwrite
+        try:
+            self.final.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise StoreError(f"{self.final}: cannot create the output folder: {err.strerror or err}") from err
+        if self.final.exists() and not overwrite:
+            raise StoreError(f"{self.final}: already exists (pass --overwrite to replace it)")
+        self._lock_file = self._acquire_lock()
+        try:
+            self._start(resume)
+        except OSError as err:
+            self._release()
+            raise StoreError(f"{self.final}: cannot write here: {err.strerror or err}") from err
+
+    def _start(self, resume: bool) -> None:
+        self.partial = partial_dir(self.final)
+        self.parts_dir = self.partial / "parts"
+        self._config_file = self.partial / "writer.json"
+        self._pending: list[Scene] = []
+        self._pending_states = 0
+        self._map_rows: dict[int, tuple[int, int, int, int]] = {}
+        self.base = {name: 0 for name in TABLES}
+        self._parts = 0
+        self._closed = False
+        if self.partial.exists() and resume and self._resumable():
+            self._load_progress()
+        else:
+            if self.partial.exists():
+                shutil.rmtree(self.partial)
+            self.parts_dir.mkdir(parents=True)
+            self._config_file.write_text(json.dumps(self._fingerprint(), sort_keys=True))
+
+    # --- locking and resume -------------------------------------------------------------------
+    def _acquire_lock(self):
+        """An exclusive flock on the lock file. The file is removed on release (no litter), so after
+        locking we check that the path still names the file we locked: a writer that released between
+        our open and our lock removed it, and we try again on the new file."""
+        lock = lock_path(self.final)
+        for _attempt in range(100):
+            try:
+                f = open(lock, "a+")  # noqa: SIM115 - held open for the writer's lifetime
+            except OSError as err:
+                raise StoreError(f"{self.final}: cannot write here: {err.strerror or err}") from err
+            try:
+                fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as err:
+                f.close()
+                raise StoreError(f"{self.final}: another process is writing this store (lock {lock})") from err
+            try:
+                same = os.stat(lock).st_ino == os.fstat(f.fileno()).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                self._lock_name = lock
+                return f
+            f.close()
+        raise StoreError(f"{self.final}: could not take the writer's lock {lock}")
+
+    def _fingerprint(self) -> dict[str, Any]:
+        return {"attrs": self.attrs, "part_scenes": PART_SCENES}
+
+    def _resumable(self) -> bool:
+        try:
+            previous = json.loads(self._config_file.read_text())
+        except (OSError, ValueError):
+            return False
+        return previous == json.loads(json.dumps(self._fingerprint(), sort_keys=True))
+
+    def _load_progress(self) -> None:
+        for tmp in self.parts_dir.glob("*.tmp*"):
+            tmp.unlink()
+        for part in sorted(self.parts_dir.glob("part-*.npz")):
+            with np.load(part, allow_pickle=False) as z:
+                for table in TABLES:
+                    first = next(iter(TABLES[table]))
+                    key = f"{table}/{first}/offsets" if TABLES[table][first].is_string else f"{table}/{first}"
+                    n = len(z[key]) - (1 if TABLES[table][first].is_string else 0)
+                    self.base[table] += n
+            self._parts += 1
+
+    @property
+    def scenes_written(self) -> int:
+        """Scenes durably written (whole parts) plus those buffered in this process."""
+        return self.base["scenes"] + len(self._pending)
+
+    # --- writing ------------------------------------------------------------------------------
+    def append(self, scenes: Sequence[Scene]) -> None:
+        """Buffer scenes; a part is flushed only at an append boundary once PART_SCENES are pending.
+
+        Append all scenes of one shared map in a single call: maps are deduplicated within a process,
+        so splitting them across a crash would store the map twice after a resume.
+        """
+        if self._closed:
+            raise StoreError(f"{self.final}: writer already closed")
+        self._pending.extend(scenes)
+        self._pending_states += sum(len(s.states["valid"]) for s in scenes)
+        if len(self._pending) >= PART_SCENES or self._pending_states >= PART_STATES:
+            self._flush()
+
+    def flush(self) -> None:
+        """Make everything appended so far durable now (a resume point), e.g. after each long log."""
+        if self._closed:
+            raise StoreError(f"{self.final}: writer already closed")
+        self._flush()
+
+    def _flush(self) -> None:
+        if not self._pending:
+            return
+        base_before, maps_before = dict(self.base), dict(self._map_rows)
+        try:
+            self._write_part()
+        except OSError as err:
+            # nothing of this part counts; whole parts already written stay for a resume
+            self.base, self._map_rows = base_before, maps_before
+            self._pending = []
+            for tmp in self.parts_dir.glob("*.tmp*"):
+                tmp.unlink(missing_ok=True)
+            self._release()
+            raise StoreError(f"{self.final}: writing failed ({err.strerror or err}); "
+                             f"{self.base['scenes']} scenes already written are kept for --resume") from err
+
+    def _write_part(self) -> None:
+        known = set(self._map_rows)
+        parts = flatten_scenes(self._pending, self.base, self._map_rows)
+        for s in self._pending:
+            # a map's rows are remembered only while the map object lives: its id can then not be reused
+            if id(s.map) not in known:
+                known.add(id(s.map))
+                weakref.finalize(s.map, self._map_rows.pop, id(s.map), None)
+        arrays: dict[str, np.ndarray] = {}
+        for table, cols_list in parts.items():
+            cols = concat_columns(cols_list, table)
+            for name, column in TABLES[table].items():
+                if column.is_string:
+                    data, offsets = encode_strings(cols[name])
+                    arrays[f"{table}/{name}/data"] = data
+                    arrays[f"{table}/{name}/offsets"] = offsets
+                else:
+                    arrays[f"{table}/{name}"] = cols[name]
+        target = self.parts_dir / f"part-{self._parts:06d}.npz"
+        tmp = target.with_suffix(f".tmp{os.getpid()}")
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+        self._parts += 1
+        self._pending = []
+        self._pending_states = 0
+
+    def commit(self) -> ScenarioStore:
+        self._flush()
+        staging = self.partial / "store.zarr"
+        if staging.exists():
+            shutil.rmtree(staging)
+        try:
+            content_hash = _write_zarr(staging, sorted(self.parts_dir.glob("part-*.npz")), self.attrs)
+        except OSError as err:
+            shutil.rmtree(staging, ignore_errors=True)
+            self._release()
+            raise StoreError(f"{self.final}: could not write the store ({err.strerror or err}); the scenes "
+                             "written so far are kept for --resume") from err
+        _replace_dir(staging, self.final)
+        shutil.rmtree(self.partial, ignore_errors=True)
+        self._release()
+        store = ScenarioStore(self.final)
+        assert store.attrs["lineage"].get("content_hash") == content_hash
+        return store
+
+    def abort(self) -> None:
+        shutil.rmtree(self.partial, ignore_errors=True)
+        self._release()
+
+    def _release(self) -> None:
+        if not self._closed:
+            self._closed = True
+            # removed while still locked: a writer waiting on this file sees it gone and retries
+            try:
+                os.unlink(self._lock_name)
+            except OSError:
+                pass
+            fcntl.flock(self._lock_file.fileno(), fcntl.LOCK_UN)
+            self._lock_file.close()
+
+    def __enter__(self) -> StoreWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self._closed:
+            return
+        if exc_type is None:
+            self.commit()
+        else:
+            # keep whole parts for a resume, drop what was only buffered
+            self._pending = []
+            self._release()
+
+
+def _replace_dir(new: Path, final: Path) -> None:
+    """Move `new` to `final`; an existing `final` is swapped out, so readers see old or new, never a mix."""
+    if final.exists():
+        old = final.parent / f".{final.name}.old-{os.getpid()}"
+        os.rename(final, old)
+        os.rename(new, final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.rename(new, final)
+    _fsync_dir(final.parent)
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+# Chunks end in their crc32c (zarr's crc32c codec). False writes the layout of stores made before chunk
+# checksums; only benchmarks and the compatibility tests set it.
+CHUNK_CHECKSUMS = True
+
+
+class _ShardWriter:
+    """Writes consecutive shard-aligned blocks of one array as shard files."""
+
+    def __init__(self, shard_dir: Path, chunk: int, step: int, cname: str) -> None:
+        self.dir, self.chunk, self.step, self.cname = shard_dir, chunk, step, cname
+        self.written = 0
+        shard_dir.mkdir(parents=True, exist_ok=True)
+
+    def write(self, block: np.ndarray) -> None:
+        for start in range(0, len(block), self.step):
+            data = encode_shard(block[start : start + self.step], self.chunk, CHUNKS_PER_SHARD, self.cname,
+                                checksum=CHUNK_CHECKSUMS)
+            (self.dir / str((self.written + start) // self.step)).write_bytes(data)
+        self.written += len(block)
+
+
+def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any]) -> str:
+    import zarr
+
+    hasher = hashlib.blake2b(digest_size=16)
+    cname = attrs.get("compression", BLOSC["cname"])
+    root = zarr.open_group(str(target), mode="w", zarr_format=3)
+    lengths: dict[str, int] = {}
+    for table, _name, path, dtype in store_arrays():
+        is_offsets = path.endswith("/offsets")
+        chunk = chunk_for(table, path)
+        step = chunk * CHUNKS_PER_SHARD
+        out = _ShardWriter(target / path / "c", chunk, step, cname)
+        hasher.update(path.encode())
+        buffer: list[np.ndarray] = []
+        buffered = 0
+        shift = 0
+        for k, part in enumerate(parts):
+            # each part is opened for one array at a time: holding all of them open ran out of file
+            # descriptors on stores of more than ~1,000 parts (~500,000 scenes, or long fleet logs)
+            with np.load(part, allow_pickle=False) as z:
+                a = z[path]
+            if is_offsets:
+                # parts store 0-based offsets with n+1 entries: chain them into one
+                a = a if k == 0 else a[1:] + shift
+                if len(a):
+                    shift = int(a[-1])
+            a = np.ascontiguousarray(a.astype(dtype, copy=False))
+            hasher.update(a.tobytes())
+            buffer.append(a)
+            buffered += len(a)
+            if buffered >= step:
+                joined = np.concatenate(buffer)
+                cut = (len(joined) // step) * step
+                out.write(joined[:cut])
+                buffer, buffered = [joined[cut:]], len(joined) - cut
+        if is_offsets and out.written == 0 and buffered == 0:
+            buffer, buffered = [np.zeros(1, dtype=np.int64)], 1
+            hasher.update(buffer[0].tobytes())
+        if buffered:
+            out.write(np.concatenate(buffer))
+        written = out.written
+        root.create_array(
+            path,
+            shape=(written,),
+            dtype=dtype,
+            chunks=(chunk,),
+            shards=(step,),
+            compressors=zarr_compressors(cname, checksum=CHUNK_CHECKSUMS),
+            fill_value=0,
+        )
+        if not path.endswith("/data"):
+            lengths[table] = written - 1 if is_offsets else written
+    final_attrs = json.loads(json.dumps(attrs))
+    final_attrs["counts"] = {t: lengths.get(t, 0) for t in TABLES}
+    lineage = dict(final_attrs.get("lineage") or {})
+    lineage.pop("content_hash", None)
+    final_attrs["lineage"] = lineage
+    hasher.update(json.dumps(final_attrs, sort_keys=True).encode())
+    content_hash = hasher.hexdigest()
+    final_attrs["lineage"]["content_hash"] = content_hash
+    root.attrs.update(final_attrs)
+    return content_hash
