@@ -28,11 +28,11 @@ from adapters.av2 import av2_attrs, convert_av2, find_av2_inputs, import_av2
 from adapters.av2_map import read_av2_map
 from adapters.av_import import run_import
 from adapters.base import ImportReport
-from emp_data.storage import writer as store_module
+from emp_data.datasets import register_dataset
 from emp_data.errors import InputError
 from emp_data.multistore import MultiStore
-from emp_data.datasets import register_dataset
 from emp_data.schema import LaneType, LinkKind, ObjectType, PolygonKind
+from emp_data.storage import writer as store_module
 from emp_data.store import open_store
 
 

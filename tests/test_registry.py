@@ -9,8 +9,8 @@ from conftest import make_scene, store_attrs
 from typer.testing import CliRunner
 
 from cli.app import app
-from emp_data.errors import ConfigError
 from emp_data.datasets import register_dataset
+from emp_data.errors import ConfigError
 from emp_data.registry import registry_file, resolve_paths
 from emp_data.store import StoreWriter, open_store
 

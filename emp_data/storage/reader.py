@@ -154,11 +154,8 @@ class ChunkReader:
                              f"metadata gives (the data holds more than {capacity:,} rows: shape edited?)")
         if len(present) < n:
             missing = next(s for s in range(n) if str(s) not in sizes)
-            if not present:
-                raise StoreError(f"{self._where(missing)}: metadata claims {self.length:,} rows but there are "
-                                 "no data files")
             raise StoreError(f"{self._where(missing)}: the shard file is missing (metadata claims "
-                             f"{self.length:,} rows)")
+                             f"{self.length:,} rows, {n} shard files)")
         for s in range(n):
             check_shard_size(sizes[str(s)], self.meta, self._where(s))
 
@@ -265,20 +262,31 @@ class ChunkReader:
 
 
 class ZarrReader:
-    """Fallback for remote stores: zarr-python's own API."""
+    """Remote stores: zarr-python's own API (which verifies the crc32c codec). Its many kinds of error
+    become one line naming the store and array."""
 
-    def __init__(self, array) -> None:
-        self.array = array
+    def __init__(self, array, where: str) -> None:
+        self.array, self.where = array, where
+        if len(array.shape) != 1:
+            raise StoreError(f"{where}: shape {list(array.shape)} is not one length")
         self.length = int(array.shape[0])
         self.dtype = array.dtype
 
+    def _get(self, fn):
+        try:
+            return np.asarray(fn())
+        except StoreError:
+            raise
+        except Exception as err:  # noqa: BLE001 - zarr, fsspec and the codecs raise many kinds
+            raise StoreError(f"{self.where}: cannot read ({type(err).__name__}: {err})".replace("\n", " ")) from err
+
     def read(self, start: int, stop: int) -> np.ndarray:
         if start < 0 or stop > self.length or start > stop:
-            raise StoreError(f"rows {start}:{stop} outside the array of {self.length} rows")
-        return np.asarray(self.array[start:stop])
+            raise StoreError(f"{self.where}: rows {start}:{stop} outside the array of {self.length} rows")
+        return self._get(lambda: self.array[start:stop])
 
     def take(self, rows: np.ndarray) -> np.ndarray:
-        return np.asarray(self.array.get_coordinate_selection(np.asarray(rows, dtype=np.int64)))
+        return self._get(lambda: self.array.get_coordinate_selection(np.asarray(rows, dtype=np.int64)))
 
     def read_ranges(self, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
         return self.take(gather_ranges(starts, counts))
@@ -459,7 +467,7 @@ class ScenarioStore:
                 if self._local:
                     r = ChunkReader(self._dir, path, self._cache, self._files)
                 else:
-                    r = ZarrReader(self._group[path])
+                    r = ZarrReader(self._group[path], f"{self.path}: array {path}")
             except (OSError, KeyError, ValueError) as err:
                 raise StoreError(f"{self.path}: array {path} is missing or unreadable: {err}") from err
             # (setdefault: of two threads making the same reader, both use the first; a second one that
