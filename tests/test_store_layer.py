@@ -177,7 +177,7 @@ def test_many_racing_writers_exactly_one_wins_each_round(tmp_path) -> None:
     procs = [subprocess.Popen([sys.executable, "-c", script], cwd=REPO, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for _ in range(6)]
     results = [p.communicate(timeout=120) for p in procs]
-    for (out, err), p in zip(results, procs, strict=True):
+    for (_out, err), p in zip(results, procs, strict=True):
         assert p.returncode == 0, err[-2000:]
     assert sum(int(out) for out, _ in results) > 0
 
