@@ -2,6 +2,7 @@
 
     python benchmarks/bench_loader.py                    # 2048 copies, batches of 32, 0/1/2 workers
     python benchmarks/bench_loader.py --copies 4096 --batches 96
+    python benchmarks/bench_loader.py --checksum-cost    # only: loader with vs without chunk checksums
 
 Prints, measured in this run:
 - scenarios/s into collated batches of 32 (random order) with 0, 1 and 2 DataLoader workers, and per
@@ -197,12 +198,45 @@ def torch_load_rate(sample: dict, folder: Path, files: int) -> tuple[float, floa
     return files / (time.perf_counter() - t0), files / (_cpu_seconds()[0] - c0)
 
 
+def checksum_cost(work: Path, args: argparse.Namespace) -> None:
+    """The loader (num_workers=0) on the same store written with and without per-chunk crc32c, with the
+    4 MB chunk cache (every batch decodes its chunks: the checksum's worst case) and the default cache."""
+    import emp_data.storage.writer as writer
+    from emp_data.store import ScenarioStore
+
+    scene = normalized_sample()
+    with_crc = work / "crc.zarr"
+    write_store(with_crc, scene, args.copies)
+    writer.CHUNK_CHECKSUMS = False
+    try:
+        plain = work / "plain.zarr"
+        write_store(plain, scene, args.copies)
+    finally:
+        writer.CHUNK_CHECKSUMS = True
+    rates: dict[tuple[str, str], list[float]] = {}
+    for _ in range(args.rounds):  # interleaved: the machine's drift hits both alike
+        for cache_name, cache in (("4 MB cache", 4 << 20), ("default cache", 256 << 20)):
+            for name, path in (("crc32c", with_crc), ("no checksum", plain)):
+                rate = loader_rate(ScenarioStore(path, cache_bytes=cache), 0, args.batches)[1]
+                rates.setdefault((cache_name, name), []).append(rate)
+    print(f"loader, num_workers=0, {args.copies}-scene store of the AV2 sample, batches of 32, per CPU-second, "
+          f"median of {args.rounds} interleaved rounds:")
+    for cache_name in ("4 MB cache", "default cache"):
+        a = float(np.median(rates[(cache_name, "crc32c")]))
+        b = float(np.median(rates[(cache_name, "no checksum")]))
+        print(f"  {cache_name}: crc32c {a:.0f} /s, without {b:.0f} /s: {(b / a - 1) * 100:+.1f} % time "
+              "(target <= +10 %)")
+    print(f"  cpu count {os.cpu_count()}; load average {os.getloadavg()[0]:.2f} (shared machine: noisy)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--copies", type=int, default=2048, help="scenes in the throughput store")
     ap.add_argument("--batches", type=int, default=48, help="timed batches of 32 per measurement")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved repetitions (median reported)")
     ap.add_argument("--workdir", type=Path, default=None, help="where to write the stores (default: a temp dir)")
+    ap.add_argument("--checksum-cost", action="store_true",
+                    help="only measure the loader on the same store written with and without chunk checksums")
     args = ap.parse_args()
     torch.set_num_threads(1)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -213,6 +247,13 @@ def main() -> None:
 
     work = args.workdir or Path(tempfile.mkdtemp(prefix="bench_loader_"))
     work.mkdir(parents=True, exist_ok=True)
+    if args.checksum_cost:
+        try:
+            checksum_cost(work, args)
+        finally:
+            if args.workdir is None:
+                shutil.rmtree(work, ignore_errors=True)
+        return
     try:
         scene = normalized_sample()
         sample = scene_features(scene)

@@ -1,6 +1,10 @@
 """ScenarioStore write / random-read throughput and bytes per scene on synthetic AV2-sized scenes.
 
-Usage: python benchmarks/bench_store.py [--scenes 2000] [--cache-mb 64] [--rounds 5] [--shared-maps]
+Usage: python benchmarks/bench_store.py [--scenes 2000] [--cache-mb 64] [--rounds 5] [--shared-maps] [--compare]
+
+--compare adds, on the same store: what the per-chunk crc32c checksum costs (the same scenes written
+without chunk checksums, read in the same run), and the hand-written reader against zarr-python and
+tensorstore's zarr3 driver (where tensorstore is installed) for random row ranges and a full scan.
 
 Besides the rates it prints the floor of a random pass: the same preads and blosc decodes replayed with
 nothing else, so that what the reader itself costs above them can be read off.
@@ -33,6 +37,8 @@ def main() -> None:
     ap.add_argument("--cache-mb", type=int, default=64)
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--rounds", type=int, default=5, help="random-order read passes (the median is printed)")
+    ap.add_argument("--compare", action="store_true",
+                    help="also: checksum cost, and the reader against zarr-python and tensorstore on this store")
     ap.add_argument("--shared-maps", action="store_true",
                     help="50 maps shared by all scenes (fleet-log-like) instead of one map per scene (AV2-like)")
     args = ap.parse_args()
@@ -110,6 +116,8 @@ def main() -> None:
               "(no cache, no slicing, no Scene objects)")
         print(f"load average during the run: {os.getloadavg()[0]:.1f} (CPU-seconds are the figure on a busy machine)")
         print(f"on disk:      {size / args.scenes / 1e3:8.1f} kB/scene  (raw states+points {raw / 1e3:.0f} kB)")
+        if args.compare:
+            compare(tmp, scenes, attrs, args)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -124,7 +132,7 @@ def _io_floor(path: Path, args: argparse.Namespace) -> tuple[float, float, float
     import numpy as np
     from numcodecs import blosc
 
-    import emp_data.store as store_module
+    import emp_data.storage.reader as store_module
     from emp_data.schema import CHUNKS_PER_SHARD
 
     reads: list[tuple[int, int, int]] = []
@@ -161,6 +169,105 @@ def _io_floor(path: Path, args: argparse.Namespace) -> tuple[float, float, float
     read_only = statistics.median(replay(False) for _ in range(3))
     with_decode = statistics.median(replay(True) for _ in range(3))
     return read_only, with_decode, len(reads) / len(order)
+
+
+def compare(tmp: Path, scenes: list, attrs: dict, args: argparse.Namespace) -> None:
+    """Checksum cost and library comparison on the store just written (and its no-checksum twin)."""
+    import numpy as np
+
+    import emp_data.storage.writer as writer
+
+    writer.CHUNK_CHECKSUMS = False
+    try:
+        with StoreWriter(tmp / "plain", attrs) as w:
+            for k in range(0, len(scenes), 256):
+                w.append(scenes[k : k + 256])
+    finally:
+        writer.CHUNK_CHECKSUMS = True
+    paths = {"crc32c": tmp / "s", "no checksum": tmp / "plain"}
+
+    def scene_pass(path: Path, seed: int) -> float:
+        store = ScenarioStore(path, cache_bytes=args.cache_mb << 20)
+        order = np.random.default_rng(seed).permutation(len(store))
+        c0 = time.process_time()
+        for k in range(0, len(order), args.batch):
+            store.scenes(order[k : k + args.batch])
+        return len(order) / (time.process_time() - c0)
+
+    rates: dict[str, list[float]] = {k: [] for k in paths}
+    for r in range(args.rounds):  # interleaved: the machine's drift hits both alike
+        for name, path in paths.items():
+            rates[name].append(scene_pass(path, 200 + r))
+    with_crc, without = statistics.median(rates["crc32c"]), statistics.median(rates["no checksum"])
+    print(f"checksum cost, random scene reads (cache {args.cache_mb} MB, median of {args.rounds} interleaved "
+          f"passes, per CPU-second): crc32c {with_crc:.0f} /s, without {without:.0f} /s: "
+          f"{(without / with_crc - 1) * 100:+.1f} % time (target <= +10 %)")
+    _libraries(tmp / "s", args)
+
+
+def _libraries(path: Path, args: argparse.Namespace) -> None:
+    """states.x of 32 random scenes per batch (their row ranges), and the whole column, by each reader."""
+    import numpy as np
+    import zarr
+
+    store = ScenarioStore(path, cache_bytes=1 << 20)  # a tiny cache: every batch decodes its chunks
+    s = store.scene_table
+    a0, na = s["agent_start"].astype(np.int64), s["agent_count"].astype(np.int64)
+    st0 = store.column("agents", "state_start").astype(np.int64)
+    cnt = store.column("agents", "step_count").astype(np.int64)
+    first = st0[a0]
+    last = st0[a0 + na - 1] + cnt[a0 + na - 1]
+    rng = np.random.default_rng(7)
+    batches = [np.sort(rng.choice(len(store), args.batch, replace=False)) for _ in range(40)]
+    from emp_data.scene import gather_ranges
+
+    z = zarr.open_array(str(path / "states/x"), mode="r")
+    readers = {
+        "hand-written reader (read_ranges)": lambda b: store.read_ranges("states", "x", first[b], last[b] - first[b]),
+        "zarr-python (one slice per scene)": lambda b: np.concatenate([z[int(a):int(e)] for a, e in
+                                                                       zip(first[b], last[b], strict=True)]),
+        "zarr-python (coordinate selection)": lambda b: z.get_coordinate_selection(
+            gather_ranges(first[b], last[b] - first[b])),
+    }
+    scans = {"hand-written reader (column)": lambda: ScenarioStore(path, cache_bytes=1 << 20).column("states", "x"),
+             "zarr-python (z[:])": lambda: z[:]}
+    try:
+        import tensorstore as ts
+
+        t = ts.open({"driver": "zarr3", "kvstore": {"driver": "file", "path": str(path / "states/x")},
+                     "context": {"cache_pool": {"total_bytes_limit": 0}}}, read=True).result()
+        readers["tensorstore zarr3 (index array)"] = lambda b: t[gather_ranges(first[b], last[b] - first[b])].read(
+            ).result()
+        scans["tensorstore zarr3 (read all)"] = lambda: t.read().result()
+    except ImportError:
+        print("tensorstore is not installed (pip install tensorstore): not compared")
+    want = readers["hand-written reader (read_ranges)"](batches[0])
+    for name, fn in readers.items():
+        np.testing.assert_array_equal(np.asarray(fn(batches[0])), want, err_msg=name)
+    base = None
+    print(f"random row ranges: states.x of {args.batch} random scenes per batch ({len(batches)} batches), "
+          "CPU ms per batch, median of rounds:")
+    for name, fn in readers.items():
+        times = []
+        for _ in range(args.rounds):
+            c0 = time.process_time()
+            for b in batches:
+                fn(b)
+            times.append((time.process_time() - c0) / len(batches) * 1e3)
+        ms = statistics.median(times)
+        base = base or ms
+        print(f"  {name:38s} {ms:8.2f} ms  ({ms / base:5.1f} x the hand-written reader)")
+    base = None
+    print(f"full scan of states.x ({store.num_rows('states'):,} rows), CPU ms, median of rounds:")
+    for name, fn in scans.items():
+        times = []
+        for _ in range(args.rounds):
+            c0 = time.process_time()
+            fn()
+            times.append((time.process_time() - c0) * 1e3)
+        ms = statistics.median(times)
+        base = base or ms
+        print(f"  {name:38s} {ms:8.1f} ms  ({ms / base:5.1f} x the hand-written reader)")
 
 
 def _decode_count(store) -> int:

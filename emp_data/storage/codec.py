@@ -66,7 +66,7 @@ def chunk_for(table: str, path: str) -> int:
 
 
 def crc32c(data: bytes | memoryview) -> bytes:
-    return google_crc32c.value(bytes(data) if isinstance(data, memoryview) else data).to_bytes(4, "little")
+    return google_crc32c.value(data).to_bytes(4, "little")
 
 
 def zarr_dtype(name: Any) -> np.dtype:
@@ -219,9 +219,12 @@ def check_shard_size(file_size: int, meta: ArrayMeta, file: str) -> None:
 def decode_chunk(raw: bytes | memoryview, meta: ArrayMeta, file: str, k: int) -> np.ndarray:
     """The values of one stored chunk, its checksum verified; no allocation beyond the chunk's size."""
     if meta.checksummed:
-        if len(raw) < CRC_BYTES or crc32c(raw[:-CRC_BYTES]) != bytes(raw[-CRC_BYTES:]):
+        # (on a memoryview: slicing bytes would copy the chunk twice, a third of the checksum's cost)
+        view = memoryview(raw)
+        if len(view) < CRC_BYTES or google_crc32c.value(view[:-CRC_BYTES]) != int.from_bytes(view[-CRC_BYTES:],
+                                                                                               "little"):
             raise StoreError(f"{file}: chunk {k} fails its checksum (file damaged)")
-        raw = raw[:-CRC_BYTES]
+        raw = view[:-CRC_BYTES]
     want = meta.chunk_nbytes
     if meta.compressed:
         if len(raw) < 16:
