@@ -239,11 +239,11 @@ def test_the_registry_is_fsynced_before_it_replaces_the_old_one(tmp_path, monkey
     on disk before the rename makes it the registry."""
     import emp_data.registry as registry
 
+    _write(tmp_path / "s", range(1))  # (before recording: the writer fsyncs its own files)
     calls = []
     real_fsync, real_replace = os.fsync, os.replace
     monkeypatch.setattr(registry.os, "fsync", lambda fd: (calls.append("fsync"), real_fsync(fd))[1])
     monkeypatch.setattr(registry.os, "replace", lambda a, b: (calls.append("replace"), real_replace(a, b))[1])
-    _write(tmp_path / "s", range(1))
     registry.register_dataset("x", [str(tmp_path / "s")])
     assert calls[:2] == ["fsync", "replace"]
     assert registry.list_datasets()["x"]["paths"] == [str(tmp_path / "s")]
