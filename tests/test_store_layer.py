@@ -291,3 +291,21 @@ def test_the_remote_reader_reads_a_store_from_s3(tmp_path, monkeypatch) -> None:
             open_store("s3://bucket/s").column("states", "x")
     finally:
         server.stop()
+
+
+def test_iter_scenes_bounds_its_batches_by_states_and_keeps_shared_maps_shared(tmp_path) -> None:
+    """Scenes come in order in batches bounded by states (long fleet logs must not be read 256 at a
+    time), and scenes of one map share one MapData object across batches (the writer stores it once)."""
+    from emp_data.scene import MapData
+
+    shared = MapData.from_lanes(["a", "b"], [np.zeros((3, 2)), np.ones((4, 2))], [0, 1], [False, False])
+    scenes = [make_scene(i, n_agents=5, n_steps=20, map=shared) for i in range(9)]
+    with StoreWriter(tmp_path / "s", store_attrs()) as w:
+        w.append(scenes)
+    store = ScenarioStore(tmp_path / "s")
+    got = list(store.iter_scenes(batch_states=250))  # 100 states a scene: two or three per batch
+    assert [s.scene_id for s in got] == [s.scene_id for s in scenes]
+    assert len({id(s.map) for s in got}) == 1
+    with StoreWriter(tmp_path / "copy", store_attrs()) as w:
+        w.append(got)
+    assert ScenarioStore(tmp_path / "copy").num_rows("lanes") == 2

@@ -706,12 +706,21 @@ class ScenarioStore:
                 known[key] = build_map(tables, base)
         return known
 
-    def iter_scenes(self, batch_size: int = 256) -> Iterator[Scene]:
+    def iter_scenes(self, batch_size: int = 256, batch_states: int = 1 << 22) -> Iterator[Scene]:
+        """Every scene in order, read in batches of at most `batch_size` scenes and about `batch_states`
+        states (bounded by agents x steps), so that long fleet-log scenes do not fill memory."""
         maps: dict[tuple[int, int, int, int], MapData] = {}
-        for start in range(0, len(self), batch_size):
-            yield from self.scenes(range(start, min(start + batch_size, len(self))), maps)
+        s = self.scene_table
+        bound = np.cumsum(s["agent_count"].astype(np.int64) * s["num_steps"].astype(np.int64))
+        start, n = 0, len(self)
+        while start < n:
+            before = bound[start - 1] if start else 0
+            stop = min(start + batch_size, int(np.searchsorted(bound, before + batch_states, side="right")), n)
+            stop = max(stop, start + 1)
+            yield from self.scenes(range(start, stop), maps)
             if len(maps) > 64:
                 maps.clear()
+            start = stop
 
     def read_columns(self, table: str, columns: Sequence[str], starts: np.ndarray, counts: np.ndarray) -> Columns:
         """Several columns of one table for many row ranges, each concatenated: `read_ranges` per column,
