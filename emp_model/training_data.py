@@ -36,7 +36,7 @@ class DatasetInfo:
 
 def inspect_dataset(spec: str, role: str) -> DatasetInfo:
     """Open a store for training and check it can be trained on (one-line errors otherwise)."""
-    from emp_data.store import open_store
+    from emp_data.datasets import open_store
 
     if not spec:
         raise ConfigError(f"no {role} dataset given (--dataset NAME_OR_PATH)")
