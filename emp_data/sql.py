@@ -17,9 +17,13 @@ table may appear several times in one query). Before a query runs, its plan (EXP
 columns the scans project; only those are read from zarr, the rest of each batch is null and never
 looked at. Nothing is materialised whole unless the query itself needs it.
 
-Safety: after the views are registered, duckdb's external access is disabled and its configuration
-locked, so SQL cannot read or write files (COPY ... TO, read_csv, ATTACH, INSTALL all fail). Results
-are written by the toolkit (`write_parquet`), never by SQL.
+The `*_named` views (agents_named, lanes_named, lane_links_named, polygons_named) are the same tables
+with their code columns decoded to names by the store's code tables.
+
+Safety and limits: emp_data/sql_sandbox.py. SQL cannot read or write any file (duckdb's temp folder is
+a private one the toolkit creates and removes; COPY, ATTACH, INSTALL, ... are refused by statement type),
+and memory, threads and time are bounded. Results are written by the toolkit (`write_parquet`), never by
+SQL.
 """
 
 from __future__ import annotations
@@ -35,8 +39,9 @@ import numpy as np
 import pyarrow as pa
 from numcodecs import blosc
 
-from emp_data.errors import InputError, StoreError
+from emp_data.errors import StoreError
 from emp_data.schema import CHUNK_ELEMENTS, CHUNKS_PER_SHARD, TABLES
+from emp_data.sql_sandbox import SandboxedConnection
 
 REFERENCES = {
     ("scenes", "agent_start"): "agents",
@@ -340,37 +345,77 @@ class LazyTable:
         raise KeyError(name)
 
 
-def one_line(err: Exception) -> str:
-    """duckdb's message on one line (it spreads context and a caret over several)."""
-    lines = [ln.strip() for ln in str(err).splitlines()]
-    return " ".join(ln for ln in lines if ln and set(ln) != {"^"})
+# Code columns and the code table that names their values: the `*_named` views decode them.
+CODED_COLUMNS: dict[str, dict[str, str]] = {
+    "agents": {"object_type": "object_type", "category": "track_category"},
+    "lanes": {"lane_type": "lane_type"},
+    "lane_links": {"kind": "link_kind"},
+    "polygons": {"kind": "polygon_kind"},
+}
+
+
+def _decode(column: str, table: dict[str, int]) -> str:
+    """A SQL CASE giving each code's name; a code the table lacks shows as 'code N', never NULL."""
+    cases = " ".join(f"WHEN {int(code)} THEN '{name}'" for name, code in sorted(table.items(), key=lambda kv: kv[1])
+                     if re.fullmatch(r"[A-Za-z0-9_ ]+", name))
+    return f"CASE {column} {cases} ELSE 'code ' || {column} END"
+
+
+def named_view_sql(store: Any, table: str) -> str:
+    """`SELECT * REPLACE (...)` over a store view, with its code columns as names (store attributes'
+    code tables, the schema's where a store has none)."""
+    from emp_data.schema import CODE_TABLES
+
+    parts = []
+    for column, code_name in CODED_COLUMNS[table].items():
+        try:
+            codes = store.code_table(code_name) or CODE_TABLES[code_name]
+        except (AttributeError, KeyError):
+            codes = CODE_TABLES[code_name]
+        parts.append(f"{_decode(column, codes)} AS {column}")
+    return f"SELECT * REPLACE ({', '.join(parts)}) FROM {table}"
 
 
 class StoreSQL:
-    """A duckdb connection with the store's tables as views; `sql()` runs one query safely.
+    """A sandboxed duckdb connection (emp_data/sql_sandbox.py) with the store's tables as views;
+    `sql()` runs one query safely.
 
-    Run every query through `sql()` (or `arrow()` / `batches()`): it sets the columns each view
-    streams for that query, so the connection itself is kept private.
+    Besides the views of VIEWS, `agents_named`, `lanes_named`, `lane_links_named` and `polygons_named`
+    are the same tables with their code columns (object_type, category, lane_type, kind) as names.
+    `memory_limit` ("4GB", "25%"; default a quarter of RAM), `threads` and `timeout` (seconds, None or 0:
+    none) are fixed for the connection's life. Run every query through `sql()` (or `arrow()` /
+    `batches()`): it checks the statement, sets the columns each view streams and the clock, so the
+    connection itself is kept private. `close()` (or a `with` block) removes the private temp folder.
     """
 
-    def __init__(self, store: Any, *, threads: int | None = None) -> None:
+    def __init__(self, store: Any, *, threads: int | None = None, memory_limit: str | None = None,
+                 timeout: float | None = None) -> None:
         self.store = store
         owners = [_Owners(s) for s in shards_of(store)]
-        self._con = duckdb.connect(":memory:")
-        if threads:
-            self._con.execute(f"SET threads={int(threads)}")
+        self._box = SandboxedConnection(memory_limit=memory_limit, threads=threads, timeout=timeout)
+        self._con = self._box.raw
         self.tables: dict[str, LazyTable] = {}
         for name in VIEWS:
             lazy = LazyTable(store, name, owners)
             self.tables[name] = lazy
             self._con.register(name, lazy)
-        for setting in (
-            "SET autoinstall_known_extensions=false",
-            "SET autoload_known_extensions=false",
-            "SET enable_external_access=false",
-            "SET lock_configuration=true",
-        ):
-            self._con.execute(setting)
+        for name in CODED_COLUMNS:
+            self._con.execute(f"CREATE VIEW {name}_named AS {named_view_sql(store, name)}")
+        self._box.lock()
+
+    @property
+    def temp_directory(self) -> str:
+        """The private folder duckdb may spill to (the only path SQL could name)."""
+        return self._box.folder.path
+
+    def close(self) -> None:
+        self._box.close()
+
+    def __enter__(self) -> StoreSQL:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def register(self, name: str, table: pa.Table) -> None:
         """Add an in-memory Arrow table (e.g. columns already read for several queries)."""
@@ -409,50 +454,52 @@ class StoreSQL:
         return words if saw_scan else set()
 
     def _prepare(self, query: str) -> None:
+        self._box.check_statements(query)
         needed = self._plan_columns(query)
         for t in self.tables.values():
             t.needed = None if needed is None else {c for c in t.schema.names if c in needed}
 
     def sql(self, query: str) -> duckdb.DuckDBPyConnection:
-        """Run `query` now and return the cursor (fetchall / fetchone). A SQL error becomes one
-        InputError line with duckdb's message."""
+        """Run `query` now and return the cursor (fetchall / fetchone). A SQL error, a refused
+        statement, the time or memory limit each become one InputError line."""
         self._prepare(query)
         try:
-            return self._con.execute(query)
+            with self._box.limit():
+                return self._con.execute(query)
         except duckdb.Error as err:
-            raise InputError(f"SQL error: {one_line(err)}") from err
-
-    def _relation(self, query: str) -> duckdb.DuckDBPyRelation | None:
-        self._prepare(query)
-        try:
-            return self._con.sql(query)  # statements other than queries run here and give None
-        except duckdb.Error as err:
-            raise InputError(f"SQL error: {one_line(err)}") from err
+            raise self._box.sql_error(err) from err
 
     def arrow(self, query: str) -> pa.Table:
         """The whole result as an Arrow table."""
-        rel = self._relation(query)
-        if rel is None:
-            return pa.table({})
+        self._prepare(query)
         try:
-            return rel.to_arrow_table()
+            with self._box.limit():
+                rel = self._con.sql(query)  # statements other than queries run here and give None
+                return pa.table({}) if rel is None else rel.to_arrow_table()
         except duckdb.Error as err:
-            raise InputError(f"SQL error: {one_line(err)}") from err
+            raise self._box.sql_error(err) from err
 
     def batches(self, query: str, rows_per_batch: int = 65536) -> tuple[pa.Schema, Iterator[pa.RecordBatch]]:
-        """The result as a stream of record batches (csv / json / parquet output never hold it whole)."""
-        rel = self._relation(query)
-        if rel is None:
-            return pa.schema([]), iter(())
+        """The result as a stream of record batches (csv / json / parquet output never hold it whole).
+        The time limit runs until the last batch is read."""
+        self._prepare(query)
+        stop = self._box.start_timer()
         try:
+            rel = self._con.sql(query)
+            if rel is None:
+                stop()
+                return pa.schema([]), iter(())
             reader = rel.to_arrow_reader(rows_per_batch)
         except duckdb.Error as err:
-            raise InputError(f"SQL error: {one_line(err)}") from err
+            stop()
+            raise self._box.sql_error(err) from err
 
         def gen() -> Iterator[pa.RecordBatch]:
             try:
                 yield from reader
-            except duckdb.Error as err:
-                raise InputError(f"SQL error: {one_line(err)}") from err
+            except (duckdb.Error, pa.ArrowException, OSError) as err:  # duckdb's, as Arrow's in a stream
+                raise self._box.sql_error(err) from err
+            finally:
+                stop()
 
         return reader.schema, gen()

@@ -199,3 +199,174 @@ def test_shard_scan_across_several_shards(tmp_path):
     assert b < len(full) and np.array_equal(scan.read(a, b), full[a:b])
     rows = np.random.default_rng(1).integers(0, len(full), 2000)
     assert np.array_equal(scan.take(rows), full[rows])
+
+
+# --- the sandbox: no path outside a private temp folder (issue 19 item 7) ---------------------------------
+
+def _escapes(tmp_path, private: str) -> list[str]:
+    """SQL that tries every door to the file system we know of: each must be refused."""
+    home = "~/.bashrc"
+    return [
+        "COPY (SELECT 1) TO '.tmp/w.csv'",  # duckdb's default temp_directory, created by the user
+        "SELECT * FROM read_text('.tmp/hostname')",  # ... or a symlink to /etc
+        "SELECT * FROM read_csv('.tmp/passwd')",
+        "SELECT * FROM read_blob('.tmp/hostname')",
+        "SELECT * FROM glob('.tmp/*')",
+        "SELECT * FROM read_json('.tmp/x.json')",
+        "SELECT * FROM read_parquet('.tmp/x.parquet')",
+        f"COPY (SELECT 1) TO '{private}/w.csv'",  # inside the private folder: refused by statement type
+        f"COPY (SELECT 1) TO '{private}x.csv'",  # a sibling sharing its name as a prefix
+        f"SELECT * FROM read_text('{private}/../../etc/hostname')",
+        f"SELECT * FROM read_text('{private}x/hostname')",
+        "SELECT * FROM read_text('file:///etc/hostname')",
+        f"SELECT * FROM read_text('{home}')",
+        f"SELECT * FROM read_text('{tmp_path}/*')",
+        f"ATTACH '{private}/x.db' AS x",
+        "ATTACH '.tmp/x.db' AS x",
+        f"EXPORT DATABASE '{private}/dump'",
+        f"EXPORT DATABASE '{tmp_path}/dump'",
+        f"IMPORT DATABASE '{tmp_path}'",
+        "INSTALL httpfs",
+        "LOAD httpfs",
+        f"LOAD '{tmp_path}/evil.duckdb_extension'",
+        "SET temp_directory = '.'",
+        "SET allowed_directories = ['/']",
+        "SET enable_external_access = true",
+        "RESET lock_configuration",
+        "PRAGMA enable_profiling = 'json'",
+        f"SET profiling_output = '{tmp_path}/prof.json'",
+        "CALL pragma_version()",
+        "CREATE PERSISTENT SECRET s (TYPE s3, KEY_ID 'a', SECRET 'b')",
+        "SELECT 1; COPY (SELECT 2) TO '.tmp/w2.csv'",
+        "SELECT * FROM caller_frame_table",  # a data frame in the Python caller's scope
+    ]
+
+
+@pytest.mark.parametrize("temp", ["dir", "symlink-to-etc"])
+def test_no_sql_path_reaches_outside_the_private_temp_folder(store, tmp_path, monkeypatch, temp):
+    import os
+    import stat
+    import tempfile
+
+    work = tmp_path / "cwd"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    if temp == "dir":
+        (work / ".tmp").mkdir()
+    else:
+        (work / ".tmp").symlink_to("/etc")
+    # $TMPDIR itself behind a symlink: the allowed prefix must still be the folder duckdb writes to
+    (tmp_path / "real-tmp").mkdir()
+    (tmp_path / "tmp-link").symlink_to(tmp_path / "real-tmp")
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp-link"))
+    caller_frame_table = pl.DataFrame({"secret": [1]})  # noqa: F841 (what a replacement scan would find)
+
+    db = StoreSQL(store)
+    private = db.temp_directory
+    assert private == os.path.realpath(private) and private.startswith(str(tmp_path / "real-tmp"))
+    assert stat.S_IMODE(os.stat(private).st_mode) == 0o700
+    (got,) = db.sql("SELECT current_setting('temp_directory')").fetchone()
+    assert got == private
+    hostname = open("/etc/hostname").read().strip() if os.path.exists("/etc/hostname") else "\0"
+    for sql in _escapes(tmp_path, private):
+        with pytest.raises(InputError) as err:
+            db.arrow(sql)
+        msg = str(err.value)
+        assert "\n" not in msg and msg.startswith("SQL error: "), sql
+        assert hostname not in msg, sql
+    db.close()
+    assert not os.path.exists(private), "the private folder is removed on close"
+    if temp == "dir":
+        assert list((work / ".tmp").iterdir()) == []
+    left = [p.name for p in tmp_path.rglob("*") if p.name in {"dump", "prof.json", "x.db", "w.csv"}]
+    assert left == []
+    # a query still computes, and may spill: the private folder exists for that
+    with StoreSQL(store, memory_limit="64MiB", threads=1) as db2:
+        (n,) = db2.sql("SELECT count(*) FROM (SELECT hash(i) h FROM range(3000000) t(i) ORDER BY h)").fetchone()
+        assert n == 3_000_000
+
+
+def test_cli_query_removes_its_temp_folder_and_keeps_cwd_clean(store, tmp_path, monkeypatch, capsys):
+    import tempfile
+
+    (tmp_path / "t").mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "t"))
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / ".tmp").mkdir()
+    code, _, err = run_emp(["query", store.path, "COPY (SELECT 1) TO '.tmp/w.csv'"], capsys)
+    assert code == 1 and "COPY statements are not allowed" in err and len(err.strip().splitlines()) == 1
+    code, out, err = run_emp(["query", store.path, "SELECT count(*) AS n FROM scenes", "-f", "csv"], capsys)
+    assert code == 0 and out.splitlines() == ['"n"', str(len(store))], err
+    assert list((tmp_path / "t").iterdir()) == [] and list((tmp_path / ".tmp").iterdir()) == []
+
+
+# --- limits (issue 19 item 8) ------------------------------------------------------------------------------
+
+def test_memory_and_threads_are_set_before_the_lock_and_sql_cannot_raise_them(store):
+    from emp_data.sql_sandbox import physical_memory
+
+    with StoreSQL(store, memory_limit="300MiB", threads=1) as db:
+        assert db.sql("SELECT current_setting('memory_limit'), current_setting('threads')").fetchone() == (
+            "300.0 MiB", 1)
+        for sql in ("SET memory_limit = '100GB'", "SET threads = 64", "SET max_temp_directory_size = '1PB'"):
+            with pytest.raises(InputError, match="not allowed"):
+                db.sql(sql)
+        assert db.sql("SELECT current_setting('memory_limit')").fetchone() == ("300.0 MiB",)
+    with StoreSQL(store) as db:  # the default is a quarter of RAM, not duckdb's 80 %
+        (limit,) = db.sql("SELECT current_setting('memory_limit')").fetchone()
+    number, unit = limit.split()
+    scale = {"MiB": 2**20, "GiB": 2**30, "TiB": 2**40}[unit]
+    assert float(number) * scale == pytest.approx(physical_memory() * 0.25, abs=0.1 * scale)  # duckdb shows 0.1
+
+
+def test_out_of_memory_is_one_line_that_names_the_cli_option_not_the_locked_setting(store, capsys):
+    sql = "SELECT list(i) FROM range(100000000) t(i)"
+    with StoreSQL(store, memory_limit="100MB", threads=1) as db:
+        with pytest.raises(InputError) as err:
+            db.arrow(sql)
+    msg = str(err.value)
+    assert "\n" not in msg and "--memory-limit" in msg and "SET " not in msg
+    code, _, err_text = run_emp(["query", store.path, sql, "--memory-limit", "100MB", "-f", "json"], capsys)
+    lines = err_text.strip().splitlines()
+    assert code == 1 and len(lines) == 1 and "--memory-limit" in lines[0] and "SET memory_limit" not in lines[0]
+    code, _, err_text = run_emp(["query", store.path, "SELECT 1", "--memory-limit", "lots"], capsys)
+    assert code == 1 and "--memory-limit 'lots'" in err_text
+
+
+@pytest.mark.parametrize("fmt", ["table", "csv"])
+def test_a_three_way_cross_join_over_states_stops_at_the_timeout(store, capsys, fmt):
+    # ~3,000 states: 2.7e10 rows of work, minutes; the limit stops it after one second
+    sql = "SELECT sum(a.x * b.y + c.x) AS s FROM states a, states b, states c"
+    code, out, err = run_emp(["query", store.path, sql, "--timeout", "1", "-f", fmt], capsys)
+    lines = err.strip().splitlines()
+    assert code == 1 and len(lines) == 1, err
+    assert "ran past its time limit of 1 s" in lines[0] and "--timeout" in lines[0]
+    streamed = "SELECT a.x, b.y, c.x FROM states a, states b, states c"  # stopped while streaming rows
+    with StoreSQL(store, timeout=1) as db:
+        schema, batches = db.batches(streamed)
+        with pytest.raises(InputError, match="time limit of 1 s"):
+            for _ in batches:
+                pass
+
+
+# --- names for codes (issue 18 part 5) ---------------------------------------------------------------------
+
+def test_named_views_decode_codes_with_the_stores_code_tables(store):
+    from emp_data.schema import LaneType, ObjectType, TrackCategory
+
+    db = StoreSQL(store)
+    agents = store.polars("agents")
+    got = dict(db.sql("SELECT object_type, count(*) FROM agents_named GROUP BY 1").fetchall())
+    want = {ObjectType(k).name.lower(): v for k, v in
+            agents.group_by("object_type").len().iter_rows()}
+    assert got == want
+    assert db.tables["agents"].needed == {"object_type"}  # the decoding view still streams one column
+    cats = db.sql("SELECT category FROM agents_named ORDER BY agent_index").fetchall()
+    assert [c for (c,) in cats] == [TrackCategory(v).name.lower() for v in agents["category"]]
+    lanes = db.sql("SELECT lane_type FROM lanes_named ORDER BY lane_index").fetchall()
+    assert [t for (t,) in lanes] == [LaneType(v).name.lower() for v in store.polars("lanes")["lane_type"]]
+    kinds = {k for (k,) in db.sql("SELECT DISTINCT kind FROM lane_links_named").fetchall()}
+    assert kinds and kinds <= {"successor", "predecessor", "left_neighbour", "right_neighbour"}
+    # the other columns are the plain view's
+    assert db.sql("SELECT count(*) FROM agents_named a JOIN agents b USING (agent_index) "
+                  "WHERE a.track_id <> b.track_id").fetchone() == (0,)

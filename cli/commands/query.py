@@ -15,6 +15,7 @@ from cli.console import console
 from emp_data.errors import ConfigError
 
 FORMATS = ("table", "csv", "json", "parquet")
+DEFAULT_TIMEOUT_S = 600.0
 
 
 def _json_value(v):
@@ -58,11 +59,19 @@ def register(app: typer.Typer) -> None:
                                 "or parquet (needs --out)."),
         out: Path = typer.Option(None, "--out", "-o", help="Output file for --format parquet."),
         max_rows: int = typer.Option(100, help="Rows shown by --format table."),
+        timeout: float = typer.Option(DEFAULT_TIMEOUT_S, "--timeout", metavar="SECONDS",
+                                      help="Stop the query after this many seconds (0: no limit)."),
+        memory_limit: str = typer.Option(None, "--memory-limit", metavar="SIZE",
+                                         help="Memory the query may use, e.g. 4GB, 512MiB or 50% of RAM "
+                                              "[default: 25%]; beyond it duckdb spills to a private temp "
+                                              "folder or stops with a one-line error."),
+        threads: int = typer.Option(None, "--threads", min=1, help="duckdb threads [default: every core]."),
     ) -> None:
         """Run SQL (duckdb) over a store. SQL cannot read or write files; only --format parquet --out
-        writes, and the toolkit does the writing. Columns and derived join keys: docs/stats.md.
+        writes, and the toolkit does the writing. Columns and derived join keys: docs/stats.md; the
+        views agents_named, lanes_named, lane_links_named and polygons_named show codes as names.
 
-        Example: emp query av2-val "SELECT object_type, count(*) FROM agents GROUP BY object_type"
+        Example: emp query av2-val "SELECT object_type, count(*) FROM agents_named GROUP BY object_type"
         """
         from emp_data.sql import StoreSQL
         from emp_data.store import open_store
@@ -73,46 +82,52 @@ def register(app: typer.Typer) -> None:
             raise ConfigError("--format parquet needs --out FILE")
         if out is not None and fmt != "parquet":
             raise ConfigError("--out is only for --format parquet (csv / json go to stdout)")
-        db = StoreSQL(open_store(store))
-        if fmt == "table":
-            schema, batches = db.batches(sql, rows_per_batch=max_rows + 1)
-            rows: list[dict] = []
-            for b in batches:
-                rows.extend(b.to_pylist())
-                if len(rows) > max_rows:
-                    break
-            t = Table(show_lines=False)
-            for name in schema.names:
-                t.add_column(name, overflow="fold")
-            for r in rows[:max_rows]:
-                t.add_row(*("NULL" if v is None else str(v) for v in r.values()))
-            console.print(t)
-            if len(rows) > max_rows:
-                console.print(f"(first {max_rows} rows shown; use --format csv for all)")
-            return
-        schema, batches = db.batches(sql)
-        if fmt == "parquet":
-            n = write_parquet(batches, schema, out)
-            console.print(f"wrote {n:,} rows to {out}", highlight=False)
-            return
-        stream = sys.stdout
-        if fmt == "csv":
-            import pyarrow.csv as pacsv
+        with StoreSQL(open_store(store), threads=threads, memory_limit=memory_limit, timeout=timeout) as db:
+            _run(db, sql, fmt, out, max_rows)
 
-            sink = sys.stdout.buffer
-            header = True
-            for b in batches:
-                pacsv.write_csv(b, sink, pacsv.WriteOptions(include_header=header))
-                header = False
-            if header:  # no rows: still the header
-                sink.write((",".join(schema.names) + "\n").encode())
-            sink.flush()
-            return
-        stream.write("[")
-        first = True
+
+def _run(db, sql: str, fmt: str, out: Path | None, max_rows: int) -> None:
+    """Print or write the result of `sql` in `fmt` (streamed, except the first rows of a table)."""
+    if fmt == "table":
+        schema, batches = db.batches(sql, rows_per_batch=max_rows + 1)
+        rows: list[dict] = []
         for b in batches:
-            for r in b.to_pylist():
-                stream.write(("\n" if first else ",\n") + json.dumps({k: _json_value(v) for k, v in r.items()}))
-                first = False
-        stream.write("\n]\n" if not first else "]\n")
-        stream.flush()
+            rows.extend(b.to_pylist())
+            if len(rows) > max_rows:
+                break
+        batches.close()  # stops the query's clock when the rows shown are read
+        t = Table(show_lines=False)
+        for name in schema.names:
+            t.add_column(name, overflow="fold")
+        for r in rows[:max_rows]:
+            t.add_row(*("NULL" if v is None else str(v) for v in r.values()))
+        console.print(t)
+        if len(rows) > max_rows:
+            console.print(f"(first {max_rows} rows shown; use --format csv for all)")
+        return
+    schema, batches = db.batches(sql)
+    if fmt == "parquet":
+        n = write_parquet(batches, schema, out)
+        console.print(f"wrote {n:,} rows to {out}", highlight=False)
+        return
+    stream = sys.stdout
+    if fmt == "csv":
+        import pyarrow.csv as pacsv
+
+        sink = sys.stdout.buffer
+        header = True
+        for b in batches:
+            pacsv.write_csv(b, sink, pacsv.WriteOptions(include_header=header))
+            header = False
+        if header:  # no rows: still the header
+            sink.write((",".join(schema.names) + "\n").encode())
+        sink.flush()
+        return
+    stream.write("[")
+    first = True
+    for b in batches:
+        for r in b.to_pylist():
+            stream.write(("\n" if first else ",\n") + json.dumps({k: _json_value(v) for k, v in r.items()}))
+            first = False
+    stream.write("\n]\n" if not first else "]\n")
+    stream.flush()
