@@ -8,8 +8,11 @@ from __future__ import annotations
 
 import importlib
 import sys
+from collections.abc import Callable
 
 import typer
+import typer.main
+from typer.core import TyperGroup
 
 from cli.console import GuardedGroup, run_guarded, state
 
@@ -22,7 +25,7 @@ app = typer.Typer(
         "Example: emp demo --out emp-demo"
     ),
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,  # --install-completion / --show-completion for bash, zsh, fish, PowerShell
     pretty_exceptions_enable=False,
     rich_markup_mode="rich",
 )
@@ -30,7 +33,6 @@ app = typer.Typer(
 # Order is the order of `emp --help`.
 COMMAND_MODULES = [
     "cli.commands.demo",
-    "cli.commands.import_",
     "cli.commands.simulate",
     "cli.commands.window",
     "cli.commands.filter",
@@ -66,14 +68,52 @@ def root(
     state.debug = debug
 
 
+class LazyGroup(TyperGroup):
+    """A command group built on first use: `emp --help` shows its one-line help without importing it.
+
+    `emp import` discovers the installed adapters (entry points), which import polars, pyarrow and
+    the adapters' code: ~1 s that no other command should pay. The real group is made by the module's
+    `register()` on a scratch app, and every lookup is handed to it."""
+
+    loader: Callable[[], TyperGroup]
+
+    def real(self) -> TyperGroup:
+        if getattr(self, "_real", None) is None:
+            self._real = type(self).loader()
+        return self._real
+
+    def list_commands(self, ctx: typer.Context) -> list[str]:
+        return self.real().list_commands(ctx)
+
+    def get_command(self, ctx: typer.Context, name: str):
+        return self.real().get_command(ctx, name)
+
+
+def lazy_group(module: str, name: str, help_text: str) -> None:
+    """Add `name` to the app, loaded from `module` (its `register(app)`) only when it is used."""
+
+    def load() -> TyperGroup:
+        scratch = typer.Typer()
+        scratch.command("_")(lambda: None)  # a group of one is not collapsed into its command
+        importlib.import_module(module).register(scratch)
+        return typer.main.get_group(scratch).commands[name]
+
+    cls = type(f"Lazy_{name}", (LazyGroup,), {"loader": staticmethod(load)})
+    app.add_typer(typer.Typer(cls=cls, no_args_is_help=True), name=name, help=help_text)
+
+
 for _name in COMMAND_MODULES:
     importlib.import_module(_name).register(app)
+lazy_group("cli.commands.import_", "import", (
+    "Import a source (av2, av1, logs or a plug-in adapter) into a scenario store.\n\n"
+    "Example: emp import av2 ~/data/av2/val --out av2-val --workers 4"
+))
 
 
 def main() -> None:
     if "--debug" in sys.argv[1:]:
         state.debug = True
-    sys.exit(run_guarded(lambda: app(standalone_mode=False)))
+    sys.exit(run_guarded(lambda: app(standalone_mode=False, prog_name="emp")))
 
 
 if __name__ == "__main__":

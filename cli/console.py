@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import errno
+import importlib
 import os
 import sys
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import click
 import typer
 from rich.console import Console
 from rich.markup import escape
@@ -26,6 +26,21 @@ from typer.core import TyperGroup
 
 from emp_data.errors import EmpError
 
+
+def _click_classes(name: str) -> tuple[type[BaseException], ...]:
+    """`name` from the click that typer runs on (typer >= 0.20 vendors it as typer._click) and from
+    click itself: an `except` that names only one of them misses what the other raises."""
+    found = []
+    for module in ("typer._click.exceptions", "click.exceptions"):
+        try:
+            found.append(getattr(importlib.import_module(module), name))
+        except (ImportError, AttributeError):
+            continue
+    return tuple(found)
+
+
+CLICK_ERRORS = _click_classes("ClickException")  # usage errors and the like: they carry exit_code 2
+CLICK_ABORTS = _click_classes("Abort") + (typer.Abort,)
 
 class _Console(Console):
     def on_broken_pipe(self) -> None:
@@ -76,7 +91,7 @@ def fail(message: str, code: int = 1) -> None:
 class GuardedGroup(TyperGroup):
     """The root command group: every failure below it becomes one readable line and an exit code."""
 
-    def invoke(self, ctx: click.Context):
+    def invoke(self, ctx: typer.Context):
         code = run_guarded(lambda: super(GuardedGroup, self).invoke(ctx))
         if code:
             raise SystemExit(code)
@@ -91,12 +106,11 @@ def run_guarded(fn: Callable[[], object]) -> int:
         return int(e.code) if isinstance(e.code, int) else (0 if e.code is None else 1)
     except typer.Exit as e:
         return e.exit_code
-    except click.exceptions.Abort:
+    except CLICK_ABORTS:
         err_console.print("aborted")
         return 130
-    except click.ClickException as e:
-        e.show()
-        return e.exit_code
+    except CLICK_ERRORS as e:
+        return _usage_error(e)
     except KeyboardInterrupt:
         err_console.print("interrupted")
         return 130
@@ -113,6 +127,17 @@ def run_guarded(fn: Callable[[], object]) -> int:
         return e.exit_code
     except Exception as e:  # a bug or an unexpected environment problem: still one line
         return _unexpected(e)
+
+
+def _usage_error(e: BaseException) -> int:
+    """A bad command line: one line with click's message and where the help is; click's exit code (2)."""
+    ctx = getattr(e, "ctx", None)
+    where = f" (see {ctx.command_path} --help)" if ctx is not None else ""
+    message = e.format_message() if hasattr(e, "format_message") else str(e)
+    if not message.strip():  # `emp datasets` alone: click has printed the help, there is nothing to add
+        return int(getattr(e, "exit_code", 2))
+    err_console.print(f"[bold red]error:[/] {escape(message)}{escape(where)}", highlight=False, soft_wrap=True)
+    return int(getattr(e, "exit_code", 2))
 
 
 def _unexpected(e: BaseException) -> int:

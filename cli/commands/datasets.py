@@ -33,14 +33,23 @@ def register(app: typer.Typer) -> None:
         console.print(f"registered [bold]{name}[/] -> {', '.join(entry['paths'])}", highlight=False)
 
     @sub.command("list")
-    def list_() -> None:
+    def list_(
+        as_json: bool = typer.Option(False, "--json", help="Print JSON: the registry file and each name's "
+                                     "stores."),
+    ) -> None:
         """List registered datasets.
 
-        Example: emp datasets list
+        Example: emp datasets list --json
         """
         from emp_data.registry import list_datasets, registry_file
 
         data = list_datasets()
+        if as_json:
+            typer.echo(json.dumps({
+                "registry": str(registry_file()),
+                "datasets": {name: {"paths": list(entry["paths"])} for name, entry in sorted(data.items())},
+            }, indent=2))
+            return
         if not data:
             console.print(f"no datasets registered ({registry_file()})", highlight=False)
             return

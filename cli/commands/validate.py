@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import typer
 from rich.table import Table
 
@@ -12,24 +14,37 @@ def register(app: typer.Typer) -> None:
     @app.command("validate")
     def validate(
         store: str = typer.Argument(..., help="Store path, fsspec URL or registered dataset name."),
+        as_json: bool = typer.Option(False, "--json", help="Print one JSON object (ok, and per store its "
+                                     "scenes, checks and violations) instead of tables."),
     ) -> None:
         """Check every invariant of schema v1 on a store and print a report; exit code 1 on violations.
 
-        Example: emp validate stores/av2-val
+        Example: emp validate stores/av2-val --json
         """
         from emp_data.registry import resolve_paths
         from emp_data.validate import validate_store
 
-        failed = False
-        for path in resolve_paths(store):
-            report = validate_store(path)
+        reports = [validate_store(path) for path in resolve_paths(store)]
+        failed = any(not r.ok for r in reports)
+        if as_json:
+            typer.echo(json.dumps({
+                "dataset": store,
+                "ok": not failed,
+                "stores": [{
+                    "path": r.path, "ok": r.ok, "scenes": r.scenes, "checks_run": r.checks_run,
+                    "violations": [{"check": v.check, "count": v.count, "example": v.example} for v in r.violations],
+                } for r in reports],
+            }, indent=2))
+            if failed:
+                raise typer.Exit(1)
+            return
+        for report in reports:
             if report.ok:
                 console.print(
                     f"[green]ok[/] {report.path}: {report.scenes:,} scenes, {report.checks_run} checks passed",
                     highlight=False,
                 )
                 continue
-            failed = True
             t = Table(title=f"{report.path}: {len(report.violations)} violated invariant(s)")
             t.add_column("invariant")
             t.add_column("rows", justify="right")
