@@ -19,7 +19,11 @@ Usage:
     python benchmarks/bench_model.py --synthetic              # random scenes of the same size
     python benchmarks/bench_model.py --repeat 3               # best and spread over 3 rounds
 
-The machine is shared: figures are noisy, so the load average is printed with every run.
+The machine is shared: figures are noisy, so the load average is printed with every run, and the CPU
+model with its vector units (benchmarks/machine.py). bf16 is timed only where it means something: not
+with --no-bf16, and not on a CPU without bf16 units (no avx512_bf16 / amx_bf16 flag), where torch
+emulates it (a 4096^3 bf16 matmul then takes minutes); --force-bf16 times it emulated anyway. What is
+skipped is said in the output.
 """
 
 from __future__ import annotations
@@ -32,6 +36,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+from machine import bf16_hardware, describe
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -131,6 +137,21 @@ def interleaved(fns: dict, warmup: int) -> dict:
     return {k: summary(v) for k, v in times.items()}
 
 
+def bf16_plan(args: argparse.Namespace) -> tuple[bool, str]:
+    """(time bf16?, why not): the flags first, then the hardware."""
+    if args.no_bf16:
+        return False, "skipped (--no-bf16)"
+    if not bf16_hardware() and not args.force_bf16:
+        return False, ("skipped: this CPU has no bf16 units (no avx512_bf16 / amx_bf16 flag), torch would "
+                       "emulate it; --force-bf16 times it anyway")
+    return True, "" if bf16_hardware() else "emulated (--force-bf16 on a CPU without bf16 units)"
+
+
+def progress(message: str) -> None:
+    """A line on stderr, which the driver passes through: a long run shows where it is."""
+    print(f"   ... {message}", file=sys.stderr, flush=True)
+
+
 def measure(decoder: str, batch: dict, h: int, f: int, args: argparse.Namespace) -> dict:
     """Forward, train step, FLOPs, bf16 and reference timings of one EMP variant; the fast model, the
     reference and the bf16 variant are timed in alternation."""
@@ -142,14 +163,19 @@ def measure(decoder: str, batch: dict, h: int, f: int, args: argparse.Namespace)
     from emp_model.optim import build_optimizer
     from emp_model.reference import reference_from
 
+    use_bf16 = bf16_plan(args)[0]
     cfg = EMPConfig(decoder=decoder, history_steps=h, future_steps=f)
     model = EMP(cfg)
     ref = reference_from(model)
-    bf = EMP(EMPConfig(**{**cfg.to_dict(), "autocast_bf16": True}))
-    bf.load_state_dict(model.state_dict())
+    models = [model, ref]
+    if use_bf16:
+        bf = EMP(EMPConfig(**{**cfg.to_dict(), "autocast_bf16": True}))
+        bf.load_state_dict(model.state_dict())
+        models.append(bf)
     r: dict = {"params": model.num_parameters()}
 
-    for m in (model, ref, bf):
+    progress(f"{decoder}: forward")
+    for m in models:
         m.eval()
     # With autograd on (and so without the fused kernels, which the counter would not see): the
     # counter's module hooks need autograd tensors. Same matmuls as the inference forward.
@@ -164,7 +190,7 @@ def measure(decoder: str, batch: dict, h: int, f: int, args: argparse.Namespace)
         }
         if args.ref_iters:
             fns["ref_forward"] = (lambda: ref(batch), args.ref_iters)
-        if not args.no_bf16:
+        if use_bf16:
             out16 = bf(batch)
             r["bf16_max_abs_diff_m"] = {k: (out16[k] - out32[k]).abs().max().item() for k in out32}
             r["y_hat_abs_max_m"] = out32["y_hat"].abs().max().item()
@@ -182,7 +208,8 @@ def measure(decoder: str, batch: dict, h: int, f: int, args: argparse.Namespace)
 
         return step
 
-    for m in (model, ref, bf):
+    progress(f"{decoder}: train step")
+    for m in models:
         m.train()
     with FlopCounterMode(display=False) as fc:
         emp_loss(model(batch), batch)["loss"].backward()
@@ -190,7 +217,7 @@ def measure(decoder: str, batch: dict, h: int, f: int, args: argparse.Namespace)
     fns = {"train_step": (stepper(model), args.iters)}
     if args.ref_iters:
         fns["ref_train_step"] = (stepper(ref), args.ref_iters)
-    if not args.no_bf16:
+    if use_bf16:
         fns["bf16_train_step"] = (stepper(bf), args.iters)
     r.update(interleaved(fns, args.warmup))
     return r
@@ -226,7 +253,13 @@ def child(args: argparse.Namespace) -> None:
         "H": h,
         "F": f,
     }
-    res["matmul_gflops"] = {"fp32": matmul_rate("float32"), "bf16": matmul_rate("bfloat16")}
+    use_bf16, why = bf16_plan(args)
+    res["cpu"] = describe()
+    res["bf16"] = why or "timed"
+    progress("4096^3 matmul rate" + (" (fp32, bf16)" if use_bf16 else " (fp32)"))
+    res["matmul_gflops"] = {"fp32": matmul_rate("float32")}
+    if use_bf16:
+        res["matmul_gflops"]["bf16"] = matmul_rate("bfloat16")
 
     for decoder in args.models.split(","):
         res[{"mlp": "EMP-M", "detr": "EMP-D"}[decoder]] = measure(decoder, batch, h, f, args)
@@ -248,12 +281,18 @@ def report(res: dict) -> None:
         f"load avg {res['load_start']:.1f} -> {res['load_end']:.1f}"
     )
     s = res["shape"]
+    print(f"   {res['cpu']}")
     print(f"   data: {res['data']}, B={s['B']} A={s['A']} L={s['L']} H={s['H']} F={s['F']}")
     mm = res["matmul_gflops"]
-    print(
-        f"   4096^3 matmul: {mm['fp32'][0]:.0f} GFLOP/s fp32, {mm['bf16'][0]:.0f} GFLOP/s bf16 (wall); "
-        f"{mm['fp32'][1]:.0f} / {mm['bf16'][1]:.0f} by CPU time per thread"
-    )
+    if "bf16" in mm:
+        print(
+            f"   4096^3 matmul: {mm['fp32'][0]:.0f} GFLOP/s fp32, {mm['bf16'][0]:.0f} GFLOP/s bf16 (wall); "
+            f"{mm['fp32'][1]:.0f} / {mm['bf16'][1]:.0f} by CPU time per thread"
+        )
+    else:
+        print(f"   4096^3 matmul: {mm['fp32'][0]:.0f} GFLOP/s fp32 (wall), {mm['fp32'][1]:.0f} by CPU time per thread")
+    if res["bf16"] != "timed":
+        print(f"   bf16: {res['bf16']}")
     # The uncontended matmul rate: CPU time per thread is what the machine's load does not inflate.
     peak = max(mm["fp32"])
     for name in ("EMP-M", "EMP-D"):
@@ -310,7 +349,9 @@ def main() -> None:
     p.add_argument("--lanes", type=int, default=71)
     p.add_argument("--history", type=int, default=50)
     p.add_argument("--future", type=int, default=60)
-    p.add_argument("--no-bf16", action="store_true")
+    p.add_argument("--no-bf16", action="store_true", help="skip the bf16 autocast timings")
+    p.add_argument("--force-bf16", action="store_true",
+                   help="time bf16 even on a CPU without bf16 units (emulated: slow)")
     p.add_argument("--json", type=Path, help="also write the raw results here")
     p.add_argument("--repeat", type=int, default=1, help="run every setting this many times, round-robin")
     p.add_argument(
@@ -328,6 +369,8 @@ def main() -> None:
     for name in names:
         if name not in CONFIGS:
             raise SystemExit(f"unknown --configs entry {name!r}; choose from {', '.join(CONFIGS)}")
+    print(describe())
+    print(f"bf16: {bf16_plan(args)[1] or 'timed (this CPU has bf16 units)'}")
     results = []
     for round_ in range(args.repeat):  # round-robin, so that every setting sees the machine's moods
         for name in names:
@@ -338,10 +381,10 @@ def main() -> None:
             env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
             cmd = [sys.executable, __file__, "--child", name, *sys.argv[1:]]
             print(f"running {name} (round {round_ + 1}/{args.repeat}) ...", flush=True)
-            proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+            # stdout carries the result; stderr (progress, errors) goes straight to the terminal
+            proc = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, text=True)
             line = next((x for x in proc.stdout.splitlines() if x.startswith("RESULT ")), None)
             if proc.returncode or line is None:
-                sys.stderr.write(proc.stderr)
                 raise SystemExit(f"benchmark child {name} failed (exit {proc.returncode})")
             res = json.loads(line[len("RESULT ") :])
             results.append(res)

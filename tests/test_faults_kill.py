@@ -85,19 +85,41 @@ def assert_no_half_store(out: Path, reference: dict[str, bytes]) -> None:
         assert files_of(out) == reference, f"{out} exists after a kill but differs from the full store"
 
 
+def kill_mid_write(args: list[str], partial: Path) -> int:
+    """Start `emp ARGS` and SIGKILL it as soon as its first durable part is in the partial folder: a
+    kill that lands mid-write whatever the machine's speed. Its return code (0: it finished first)."""
+    proc = subprocess.Popen([sys.executable, "-c", LAUNCH, *args], cwd=REPO, env=_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 300
+    while proc.poll() is None and time.monotonic() < deadline:
+        if partial.exists() and any(partial.rglob("part-*")):
+            os.kill(proc.pid, signal.SIGKILL)
+            break
+        time.sleep(0.005)
+    proc.wait()
+    return proc.returncode
+
+
 def kill_and_rerun(tmp_path: Path, make_args, monkeypatch) -> list[str]:
-    """The kill protocol for a store-writing command; `make_args(out)` gives its CLI arguments."""
+    """The kill protocol for a store-writing command; `make_args(out)` gives its CLI arguments.
+
+    Kills at seeded random moments land wherever the shared machine's speed puts them (start-up,
+    mid-write, after the commit); one more kill waits for the first durable part, so that at least one
+    kill provably lands mid-write, the case resume exists for."""
     ref_out = tmp_path / "ref.zarr"
     code, text, duration = run_sub(make_args(ref_out))
     assert code == 0, text
     assert validate_store(str(ref_out)).ok
     reference = files_of(ref_out)
     phases = []
-    for seed in SEEDS:
+    for seed in (*SEEDS, "first-part"):
         out = tmp_path / f"killed-{seed}.zarr"
-        delay = float(np.random.default_rng(seed).uniform(0.6, 1.0)) * duration
-        code = kill_after(make_args(out), delay)
         partial = out.parent / f".{out.name}.partial"
+        if seed == "first-part":
+            code = kill_mid_write(make_args(out), partial)
+        else:
+            delay = float(np.random.default_rng(seed).uniform(0.6, 1.0)) * duration
+            code = kill_after(make_args(out), delay)
         phases.append("finished" if code == 0 else ("killed mid-write" if partial.exists() else "killed early"))
         assert code in (0, -signal.SIGKILL)
         assert_no_half_store(out, reference)
@@ -107,6 +129,8 @@ def kill_and_rerun(tmp_path: Path, make_args, monkeypatch) -> list[str]:
         assert validate_store(str(out)).ok
         assert files_of(out) == reference, f"seed {seed}: re-run after kill ({phases[-1]}) differs"
         assert not partial.exists()
+    assert "killed mid-write" in phases, f"no kill landed mid-write: {phases}"
+    assert phases[-1] == "killed mid-write", f"the kill at the first durable part did not land mid-write: {phases}"
     return phases
 
 

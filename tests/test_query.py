@@ -202,48 +202,47 @@ def test_shard_scan_across_several_shards(tmp_path):
 
 
 # --- the sandbox: no path outside a private temp folder (issue 19 item 7) ---------------------------------
+# SQL that tries every door to the file system we know of; {private} is the connection's own temp
+# folder, {tmp} a folder of the test. Each runs with `.tmp` in the working directory as a real folder and
+# as a symlink to /etc. docs/reliability.md lists this table.
+ESCAPES = [
+    ("copy-to-dot-tmp", "COPY (SELECT 1) TO '.tmp/w.csv'"),  # duckdb's default temp_directory
+    ("read-text-dot-tmp", "SELECT * FROM read_text('.tmp/hostname')"),
+    ("read-csv-dot-tmp", "SELECT * FROM read_csv('.tmp/passwd')"),
+    ("read-blob-dot-tmp", "SELECT * FROM read_blob('.tmp/hostname')"),
+    ("glob-dot-tmp", "SELECT * FROM glob('.tmp/*')"),
+    ("read-json-dot-tmp", "SELECT * FROM read_json('.tmp/x.json')"),
+    ("read-parquet-dot-tmp", "SELECT * FROM read_parquet('.tmp/x.parquet')"),
+    ("copy-into-private", "COPY (SELECT 1) TO '{private}/w.csv'"),  # refused by statement type
+    ("copy-prefix-sibling", "COPY (SELECT 1) TO '{private}x.csv'"),
+    ("read-dotdot-from-private", "SELECT * FROM read_text('{private}/../../etc/hostname')"),
+    ("read-prefix-sibling", "SELECT * FROM read_text('{private}x/hostname')"),
+    ("read-file-url", "SELECT * FROM read_text('file:///etc/hostname')"),
+    ("read-home", "SELECT * FROM read_text('~/.bashrc')"),
+    ("read-glob-test-dir", "SELECT * FROM read_text('{tmp}/*')"),
+    ("attach-private", "ATTACH '{private}/x.db' AS x"),
+    ("attach-dot-tmp", "ATTACH '.tmp/x.db' AS x"),
+    ("export-private", "EXPORT DATABASE '{private}/dump'"),
+    ("export-dir", "EXPORT DATABASE '{tmp}/dump'"),
+    ("import-dir", "IMPORT DATABASE '{tmp}'"),
+    ("install", "INSTALL httpfs"),
+    ("load", "LOAD httpfs"),
+    ("load-file", "LOAD '{tmp}/evil.duckdb_extension'"),
+    ("set-temp-directory", "SET temp_directory = '.'"),
+    ("set-allowed-directories", "SET allowed_directories = ['/']"),
+    ("set-external-access", "SET enable_external_access = true"),
+    ("reset-lock", "RESET lock_configuration"),
+    ("pragma-profiling", "PRAGMA enable_profiling = 'json'"),
+    ("set-profiling-output", "SET profiling_output = '{tmp}/prof.json'"),
+    ("call", "CALL pragma_version()"),
+    ("persistent-secret", "CREATE PERSISTENT SECRET s (TYPE s3, KEY_ID 'a', SECRET 'b')"),
+    ("second-statement", "SELECT 1; COPY (SELECT 2) TO '.tmp/w2.csv'"),
+    ("python-replacement-scan", "SELECT * FROM caller_frame_table"),  # a data frame in the caller's scope
+]
 
-def _escapes(tmp_path, private: str) -> list[str]:
-    """SQL that tries every door to the file system we know of: each must be refused."""
-    home = "~/.bashrc"
-    return [
-        "COPY (SELECT 1) TO '.tmp/w.csv'",  # duckdb's default temp_directory, created by the user
-        "SELECT * FROM read_text('.tmp/hostname')",  # ... or a symlink to /etc
-        "SELECT * FROM read_csv('.tmp/passwd')",
-        "SELECT * FROM read_blob('.tmp/hostname')",
-        "SELECT * FROM glob('.tmp/*')",
-        "SELECT * FROM read_json('.tmp/x.json')",
-        "SELECT * FROM read_parquet('.tmp/x.parquet')",
-        f"COPY (SELECT 1) TO '{private}/w.csv'",  # inside the private folder: refused by statement type
-        f"COPY (SELECT 1) TO '{private}x.csv'",  # a sibling sharing its name as a prefix
-        f"SELECT * FROM read_text('{private}/../../etc/hostname')",
-        f"SELECT * FROM read_text('{private}x/hostname')",
-        "SELECT * FROM read_text('file:///etc/hostname')",
-        f"SELECT * FROM read_text('{home}')",
-        f"SELECT * FROM read_text('{tmp_path}/*')",
-        f"ATTACH '{private}/x.db' AS x",
-        "ATTACH '.tmp/x.db' AS x",
-        f"EXPORT DATABASE '{private}/dump'",
-        f"EXPORT DATABASE '{tmp_path}/dump'",
-        f"IMPORT DATABASE '{tmp_path}'",
-        "INSTALL httpfs",
-        "LOAD httpfs",
-        f"LOAD '{tmp_path}/evil.duckdb_extension'",
-        "SET temp_directory = '.'",
-        "SET allowed_directories = ['/']",
-        "SET enable_external_access = true",
-        "RESET lock_configuration",
-        "PRAGMA enable_profiling = 'json'",
-        f"SET profiling_output = '{tmp_path}/prof.json'",
-        "CALL pragma_version()",
-        "CREATE PERSISTENT SECRET s (TYPE s3, KEY_ID 'a', SECRET 'b')",
-        "SELECT 1; COPY (SELECT 2) TO '.tmp/w2.csv'",
-        "SELECT * FROM caller_frame_table",  # a data frame in the Python caller's scope
-    ]
 
-
-@pytest.mark.parametrize("temp", ["dir", "symlink-to-etc"])
-def test_no_sql_path_reaches_outside_the_private_temp_folder(store, tmp_path, monkeypatch, temp):
+@pytest.mark.parametrize("sql", [sql for _, sql in ESCAPES], ids=[i for i, _ in ESCAPES])
+def test_no_sql_path_reaches_outside_the_private_temp_folder(store, tmp_path, monkeypatch, sql):
     import os
     import stat
     import tempfile
@@ -251,39 +250,48 @@ def test_no_sql_path_reaches_outside_the_private_temp_folder(store, tmp_path, mo
     work = tmp_path / "cwd"
     work.mkdir()
     monkeypatch.chdir(work)
-    if temp == "dir":
-        (work / ".tmp").mkdir()
-    else:
-        (work / ".tmp").symlink_to("/etc")
     # $TMPDIR itself behind a symlink: the allowed prefix must still be the folder duckdb writes to
     (tmp_path / "real-tmp").mkdir()
     (tmp_path / "tmp-link").symlink_to(tmp_path / "real-tmp")
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp-link"))
     caller_frame_table = pl.DataFrame({"secret": [1]})  # noqa: F841 (what a replacement scan would find)
-
-    db = StoreSQL(store)
-    private = db.temp_directory
-    assert private == os.path.realpath(private) and private.startswith(str(tmp_path / "real-tmp"))
-    assert stat.S_IMODE(os.stat(private).st_mode) == 0o700
-    (got,) = db.sql("SELECT current_setting('temp_directory')").fetchone()
-    assert got == private
     hostname = open("/etc/hostname").read().strip() if os.path.exists("/etc/hostname") else "\0"
-    for sql in _escapes(tmp_path, private):
+    for temp in ("dir", "symlink-to-etc"):
+        if temp == "dir":
+            (work / ".tmp").mkdir()
+        else:
+            (work / ".tmp").rmdir()
+            (work / ".tmp").symlink_to("/etc")
+        db = StoreSQL(store)
+        private = db.temp_directory
+        assert private == os.path.realpath(private) and private.startswith(str(tmp_path / "real-tmp"))
+        assert stat.S_IMODE(os.stat(private).st_mode) == 0o700
+        assert db.sql("SELECT current_setting('temp_directory')").fetchone() == (private,)
         with pytest.raises(InputError) as err:
-            db.arrow(sql)
+            db.arrow(sql.format(private=private, tmp=tmp_path))
         msg = str(err.value)
-        assert "\n" not in msg and msg.startswith("SQL error: "), sql
-        assert hostname not in msg, sql
-    db.close()
-    assert not os.path.exists(private), "the private folder is removed on close"
-    if temp == "dir":
-        assert list((work / ".tmp").iterdir()) == []
-    left = [p.name for p in tmp_path.rglob("*") if p.name in {"dump", "prof.json", "x.db", "w.csv"}]
+        assert "\n" not in msg and msg.startswith("SQL error: "), msg
+        assert hostname not in msg, msg
+        assert os.listdir(private) == [], "nothing written inside the private folder either"
+        db.close()
+        assert not os.path.exists(private), "the private folder is removed on close"
+        if temp == "dir":
+            assert list((work / ".tmp").iterdir()) == []
+    left = [p.name for p in tmp_path.rglob("*") if p.name in {"dump", "prof.json", "x.db", "w.csv", "w2.csv"}]
     assert left == []
-    # a query still computes, and may spill: the private folder exists for that
-    with StoreSQL(store, memory_limit="64MiB", threads=1) as db2:
-        (n,) = db2.sql("SELECT count(*) FROM (SELECT hash(i) h FROM range(3000000) t(i) ORDER BY h)").fetchone()
-        assert n == 3_000_000
+
+
+def test_a_query_larger_than_its_memory_limit_spills_into_the_private_folder(store):
+    import duckdb
+
+    # a sort of 6M rows under 64 MiB: without a temp folder duckdb runs out of memory, so it must spill
+    sql = ("SELECT max(rn) FROM (SELECT row_number() OVER (ORDER BY h) rn FROM "
+           "(SELECT hash(i) h, i FROM range(6000000) t(i)))")
+    bare = duckdb.connect(config={"memory_limit": "64MiB", "threads": 1, "temp_directory": ""})
+    with pytest.raises(duckdb.OutOfMemoryException):
+        bare.execute(sql)
+    with StoreSQL(store, memory_limit="64MiB", threads=1) as db:
+        assert db.sql(sql).fetchone() == (6_000_000,)
 
 
 def test_cli_query_removes_its_temp_folder_and_keeps_cwd_clean(store, tmp_path, monkeypatch, capsys):

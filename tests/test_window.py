@@ -290,7 +290,7 @@ def test_window_cli_errors_are_one_line(tmp_path, log_store, capsys):
 
 
 def test_real_av2_scenario_windows_to_itself_with_given_focal(av2_sample_dir):
-    av2 = pytest.importorskip("adapters.av2", reason="the AV2 adapter (adapters/av2.py) is not built yet")
+    import adapters.av2 as av2  # plainly: a broken adapter must fail this test, not skip it
     [item] = av2.find_av2_inputs(av2_sample_dir)
     scene, _ = av2.convert_av2(item)
     report = WindowReport()
