@@ -28,7 +28,15 @@ def main() -> None:
     ap.add_argument("--dataset", required=True, help="normalized store (path or registered name)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--force", action="store_true", help="run even on a CPU without bf16 units (emulated: slow)")
     args = ap.parse_args()
+    from machine import bf16_hardware, describe  # benchmarks/machine.py
+
+    print(describe())  # the CPU these figures come from
+    if not bf16_hardware() and not args.force:
+        print("skipped: this CPU has no bf16 units (no avx512_bf16 / amx_bf16 flag), so torch would emulate bf16 "
+              "and the timing would say nothing of bf16 hardware; --force runs it anyway")
+        return
 
     import torch
 

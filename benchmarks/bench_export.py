@@ -63,6 +63,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=10)
     args = ap.parse_args()
+    from machine import describe  # benchmarks/machine.py
+
+    print(describe())  # the CPU these figures come from
     if not SAMPLE.exists():
         sys.exit(f"the real AV2 sample is not at {SAMPLE}")
     import onnxruntime as ort

@@ -59,6 +59,9 @@ def main() -> None:
     ap.add_argument("--workers", default="1,2")
     ap.add_argument("--workdir", type=Path, default=None)
     args = ap.parse_args()
+    from machine import describe  # benchmarks/machine.py
+
+    print(describe())  # the CPU these figures come from
     import torch
 
     torch.set_num_threads(1)

@@ -57,6 +57,9 @@ def main() -> None:
     ap.add_argument("--workers", default="1,2", help="comma-separated worker counts")
     ap.add_argument("--workdir", type=Path, default=None, help="where to put copies and stores (default: temp)")
     args = ap.parse_args()
+    from machine import describe  # benchmarks/machine.py
+
+    print(describe())  # the CPU these figures come from
     if not SAMPLE_PARQUET.exists():
         sys.exit(f"real AV2 sample not found at {SAMPLE_PARQUET.parent}")
     import torch

@@ -178,6 +178,9 @@ def main() -> None:
         parquet = Path(parquet)
         print(json.dumps(run_one(mode, parquet, parquet.parent / "mapping.toml", Path(out), int(workers))))
         return
+    from machine import describe  # benchmarks/machine.py
+
+    print(describe())  # the CPU these figures come from
 
     work = args.dir or Path(tempfile.mkdtemp(prefix="bench_logs_"))
     work.mkdir(parents=True, exist_ok=True)

@@ -204,6 +204,9 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3, help="interleaved repetitions (median reported)")
     ap.add_argument("--workdir", type=Path, default=None, help="where to write the stores (default: a temp dir)")
     args = ap.parse_args()
+    from machine import describe  # benchmarks/machine.py
+
+    print(describe())  # the CPU these figures come from
     torch.set_num_threads(1)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     if not SAMPLE.is_dir():

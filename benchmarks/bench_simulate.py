@@ -30,6 +30,9 @@ def main() -> None:
     parser.add_argument("--hz", type=float, default=10.0)
     parser.add_argument("--out", type=Path, default=None, help="keep the output here (default: a temp dir)")
     args = parser.parse_args()
+    from machine import describe  # benchmarks/machine.py
+
+    print(describe())  # the CPU these figures come from
 
     from adapters.sumo import simulate
 

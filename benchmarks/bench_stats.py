@@ -124,6 +124,9 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=100_000)
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/emp-bench-stats"))
     args = ap.parse_args()
+    from machine import describe  # benchmarks/machine.py
+
+    print(describe())  # the CPU these figures come from
     path = args.workdir / f"store-{args.scenes}"
     from emp_data.store import ScenarioStore
 

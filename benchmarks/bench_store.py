@@ -36,6 +36,9 @@ def main() -> None:
     ap.add_argument("--shared-maps", action="store_true",
                     help="50 maps shared by all scenes (fleet-log-like) instead of one map per scene (AV2-like)")
     args = ap.parse_args()
+    from machine import describe  # benchmarks/machine.py
+
+    print(describe())  # the CPU these figures come from
     import numpy as np
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-store-"))

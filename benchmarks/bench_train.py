@@ -156,6 +156,9 @@ def main() -> None:
     ap.add_argument("--synthetic", action="store_true", help="AV2-sized synthetic scenes instead of a simulation")
     ap.add_argument("--fresh", action="store_true", help="rebuild the cached store")
     args = ap.parse_args()
+    from machine import describe  # benchmarks/machine.py
+
+    print(describe())  # the CPU these figures come from
 
     import torch
 

@@ -68,6 +68,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/emp-bench-transforms"))
     args = ap.parse_args()
+    from machine import describe  # benchmarks/machine.py
+
+    print(describe())  # the CPU these figures come from
     work = args.workdir / f"{args.source}-{args.minutes:g}min"
     work.mkdir(parents=True, exist_ok=True)
 

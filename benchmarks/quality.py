@@ -38,6 +38,9 @@ def main() -> None:
     ap.add_argument("--train-steps", type=int, default=1000)
     ap.add_argument("--epochs", type=int, default=10)
     args = ap.parse_args()
+    from machine import describe  # benchmarks/machine.py
+
+    print(describe())  # the CPU these figures come from
     out = Path(args.out).absolute()
     env = {**os.environ, "EMP_HOME": str(out / "emp_home")}
     t0 = time.perf_counter()
