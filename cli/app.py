@@ -34,6 +34,7 @@ app = typer.Typer(
 COMMAND_MODULES = [
     "cli.commands.demo",
     "cli.commands.simulate",
+    "cli.commands.split_lanes",
     "cli.commands.window",
     "cli.commands.filter",
     "cli.commands.normalize",
