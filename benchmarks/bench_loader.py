@@ -238,6 +238,9 @@ def main() -> None:
     ap.add_argument("--checksum-cost", action="store_true",
                     help="only measure the loader on the same store written with and without chunk checksums")
     args = ap.parse_args()
+    from machine import describe  # benchmarks/machine.py
+
+    print(describe())  # the CPU these figures come from
     torch.set_num_threads(1)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     if not SAMPLE.is_dir():
