@@ -35,6 +35,7 @@ COMMAND_MODULES = [
     "cli.commands.window",
     "cli.commands.filter",
     "cli.commands.normalize",
+    "cli.commands.shape",
     "cli.commands.stats",
     "cli.commands.query",
     "cli.commands.datasets",

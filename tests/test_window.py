@@ -179,7 +179,7 @@ def test_policies_max_focal_and_scored():
         Track("p", PED, 0, -3, 0.0, 0), Track("d", VEH, 0, 10, 3.0, 0, birth_step=100),
     ]
     log = constant_velocity_log("pol", tracks, 111, 10.0)  # exactly two windows at stride 0.1 s
-    cfg = WindowConfig(stride_s=0.1, max_focal_per_window=2, scored=True)
+    cfg = WindowConfig(stride_s=0.1, max_focal_per_window=2, scored=True, radius=None)  # no crop: d is kept
     out = list(window_scene(log, cfg))
     assert len(out) == 4  # 2 windows x the 2 most moving (b then c)
     assert [s.agents["track_id"][s.focal_agent] for s in out] == ["b", "c", "b", "c"]
@@ -294,7 +294,7 @@ def test_real_av2_scenario_windows_to_itself_with_given_focal(av2_sample_dir):
     [item] = av2.find_av2_inputs(av2_sample_dir)
     scene, _ = av2.convert_av2(item)
     report = WindowReport()
-    [out] = list(window_scene(scene, WindowConfig(), report))  # auto -> given: one 5 s + 6 s window
+    [out] = list(window_scene(scene, WindowConfig(radius=None), report))  # auto -> given: one 5 s + 6 s window
     assert report.per_policy == {"given": 1}
     assert out.num_steps == 110 and out.current_step == 49 == scene.current_step
     assert out.agents["track_id"][out.focal_agent] == scene.agents["track_id"][scene.focal_agent]

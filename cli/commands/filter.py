@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from cli.commands.window import NAME_HELP, parse_types, run_shaping, summary_table
+from cli.commands.window import NAME_HELP, RESUME_HELP, parse_types, run_shaping, summary_table
 from cli.console import console
 from emp_data.errors import ConfigError
 
@@ -50,6 +50,7 @@ def register(app: typer.Typer) -> None:
         keep_unobserved: bool = typer.Option(
             False, help="Keep agents with no valid state at the current step (the published code drops them)."
         ),
+        resume: bool = typer.Option(False, help=RESUME_HELP),
         name: str = typer.Option(None, help=NAME_HELP),
         overwrite: bool = typer.Option(False, help="Replace an existing output store."),
     ) -> None:
@@ -61,19 +62,11 @@ def register(app: typer.Typer) -> None:
 
         Example: emp filter fleet-scenarios --out fleet-filtered --radius 150 --max-lane-distance 5
         """
-        from emp_data.transforms.filter import FilterConfig, FilterReport, filter_scene
+        from emp_data.transforms.filter import FilterReport, filter_scene
 
-        cfg = FilterConfig(
-            radius=parse_distance(radius, "--radius"),
-            lane_radius=parse_distance(lane_radius, "--lane-radius"),
-            lane_shape=lane_shape,
-            lane_test=lane_test,
-            types=parse_types(types, "--types"),
-            min_history_steps=min_history_steps,
-            max_lane_distance=parse_distance(max_lane_distance, "--max-lane-distance"),
-            require_current=not keep_unobserved,
-        )
-        cfg.check()
+        cfg = filter_config(radius=radius, lane_radius=lane_radius, lane_shape=lane_shape, lane_test=lane_test,
+                            types=types, min_history_steps=min_history_steps, max_lane_distance=max_lane_distance,
+                            keep_unobserved=keep_unobserved)
         report = FilterReport()
 
         def transform(scenes):
@@ -82,20 +75,46 @@ def register(app: typer.Typer) -> None:
 
         run_shaping(
             src, out, command="filter", config=cfg.as_dict(), transform=transform,
-            attrs={}, name=name, overwrite=overwrite,
+            attrs={}, name=name, overwrite=overwrite, resume=resume,
         )
-        rules = {
-            "types": "--types",
-            "not_observed_at_current": "not observed at the current step",
-            "radius": "--radius",
-            "min_history": "--min-history-steps",
-            "off_lane": "--max-lane-distance",
-        }
-        rows = [("scenes", report.scenes), ("agents in", report.agents_in)]
-        rows += [(f"  removed by {label}", report.agents_removed[k]) for k, label in rules.items()]
-        rows += [("agents kept", report.agents_out), ("lanes in", report.lanes_in),
-                 ("  removed by --lane-radius", report.lanes_removed), ("lanes kept", report.lanes_out),
-                 ("polygons removed by --lane-radius", report.polygons_removed)]
-        if report.off_lane_skipped_no_lanes:
-            rows.append(("scenes without lanes (off-lane rule skipped)", report.off_lane_skipped_no_lanes))
-        console.print(summary_table("filter", rows))
+        console.print(summary_table("filter", filter_rows(report)))
+
+
+def filter_config(
+    *, radius: str, lane_radius: str, lane_shape: str, lane_test: str, types: str | None, min_history_steps: int,
+    max_lane_distance: str, keep_unobserved: bool,
+):
+    """FilterConfig from the command-line values ('off' turns a distance rule off)."""
+    from emp_data.transforms.filter import FilterConfig
+
+    cfg = FilterConfig(
+        radius=parse_distance(radius, "--radius"),
+        lane_radius=parse_distance(lane_radius, "--lane-radius"),
+        lane_shape=lane_shape,
+        lane_test=lane_test,
+        types=parse_types(types, "--types"),
+        min_history_steps=min_history_steps,
+        max_lane_distance=parse_distance(max_lane_distance, "--max-lane-distance"),
+        require_current=not keep_unobserved,
+    )
+    cfg.check()
+    return cfg
+
+
+def filter_rows(report) -> list:
+    """What each rule removed, for the summary table."""
+    rules = {
+        "types": "--types",
+        "not_observed_at_current": "not observed at the current step",
+        "radius": "--radius",
+        "min_history": "--min-history-steps",
+        "off_lane": "--max-lane-distance",
+    }
+    rows = [("scenes", report.scenes), ("agents in", report.agents_in)]
+    rows += [(f"  removed by {label}", report.agents_removed[k]) for k, label in rules.items()]
+    rows += [("agents kept", report.agents_out), ("lanes in", report.lanes_in),
+             ("  removed by --lane-radius", report.lanes_removed), ("lanes kept", report.lanes_out),
+             ("polygons removed by --lane-radius", report.polygons_removed)]
+    if report.off_lane_skipped_no_lanes:
+        rows.append(("scenes without lanes (off-lane rule skipped)", report.off_lane_skipped_no_lanes))
+    return rows

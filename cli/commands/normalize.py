@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from cli.commands.window import NAME_HELP, run_shaping
+from cli.commands.window import NAME_HELP, RESUME_HELP, run_shaping
 from cli.console import console
 from emp_data.errors import ConfigError
 
@@ -17,6 +17,7 @@ def register(app: typer.Typer) -> None:
         frame: str = typer.Option("focal", help="Target frame; 'focal' is the only one."),
         name: str = typer.Option(None, help=NAME_HELP),
         overwrite: bool = typer.Option(False, help="Replace an existing output store."),
+        resume: bool = typer.Option(False, help=RESUME_HELP),
         precision: str = typer.Option(
             "exact", help="'exact' keeps every float as computed; 'mm' rounds positions to 1/1024 m, velocities "
             "to 1/128 m/s, headings to 1/4096 rad, z to 1/128 m and compresses with zstd: about a third of "
@@ -66,5 +67,5 @@ def register(app: typer.Typer) -> None:
             attrs.update(precision=precision, compression=COMPRESSION[precision])
         run_shaping(
             src, out, command="normalize", config=config, transform=transform,
-            attrs=attrs, name=name, overwrite=overwrite,
+            attrs=attrs, name=name, overwrite=overwrite, resume=resume,
         )

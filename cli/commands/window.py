@@ -28,25 +28,38 @@ def parse_types(text: str | None, option: str) -> tuple[int, ...] | None:
 
 
 def run_shaping(
-    src: str, out: str, *, command: str, config: dict[str, Any], transform, attrs: dict[str, Any],
-    name: str | None, overwrite: bool, unit: str = "scenarios",
+    src: str, out: str, *, command: str, config: dict[str, Any], transform=None, attrs: dict[str, Any],
+    name: str | None, overwrite: bool, unit: str = "scenarios", resume: bool = False, stages=None,
+    produce=None,
 ):
-    """Run one shaping command with a progress bar (inputs done, outputs written per second)."""
+    """Run one shaping command with a progress bar (inputs done, outputs written per second).
+
+    `produce(store, on_block)` replaces `transform` for the block-wise commands (window, shape): the
+    bar then counts blocks of windows."""
     from emp_data.store import open_store
     from emp_data.transforms.driver import run_transform
 
     store = open_store(src)
     t0 = time.perf_counter()
     with progress(unit) as bar:
-        task = bar.add_task(f"emp {command}", total=len(store), rate="")
+        task = bar.add_task(f"emp {command}", total=len(store) if produce is None else None, rate="")
+        written_box = [0]
 
         def on_progress(done: int, written: int) -> None:
-            bar.update(task, completed=done, rate=f"{written:,} {unit} | " + rate_text(
-                written, time.perf_counter() - t0, unit))
+            written_box[0] = written
+            rate = f"{written:,} {unit} | " + rate_text(written, time.perf_counter() - t0, unit)
+            if produce is None:
+                bar.update(task, completed=done, rate=rate)
+            else:
+                bar.update(task, rate=rate)
+
+        def on_block(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
 
         result = run_transform(
             store, out, command=command, config=config, transform=transform, attrs=attrs,
-            name=name, overwrite=overwrite, on_progress=on_progress,
+            name=name, overwrite=overwrite, on_progress=on_progress, resume=resume, stages=stages,
+            produce=None if produce is None else (lambda s: produce(s, on_block)),
         )
     seconds = time.perf_counter() - t0
     console.print(
@@ -56,6 +69,67 @@ def run_shaping(
         highlight=False,
     )
     return result
+
+
+def window_config(
+    *, history: float, future: float, stride: float, hz: float, focal: str, focal_types: str, min_motion: float,
+    max_focal_per_window: int, scored: bool, radius: float,
+):
+    """WindowConfig from the command-line values (0 means 'none' for --hz, --max-focal-per-window, --radius)."""
+    from emp_data.schema import ObjectType
+    from emp_data.transforms.window import WindowConfig
+
+    types = parse_types(focal_types, "--focal-types")
+    if radius < 0:
+        raise ConfigError(f"--radius must be >= 0 metres (0: no crop), got {radius:g}")
+    cfg = WindowConfig(
+        history_s=history, future_s=future, stride_s=stride, hz=hz or None, focal=focal,
+        focal_types=types if types is not None else tuple(int(t) for t in ObjectType),
+        min_motion=min_motion, max_focal_per_window=max_focal_per_window or None, scored=scored,
+        radius=radius or None,
+    )
+    cfg.check()
+    return cfg
+
+
+def window_attrs(src: str, cfg) -> dict[str, Any]:
+    """The attributes `emp window` sets: rate and history / future steps."""
+    attrs: dict[str, Any] = {}
+    if cfg.hz:
+        h, f, _ = cfg.steps(cfg.hz)
+        attrs.update(hz=float(cfg.hz), history_steps=h, future_steps=f)
+    else:
+        from emp_data.store import open_store
+
+        src_hz = open_store(src).attrs.get("hz")
+        if not src_hz:
+            raise ConfigError(f"{src}: the store has no single rate (attrs hz); give --hz")
+        h, f, _ = cfg.steps(float(src_hz))
+        attrs.update(history_steps=h, future_steps=f)
+    return attrs
+
+
+def window_rows(report) -> list[tuple[str, Any]]:
+    rows = [
+        ("input scenes", report.scenes_in),
+        ("gap-free segments", report.segments),
+        ("gaps in timelines", report.gaps),
+        ("segments shorter than a window", report.short_segments),
+        ("windows", report.windows),
+        ("windows without an eligible focal agent (not written)", report.windows_without_focal),
+        ("scenarios written", report.scenarios),
+    ] + [(f"  focal policy {k}", v) for k, v in sorted(report.per_policy.items())]
+    rows += [
+        ("agents in windows (summed over scenarios)", report.agents_in),
+        ("  dropped by the crop: not observed at the current step", report.dropped_not_observed_at_current),
+        ("  dropped by the crop: --radius", report.dropped_radius),
+        ("agents kept", report.agents_out),
+    ]
+    return rows
+
+
+WORKERS_HELP = "Worker processes; the windows of one log are split across them (the output does not change)."
+RESUME_HELP = "Continue an interrupted run from the parts it wrote (same bytes as an uninterrupted run)."
 
 
 def summary_table(title: str, rows: list[tuple[str, Any]]) -> Table:
@@ -96,53 +170,38 @@ def register(app: typer.Typer) -> None:
         scored: bool = typer.Option(
             False, "--scored/--no-scored", help="Mark other agents of the focal types valid over the window SCORED."
         ),
+        radius: float = typer.Option(
+            150.0, help="Keep only agents observed at the current step within this many metres of the focal "
+            "agent, what 'emp filter --radius' with the same or a smaller radius can keep (published: 150); "
+            "0: keep every agent of the window."
+        ),
+        workers: int = typer.Option(1, help=WORKERS_HELP),
+        resume: bool = typer.Option(False, help=RESUME_HELP),
         name: str = typer.Option(None, help=NAME_HELP),
         overwrite: bool = typer.Option(False, help="Replace an existing output store."),
     ) -> None:
         """Cut long scenes into scenarios of history + future seconds, one per (window, focal agent).
 
         Windows never span a gap in a log's timeline and never mix logs; windows without an eligible
-        focal agent are counted, not written. All windows of a log share one stored map.
+        focal agent are counted, not written. Each scenario keeps the agents within --radius of its
+        focal agent; all windows of a log share one stored map. Logs are read block by block (memory
+        is bounded by a window, not by the log) and the blocks are split across --workers.
 
-        Example: emp window fleet-logs --out fleet-scenarios --history 5 --future 6 --stride 1 --hz 10
+        Example: emp window fleet-logs --out fleet-scenarios --history 5 --future 6 --stride 1 --workers 2
         """
-        from emp_data.schema import ObjectType
-        from emp_data.transforms.window import WindowConfig, WindowReport, window_scenes
+        from emp_data.transforms.shape import ShapeConfig, ShapeReport, shape_scenes
 
-        types = parse_types(focal_types, "--focal-types")
-        cfg = WindowConfig(
-            history_s=history, future_s=future, stride_s=stride, hz=hz or None, focal=focal,
-            focal_types=types if types is not None else tuple(int(t) for t in ObjectType),
-            min_motion=min_motion, max_focal_per_window=max_focal_per_window or None, scored=scored,
+        cfg = window_config(
+            history=history, future=future, stride=stride, hz=hz, focal=focal, focal_types=focal_types,
+            min_motion=min_motion, max_focal_per_window=max_focal_per_window, scored=scored, radius=radius,
         )
-        cfg.check()
-        report = WindowReport()
-        attrs: dict[str, Any] = {}
-        if cfg.hz:
-            h, f, _ = cfg.steps(cfg.hz)
-            attrs.update(hz=float(cfg.hz), history_steps=h, future_steps=f)
-        else:
-            from emp_data.store import open_store
-
-            src_hz = open_store(src).attrs.get("hz")
-            if not src_hz:
-                raise ConfigError(f"{src}: the store has no single rate (attrs hz); give --hz")
-            h, f, _ = cfg.steps(float(src_hz))
-            attrs.update(history_steps=h, future_steps=f)
+        report = ShapeReport()
         run_shaping(
-            src, out, command="window", config=cfg.as_dict(),
-            transform=lambda scenes: window_scenes(scenes, cfg, report), attrs=attrs, name=name,
-            overwrite=overwrite,
+            src, out, command="window", config=cfg.as_dict(), attrs=window_attrs(src, cfg), name=name,
+            overwrite=overwrite, resume=resume,
+            produce=lambda store, on_block: shape_scenes(store, ShapeConfig(cfg), report, workers=workers,
+                                                         on_block=on_block),
         )
-        console.print(summary_table("windows", [
-            ("input scenes", report.scenes_in),
-            ("gap-free segments", report.segments),
-            ("gaps in timelines", report.gaps),
-            ("segments shorter than a window", report.short_segments),
-            ("windows", report.windows),
-            ("windows without an eligible focal agent (not written)", report.windows_without_focal),
-            ("scenarios written", report.scenarios),
-        ] + [(f"  focal policy {k}", v) for k, v in sorted(report.per_policy.items())]))
-        if report.scenarios == 0:
+        console.print(summary_table("windows", window_rows(report.window)))
+        if report.window.scenarios == 0:
             err_console.print("[yellow]warning:[/] no window had an eligible focal agent; the store is empty")
-

@@ -4,17 +4,20 @@ Every shaping command (window, filter, normalize) is `run_transform(source, out,
 scene function. The output is written through StoreWriter (hidden partial folder, atomic rename), its
 attributes are the source's settings updated by the command, and its lineage names the parent's content
 hash, the command and the command's full config (never the output path, so the same command on the
-same input gives a byte-identical store wherever it is written).
+same input gives a byte-identical store wherever it is written). A chain of stages records its root
+input and every stage (`stage_lineage`), so one pass and the same stages one by one write equal bytes.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 from emp_data.errors import ConfigError
 from emp_data.lineage import make_lineage
+from emp_data.paths import check_output_paths
 from emp_data.scene import Scene
 from emp_data.store import ScenarioStore, StoreWriter, open_store
 
@@ -25,6 +28,21 @@ INHERITED_ATTRS = ("frame", "hz", "history_steps", "future_steps", "source", "pr
 WRITE_BATCH = 512  # scenes handed to the writer at a time (its part size)
 
 Transform = Callable[[Iterable[Scene]], Iterator[Scene]]
+
+
+def stage_lineage(parent: Any, command: str, config: dict[str, Any]) -> dict[str, Any]:
+    """Lineage of a shaping stage. A chain of stages (window, filter, normalize) is rooted at the first
+    store that no stage wrote (the imported log) and lists every stage's command and config in order, so
+    the one-pass `emp shape` and the three commands in a row record the same lineage, byte for byte:
+    an intermediate store's path and hash never enter it."""
+    own = make_lineage([parent], f"emp {command}", config)
+    previous = parent.attrs.get("lineage", {})
+    if "stages" in previous:
+        parents, stages = previous["parents"], list(previous["stages"])
+    else:
+        parents, stages = own["parents"], []
+    stages.append({"command": own["command"], "config": own["config"]})
+    return {"parents": parents, "command": own["command"], "config": own["config"], "stages": stages}
 
 
 def derived_attrs(parent: Any, updates: dict[str, Any], command: str, config: dict[str, Any]) -> dict[str, Any]:
@@ -39,7 +57,32 @@ def derived_attrs(parent: Any, updates: dict[str, Any], command: str, config: di
     shaping[command] = config
     attrs["shaping"] = shaping
     attrs.update(updates)
-    attrs["lineage"] = make_lineage([parent], f"emp {command}", config)
+    attrs["lineage"] = stage_lineage(parent, command, config)
+    return attrs
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One shaping step as the lineage records it: command name, its full config, attribute updates."""
+
+    command: str
+    config: dict[str, Any]
+    attrs: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class _Parent:  # what derived_attrs reads of a parent: the attrs a stage's store would have had
+    attrs: dict[str, Any]
+    path: str
+
+
+def chained_attrs(source: Any, stages: Sequence[Stage]) -> dict[str, Any]:
+    """The attributes the last of `stages` would write, had each stage written its own store."""
+    parent: Any = source
+    attrs: dict[str, Any] = {}
+    for st in stages:
+        attrs = derived_attrs(parent, st.attrs, st.command, st.config)
+        parent = _Parent(attrs, "")
     return attrs
 
 
@@ -49,29 +92,36 @@ def run_transform(
     *,
     command: str,
     config: dict[str, Any],
-    transform: Transform,
+    transform: Transform | None = None,
     attrs: dict[str, Any] | None = None,
     name: str | None = None,
     overwrite: bool = False,
     on_progress: Callable[[int, int], None] | None = None,
+    resume: bool = False,
+    stages: Sequence[Stage] | None = None,
+    produce: Callable[[ScenarioStore], Iterator[Scene]] | None = None,
 ) -> ScenarioStore:
-    """Write `transform(source scenes)` to `out`; returns the committed store.
+    """Write `transform(source scenes)` (or `produce(source)`) to `out`; returns the committed store.
 
-    `on_progress(inputs_done, scenes_written)` is called as the stream advances. On any error the
-    partial output is removed (a transform is cheap to re-run, and a half-written derived store must
-    never be mistaken for a whole one).
+    `stages` (default: this one command) are the steps the lineage records. `on_progress(inputs_done,
+    scenes_written)` is called as the stream advances (with `produce`, inputs_done is 0: the producer
+    reports its own progress).
+
+    A failure keeps the whole parts already written in the hidden partial folder beside `out`;
+    `resume=True` continues from them (the stream is recomputed and the scenes already written are
+    skipped: every stage is deterministic, so the result is byte-identical to an uninterrupted run), a
+    run without it starts over and removes them.
     """
     src = source if not isinstance(source, str | os.PathLike) else open_store(source)
     if name is not None:
         from emp_data.registry import check_name
 
         check_name(name)
-    out_abs = os.path.abspath(os.fspath(out))
-    for p in getattr(src, "shards", [src]):
-        if os.path.abspath(str(p.path)) == out_abs:
-            raise ConfigError(f"{out}: the output must not be the input store")
-    store_attrs = derived_attrs(src, attrs or {}, command, config)
-    writer = StoreWriter(out, store_attrs, overwrite=overwrite)
+    check_output_paths([str(p.path) for p in getattr(src, "shards", [src])], out)
+    stages = list(stages) if stages is not None else [Stage(command, config, attrs or {})]
+    store_attrs = chained_attrs(src, stages)
+    writer = StoreWriter(out, store_attrs, overwrite=overwrite, resume=resume)
+    skip = writer.scenes_written if resume else 0
     done = 0
 
     def inputs() -> Iterator[Scene]:
@@ -80,10 +130,23 @@ def run_transform(
             yield scene
             done += 1
 
-    written = 0
+    stream = produce(src) if produce is not None else transform(inputs())
+    written = skip
     try:
         batch: list[Scene] = []
-        for scene in transform(inputs()):
+        last_skipped = None
+        for scene in stream:
+            if skip:
+                skip -= 1
+                last_skipped = scene.map
+                continue
+            if last_skipped is not None:
+                if scene.map is last_skipped:
+                    raise ConfigError(
+                        f"{out}: cannot resume here: the scenes before and after the resume point share one "
+                        "map (e.g. the windows of one log), which would be stored twice; re-run without --resume"
+                    )
+                last_skipped = None
             batch.append(scene)
             if len(batch) >= WRITE_BATCH:
                 writer.append(batch)
@@ -91,14 +154,19 @@ def run_transform(
                 batch = []
                 if on_progress:
                     on_progress(done, written)
+        if skip:
+            raise ConfigError(f"{out}: cannot resume: the partial output holds more scenes than the command makes "
+                              "(a different input?); re-run without --resume")
         if batch:
             writer.append(batch)
             written += len(batch)
         if on_progress:
             on_progress(done, written)
         store = writer.commit()
-    except BaseException:
-        writer.abort()
+    except BaseException as err:
+        # whole parts stay for --resume (the writer's own failure messages say how many); a later run
+        # without --resume removes them
+        writer.__exit__(type(err), err, err.__traceback__)
         raise
     if name is not None:
         from emp_data.registry import register_dataset

@@ -67,13 +67,19 @@ def split_segments(scene: Scene) -> list[tuple[int, int]]:
         raise InputError(
             f"scene {scene.scene_id}: {len(t)} timestamps for {scene.num_steps} steps"
         )
+    return segment_bounds(t, float(scene.hz), scene.scene_id)
+
+
+def segment_bounds(timestamps_ns: np.ndarray, hz: float, scene_id: str) -> list[tuple[int, int]]:
+    """split_segments from the timestamps alone (a log's states need not be in memory)."""
+    t = np.asarray(timestamps_ns, dtype=np.int64)
     if len(t) == 0:
         return []
     dt = np.diff(t)
     if (dt <= 0).any():
         bad = int(np.flatnonzero(dt <= 0)[0]) + 1
-        raise InputError(f"scene {scene.scene_id}: timestamps do not increase at step {bad}")
-    period_ns = 1e9 / float(scene.hz)
+        raise InputError(f"scene {scene_id}: timestamps do not increase at step {bad}")
+    period_ns = 1e9 / float(hz)
     cuts = np.flatnonzero(dt > GAP_PERIODS * period_ns) + 1
     bounds = np.concatenate([[0], cuts, [len(t)]])
     return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]

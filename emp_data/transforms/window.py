@@ -31,6 +31,7 @@ import numpy as np
 from emp_data.errors import ConfigError, InputError
 from emp_data.scene import MapData, Scene, agent_summaries, ranges_to_offsets
 from emp_data.schema import ObjectType, TrackCategory
+from emp_data.transforms.select import take_agents
 from emp_data.transforms.resample import (
     Runs,
     RunWindows,
@@ -68,6 +69,8 @@ class WindowConfig:
     min_motion: float = 2.0
     max_focal_per_window: int | None = None
     scored: bool = False
+    # Crop around the focal agent (see crop_keep): metres at the current step; None keeps every agent.
+    radius: float | None = 150.0
 
     def steps(self, hz: float) -> tuple[int, int, int]:
         """(history, future, stride) in steps at `hz`; each must be a whole number of steps."""
@@ -92,6 +95,8 @@ class WindowConfig:
             raise ConfigError("--max-focal-per-window must be at least 1")
         if self.min_motion < 0:
             raise ConfigError("--min-motion must be >= 0")
+        if self.radius is not None and not self.radius > 0:
+            raise ConfigError(f"--radius must be > 0 metres (0 on the command line: no crop), got {self.radius}")
 
     def as_dict(self) -> dict:
         d = asdict(self)
@@ -109,9 +114,15 @@ class WindowReport:
     windows_without_focal: int = 0
     scenarios: int = 0
     per_policy: dict[str, int] = field(default_factory=dict)
+    # the crop, summed over scenarios: agents seen in the window, and those each rule dropped
+    agents_in: int = 0
+    agents_out: int = 0
+    dropped_not_observed_at_current: int = 0
+    dropped_radius: int = 0
 
     def add(self, other: WindowReport) -> None:
-        for k in ("scenes_in", "segments", "gaps", "short_segments", "windows", "windows_without_focal", "scenarios"):
+        for k in ("scenes_in", "segments", "gaps", "short_segments", "windows", "windows_without_focal", "scenarios",
+                  "agents_in", "agents_out", "dropped_not_observed_at_current", "dropped_radius"):
             setattr(self, k, getattr(self, k) + getattr(other, k))
         for k, v in other.per_policy.items():
             self.per_policy[k] = self.per_policy.get(k, 0) + v
@@ -147,6 +158,17 @@ def _maps_equal(a: MapData, b: MapData) -> bool:
     return True
 
 
+def resolve_policy(scene: Scene, config: WindowConfig) -> str:
+    policy = config.focal
+    if policy == "auto":
+        policy = "given" if scene.focal_agent >= 0 else "moving"
+    if policy == "given" and scene.focal_agent < 0:
+        raise InputError(
+            f"scene {scene.scene_id}: --focal given but the scene has no focal agent; use --focal moving"
+        )
+    return policy
+
+
 def window_scene(
     scene: Scene, config: WindowConfig, report: WindowReport | None = None, map_share: MapShare | None = None
 ) -> Iterator[Scene]:
@@ -157,17 +179,9 @@ def window_scene(
     hz = float(config.hz) if config.hz else float(scene.hz)
     n_hist, n_fut, stride = config.steps(hz)
     n_win = n_hist + n_fut
-    policy = config.focal
-    if policy == "auto":
-        policy = "given" if scene.focal_agent >= 0 else "moving"
-    if policy == "given" and scene.focal_agent < 0:
-        raise InputError(
-            f"scene {scene.scene_id}: --focal given but the scene has no focal agent; use --focal moving"
-        )
+    policy = resolve_policy(scene, config)
     log_id = scene.log_id or scene.scene_id
     shared_map = map_share.get(log_id, scene.map) if map_share is not None else scene.map
-    focal_types = np.asarray(config.focal_types, dtype=np.int8)
-    object_type = scene.agents["object_type"]
     segments = split_segments(scene)
     report.segments += len(segments)
     report.gaps += max(len(segments) - 1, 0)
@@ -177,22 +191,77 @@ def window_scene(
         if runs.num_steps < n_win:
             report.short_segments += 1
             continue
-        index = RunWindows(runs, n_win)
-        for start in range(0, runs.num_steps - n_win + 1, stride):
-            report.windows += 1
-            win = trim_invalid(index.clip(start, start + n_win))
-            focals, full = _eligible(win, policy, scene, n_win, focal_types, object_type, config)
-            if len(focals) == 0:
-                report.windows_without_focal += 1
-                continue
-            base = _window_agents(scene, win)  # shared by the window's scenarios
-            for local in focals:
-                report.scenarios += 1
-                report.per_policy[policy] = report.per_policy.get(policy, 0) + 1
-                yield _make_scene(
-                    scene, win, base, int(local), policy, full, focal_types, config.scored, shared_map, hz,
-                    n_win, n_hist, log_id,
-                )
+        starts = range(0, runs.num_steps - n_win + 1, stride)
+        yield from window_runs(scene, runs, starts, policy, config, report, shared_map)
+
+
+def window_runs(
+    scene: Scene, runs: Runs, starts: range, policy: str, config: WindowConfig, report: WindowReport,
+    shared_map: MapData,
+) -> Iterator[Scene]:
+    """The scenarios of the windows starting at `starts` (steps of `runs`' grid), in order: window
+    start, focal rank. `runs` is one gap-free segment of `scene` on the target grid."""
+    hz = float(config.hz) if config.hz else float(scene.hz)
+    n_hist, n_fut, _ = config.steps(hz)
+    n_win = n_hist + n_fut
+    log_id = scene.log_id or scene.scene_id
+    focal_types = np.asarray(config.focal_types, dtype=np.int8)
+    object_type = scene.agents["object_type"]
+    index = RunWindows(runs, n_win)
+    for start in starts:
+        report.windows += 1
+        win = trim_invalid(index.clip(start, start + n_win))
+        focals, full = _eligible(win, policy, scene, n_win, focal_types, object_type, config)
+        if len(focals) == 0:
+            report.windows_without_focal += 1
+            continue
+        base = _window_agents(scene, win)  # shared by the window's scenarios
+        keep = crop_keep(win, focals, n_hist - 1, config.radius, report)
+        for k, local in enumerate(focals):
+            report.scenarios += 1
+            report.per_policy[policy] = report.per_policy.get(policy, 0) + 1
+            yield _make_scene(
+                scene, win, base, int(local), policy, full, focal_types, config.scored, shared_map, hz,
+                n_win, n_hist, log_id, None if keep is None else keep[k],
+            )
+
+
+def crop_keep(
+    win: Runs, focals: np.ndarray, current: int, radius: float | None, report: WindowReport
+) -> list[np.ndarray] | None:
+    """Per focal agent, the window's runs its scenario keeps (indices, in run order); None: all.
+
+    The crop keeps exactly the agents that `emp filter`'s first radius rules could keep: those with a
+    valid state at the current step (rule 2, on in the published filter) whose position there is at
+    most `radius` metres (L2) from the focal agent's (rule 3), computed with the same float64
+    expression, plus the focal agent. A later `emp filter --radius R` with the same or a smaller R
+    therefore keeps the same agents, lanes and bytes as on the uncropped window (tested). The lanes
+    are not cropped: every window of a log keeps sharing the log's one stored map.
+    """
+    n = len(win.count)
+    report.agents_in += n * len(focals)
+    if radius is None:
+        report.agents_out += n * len(focals)
+        return None
+    offsets = win.offsets()
+    at = current - win.first
+    seen = (at >= 0) & (at < win.count)
+    rows = np.where(seen, offsets + at, 0)
+    seen &= win.states["valid"][rows] if n else seen
+    px = np.where(seen, win.states["x"][rows], np.nan)
+    py = np.where(seen, win.states["y"][rows], np.nan)
+    cx, cy = px[focals], py[focals]
+    with np.errstate(invalid="ignore"):
+        near = ~(((px[None, :] - cx[:, None]) ** 2 + (py[None, :] - cy[:, None]) ** 2) > radius**2)
+    near &= seen[None, :]
+    near[np.arange(len(focals)), focals] = True
+    # the focal agent is valid over the whole window, so it is always seen: every unseen run is dropped
+    unseen = int((~seen).sum()) * len(focals)
+    kept = int(near.sum())
+    report.agents_out += kept
+    report.dropped_not_observed_at_current += unseen
+    report.dropped_radius += n * len(focals) - kept - unseen
+    return [np.flatnonzero(row) for row in near]
 
 
 def window_scenes(
@@ -271,6 +340,7 @@ def _make_scene(
     n_win: int,
     n_hist: int,
     log_id: str,
+    keep: np.ndarray | None = None,
 ) -> Scene:
     agent = win.agent
     category = base["category"].astype(np.int8).copy()
@@ -285,7 +355,7 @@ def _make_scene(
     agents["category"] = category
     ts = win.timestamps_ns
     track = str(src.agents["track_id"][agent[focal]])
-    return Scene(
+    scene = Scene(
         scene_id=f"{src.scene_id}/{int(ts[0])}/{track}",
         num_steps=n_win,
         hz=hz,
@@ -301,3 +371,6 @@ def _make_scene(
         has_future=True,
         origin=src.origin,
     )
+    if keep is None or len(keep) == len(agent):
+        return scene
+    return take_agents(scene, keep)

@@ -1,0 +1,66 @@
+"""Where a command may write: never into, over or around its own input, however the path is spelled.
+
+`check_output_paths(inputs, out)` is the one check every writing command runs before it creates
+anything. Paths are compared by what they are on disk, not by how they are written: each existing
+folder on the way is identified by (device, inode), so a symlinked alias, `..`, a doubled slash or a
+different letter case on a case-insensitive file system all name the same folder. The output must not
+be an input, lie inside one, or contain one.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable
+from pathlib import Path
+
+from emp_data.errors import ConfigError
+
+
+def _identity(path: Path) -> tuple[int, int] | None:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
+
+
+def _chain(path: str | os.PathLike) -> list[tuple[int, int]]:
+    """(device, inode) of the path and of every existing folder above it, nearest first.
+
+    A path that does not exist yet contributes its nearest existing ancestors (resolved through
+    symlinks), which is what it would be created inside.
+    """
+    p = Path(os.path.abspath(os.fspath(path)))
+    out: list[tuple[int, int]] = []
+    for q in [p, *p.parents]:
+        ident = _identity(q)
+        if ident is not None:
+            resolved = Path(os.path.realpath(q))
+            out.extend(i for i in (_identity(r) for r in [resolved, *resolved.parents]) if i is not None)
+            break
+    return out
+
+
+def check_output_paths(inputs: Iterable[str | os.PathLike], out: str | os.PathLike) -> None:
+    """Raise ConfigError when `out` resolves to one of `inputs`, lies inside one or contains one.
+
+    Inputs that are URLs (s3://...) are skipped: a local output can never be one of them.
+    """
+    out_text = os.fspath(out)
+    if "://" in out_text:
+        return
+    out_id = _identity(Path(out_text))
+    out_chain = _chain(out_text)
+    for src in inputs:
+        src_text = os.fspath(src)
+        if "://" in src_text:
+            continue
+        src_id = _identity(Path(src_text))
+        if src_id is None:
+            continue  # a missing input is the reader's error to report
+        if out_id is not None and out_id == src_id:
+            raise ConfigError(f"{out_text}: the output is the input store {src_text} (the same folder on disk)")
+        if src_id in out_chain:
+            raise ConfigError(f"{out_text}: the output lies inside the input store {src_text}")
+        if out_id is not None and out_id in _chain(src_text)[1:]:
+            raise ConfigError(f"{out_text}: the output contains the input store {src_text}")

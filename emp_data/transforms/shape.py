@@ -1,0 +1,138 @@
+"""One pass from a log to training scenarios: window -> filter -> normalize, one read, one write.
+
+`shape_scenes(store, config, workers)` yields exactly the scenes that `emp window`, `emp filter` and
+`emp normalize` in a row would write, in the same order. Two things make that exact rather than close:
+between stages every column is cast to its schema dtype (what a store round trip does: e.g. window
+summaries become float32 before the filter sees them), and each stage is the same function the
+single-stage command runs. The windows of a log are cut in blocks (`blocks.py`), the units of work that
+`map_ordered` hands to `workers` processes; results come back in block order, so the output does not
+depend on the number of workers.
+
+`emp window` alone runs through here too (no filter, no normalize): its scenarios share the log's map,
+which workers do not send back; the parent attaches its own copy, so the map is stored once per log.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from emp_data.execution import map_ordered
+from emp_data.scene import MapData, Scene
+from emp_data.schema import TABLES
+from emp_data.transforms.blocks import LogMeta, WindowBlock, plan_blocks, window_block
+from emp_data.transforms.filter import FilterConfig, FilterReport, filter_scene
+from emp_data.transforms.normalize import normalize_scene
+from emp_data.transforms.window import MapShare, WindowConfig, WindowReport
+
+_MAP_TABLES = ("lanes", "lane_points", "lane_links", "polygons", "polygon_points")
+
+
+@dataclass(frozen=True)
+class ShapeConfig:
+    window: WindowConfig
+    filter: FilterConfig | None = None
+    normalize: bool = False
+    precision: str = "exact"  # normalize's --precision
+
+
+@dataclass
+class ShapeReport:
+    window: WindowReport = field(default_factory=WindowReport)
+    filter: FilterReport = field(default_factory=FilterReport)
+    blocks: int = 0
+
+    def add(self, other: ShapeReport) -> None:
+        self.window.add(other.window)
+        self.filter.add(other.filter)
+        self.blocks += other.blocks
+
+
+def _cast(cols: dict[str, np.ndarray], table: str) -> dict[str, np.ndarray]:
+    spec = TABLES[table]
+    return {k: (v if spec[k].is_string or k not in spec else v.astype(spec[k].dtype, copy=False))
+            for k, v in cols.items()}
+
+
+def conform(scene: Scene) -> Scene:
+    """The scene with every column in its schema dtype, as reading it back from a store gives it."""
+    m = scene.map
+    new_map = MapData(**{t: _cast(getattr(m, t), t) for t in _MAP_TABLES})
+    return Scene(**{**scene.__dict__, "agents": _cast(scene.agents, "agents"),
+                    "states": _cast(scene.states, "states"), "map": new_map})
+
+
+def log_map(store, i: int) -> MapData:
+    """Scene i's map alone (a 1-hour log's states are not read for it)."""
+    return store._read_map(i)
+
+
+class _Worker:
+    """One process's state: the open store, and the log it is working on (its agents and map)."""
+
+    def __init__(self, path: str, config: ShapeConfig) -> None:
+        from emp_data.store import open_store
+
+        self.store = open_store(path)
+        self.config = config
+        self.meta: LogMeta | None = None
+        self.map: MapData | None = None
+
+    def run(self, block: WindowBlock) -> tuple[list[Scene], ShapeReport]:
+        if self.meta is None or self.meta.index != block.scene:
+            self.meta = LogMeta(self.store, block.scene)
+            self.map = log_map(self.store, block.scene)
+        cfg = self.config
+        report = ShapeReport(blocks=1)
+        out = []
+        for s in window_block(self.store, self.meta, block, cfg.window, self.map, report.window):
+            if cfg.filter is None and not cfg.normalize:
+                s.map = None  # the parent attaches its own copy of the shared map
+                out.append(s)
+                continue
+            if cfg.filter is not None:
+                s = filter_scene(conform(s), cfg.filter, report.filter)
+            if cfg.normalize:
+                from emp_data.transforms.quantize import quantize_scene
+
+                s = quantize_scene(normalize_scene(conform(s)), cfg.precision)
+            out.append(conform(s))
+        return out, report
+
+
+_WORKER: _Worker | None = None
+
+
+def _init(path: str, config: ShapeConfig) -> None:
+    global _WORKER
+    _WORKER = _Worker(path, config)
+
+
+def _run(block: WindowBlock) -> tuple[list[Scene], ShapeReport]:
+    assert _WORKER is not None
+    return _WORKER.run(block)
+
+
+def shape_scenes(
+    store, config: ShapeConfig, report: ShapeReport, *, workers: int = 1, on_block=None
+) -> Iterator[Scene]:
+    """The shaped scenarios of every scene of `store`, in order (see the module docstring)."""
+    blocks = list(plan_blocks(store, config.window, report.window))  # a few ints per block
+    share = MapShare()
+    current: tuple[int, MapData] | None = None
+    path = os.fspath(store.path)
+    for k, (scenes, rep) in enumerate(map_ordered(_run, blocks, workers=workers, initializer=_init,
+                                                  initargs=(path, config))):
+        report.add(rep)
+        if scenes and scenes[0].map is None:
+            i = blocks[k].scene
+            if current is None or current[0] != i:
+                current = (i, share.get(scenes[0].log_id, log_map(store, i)))
+            for s in scenes:
+                s.map = current[1]
+        if on_block is not None:
+            on_block(k + 1, len(blocks))
+        yield from scenes
