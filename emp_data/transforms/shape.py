@@ -52,17 +52,25 @@ class ShapeReport:
 
 
 def _cast(cols: dict[str, np.ndarray], table: str) -> dict[str, np.ndarray]:
+    """The columns in their schema dtypes; the same dict when they already are (no copy)."""
     spec = TABLES[table]
-    return {k: (v if spec[k].is_string or k not in spec else v.astype(spec[k].dtype, copy=False))
+    if all(k not in spec or spec[k].is_string or v.dtype == spec[k].dtype for k, v in cols.items()):
+        return cols
+    return {k: (v if k not in spec or spec[k].is_string else v.astype(spec[k].dtype, copy=False))
             for k, v in cols.items()}
+
+
+def _conform_map(m: MapData) -> MapData:
+    tables = {t: _cast(getattr(m, t), t) for t in _MAP_TABLES}
+    if all(tables[t] is getattr(m, t) for t in _MAP_TABLES):
+        return m  # the same object: maps shared by windows stay shared (and the filter's map index cached)
+    return MapData(**tables)
 
 
 def conform(scene: Scene) -> Scene:
     """The scene with every column in its schema dtype, as reading it back from a store gives it."""
-    m = scene.map
-    new_map = MapData(**{t: _cast(getattr(m, t), t) for t in _MAP_TABLES})
     return Scene(**{**scene.__dict__, "agents": _cast(scene.agents, "agents"),
-                    "states": _cast(scene.states, "states"), "map": new_map})
+                    "states": _cast(scene.states, "states"), "map": _conform_map(scene.map)})
 
 
 def log_map(store, i: int) -> MapData:

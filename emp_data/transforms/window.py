@@ -31,7 +31,6 @@ import numpy as np
 from emp_data.errors import ConfigError, InputError
 from emp_data.scene import MapData, Scene, agent_summaries, ranges_to_offsets
 from emp_data.schema import ObjectType, TrackCategory
-from emp_data.transforms.select import take_agents
 from emp_data.transforms.resample import (
     Runs,
     RunWindows,
@@ -40,6 +39,7 @@ from emp_data.transforms.resample import (
     split_segments,
     trim_invalid,
 )
+from emp_data.transforms.select import take_agents
 
 FOCAL_POLICIES = ("auto", "given", "moving")
 
