@@ -1,132 +1,222 @@
-"""Benchmark `emp window` + `emp filter` + `emp normalize` throughput on a simulated 1-hour fleet log.
+"""Benchmark shaping a simulated city log into training scenarios: `emp shape` (one pass, cropped windows,
+block-wise, --workers) against today's three-command path (uncropped `emp window`, `emp filter`,
+`emp normalize`, each through a store), measured in the same run.
 
-    python benchmarks/bench_transforms.py [--source sumo|synthetic] [--minutes 60] [--max-focal 2]
+    python benchmarks/bench_transforms.py [--network berlin] [--minutes 60] [--window-seconds 60]
+        [--baseline-scenarios 500] [--rss-logs 15,60]
 
-The log: by default an Eclipse SUMO simulation (`emp simulate --network grid`, imported with
-`emp import logs`, i.e. the user path); `--source synthetic` (or SUMO missing) uses
-emp_data.transforms.testing.fleet_log (constant-velocity tracks on straight lanes) instead; the output
-says which. Each stage streams one store into the next through run_transform (what the CLI runs, minus
-the progress bar): window 5 s + 6 s at stride 1 s, the default filter (published EMP rules), normalize.
+The log: `emp simulate --network NETWORK --minutes M --log-minutes M` (one long log) imported with
+`emp import logs`, cached under --cache (re-used across runs; delete it to re-simulate). Shaping: 5 s +
+6 s windows at 10 Hz, stride 1 s, every moving focal agent, the published filter (150 m agents, 150 m
+lane box, 5 m off-lane), normalize with exact values.
 
-Baseline, measured in the same run: copying the windowed store through the same driver with an
-identity transform (store read + write only), so each stage's ratio says what the transform itself
-costs on top of the I/O. The pure in-memory transform rates (no store) are printed too.
-The machine is shared (2 cores, several jobs): figures are noisy; compare ratios, not seconds.
+Disk is bounded: a 1-hour city at stride 1 s is ~10^6 scenarios, so both paths shape only a prefix of
+the windows: the first --window-seconds of window starts for `emp shape` (with 2 workers and with 1),
+and the first --baseline-scenarios scenarios of the same stream for the three commands (their
+uncropped window store is ~1 MB a scenario). Rates are scenarios per wall second, the log's reading
+and planning included. Peak RSS is measured in a fresh process per log of --rss-logs minutes (the
+same number of windows each), so its growth with the log's length shows.
+The machine is shared (2 cores, several jobs): compare the ratios, not the seconds.
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
+import json
+import platform
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
+import numpy as np
 
-def sumo_log(work: Path, minutes: float, seed: int) -> tuple[Path, str]:
-    sim = work / "sim"
-    store = work / "log"
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def city_log(cache: Path, network: str, minutes: float, seed: int) -> Path:
+    sim, store = cache / f"sim-{network}-{minutes:g}", cache / f"log-{network}-{minutes:g}"
     if not (store / "zarr.json").exists():
-        shutil.rmtree(sim, ignore_errors=True)
-        subprocess.run(["emp", "simulate", "--out", str(sim), "--network", "grid", "--minutes", str(minutes),
-                        "--seed", str(seed)], check=True)
+        t = time.perf_counter()
+        subprocess.run(["emp", "simulate", "--out", str(sim), "--network", network, "--minutes", str(minutes),
+                        "--log-minutes", str(minutes), "--seed", str(seed), "--overwrite"], check=True)
         subprocess.run(["emp", "import", "logs", "--tracks", str(sim / "tracks.parquet"), "--mapping",
                         str(sim / "mapping.toml"), "--map", str(sim / "lanes.geojson"), "--out", str(store),
                         "--overwrite"], check=True)
-    return store, f"SUMO grid network, {minutes:g} simulated minutes, seed {seed} (emp simulate + emp import logs)"
+        shutil.rmtree(sim, ignore_errors=True)  # the store holds everything the benchmark needs
+        print(f"simulated and imported {minutes:g} min of {network} in {time.perf_counter() - t:.0f} s")
+    return store
 
 
-def synthetic_log(work: Path, minutes: float, seed: int) -> tuple[Path, str]:
-    from emp_data.lineage import make_lineage
-    from emp_data.store import StoreWriter
-    from emp_data.transforms.testing import fleet_log
-
-    store = work / "log-synthetic"
-    if not (store / "zarr.json").exists():
-        attrs = {"frame": "global", "hz": 10.0, "history_steps": None, "future_steps": None,
-                 "source": "synthetic", "lineage": make_lineage([], "bench", {"minutes": minutes})}
-        with StoreWriter(store, attrs, overwrite=True) as w:
-            w.append([fleet_log("fleet-0", minutes, seed=seed)])
-    return store, f"synthetic constant-velocity fleet log, {minutes:g} minutes (transforms.testing.fleet_log)"
+def alive_at_once(store) -> int:
+    first = store.column("agents", "first_step").astype(np.int64)
+    count = store.column("agents", "step_count").astype(np.int64)
+    events = np.zeros(int((first + count).max()) + 1, np.int64)
+    np.add.at(events, first, 1)
+    np.add.at(events, first + count, -1)
+    return int(np.cumsum(events).max())
 
 
-def stage(name: str, src: Path, dst: Path, config: dict, transform) -> tuple[str, int, float]:
+class FolderPeak:
+    """The largest size a folder reaches while a block runs (polled): a writer's partial parts."""
+
+    def __init__(self, path: Path) -> None:
+        self.path, self.peak, self._stop = path, 0, threading.Event()
+        self._t = threading.Thread(target=self._poll, daemon=True)
+
+    def _poll(self) -> None:
+        while not self._stop.wait(0.2):
+            try:
+                size = sum(f.stat().st_size for f in self.path.rglob("*") if f.is_file())
+            except OSError:
+                continue
+            self.peak = max(self.peak, size)
+
+    def __enter__(self) -> FolderPeak:
+        self._t.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._t.join()
+
+
+def shape_stages(log: str):
+    from emp_data.transforms.driver import Stage
+    from emp_data.transforms.filter import FilterConfig
+    from emp_data.transforms.shape import ShapeConfig
+    from emp_data.transforms.window import WindowConfig
+
+    w, f = WindowConfig(), FilterConfig()
+    h, fut, _ = w.steps(10.0)
+    stages = [Stage("window", w.as_dict(), {"hz": 10.0, "history_steps": h, "future_steps": fut}),
+              Stage("filter", f.as_dict(), {}), Stage("normalize", {"frame": "focal"}, {"frame": "focal"})]
+    return ShapeConfig(w, f, normalize=True), stages
+
+
+def one_pass(log: Path, out: Path, workers: int, max_blocks: int) -> dict:
     from emp_data.transforms.driver import run_transform
+    from emp_data.transforms.shape import ShapeReport, shape_scenes
 
-    t0 = time.perf_counter()
-    out = run_transform(src, dst, command=name, config=config, transform=transform, overwrite=True)
-    return name, len(out), time.perf_counter() - t0
+    config, stages = shape_stages(str(log))
+    report = ShapeReport()
+    t = time.perf_counter()
+    with FolderPeak(out.parent / f".{out.name}.partial") as parts:
+        store = run_transform(log, out, command="shape", config={}, stages=stages, overwrite=True,
+                              produce=lambda s: shape_scenes(s, config, report, workers=workers,
+                                                             max_blocks=max_blocks))
+    sec = time.perf_counter() - t
+    return {"scenarios": len(store), "seconds": sec, "bytes": store.size_on_disk(), "parts_peak": parts.peak,
+            "report": report}
+
+
+def three_commands(log: Path, work: Path, n: int) -> dict:
+    """Today's path: the uncropped window (whole log in memory), filter and normalize, each a store."""
+    from emp_data.transforms.driver import run_transform
+    from emp_data.transforms.filter import FilterConfig, filter_scene
+    from emp_data.transforms.normalize import normalize_scene
+    from emp_data.transforms.window import WindowConfig, window_scenes
+
+    w, f = WindowConfig(radius=None), FilterConfig()
+    t = time.perf_counter()
+    ws = run_transform(log, work / "w", command="window", config=w.as_dict(), overwrite=True,
+                       transform=lambda s: itertools.islice(window_scenes(s, w), n))
+    fs = run_transform(ws, work / "f", command="filter", config=f.as_dict(), overwrite=True,
+                       transform=lambda s: (filter_scene(x, f) for x in s))
+    ns = run_transform(fs, work / "n", command="normalize", config={"frame": "focal"}, overwrite=True,
+                       attrs={"frame": "focal"}, transform=lambda s: (normalize_scene(x) for x in s))
+    sec = time.perf_counter() - t
+    out = {"scenarios": len(ns), "seconds": sec, "bytes": ns.size_on_disk(), "window_bytes": ws.size_on_disk(),
+           "filter_bytes": fs.size_on_disk()}
+    for name in ("w", "f", "n"):
+        shutil.rmtree(work / name, ignore_errors=True)
+    return out
+
+
+RSS_CHILD = """
+import json, resource, sys, time
+from pathlib import Path
+sys.path.insert(0, {bench!r})
+from bench_transforms import one_pass
+r = one_pass(Path({log!r}), Path({out!r}), {workers}, {blocks})
+me = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+print(json.dumps({{"scenarios": r["scenarios"], "rss_parent_kb": me, "rss_worker_kb": kids}}))
+"""
+
+
+def peak_rss(log: Path, out: Path, workers: int, blocks: int) -> dict:
+    code = RSS_CHILD.format(bench=str(Path(__file__).parent), log=str(log), out=str(out), workers=workers,
+                            blocks=blocks)
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    shutil.rmtree(out, ignore_errors=True)
+    return json.loads(res.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--source", choices=("sumo", "synthetic"), default="sumo")
+    ap.add_argument("--network", default="berlin")
     ap.add_argument("--minutes", type=float, default=60.0)
-    ap.add_argument("--max-focal", type=int, default=2, help="--max-focal-per-window for the window stage")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--workdir", type=Path, default=Path("/tmp/emp-bench-transforms"))
+    ap.add_argument("--window-seconds", type=float, default=60.0, help="window starts shaped by emp shape")
+    ap.add_argument("--baseline-scenarios", type=int, default=500)
+    ap.add_argument("--rss-logs", default="15,60", help="log lengths (minutes) for the peak-RSS comparison")
+    ap.add_argument("--cache", type=Path, default=Path("/tmp/shaping/bench"))
     args = ap.parse_args()
-    work = args.workdir / f"{args.source}-{args.minutes:g}min"
-    work.mkdir(parents=True, exist_ok=True)
+    args.cache.mkdir(parents=True, exist_ok=True)
+    from emp_data.store import open_store
+    from emp_data.transforms.blocks import BLOCK_WINDOWS
 
-    source = args.source
-    if source == "sumo" and shutil.which("sumo") is None:
-        try:
-            import sumo  # noqa: F401  (the eclipse-sumo wheel)
-        except ImportError:
-            print("SUMO is not installed (pip install 'emp-toolkit[sim]'): using the synthetic log", file=sys.stderr)
-            source = "synthetic"
-    t0 = time.perf_counter()
-    log, what = (sumo_log if source == "sumo" else synthetic_log)(work, args.minutes, args.seed)
-    print(f"log: {what}; ready in {time.perf_counter() - t0:.0f} s")
-
-    from emp_data.store import ScenarioStore
-    from emp_data.transforms.filter import FilterConfig, filter_scene
-    from emp_data.transforms.normalize import normalize_scene
-    from emp_data.transforms.window import WindowConfig, WindowReport, window_scenes
-
-    log_store = ScenarioStore(log)
-    print(f"     {log_store.num_rows('agents'):,} tracks, {log_store.num_rows('states'):,} states, "
-          f"{log_store.num_rows('lanes'):,} lanes")
-    wcfg = WindowConfig(max_focal_per_window=args.max_focal)
-    fcfg = FilterConfig()
-    report = WindowReport()
-    rows = [
-        stage("window", log, work / "w", wcfg.as_dict(), lambda s: window_scenes(s, wcfg, report)),
-        stage("filter", work / "w", work / "f", fcfg.as_dict(), lambda s: (filter_scene(x, fcfg) for x in s)),
-        stage("normalize", work / "f", work / "n", {"frame": "focal"}, lambda s: (normalize_scene(x) for x in s)),
-    ]
-    base = stage("copy (baseline)", work / "w", work / "copy", {}, lambda s: iter(s))
-
-    # pure transform rates on the first scenes of each input, no store involved
-    sample = list(itertools.islice(ScenarioStore(work / "w").iter_scenes(), 1000))
-    t = time.perf_counter()
-    filtered = [filter_scene(s, fcfg) for s in sample]
-    pure_filter = len(sample) / (time.perf_counter() - t)
-    t = time.perf_counter()
-    for s in filtered:
-        normalize_scene(s)
-    pure_norm = len(sample) / (time.perf_counter() - t)
-    big = log_store[0]
-    t = time.perf_counter()
-    n_pure = sum(1 for _ in itertools.islice(window_scenes([big], wcfg), 2000))
-    pure_window = n_pure / (time.perf_counter() - t)
-
-    print(f"windows {report.windows:,}, without focal {report.windows_without_focal:,}, "
-          f"scenarios {report.scenarios:,} (max {args.max_focal} focal per window)")
+    print(f"CPU: {cpu_model()}; python {platform.python_version()}")
+    log = city_log(args.cache, args.network, args.minutes, args.seed)
+    st = open_store(log)
+    print(f"log: {args.minutes:g} simulated minutes of {args.network} (seed {args.seed}), {len(st)} log(s), "
+          f"{st.num_rows('agents'):,} tracks, {st.num_rows('states'):,} states, {st.num_rows('lanes'):,} lanes, "
+          f"{alive_at_once(st):,} objects alive at once at most")
+    blocks = max(1, round(args.window_seconds / BLOCK_WINDOWS))  # stride 1 s: BLOCK_WINDOWS s per block
+    work = args.cache / "work"
+    work.mkdir(exist_ok=True)
+    rows = {}
+    for workers in (2, 1):
+        rows[workers] = one_pass(log, work / f"shape{workers}", workers, blocks)
+        shutil.rmtree(work / f"shape{workers}", ignore_errors=True)
+    base = three_commands(log, work, min(args.baseline_scenarios, rows[2]["scenarios"]))
+    rep = rows[2]["report"]
+    print(f"windows {rep.window.windows:,} (first {args.window_seconds:g} s of starts), scenarios "
+          f"{rep.window.scenarios:,}; crop kept {rep.window.agents_out:,} of {rep.window.agents_in:,} window agents; "
+          f"filter kept {rep.filter.agents_out:,} agents, {rep.filter.lanes_out:,} of {rep.filter.lanes_in:,} lanes")
     print()
-    print(f"{'stage':18s} {'scenarios':>10s} {'seconds':>8s} {'scen/s':>8s} {'vs copy':>8s} {'pure scen/s':>12s}")
-    pure = {"window": pure_window, "filter": pure_filter, "normalize": pure_norm}
-    copy_rate = base[1] / base[2]
-    for name, n, sec in [*rows, base]:
-        rate = n / sec
-        print(f"{name:18s} {n:10,d} {sec:8.1f} {rate:8.0f} {rate / copy_rate:8.2f} "
-              f"{pure.get(name, float('nan')):12.0f}")
-    total = sum(sec for _, _, sec in rows)
-    print(f"{'window+filter+normalize':18s} {rows[-1][1]:10,d} {total:8.1f} {rows[-1][1] / total:8.0f}")
-    print("shared 2-core machine: noisy; the ratio to the copy baseline is the comparable figure", file=sys.stderr)
+    print(f"{'path':38s} {'scenarios':>9s} {'s':>7s} {'scen/s':>7s} {'vs 3 cmds':>9s} {'kB/scen':>8s}")
+    base_rate = base["scenarios"] / base["seconds"]
+    for name, r in [("emp shape --workers 2", rows[2]), ("emp shape --workers 1", rows[1]),
+                    ("window + filter + normalize (today)", base)]:
+        rate = r["scenarios"] / r["seconds"]
+        print(f"{name:38s} {r['scenarios']:9,d} {r['seconds']:7.1f} {rate:7.0f} {rate / base_rate:9.1f} "
+              f"{r['bytes'] / r['scenarios'] / 1000:8.1f}")
+    n2 = rows[2]
+    print(f"\ndisk, emp shape: {n2['bytes']:,} B for {n2['scenarios']:,} scenarios = "
+          f"{n2['bytes'] / n2['scenarios']:,.0f} B/scenario (target <= 71,000, exact values); "
+          f"peak of its partial parts {n2['parts_peak']:,} B = {n2['parts_peak'] / n2['bytes']:.2f}x the final store")
+    print(f"disk, today's path: window store {base['window_bytes'] / base['scenarios'] / 1000:,.1f} kB/scenario "
+          f"({base['window_bytes'] / base['bytes']:.1f}x the final), filter store "
+          f"{base['filter_bytes'] / base['bytes']:.2f}x the final")
+    for minutes in [float(m) for m in args.rss_logs.split(",") if m]:
+        rlog = city_log(args.cache, args.network, minutes, args.seed)
+        r = peak_rss(rlog, work / "rss", 2, blocks)
+        print(f"peak RSS, {minutes:g}-minute log, {r['scenarios']:,} scenarios, 2 workers: parent "
+              f"{r['rss_parent_kb'] / 1024:,.0f} MiB, largest worker {r['rss_worker_kb'] / 1024:,.0f} MiB")
+    print("shared 2-core machine: noisy; the ratios are the comparable figures", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -49,7 +49,8 @@ def check_output_paths(inputs: Iterable[str | os.PathLike], out: str | os.PathLi
     out_text = os.fspath(out)
     if "://" in out_text:
         return
-    out_id = _identity(Path(out_text))
+    # `x/../s` is `s` once the writer has created x: look at the path as written and as normalised
+    out_ids = {i for i in (_identity(Path(out_text)), _identity(Path(os.path.abspath(out_text)))) if i}
     out_chain = _chain(out_text)
     for src in inputs:
         src_text = os.fspath(src)
@@ -58,9 +59,9 @@ def check_output_paths(inputs: Iterable[str | os.PathLike], out: str | os.PathLi
         src_id = _identity(Path(src_text))
         if src_id is None:
             continue  # a missing input is the reader's error to report
-        if out_id is not None and out_id == src_id:
+        if src_id in out_ids:
             raise ConfigError(f"{out_text}: the output is the input store {src_text} (the same folder on disk)")
         if src_id in out_chain:
             raise ConfigError(f"{out_text}: the output lies inside the input store {src_text}")
-        if out_id is not None and out_id in _chain(src_text)[1:]:
+        if out_ids & set(_chain(src_text)[1:]):
             raise ConfigError(f"{out_text}: the output contains the input store {src_text}")

@@ -36,10 +36,13 @@ def run_shaping(
 
     `produce(store, on_block)` replaces `transform` for the block-wise commands (window, shape): the
     bar then counts blocks of windows."""
+    from emp_data.paths import check_output_paths
     from emp_data.store import open_store
     from emp_data.transforms.driver import run_transform
 
     store = open_store(src)
+    # refused before the progress bar starts (the driver checks again, for Python callers)
+    check_output_paths([str(p.path) for p in getattr(store, "shards", [store])], out)
     t0 = time.perf_counter()
     with progress(unit) as bar:
         task = bar.add_task(f"emp {command}", total=len(store) if produce is None else None, rate="")

@@ -125,10 +125,15 @@ def _run(block: WindowBlock) -> tuple[list[Scene], ShapeReport]:
 
 
 def shape_scenes(
-    store, config: ShapeConfig, report: ShapeReport, *, workers: int = 1, on_block=None
+    store, config: ShapeConfig, report: ShapeReport, *, workers: int = 1, on_block=None,
+    max_blocks: int | None = None,
 ) -> Iterator[Scene]:
-    """The shaped scenarios of every scene of `store`, in order (see the module docstring)."""
+    """The shaped scenarios of every scene of `store`, in order (see the module docstring).
+
+    `max_blocks` keeps only the first blocks of windows (a prefix of the output: benchmarks, previews)."""
     blocks = list(plan_blocks(store, config.window, report.window))  # a few ints per block
+    if max_blocks is not None:
+        blocks = blocks[:max_blocks]
     share = MapShare()
     current: tuple[int, MapData] | None = None
     path = os.fspath(store.path)
