@@ -26,7 +26,8 @@ from emp_data.transforms.select import STATE_COLUMNS
 from emp_data.transforms.window import WindowConfig, WindowReport, resolve_policy, window_runs
 
 AGENT_COLUMNS = tuple(TABLES["agents"])  # all of them, in the schema's order (as a whole-scene read has them)
-BLOCK_WINDOWS = 2  # window starts per block (rounded up to what the rate ratio needs)
+BLOCK_WINDOWS = 1  # window starts per block (rounded up to what the rate ratio needs): a city window is
+# ~500 scenarios, ~50 MB in memory, and a block is what each worker holds and sends back
 
 
 @dataclass(frozen=True)
