@@ -74,8 +74,9 @@ def conform(scene: Scene) -> Scene:
 
 
 def log_map(store, i: int) -> MapData:
-    """Scene i's map alone (a 1-hour log's states are not read for it)."""
-    return store._read_map(i)
+    """Scene i's map alone (a 1-hour log's states are not read for it), built by the reader's own map
+    code, so it equals the map a whole-scene read gives. (The reader has no public call for one map yet.)"""
+    return store._read_maps(np.array([i], dtype=np.int64), {})[store._map_key(i)]
 
 
 class _Worker:
