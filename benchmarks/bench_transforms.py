@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import platform
 import shutil
 import subprocess
 import sys
@@ -33,16 +32,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def city_log(cache: Path, network: str, minutes: float, seed: int) -> Path:
@@ -175,10 +164,12 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, default=Path("/tmp/shaping/bench"))
     args = ap.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)
+    from machine import describe  # benchmarks/machine.py
+
     from emp_data.store import open_store
     from emp_data.transforms.blocks import BLOCK_WINDOWS
 
-    print(f"CPU: {cpu_model()}; python {platform.python_version()}")
+    print(describe())  # the CPU these figures come from
     log = city_log(args.cache, args.network, args.minutes, args.seed)
     st = open_store(log)
     print(f"log: {args.minutes:g} simulated minutes of {args.network} (seed {args.seed}), {len(st)} log(s), "
