@@ -42,6 +42,17 @@ BLOSC = {"cname": "lz4", "clevel": 5, "shuffle": "shuffle"}
 COMPRESSORS = ("lz4", "zstd")
 
 
+def array_cname(dtype: np.dtype, compression: str) -> str:
+    """The blosc compressor of one array of a store whose attrs say `compression`. Under lz4 (exact
+    values), integer, bool and string arrays (ids, offsets, links, codes) are written with zstd: they are
+    a small share of the bytes to compress, and zstd stores them in 0.4-0.75x what lz4 does (string
+    ids 0.4x), a quarter of a city scenario's size; floats stay lz4 (zstd: 5 % smaller, 10x slower to
+    write). A reader needs nothing for it: every blosc frame names its own compressor."""
+    if compression == "lz4" and np.dtype(dtype).kind != "f":
+        return "zstd"
+    return compression
+
+
 def store_arrays() -> list[tuple[str, str, str, np.dtype]]:
     """(table, column, array path, dtype) of every array a schema-v1 store holds, in schema order."""
     out = []

@@ -679,6 +679,16 @@ class ScenarioStore:
             )
         return out
 
+    def scene_map(self, i: int, maps: dict | None = None) -> MapData:
+        """Scene i's map alone, without its agents or states (a 1-hour log's states are not read for it):
+        the same MapData a whole-scene read builds. `maps` (as in `scenes`) shares it with other reads."""
+        n = len(self)
+        j = i + n if i < 0 else i
+        if not 0 <= j < n:
+            raise IndexError(f"scene {i} out of range for a store of {n} scenes")
+        known = {} if maps is None else maps
+        return self._read_maps(np.array([j], dtype=np.int64), known)[self._map_key(j)]
+
     def _map_key(self, i: int) -> tuple[int, int, int, int]:
         """What identifies scene i's map: its lane and polygon ranges. The counts belong to it: a scene
         without lanes or polygons has an empty map that starts where the next map starts."""

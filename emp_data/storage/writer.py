@@ -23,13 +23,23 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numcodecs import blosc
 
 from emp_data.columnar import concat_columns, flatten_scenes
 from emp_data.errors import StoreError
 from emp_data.registry import emp_home
 from emp_data.scene import Scene
 from emp_data.schema import CHUNKS_PER_SHARD, REQUIRED_ATTRS, SCHEMA_NAME, SCHEMA_VERSION, TABLES
-from emp_data.storage.codec import BLOSC, COMPRESSORS, chunk_for, encode_shard, store_arrays, zarr_compressors
+from emp_data.storage.codec import (
+    BLOSC,
+    COMPRESSORS,
+    array_cname,
+    chunk_for,
+    encode_shard,
+    expected_dtypes,
+    store_arrays,
+    zarr_compressors,
+)
 from emp_data.storage.reader import ScenarioStore, is_url
 from emp_data.strings import encode_strings
 
@@ -159,7 +169,7 @@ class StoreWriter:
                 for table in TABLES:
                     first = next(iter(TABLES[table]))
                     key = f"{table}/{first}/offsets" if TABLES[table][first].is_string else f"{table}/{first}"
-                    n = len(z[key]) - (1 if TABLES[table][first].is_string else 0)
+                    n = part_length(z, key, part) - (1 if TABLES[table][first].is_string else 0)
                     self.base[table] += n
             self._parts += 1
 
@@ -218,10 +228,10 @@ class StoreWriter:
             for name, column in TABLES[table].items():
                 if column.is_string:
                     data, offsets = encode_strings(cols[name])
-                    arrays[f"{table}/{name}/data"] = data
-                    arrays[f"{table}/{name}/offsets"] = offsets
+                    arrays.update(part_entry(f"{table}/{name}/data", data))
+                    arrays.update(part_entry(f"{table}/{name}/offsets", offsets))
                 else:
-                    arrays[f"{table}/{name}"] = cols[name]
+                    arrays.update(part_entry(f"{table}/{name}", cols[name].astype(column.dtype, copy=False)))
         target = self.parts_dir / f"part-{self._parts:06d}.npz"
         tmp = target.with_suffix(f".tmp{os.getpid()}")
         with open(tmp, "wb") as f:
@@ -281,6 +291,55 @@ class StoreWriter:
             self._release()
 
 
+# --- part files ---------------------------------------------------------------------------------
+# A part is an uncompressed .npz (a zip of .npy entries) whose entries are the arrays of the store, each
+# compressed on its own as a blosc frame (lz4, byte shuffle: what the final store uses, so the parts of
+# a store are about its size rather than 3x, and cost ~2 GB/s to write). An entry "<path>.blosc" holds
+# the frame; an entry "<path>" holds raw values: parts written before part compression (still read, so
+# a --resume across the upgrade keeps them), and arrays too large for one blosc frame.
+PART_FRAME_MAX = 1 << 30  # bytes; blosc frames hold < 2 GiB
+
+
+def part_entry(path: str, values: np.ndarray) -> dict[str, np.ndarray]:
+    values = np.ascontiguousarray(values)
+    if values.nbytes == 0 or values.nbytes > PART_FRAME_MAX:
+        return {path: values}
+    raw = values.astype(values.dtype.newbyteorder("<"), copy=False)
+    frame = blosc.compress(raw, BLOSC["cname"].encode(), BLOSC["clevel"], blosc.SHUFFLE)
+    return {f"{path}.blosc": np.frombuffer(frame, dtype=np.uint8)}
+
+
+def read_part_array(z, path: str, dtype: np.dtype, part: Path) -> np.ndarray:
+    """One array of a part file (either layout), as `dtype` (the schema's)."""
+    if f"{path}.blosc" in z.files:
+        frame = z[f"{path}.blosc"]
+        try:
+            raw = blosc.decompress(frame.tobytes())
+        except (RuntimeError, ValueError) as err:
+            raise StoreError(f"{part}: entry {path} cannot be decompressed ({err}); the part is damaged: "
+                             "delete the partial folder and run again without --resume") from err
+        if len(raw) % np.dtype(dtype).itemsize:
+            raise StoreError(f"{part}: entry {path} holds {len(raw)} bytes, not whole {np.dtype(dtype)} values; "
+                             "the part is damaged: delete the partial folder and run again without --resume")
+        return np.frombuffer(raw, dtype=np.dtype(dtype).newbyteorder("<"))
+    if path not in z.files:
+        raise StoreError(f"{part}: no entry {path}; this part was not written by a StoreWriter of this schema: "
+                         "delete the partial folder and run again without --resume")
+    return z[path]
+
+
+def part_length(z, path: str, part: Path) -> int:
+    """Values in one entry of a part, without decompressing it."""
+    if f"{path}.blosc" in z.files:
+        frame = z[f"{path}.blosc"]
+        if len(frame) < 16:
+            raise StoreError(f"{part}: entry {path} is not a blosc frame; the part is damaged: delete the "
+                             "partial folder and run again without --resume")
+        nbytes = int(frame[4:8].view("<u4")[0])  # a blosc frame's header: uncompressed size at byte 4
+        return nbytes // expected_dtypes()[path].itemsize
+    return len(read_part_array(z, path, np.dtype(np.uint8), part))
+
+
 def _replace_dir(new: Path, final: Path) -> None:
     """Move `new` to `final`; an existing `final` is swapped out, so readers see old or new, never a mix."""
     if final.exists():
@@ -336,7 +395,8 @@ def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any]) -> str:
         is_offsets = path.endswith("/offsets")
         chunk = chunk_for(table, path)
         step = chunk * CHUNKS_PER_SHARD
-        out = _ShardWriter(target / path / "c", chunk, step, cname)
+        array_codec = array_cname(dtype, cname)
+        out = _ShardWriter(target / path / "c", chunk, step, array_codec)
         hasher.update(path.encode())
         buffer: list[np.ndarray] = []
         buffered = 0
@@ -345,7 +405,7 @@ def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any]) -> str:
             # each part is opened for one array at a time: holding all of them open ran out of file
             # descriptors on stores of more than ~1,000 parts (~500,000 scenes, or long fleet logs)
             with np.load(part, allow_pickle=False) as z:
-                a = z[path]
+                a = read_part_array(z, path, dtype, part)
             if is_offsets:
                 # parts store 0-based offsets with n+1 entries: chain them into one
                 a = a if k == 0 else a[1:] + shift
@@ -372,7 +432,7 @@ def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any]) -> str:
             dtype=dtype,
             chunks=(chunk,),
             shards=(step,),
-            compressors=zarr_compressors(cname, checksum=CHUNK_CHECKSUMS),
+            compressors=zarr_compressors(array_codec, checksum=CHUNK_CHECKSUMS),
             fill_value=0,
         )
         if not path.endswith("/data"):

@@ -39,6 +39,7 @@ import numpy as np
 from emp_data.errors import ConfigError, InputError
 from emp_data.scene import MapData, Scene, gather_ranges
 from emp_data.schema import ObjectType
+from emp_data.transforms.segment_grid import SegmentGrid
 from emp_data.transforms.select import (
     lane_point_parts,
     polygon_point_rows,
@@ -140,6 +141,17 @@ class _MapIndex:
         parts = ("centerline", "left", "right")
         m = self.map
         return _segments([m.lanes[f"{p}_start"] for p in parts], [m.lanes[f"{p}_count"] for p in parts], closed=False)
+
+    @cached_property
+    def centerline_segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        m = self.map
+        return _segments([m.lanes["centerline_start"]], [m.lanes["centerline_count"]], closed=False)
+
+    @cached_property
+    def centerline_grid(self) -> SegmentGrid:
+        a, b, _ = self.centerline_segments
+        x, y = self.map.lane_points["x"], self.map.lane_points["y"]
+        return SegmentGrid(x[a], y[a], x[b], y[b])
 
     @cached_property
     def poly_segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -256,6 +268,8 @@ def _segments_in_region(
     near = _near(box, cx, cy, heading, radius, shape)
     if not near.any() or len(owner) == 0:
         return np.zeros(n, dtype=bool)
+    inner = near & _box_in_disc(box, cx, cy, radius)
+    near &= ~inner
     sel = near[owner]
     a, b, o = a[sel], b[sel], owner[sel]
     x0, y0 = points["x"][a] - cx, points["y"][a] - cy
@@ -279,7 +293,23 @@ def _segments_in_region(
             lo = np.where(~parallel & (p < 0), np.maximum(lo, r), lo)
             hi = np.where(~parallel & (p > 0), np.minimum(hi, r), hi)
         meets = ok & (lo <= hi)
-    return np.bincount(o[meets], minlength=n) > 0
+    return inner | (np.bincount(o[meets], minlength=n) > 0)
+
+
+INNER_MARGIN = 1e-3  # metres: far above the rounding of the segment test at city coordinates
+
+
+def _box_in_disc(box: np.ndarray, cx: float, cy: float, radius: float) -> np.ndarray:
+    """Owners whose bounding box lies inside the disc of `radius` (less a margin) around the centre: the
+    disc lies inside both region shapes, so every segment of such an owner meets the region and the
+    segment test would say so; skipping it changes no answer (the owner has points: its box is finite)."""
+    r = radius - INNER_MARGIN
+    if r <= 0:
+        return np.zeros(len(box), dtype=bool)
+    with np.errstate(invalid="ignore"):
+        fx = np.maximum(np.abs(box[:, 0] - cx), np.abs(box[:, 2] - cx))
+        fy = np.maximum(np.abs(box[:, 1] - cy), np.abs(box[:, 3] - cy))
+        return fx * fx + fy * fy <= r * r
 
 
 def _inside(x, y, cx, cy, heading, radius, shape) -> np.ndarray:
@@ -290,8 +320,16 @@ def _inside(x, y, cx, cy, heading, radius, shape) -> np.ndarray:
     return (np.abs(c * dx + s * dy) <= radius) & (np.abs(-s * dx + c * dy) <= radius)
 
 
-def distance_to_centerlines(scene: Scene, lanes: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
-    """Distance from each point to the nearest centre-line segment of the given lanes (inf if none)."""
+def distance_to_centerlines(
+    scene: Scene, lanes: np.ndarray, px: np.ndarray, py: np.ndarray, within: float | None = None
+) -> np.ndarray:
+    """Distance from each point to the nearest centre-line segment of the given lanes (inf if none).
+
+    With `within`, distances above it may come back as inf (the off-lane rule only compares them with
+    its threshold): the map's segment grid then picks the candidate segments, and every distance at
+    most `within` is the same float as the exhaustive search gives (same expression, same segments)."""
+    if within is not None:
+        return _distance_within(scene, lanes, px, py, within)
     m = scene.map
     counts = m.lanes["centerline_count"][lanes].astype(np.int64)
     starts = m.lanes["centerline_start"][lanes].astype(np.int64)
@@ -320,6 +358,32 @@ def distance_to_centerlines(scene: Scene, lanes: np.ndarray, px: np.ndarray, py:
         d2 = (qx - t * ex) ** 2 + (qy - t * ey) ** 2
         out[i : i + step] = np.sqrt(d2.min(axis=1))
     return out
+
+
+def _distance_within(scene: Scene, lanes: np.ndarray, px: np.ndarray, py: np.ndarray, within: float) -> np.ndarray:
+    m = scene.map
+    idx = map_index(m)
+    a, b, owner = idx.centerline_segments
+    out = np.full(len(px), np.inf)
+    if len(px) == 0 or len(a) == 0:
+        return out
+    wanted = np.zeros(m.num_lanes, dtype=bool)
+    wanted[lanes] = True
+    pts, segs = idx.centerline_grid.candidates(px, py, within)
+    ok = wanted[owner[segs]]
+    pts, segs = pts[ok], segs[ok]
+    a, b = a[segs], b[segs]
+    ax, ay = m.lane_points["x"][a], m.lane_points["y"][a]
+    ex, ey = m.lane_points["x"][b] - ax, m.lane_points["y"][b] - ay
+    len2 = ex * ex + ey * ey
+    qx = px[pts] - ax
+    qy = py[pts] - ay
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = np.where(len2 > 0, (qx * ex + qy * ey) / np.where(len2 > 0, len2, 1.0), 0.0)
+    t = np.clip(t, 0.0, 1.0)
+    d2 = (qx - t * ex) ** 2 + (qy - t * ey) ** 2
+    np.minimum.at(out, pts, d2)
+    return np.sqrt(out)
 
 
 def filter_scene(scene: Scene, config: FilterConfig, report: FilterReport | None = None) -> Scene:
@@ -366,7 +430,7 @@ def filter_scene(scene: Scene, config: FilterConfig, report: FilterReport | None
             report.off_lane_skipped_no_lanes += 1
         else:
             cand = np.flatnonzero(keep & at_current)
-            d = distance_to_centerlines(scene, kept_lanes, px[cand], py[cand])
+            d = distance_to_centerlines(scene, kept_lanes, px[cand], py[cand], config.max_lane_distance)
             ok = np.ones(n, dtype=bool)
             ok[cand] = d <= config.max_lane_distance
             apply("off_lane", ok)

@@ -74,9 +74,8 @@ def conform(scene: Scene) -> Scene:
 
 
 def log_map(store, i: int) -> MapData:
-    """Scene i's map alone (a 1-hour log's states are not read for it), built by the reader's own map
-    code, so it equals the map a whole-scene read gives. (The reader has no public call for one map yet.)"""
-    return store._read_maps(np.array([i], dtype=np.int64), {})[store._map_key(i)]
+    """Scene i's map alone (a 1-hour log's states are not read for it), as a whole-scene read gives it."""
+    return store.scene_map(i)
 
 
 class _Worker:
