@@ -101,13 +101,23 @@ def one_pass(log: Path, out: Path, workers: int, max_blocks: int) -> dict:
     config, stages = shape_stages(str(log))
     report = ShapeReport()
     t = time.perf_counter()
-    with FolderPeak(out.parent / f".{out.name}.partial") as parts:
+    partial = out.parent / f".{out.name}.partial"
+    with FolderPeak(partial / "parts") as parts, FolderPeak(partial) as folder:
         store = run_transform(log, out, command="shape", config={}, stages=stages, overwrite=True,
                               produce=lambda s: shape_scenes(s, config, report, workers=workers,
                                                              max_blocks=max_blocks))
     sec = time.perf_counter() - t
     return {"scenarios": len(store), "seconds": sec, "bytes": store.size_on_disk(), "parts_peak": parts.peak,
-            "report": report}
+            "partial_peak": folder.peak, "arrays": array_bytes(out), "report": report}
+
+
+def array_bytes(store: Path) -> dict[str, int]:
+    """Bytes on disk of each array of a store (its shard files), largest first."""
+    sizes = {}
+    for c in store.rglob("c"):
+        if c.is_dir():
+            sizes[str(c.parent.relative_to(store))] = sum(f.stat().st_size for f in c.iterdir() if f.is_file())
+    return dict(sorted(sizes.items(), key=lambda kv: -kv[1]))
 
 
 def three_commands(log: Path, work: Path, n: int) -> dict:
@@ -198,7 +208,11 @@ def main() -> None:
     n2 = rows[2]
     print(f"\ndisk, emp shape: {n2['bytes']:,} B for {n2['scenarios']:,} scenarios = "
           f"{n2['bytes'] / n2['scenarios']:,.0f} B/scenario (target <= 71,000, exact values); "
-          f"peak of its partial parts {n2['parts_peak']:,} B = {n2['parts_peak'] / n2['bytes']:.2f}x the final store")
+          f"peak of its part files {n2['parts_peak']:,} B = {n2['parts_peak'] / n2['bytes']:.2f}x the final store "
+          f"(partial folder, parts and the store being committed: {n2['partial_peak'] / n2['bytes']:.2f}x)")
+    per = {k: v / n2["scenarios"] for k, v in n2["arrays"].items()}
+    print("bytes per scenario by array: " + ", ".join(f"{k} {v:,.0f}" for k, v in list(per.items())[:12])
+          + f", the other {len(per) - 12} {sum(list(per.values())[12:]):,.0f}")
     print(f"disk, today's path: window store {base['window_bytes'] / base['scenarios'] / 1000:,.1f} kB/scenario "
           f"({base['window_bytes'] / base['bytes']:.1f}x the final), filter store "
           f"{base['filter_bytes'] / base['bytes']:.2f}x the final")

@@ -42,15 +42,16 @@ BLOSC = {"cname": "lz4", "clevel": 5, "shuffle": "shuffle"}
 COMPRESSORS = ("lz4", "zstd")
 
 
-def array_cname(dtype: np.dtype, compression: str) -> str:
-    """The blosc compressor of one array of a store whose attrs say `compression`. Under lz4 (exact
-    values), integer, bool and string arrays (ids, offsets, links, codes) are written with zstd: they are
-    a small share of the bytes to compress, and zstd stores them in 0.4-0.75x what lz4 does (string
-    ids 0.4x), a quarter of a city scenario's size; floats stay lz4 (zstd: 5 % smaller, 10x slower to
-    write). A reader needs nothing for it: every blosc frame names its own compressor."""
+def array_codec(dtype: np.dtype, compression: str) -> tuple[str, int]:
+    """(blosc compressor, level) of one array of a store whose attrs say `compression`. Under lz4 (exact
+    values), integer, bool and string arrays (ids, offsets, links, codes) are written with zstd at level
+    1: they are a small share of the bytes to compress, and zstd stores them in 0.4-0.8x what lz4 does
+    (string ids 0.45x), a seventh of a city scenario's size; level 1 writes string chunks ~15x faster
+    than level 5 for 1-2 % more bytes. Floats stay lz4 (zstd: 5 % smaller, 10x slower to write). A
+    reader needs nothing for it: every blosc frame names its own compressor."""
     if compression == "lz4" and np.dtype(dtype).kind != "f":
-        return "zstd"
-    return compression
+        return "zstd", 1
+    return compression, BLOSC["clevel"]
 
 
 def store_arrays() -> list[tuple[str, str, str, np.dtype]]:
@@ -163,7 +164,8 @@ def check_schema_dtype(meta: ArrayMeta, path: str, where: str) -> None:
 
 # --- encoding -------------------------------------------------------------------------------------
 def encode_shard(
-    block: np.ndarray, chunk: int, per_shard: int, cname: str = BLOSC["cname"], checksum: bool = True
+    block: np.ndarray, chunk: int, per_shard: int, cname: str = BLOSC["cname"], checksum: bool = True,
+    clevel: int = BLOSC["clevel"],
 ) -> bytes:
     """One shard: `bytes`/`blosc`/`crc32c` chunks, then the (offset, nbytes) index and its crc32c."""
     index = np.full((per_shard, 2), MISSING, dtype="<u8")
@@ -176,7 +178,7 @@ def encode_shard(
         if len(part) < chunk:  # edge chunks are stored at full shape, padded with the fill value
             part = np.concatenate([part, np.zeros(chunk - len(part), dtype=block.dtype)])
         raw = np.ascontiguousarray(part).astype(part.dtype.newbyteorder("<"), copy=False)
-        enc = blosc.compress(raw, cname.encode(), BLOSC["clevel"], blosc.SHUFFLE)
+        enc = blosc.compress(raw, cname.encode(), clevel, blosc.SHUFFLE)
         if checksum:
             enc += crc32c(enc)
         index[k] = (offset, len(enc))
@@ -186,11 +188,11 @@ def encode_shard(
     return b"".join(pieces) + index_bytes + crc32c(index_bytes)
 
 
-def zarr_compressors(cname: str, checksum: bool = True) -> list:
+def zarr_compressors(cname: str, checksum: bool = True, clevel: int = BLOSC["clevel"]) -> list:
     """The zarr-python codecs that describe what `encode_shard` writes inside each shard."""
     from zarr.codecs import BloscCodec, Crc32cCodec
 
-    blosc_codec = BloscCodec(cname=cname, clevel=BLOSC["clevel"], shuffle=BLOSC["shuffle"])
+    blosc_codec = BloscCodec(cname=cname, clevel=clevel, shuffle=BLOSC["shuffle"])
     return [blosc_codec, Crc32cCodec()] if checksum else [blosc_codec]
 
 

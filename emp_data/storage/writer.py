@@ -1,12 +1,13 @@
 """StoreWriter: the atomic, resumable writer of a scenario store.
 
 `StoreWriter` appends scenes into numbered *parts* inside a hidden partial folder next to the final
-path (``.<name>.partial/``). A part is written to a temporary file and renamed, so after a crash the
-folder holds only whole parts: re-running with ``resume=True`` keeps them and reports how many scenes are
-durable. `commit()` streams the parts into the zarr group in one pass (shard-aligned writes through
-`codec.encode_shard`, so the bytes do not depend on how the work was split or interrupted), computes the
-content hash and renames the group into place. A lock (in a lock folder under EMP_HOME, removed when the
-writer ends) keeps two writers off the same path.
+path (``.<name>.partial/``); each array of a part is compressed as the store will be (`part_entry`). A
+part is written to a temporary file and renamed, so after a crash the folder holds only whole parts:
+re-running with ``resume=True`` keeps them and reports how many scenes are durable. `commit()` streams
+the parts into the zarr group in one pass (shard-aligned writes through `codec.encode_shard`, so the
+bytes do not depend on how the work was split or interrupted), computes the content hash and renames
+the group into place. A lock (in a lock folder under EMP_HOME, removed when the writer ends) keeps two
+writers off the same path.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from emp_data.schema import CHUNKS_PER_SHARD, REQUIRED_ATTRS, SCHEMA_NAME, SCHEM
 from emp_data.storage.codec import (
     BLOSC,
     COMPRESSORS,
-    array_cname,
+    array_codec,
     chunk_for,
     encode_shard,
     expected_dtypes,
@@ -293,10 +294,11 @@ class StoreWriter:
 
 # --- part files ---------------------------------------------------------------------------------
 # A part is an uncompressed .npz (a zip of .npy entries) whose entries are the arrays of the store, each
-# compressed on its own as a blosc frame (lz4, byte shuffle: what the final store uses, so the parts of
-# a store are about its size rather than 3x, and cost ~2 GB/s to write). An entry "<path>.blosc" holds
-# the frame; an entry "<path>" holds raw values: parts written before part compression (still read, so
-# a --resume across the upgrade keeps them), and arrays too large for one blosc frame.
+# compressed on its own as one blosc frame with the codec the final store gives it (`codec.array_codec`:
+# lz4 for floats, zstd-1 for the rest), so the parts of a store are about its size rather than 3x. An
+# entry "<path>.blosc" holds the frame; an entry "<path>" holds raw values: parts written before part
+# compression (still read, so a --resume across the upgrade keeps them), and arrays too large for one
+# blosc frame.
 PART_FRAME_MAX = 1 << 30  # bytes; blosc frames hold < 2 GiB
 
 
@@ -305,7 +307,8 @@ def part_entry(path: str, values: np.ndarray) -> dict[str, np.ndarray]:
     if values.nbytes == 0 or values.nbytes > PART_FRAME_MAX:
         return {path: values}
     raw = values.astype(values.dtype.newbyteorder("<"), copy=False)
-    frame = blosc.compress(raw, BLOSC["cname"].encode(), BLOSC["clevel"], blosc.SHUFFLE)
+    cname, clevel = array_codec(values.dtype, BLOSC["cname"])
+    frame = blosc.compress(raw, cname.encode(), clevel, blosc.SHUFFLE)
     return {f"{path}.blosc": np.frombuffer(frame, dtype=np.uint8)}
 
 
@@ -371,15 +374,15 @@ CHUNK_CHECKSUMS = True
 class _ShardWriter:
     """Writes consecutive shard-aligned blocks of one array as shard files."""
 
-    def __init__(self, shard_dir: Path, chunk: int, step: int, cname: str) -> None:
-        self.dir, self.chunk, self.step, self.cname = shard_dir, chunk, step, cname
+    def __init__(self, shard_dir: Path, chunk: int, step: int, cname: str, clevel: int) -> None:
+        self.dir, self.chunk, self.step, self.cname, self.clevel = shard_dir, chunk, step, cname, clevel
         self.written = 0
         shard_dir.mkdir(parents=True, exist_ok=True)
 
     def write(self, block: np.ndarray) -> None:
         for start in range(0, len(block), self.step):
             data = encode_shard(block[start : start + self.step], self.chunk, CHUNKS_PER_SHARD, self.cname,
-                                checksum=CHUNK_CHECKSUMS)
+                                checksum=CHUNK_CHECKSUMS, clevel=self.clevel)
             (self.dir / str((self.written + start) // self.step)).write_bytes(data)
         self.written += len(block)
 
@@ -395,8 +398,8 @@ def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any]) -> str:
         is_offsets = path.endswith("/offsets")
         chunk = chunk_for(table, path)
         step = chunk * CHUNKS_PER_SHARD
-        array_codec = array_cname(dtype, cname)
-        out = _ShardWriter(target / path / "c", chunk, step, array_codec)
+        codec, clevel = array_codec(dtype, cname)
+        out = _ShardWriter(target / path / "c", chunk, step, codec, clevel)
         hasher.update(path.encode())
         buffer: list[np.ndarray] = []
         buffered = 0
@@ -432,7 +435,7 @@ def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any]) -> str:
             dtype=dtype,
             chunks=(chunk,),
             shards=(step,),
-            compressors=zarr_compressors(array_codec, checksum=CHUNK_CHECKSUMS),
+            compressors=zarr_compressors(codec, checksum=CHUNK_CHECKSUMS, clevel=clevel),
             fill_value=0,
         )
         if not path.endswith("/data"):
