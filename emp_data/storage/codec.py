@@ -42,14 +42,15 @@ BLOSC = {"cname": "lz4", "clevel": 5, "shuffle": "shuffle"}
 COMPRESSORS = ("lz4", "zstd")
 
 
-def array_codec(dtype: np.dtype, compression: str) -> tuple[str, int]:
+def array_codec(path: str, compression: str) -> tuple[str, int]:
     """(blosc compressor, level) of one array of a store whose attrs say `compression`. Under lz4 (exact
-    values), integer, bool and string arrays (ids, offsets, links, codes) are written with zstd at level
-    1: they are a small share of the bytes to compress, and zstd stores them in 0.4-0.8x what lz4 does
-    (string ids 0.45x), a seventh of a city scenario's size; level 1 writes string chunks ~15x faster
-    than level 5 for 1-2 % more bytes. Floats stay lz4 (zstd: 5 % smaller, 10x slower to write). A
-    reader needs nothing for it: every blosc frame names its own compressor."""
-    if compression == "lz4" and np.dtype(dtype).kind != "f":
+    values), the bytes of string columns (lane ids, link targets, track ids) are written with zstd at
+    level 1: 0.45x what lz4 stores (~6 kB of a city scenario), in few large chunks, so it costs little
+    time; level 1 writes them ~15x faster than level 5 for 1-2 % more bytes. Integer columns would
+    shrink too (0.75x) but come in many small chunks where zstd's per-call cost made the whole commit
+    1.6x slower (measured on a Berlin shape run); floats stay lz4 (zstd: 5 % smaller, 10x slower to
+    write). A reader needs nothing for it: every blosc frame names its own compressor."""
+    if compression == "lz4" and path.endswith("/data"):
         return "zstd", 1
     return compression, BLOSC["clevel"]
 

@@ -295,7 +295,7 @@ class StoreWriter:
 # --- part files ---------------------------------------------------------------------------------
 # A part is an uncompressed .npz (a zip of .npy entries) whose entries are the arrays of the store, each
 # compressed on its own as one blosc frame with the codec the final store gives it (`codec.array_codec`:
-# lz4 for floats, zstd-1 for the rest), so the parts of a store are about its size rather than 3x. An
+# zstd-1 for string bytes, lz4 for the rest), so the parts of a store are about its size rather than 3x. An
 # entry "<path>.blosc" holds the frame; an entry "<path>" holds raw values: parts written before part
 # compression (still read, so a --resume across the upgrade keeps them), and arrays too large for one
 # blosc frame.
@@ -307,7 +307,7 @@ def part_entry(path: str, values: np.ndarray) -> dict[str, np.ndarray]:
     if values.nbytes == 0 or values.nbytes > PART_FRAME_MAX:
         return {path: values}
     raw = values.astype(values.dtype.newbyteorder("<"), copy=False)
-    cname, clevel = array_codec(values.dtype, BLOSC["cname"])
+    cname, clevel = array_codec(path, BLOSC["cname"])
     frame = blosc.compress(raw, cname.encode(), clevel, blosc.SHUFFLE)
     return {f"{path}.blosc": np.frombuffer(frame, dtype=np.uint8)}
 
@@ -398,7 +398,7 @@ def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any]) -> str:
         is_offsets = path.endswith("/offsets")
         chunk = chunk_for(table, path)
         step = chunk * CHUNKS_PER_SHARD
-        codec, clevel = array_codec(dtype, cname)
+        codec, clevel = array_codec(path, cname)
         out = _ShardWriter(target / path / "c", chunk, step, codec, clevel)
         hasher.update(path.encode())
         buffer: list[np.ndarray] = []
