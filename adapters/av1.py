@@ -16,11 +16,11 @@ from pathlib import Path
 
 import typer
 
-from adapters.av1_kinematics import MIN_SPEED
-from adapters.av1_map import CityMap, find_city_maps, read_vector_map
-from adapters.av1_scenario import AV1_HZ, AV1_OBS_STEPS, AV1_RADIUS_M, attach_map, read_av1_csv
-from adapters.av_import import Item, dedupe, inputs_digest, parse_shard, run_import, select_shard
-from adapters.base import Adapter, ImportReport
+from emp_adapters.av1_kinematics import MIN_SPEED
+from emp_adapters.av1_map import CityMap, find_city_maps, read_vector_map
+from emp_adapters.av1_scenario import AV1_HZ, AV1_OBS_STEPS, AV1_RADIUS_M, attach_map, read_av1_csv
+from emp_adapters.av_import import Item, dedupe, inputs_digest, parse_shard, run_import, select_shard
+from emp_adapters.base import Adapter, ImportReport
 from emp_data.errors import ConfigError, InputError
 from emp_data.lineage import make_lineage
 from emp_data.scene import Scene
@@ -213,8 +213,8 @@ def _register(app: typer.Typer) -> None:
 
         Example: emp import av1 ~/data/av1/train --map-dir ~/data/av1/map_files --out av1-train -j 4
         """
-        from cli.console import console, err_console
-        from cli.console import progress as make_progress
+        from emp_cli.console import console, err_console
+        from emp_cli.console import progress as make_progress
 
         with make_progress() as bar:
             store, report = import_av1(

@@ -18,8 +18,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.csv as pacsv
 
-from adapters.av1_kinematics import MIN_SPEED, derive_motion
-from adapters.av1_map import CityMap
+from emp_adapters.av1_kinematics import MIN_SPEED, derive_motion
+from emp_adapters.av1_map import CityMap
 from emp_data.errors import InputError
 from emp_data.scene import Scene
 from emp_data.schema import ObjectType, TrackCategory

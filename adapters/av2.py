@@ -13,10 +13,10 @@ from pathlib import Path
 
 import typer
 
-from adapters.av2_map import read_av2_map
-from adapters.av2_scenario import AV2_HZ, AV2_OBS_STEPS, read_av2_scenario
-from adapters.av_import import Item, dedupe, inputs_digest, parse_shard, run_import, select_shard
-from adapters.base import Adapter, ImportReport
+from emp_adapters.av2_map import read_av2_map
+from emp_adapters.av2_scenario import AV2_HZ, AV2_OBS_STEPS, read_av2_scenario
+from emp_adapters.av_import import Item, dedupe, inputs_digest, parse_shard, run_import, select_shard
+from emp_adapters.base import Adapter, ImportReport
 from emp_data.errors import InputError
 from emp_data.lineage import make_lineage
 from emp_data.scene import Scene
@@ -153,8 +153,8 @@ def _register(app: typer.Typer) -> None:
 
         Example (4 machines): emp import av2 train --out av2-train-2 --shard 2/4
         """
-        from cli.console import console, err_console
-        from cli.console import progress as make_progress
+        from emp_cli.console import console, err_console
+        from emp_cli.console import progress as make_progress
 
         with make_progress() as bar:
             store, report = import_av2(

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from adapters.base import ImportReport, Problem
+from emp_adapters.base import ImportReport, Problem
 from emp_data.errors import ConfigError, EmpError, InputError
 from emp_data.scene import Scene
 from emp_data.store import ScenarioStore, StoreWriter, _partial_dir
@@ -235,7 +235,7 @@ def run_import(
                 report.scenes_written += len(scenes)
                 done += len(results)
                 if progress is not None:
-                    from cli.console import rate_text
+                    from emp_cli.console import rate_text
 
                     progress.update(
                         task, advance=len(results), rate=rate_text(done, time.perf_counter() - t0, "scenes")

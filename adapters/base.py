@@ -45,7 +45,7 @@ def discover_adapters() -> tuple[dict[str, Adapter], list[str]]:
             problems.append(f"adapter plug-in {ep.name!r} ({ep.value}) failed to load: {type(err).__name__}: {err}")
             continue
         if not isinstance(adapter, Adapter):
-            problems.append(f"adapter plug-in {ep.name!r} ({ep.value}) is not an adapters.base.Adapter")
+            problems.append(f"adapter plug-in {ep.name!r} ({ep.value}) is not an emp_adapters.base.Adapter")
             continue
         if adapter.name in found:
             problems.append(f"adapter name {adapter.name!r} is declared twice; keeping the first ({ep.value} ignored)")

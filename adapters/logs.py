@@ -6,7 +6,7 @@ read, check, resample, build the scene) -> write the scenes in log order through
 sharing one MapData object so the map is stored once. Each log is read on its own (a contiguous row
 range of a Parquet file reads only its row groups), so memory follows the largest log, not the input.
 
-The plug-in entry point (`emp.adapters`: logs = "adapters.logs:ADAPTER") adds `emp import logs`.
+The plug-in entry point (`emp.adapters`: logs = "emp_adapters.logs:ADAPTER") adds `emp import logs`.
 """
 
 from __future__ import annotations
@@ -24,12 +24,12 @@ from pathlib import Path
 
 import typer
 
-from adapters.base import Adapter, ImportReport
-from adapters.logs_geo import Projection
-from adapters.logs_map import load_lanes
-from adapters.logs_mapping import Mapping, load_mapping
-from adapters.logs_read import Issues, LogTask, expand_tracks, plan_logs
-from adapters.logs_scene import LogResult, convert_unit
+from emp_adapters.base import Adapter, ImportReport
+from emp_adapters.logs_geo import Projection
+from emp_adapters.logs_map import load_lanes
+from emp_adapters.logs_mapping import Mapping, load_mapping
+from emp_adapters.logs_read import Issues, LogTask, expand_tracks, plan_logs
+from emp_adapters.logs_scene import LogResult, convert_unit
 from emp_data.errors import InputError
 from emp_data.lineage import make_lineage
 from emp_data.scene import MapData
@@ -297,7 +297,7 @@ def _merge(report: ImportReport, issues: Issues, scene_id: str) -> None:
 
 def _register(import_app: typer.Typer) -> None:
     # the command lives with the CLI; the adapter only points at it, like a plug-in would
-    from cli.commands.import_logs import register
+    from emp_cli.commands.import_logs import register
 
     register(import_app)
 

@@ -13,10 +13,19 @@ from pathlib import Path
 
 import polars as pl
 
-from adapters.logs_geo import Projection
-from adapters.logs_map import load_lanes
-from adapters.logs_mapping import Mapping, load_mapping
-from adapters.logs_read import ROW, Issues, canonical_exprs, check_rows, expand_tracks, file_schema, label_codes, scan
+from emp_adapters.logs_geo import Projection
+from emp_adapters.logs_map import load_lanes
+from emp_adapters.logs_mapping import Mapping, load_mapping
+from emp_adapters.logs_read import (
+    ROW,
+    Issues,
+    canonical_exprs,
+    check_rows,
+    expand_tracks,
+    file_schema,
+    label_codes,
+    scan,
+)
 from emp_data.schema import ObjectType
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from adapters.sumo_env import SumoInstall
+from emp_adapters.sumo_env import SumoInstall
 from emp_data.errors import ConfigError
 
 GENERATORS = ("grid", "spider", "random")

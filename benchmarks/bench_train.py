@@ -39,7 +39,7 @@ sys.path.insert(0, str(REPO))
 
 
 def emp(*args: str) -> None:
-    subprocess.run([sys.executable, "-m", "cli.app", *args], cwd=REPO, check=True, stdout=subprocess.DEVNULL)
+    subprocess.run([sys.executable, "-m", "emp_cli.app", *args], cwd=REPO, check=True, stdout=subprocess.DEVNULL)
 
 
 def simulated_store(work: Path) -> Path:

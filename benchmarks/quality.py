@@ -21,11 +21,11 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from cli.commands.demo import VAL_BATCHES  # noqa: E402  (EMP-D validates like the demo's EMP-M)
+from emp_cli.commands.demo import VAL_BATCHES  # noqa: E402  (EMP-D validates like the demo's EMP-M)
 
 
 def emp(*args: str, capture: bool = False, env: dict | None = None) -> str:
-    cmd = [sys.executable, "-m", "cli.app", *args]
+    cmd = [sys.executable, "-m", "emp_cli.app", *args]
     print("$ emp " + " ".join(args), flush=True)
     res = subprocess.run(cmd, check=True, text=True, capture_output=capture, env=env)
     return res.stdout if capture else ""

@@ -11,7 +11,7 @@ import sys
 
 import typer
 
-from cli.console import GuardedGroup, run_guarded, state
+from emp_cli.console import GuardedGroup, run_guarded, state
 
 app = typer.Typer(
     name="emp",
@@ -29,21 +29,21 @@ app = typer.Typer(
 
 # Order is the order of `emp --help`.
 COMMAND_MODULES = [
-    "cli.commands.demo",
-    "cli.commands.import_",
-    "cli.commands.simulate",
-    "cli.commands.window",
-    "cli.commands.filter",
-    "cli.commands.normalize",
-    "cli.commands.stats",
-    "cli.commands.query",
-    "cli.commands.datasets",
-    "cli.commands.validate",
-    "cli.commands.train",
-    "cli.commands.finetune",
-    "cli.commands.eval",
-    "cli.commands.predict",
-    "cli.commands.export",
+    "emp_cli.commands.demo",
+    "emp_cli.commands.import_",
+    "emp_cli.commands.simulate",
+    "emp_cli.commands.window",
+    "emp_cli.commands.filter",
+    "emp_cli.commands.normalize",
+    "emp_cli.commands.stats",
+    "emp_cli.commands.query",
+    "emp_cli.commands.datasets",
+    "emp_cli.commands.validate",
+    "emp_cli.commands.train",
+    "emp_cli.commands.finetune",
+    "emp_cli.commands.eval",
+    "emp_cli.commands.predict",
+    "emp_cli.commands.export",
 ]
 
 

@@ -18,10 +18,10 @@ from av1_fixtures import (
     write_vector_map,
 )
 
-from adapters.av1 import import_av1, load_city_maps
-from adapters.av1_kinematics import derive_motion
-from adapters.av1_map import read_vector_map
-from adapters.av1_scenario import read_av1_csv
+from emp_adapters.av1 import import_av1, load_city_maps
+from emp_adapters.av1_kinematics import derive_motion
+from emp_adapters.av1_map import read_vector_map
+from emp_adapters.av1_scenario import read_av1_csv
 from emp_data.errors import InputError
 from emp_data.schema import LinkKind, ObjectType, TrackCategory
 
@@ -296,7 +296,7 @@ def test_bad_av1_inputs_are_reported(av1_src, tmp_path):
 def test_cli_av1(av1_src, tmp_path):
     from typer.testing import CliRunner
 
-    from cli.app import app
+    from emp_cli.app import app
 
     src, maps = av1_src
     runner = CliRunner()

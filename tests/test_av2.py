@@ -24,10 +24,10 @@ from av2_fixtures import (
 )
 from typer.testing import CliRunner
 
-from adapters.av2 import av2_attrs, convert_av2, find_av2_inputs, import_av2
-from adapters.av2_map import read_av2_map
-from adapters.av_import import run_import
-from adapters.base import ImportReport
+from emp_adapters.av2 import av2_attrs, convert_av2, find_av2_inputs, import_av2
+from emp_adapters.av2_map import read_av2_map
+from emp_adapters.av_import import run_import
+from emp_adapters.base import ImportReport
 from emp_data import store as store_module
 from emp_data.errors import InputError
 from emp_data.multistore import MultiStore
@@ -316,7 +316,7 @@ def test_strict_stops_at_the_first_problem_with_its_message(bad_src, tmp_path):
 
 
 def test_cli_import_summary_and_strict_exit(bad_src, tmp_path):
-    from cli.app import app
+    from emp_cli.app import app
 
     src, _ = bad_src
     runner = CliRunner()

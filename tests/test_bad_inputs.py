@@ -30,8 +30,8 @@ from av1_fixtures import EGO_UUID, grid_city, map_file_name, straight_track, wri
 from av2_fixtures import SAMPLE_MAP, SAMPLE_PARQUET, make_copies, nan_at, sample_table, with_column, write_scenario
 from logs_synth import MINIMAL_MAPPING
 
-from cli.app import app
-from cli.console import run_guarded
+from emp_cli.app import app
+from emp_cli.console import run_guarded
 from emp_data.store import open_store
 from emp_data.validate import validate_store
 

@@ -8,7 +8,7 @@ import sys
 import typer
 from typer.testing import CliRunner
 
-from cli.app import app
+from emp_cli.app import app
 
 runner = CliRunner()
 
@@ -47,11 +47,13 @@ def test_every_command_has_help_with_an_example():
 
 def test_errors_are_one_line_and_debug_shows_traceback(tmp_path):
     missing = tmp_path / "nope"
-    plain = subprocess.run([sys.executable, "-m", "cli.app", "validate", str(missing)], capture_output=True, text=True)
+    plain = subprocess.run(
+        [sys.executable, "-m", "emp_cli.app", "validate", str(missing)], capture_output=True, text=True
+    )
     assert plain.returncode == 1
     err_lines = [line for line in plain.stderr.splitlines() if line.strip()]
     assert len(err_lines) == 1 and "no such store" in err_lines[0], plain.stderr
-    debug = subprocess.run([sys.executable, "-m", "cli.app", "--debug", "validate", str(missing)],
+    debug = subprocess.run([sys.executable, "-m", "emp_cli.app", "--debug", "validate", str(missing)],
                            capture_output=True, text=True)
     assert debug.returncode == 1 and "Traceback" in debug.stderr
 
@@ -65,7 +67,7 @@ def test_a_reader_that_stops_early_is_not_an_error(tmp_path):
 
     with StoreWriter(tmp_path / "s", store_attrs()) as w:
         w.append([make_scene(i, n_agents=8, n_steps=60) for i in range(30)])  # ~1 MB of CSV, > a pipe
-    cmd = [sys.executable, "-m", "cli.app", "query", str(tmp_path / "s"), "SELECT * FROM states", "--format", "csv"]
+    cmd = [sys.executable, "-m", "emp_cli.app", "query", str(tmp_path / "s"), "SELECT * FROM states", "--format", "csv"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     first = proc.stdout.readline()
     proc.stdout.close()

@@ -42,7 +42,7 @@ def test_two_cpu_processes_split_the_data_and_match_one_process(tmp_path) -> Non
     ddp = tmp_path / "ddp"
     sets = [a for k, v in opts.items() if k not in ("progress", "batch_size", "devices") for a in ("--set", f"{k}={v}")]
     res = subprocess.run(
-        [sys.executable, "-m", "cli.app", "train", "--dataset", str(train_path), "--val", str(val_path),
+        [sys.executable, "-m", "emp_cli.app", "train", "--dataset", str(train_path), "--val", str(val_path),
          "--out", str(ddp), "--devices", "2", "--batch-size", str(GLOBAL_BATCH // 2), "--no-progress", *sets],
         cwd=REPO, capture_output=True, text=True, timeout=600, env={**os.environ, "PYTHONPATH": str(REPO)},
     )

@@ -10,7 +10,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from cli.app import app
+from emp_cli.app import app
 
 pytest.importorskip("sumo", reason="the demo needs the sim extra (eclipse-sumo)")
 

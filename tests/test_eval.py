@@ -13,7 +13,7 @@ from conftest import make_scene
 from eval_fixtures import drop_focal_step, global_scene, png_is_a_real_image, save_checkpoint, small_model, write_store
 from typer.testing import CliRunner
 
-from cli.app import app
+from emp_cli.app import app
 from emp_data.scene import Scene
 from emp_data.schema import ObjectType
 from emp_data.store import open_store

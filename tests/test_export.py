@@ -13,7 +13,7 @@ import torch
 from eval_fixtures import global_scene, save_checkpoint, small_model, write_store
 from typer.testing import CliRunner
 
-from cli.app import app
+from emp_cli.app import app
 from emp_data.scene import Scene
 from emp_model.dataset import collate
 from emp_model.export import (
@@ -61,8 +61,8 @@ def test_export_mode_gives_the_training_paths_outputs(decoder: str) -> None:
 
 
 def real_scene(av2_sample_dir: Path) -> Scene:
-    from adapters.av2_map import read_av2_map
-    from adapters.av2_scenario import read_av2_scenario
+    from emp_adapters.av2_map import read_av2_map
+    from emp_adapters.av2_scenario import read_av2_scenario
     from emp_data.transforms.filter import FilterConfig, filter_scene
     from emp_data.transforms.normalize import normalize_scene
 

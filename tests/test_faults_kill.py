@@ -7,7 +7,7 @@ or it is the complete store), every store that exists validates, and re-running 
 with a store byte-identical to the uninterrupted one (every file compared). Training is resumed with
 `--resume` and must reach the uninterrupted run's metrics (tolerance below).
 
-The killed subprocess runs the real CLI entry point (`cli.app.main`) with the store's part size set to 2
+The killed subprocess runs the real CLI entry point (`emp_cli.app.main`) with the store's part size set to 2
 scenes, so that kills land between durable parts and resume really skips work; the reference and the
 re-run use the same part size (in-process, through the same Typer app).
 """
@@ -29,14 +29,14 @@ from train_fixtures import normalized_store, tiny_options
 from typer.testing import CliRunner
 
 import emp_data.store as store_module
-from cli.app import app
+from emp_cli.app import app
 from emp_data.validate import validate_store
 
 REPO = Path(__file__).resolve().parents[1]
 PART = 2
-# the real entry point, with small parts (the only difference from `python -m cli.app`)
+# the real entry point, with small parts (the only difference from `python -m emp_cli.app`)
 LAUNCH = (f"import sys, emp_data.store as s; s.PART_SCENES = {PART}; sys.argv = ['emp', *sys.argv[1:]]; "
-          "from cli.app import main; main()")
+          "from emp_cli.app import main; main()")
 SEEDS = (11, 12, 13)
 # training: with deterministic CPU kernels a resumed run is bit-identical; the stated tolerance is 1e-6
 TRAIN_RTOL = 1e-6

@@ -10,7 +10,7 @@ import torch
 from train_fixtures import normalized_store, tiny_options
 from typer.testing import CliRunner
 
-from cli.app import app
+from emp_cli.app import app
 from emp_data.errors import ConfigError
 from emp_model.checkpoint import load_model
 from emp_model.lightning_module import ENCODER_MODULES, ENCODER_PARAMETERS

@@ -20,8 +20,8 @@ import zarr
 from conftest import make_scene, store_attrs
 from train_fixtures import normalized_store
 
-from cli.app import app
-from cli.console import run_guarded
+from emp_cli.app import app
+from emp_cli.console import run_guarded
 from emp_data.errors import EmpError, InputError
 from emp_data.store import StoreWriter, open_store
 from emp_data.validate import validate_store

@@ -21,9 +21,9 @@ from logs_synth import (
 )
 from typer.testing import CliRunner
 
-from adapters.logs import import_logs
-from adapters.logs_geo import Projection
-from cli.app import app
+from emp_adapters.logs import import_logs
+from emp_adapters.logs_geo import Projection
+from emp_cli.app import app
 from emp_data.errors import InputError
 from emp_data.schema import LinkKind, ObjectType
 from emp_data.store import open_store

@@ -12,11 +12,11 @@ import pytest
 from logs_synth import MINIMAL_MAPPING
 from typer.testing import CliRunner
 
-from adapters.logs import import_logs
-from adapters.logs_map import load_lanes
-from adapters.logs_mapping import load_mapping, parse_mapping
-from adapters.logs_read import Issues
-from cli.app import app
+from emp_adapters.logs import import_logs
+from emp_adapters.logs_map import load_lanes
+from emp_adapters.logs_mapping import load_mapping, parse_mapping
+from emp_adapters.logs_read import Issues
+from emp_cli.app import app
 from emp_data.errors import ConfigError, InputError
 
 GOOD = MINIMAL_MAPPING

@@ -7,17 +7,17 @@ from __future__ import annotations
 import importlib
 import re
 import subprocess
-import sys
 from importlib.metadata import entry_points
 from pathlib import Path
 
 import numpy as np
 import pytest
 import typer
+from build_tools import wheel_python
 from typer.testing import CliRunner
 
-from adapters.base import ENTRY_POINT_GROUP, Adapter, discover_adapters
-from cli.commands import import_ as import_cmd
+from emp_adapters.base import ENTRY_POINT_GROUP, Adapter, discover_adapters
+from emp_cli.commands import import_ as import_cmd
 from emp_data.store import open_store
 
 REPO = Path(__file__).resolve().parents[1]
@@ -42,7 +42,7 @@ def test_doc_example_is_a_complete_adapter_in_under_60_lines():
 
 def test_builtin_adapters_use_the_same_entry_points():
     names = {ep.name: ep.value for ep in entry_points(group=ENTRY_POINT_GROUP)}
-    assert names.get("logs") == "adapters.logs:ADAPTER"
+    assert names.get("logs") == "emp_adapters.logs:ADAPTER"
     found, _ = discover_adapters()
     assert isinstance(found["logs"], Adapter) and found["logs"].name == "logs"
 
@@ -66,9 +66,12 @@ def test_pip_installed_plugin_adds_a_command_and_imports(tmp_path, monkeypatch):
     (pkg / "emp_ethucy.py").write_text(module)
     (pkg / "pyproject.toml").write_text(pyproject)
     site = tmp_path / "site"
+    python = wheel_python()
+    if python is None:
+        pytest.skip("no setuptools >= 70.1 (with bdist_wheel) in this or the base interpreter")
     pip = subprocess.run(
         [
-            sys.executable,
+            python,
             "-m",
             "pip",
             "install",

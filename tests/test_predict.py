@@ -12,7 +12,7 @@ import torch
 from eval_fixtures import global_scene, save_checkpoint, small_model, write_store
 from typer.testing import CliRunner
 
-from cli.app import app
+from emp_cli.app import app
 from emp_data.store import open_store
 from emp_model.dataset import collate
 from emp_model.evaluate import model_dataset

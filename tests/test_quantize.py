@@ -23,8 +23,8 @@ MM = PRECISIONS["mm"]
 @pytest.fixture(scope="module")
 def real_stores(tmp_path_factory):
     """8 copies of the real AV2 sample: imported, filtered, then normalized exact and mm."""
-    from cli.app import app
-    from cli.console import run_guarded
+    from emp_cli.app import app
+    from emp_cli.console import run_guarded
 
     if not SAMPLE_DIR.exists():
         if os.environ.get("CI"):

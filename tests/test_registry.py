@@ -8,7 +8,7 @@ import pytest
 from conftest import make_scene, store_attrs
 from typer.testing import CliRunner
 
-from cli.app import app
+from emp_cli.app import app
 from emp_data.errors import ConfigError
 from emp_data.registry import register_dataset, registry_file, resolve_paths
 from emp_data.store import StoreWriter, open_store

@@ -20,9 +20,9 @@ import pytest
 import tomllib
 from filelock import FileLock
 
-from adapters.sumo import EPOCH_MS, TRACK_COLUMNS, SimulationResult, load_simulation, simulate
-from adapters.sumo_demand import CLASS_VALUES, Reachability
-from adapters.sumo_pose import body_pose, smooth_walker_jumps
+from emp_adapters.sumo import EPOCH_MS, TRACK_COLUMNS, SimulationResult, load_simulation, simulate
+from emp_adapters.sumo_demand import CLASS_VALUES, Reachability
+from emp_adapters.sumo_pose import body_pose, smooth_walker_jumps
 from emp_data.schema import LaneType, ObjectType
 
 REPO = Path(__file__).resolve().parents[1]
@@ -416,8 +416,8 @@ def test_network_file_path_is_accepted(tmp_path, sims):
 
 def emp_in_process(capsys, *args: str) -> tuple[int, str, str]:
     """The CLI exactly as `emp` runs it (one-line error policy included), without a new interpreter."""
-    from cli.app import app
-    from cli.console import run_guarded
+    from emp_cli.app import app
+    from emp_cli.console import run_guarded
 
     code = run_guarded(lambda: app(list(args), standalone_mode=False))
     captured = capsys.readouterr()
@@ -471,7 +471,7 @@ def test_missing_sumo_names_the_extra_to_install(tmp_path):
     """Without the eclipse-sumo and sumolib packages (and no SUMO_HOME) the command says what to install."""
     code = (
         "import sys; sys.modules['sumo'] = None; sys.modules['sumolib'] = None\n"  # None: import fails
-        "from cli.app import main\n"
+        "from emp_cli.app import main\n"
         f"sys.argv = ['emp', 'simulate', '--out', {str(tmp_path / 'x')!r}]\n"
         "main()\n"
     )

@@ -16,7 +16,7 @@ import torch
 from train_fixtures import normalized_store, tiny_options
 from typer.testing import CliRunner
 
-from cli.app import app
+from emp_cli.app import app
 from emp_data.errors import ConfigError, InputError
 from emp_data.store import StoreWriter, open_store
 from emp_model.checkpoint import check_plain, emp_section, load_model, read_checkpoint, save_model
@@ -159,7 +159,7 @@ def test_a_run_killed_mid_epoch_resumes_from_last_ckpt_to_the_uninterrupted_resu
     train_path = normalized_store(tmp_path / "train", 48)
     opts = tiny_options(epochs=3, batch_size=2, encoder_depth=2, drop_path=0.2)
     run = tmp_path / "killed"
-    args = [sys.executable, "-m", "cli.app", "train", "--dataset", str(train_path), "--out", str(run),
+    args = [sys.executable, "-m", "emp_cli.app", "train", "--dataset", str(train_path), "--out", str(run),
             "--no-progress", *[a for k, v in opts.items() if k != "progress" for a in ("--set", f"{k}={v}")]]
     proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env={**os.environ, "PYTHONPATH": str(REPO)})

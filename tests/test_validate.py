@@ -8,7 +8,7 @@ import zarr
 from conftest import make_scene, store_attrs
 from typer.testing import CliRunner
 
-from cli.app import app
+from emp_cli.app import app
 from emp_data.store import StoreWriter
 from emp_data.validate import validate_store
 

@@ -217,8 +217,8 @@ def test_bad_options_and_inputs_are_clear_errors():
 
 
 def run_emp(args: list[str], capsys) -> tuple[int, str, str]:
-    from cli.app import app
-    from cli.console import run_guarded
+    from emp_cli.app import app
+    from emp_cli.console import run_guarded
 
     code = run_guarded(lambda: app([str(a) for a in args], standalone_mode=False))
     cap = capsys.readouterr()
@@ -290,7 +290,8 @@ def test_window_cli_errors_are_one_line(tmp_path, log_store, capsys):
 
 
 def test_real_av2_scenario_windows_to_itself_with_given_focal(av2_sample_dir):
-    av2 = pytest.importorskip("adapters.av2", reason="the AV2 adapter (adapters/av2.py) is not built yet")
+    from emp_adapters import av2
+
     [item] = av2.find_av2_inputs(av2_sample_dir)
     scene, _ = av2.convert_av2(item)
     report = WindowReport()

@@ -7,7 +7,7 @@ import json
 import typer
 from rich.table import Table
 
-from cli.console import console
+from emp_cli.console import console
 
 
 def register(app: typer.Typer) -> None:

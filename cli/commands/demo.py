@@ -22,7 +22,7 @@ import typer
 from rich.rule import Rule
 from rich.table import Table
 
-from cli.console import console
+from emp_cli.console import console
 from emp_data.errors import EmpError
 
 # (split, network, seed, share of --minutes): training on two generated networks and one real city
@@ -90,7 +90,7 @@ def register(app: typer.Typer) -> None:
 
         Example: emp demo --out emp-demo
         """
-        from cli.app import app as root
+        from emp_cli.app import app as root
 
         out = out.absolute()
         if out.exists() and any(out.iterdir()) and not overwrite:

@@ -11,7 +11,7 @@ from typing import Any
 import typer
 from rich.table import Table
 
-from cli.console import console, err_console, progress, rate_text
+from emp_cli.console import console, err_console, progress, rate_text
 from emp_data.errors import InputError
 
 JSON_SCHEMA = "emp-eval/1"

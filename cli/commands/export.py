@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from cli.console import console
+from emp_cli.console import console
 from emp_data.errors import ConfigError, EmpError
 
 CHECK_TOLERANCE = 1e-4

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import typer
 
-from cli.commands.window import NAME_HELP, parse_types, run_shaping, summary_table
-from cli.console import console
+from emp_cli.commands.window import NAME_HELP, parse_types, run_shaping, summary_table
+from emp_cli.console import console
 from emp_data.errors import ConfigError
 
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import typer
 
-from cli.commands.train import parse_set, quiet_lightning
-from cli.console import console
+from emp_cli.commands.train import parse_set, quiet_lightning
+from emp_cli.console import console
 
 HELP = (
     "Fine-tune an EMP checkpoint on another normalized store. The architecture comes from the checkpoint; "

@@ -11,8 +11,8 @@ import importlib.util
 
 import typer
 
-from adapters.base import discover_adapters
-from cli.console import err_console
+from emp_adapters.base import discover_adapters
+from emp_cli.console import err_console
 
 
 def register(app: typer.Typer) -> None:
@@ -40,5 +40,5 @@ def register(app: typer.Typer) -> None:
                 soft_wrap=True,
             )
     # The logs command may live in its own CLI module rather than behind an entry point.
-    if "logs" not in registered and importlib.util.find_spec("cli.commands.import_logs") is not None:
-        importlib.import_module("cli.commands.import_logs").register(sub)
+    if "logs" not in registered and importlib.util.find_spec("emp_cli.commands.import_logs") is not None:
+        importlib.import_module("emp_cli.commands.import_logs").register(sub)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import typer
 
-from cli.commands.window import NAME_HELP, run_shaping
-from cli.console import console
+from emp_cli.commands.window import NAME_HELP, run_shaping
+from emp_cli.console import console
 from emp_data.errors import ConfigError
 
 

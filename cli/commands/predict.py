@@ -7,8 +7,8 @@ from pathlib import Path
 
 import typer
 
-from cli.commands.eval import COMMON_HELP, load_for_dataset
-from cli.console import console, progress, rate_text
+from emp_cli.commands.eval import COMMON_HELP, load_for_dataset
+from emp_cli.console import console, progress, rate_text
 from emp_data.errors import ConfigError
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from cli.console import console
+from emp_cli.console import console
 from emp_data.errors import ConfigError
 
 FORMATS = ("table", "csv", "json", "parquet")

@@ -8,7 +8,7 @@ from typing import Any
 import typer
 from rich.table import Table
 
-from cli.console import console
+from emp_cli.console import console
 
 
 def _num(v: Any, digits: int = 1) -> str:

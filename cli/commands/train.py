@@ -12,7 +12,7 @@ from typing import Any
 
 import typer
 
-from cli.console import console
+from emp_cli.console import console
 from emp_data.errors import ConfigError
 
 HELP = (

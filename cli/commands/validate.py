@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 from rich.table import Table
 
-from cli.console import console
+from emp_cli.console import console
 
 
 def register(app: typer.Typer) -> None:
