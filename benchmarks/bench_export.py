@@ -31,8 +31,8 @@ SAMPLE = REPO.parent / "shared" / "data" / "av2" / "0a1e6f0a-1817-4a98-b02e-db8c
 
 
 def real_batches(batch: int, n_batches: int) -> list[dict]:
-    from emp_adapters.av2_map import read_av2_map
-    from emp_adapters.av2_scenario import read_av2_scenario
+    from emp_adapters.argoverse.av2_map import read_av2_map
+    from emp_adapters.argoverse.av2_scenario import read_av2_scenario
     from emp_data.transforms.filter import FilterConfig, filter_scene
     from emp_data.transforms.normalize import normalize_scene
     from emp_data.transforms.select import subset_map, take_agents

@@ -31,8 +31,8 @@ sys.path.insert(0, str(REPO))
 import numpy as np  # noqa: E402
 from av1_fixtures import grid_city, map_file_name, random_sequence, write_sequence_csv, write_vector_map  # noqa: E402
 
-from emp_adapters.av1 import import_av1, load_city_maps  # noqa: E402
-from emp_adapters.av1_scenario import read_av1_csv  # noqa: E402
+from emp_adapters.argoverse.av1 import import_av1, load_city_maps  # noqa: E402
+from emp_adapters.argoverse.av1_scenario import read_av1_csv  # noqa: E402
 
 
 def cpu_seconds() -> float:

@@ -29,7 +29,7 @@ sys.path.insert(0, str(REPO))
 
 from av2_fixtures import SAMPLE_MAP, SAMPLE_PARQUET, make_copies  # noqa: E402
 
-from emp_adapters.av2 import find_av2_inputs, import_av2  # noqa: E402
+from emp_adapters.argoverse.av2 import find_av2_inputs, import_av2  # noqa: E402
 
 
 def cpu_seconds() -> float:

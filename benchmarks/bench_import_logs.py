@@ -148,7 +148,7 @@ def run_one(mode: str, parquet: Path, mapping: Path, out: Path, workers: int) ->
             rows = df.height
             del df
         else:
-            from emp_adapters.logs import import_logs
+            from emp_adapters.logs.importer import import_logs
 
             _, report = import_logs(str(parquet), mapping, out, workers=workers, overwrite=True)
             rows = report.counters["input rows"]

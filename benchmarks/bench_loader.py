@@ -34,8 +34,8 @@ PUBLISHED_PT_BYTES = 71_000  # the published extractor's scenario_<id>.pt for th
 
 def normalized_sample():
     """The real sample through the toolkit's own pipeline: AV2 adapter -> filter (published rules) -> normalize."""
-    from emp_adapters.av2_map import read_av2_map
-    from emp_adapters.av2_scenario import read_av2_scenario
+    from emp_adapters.argoverse.av2_map import read_av2_map
+    from emp_adapters.argoverse.av2_scenario import read_av2_scenario
     from emp_data.transforms.filter import FilterConfig, filter_scene
     from emp_data.transforms.normalize import normalize_scene
 

@@ -50,8 +50,8 @@ def real_sample_batch(copies: int):
     """32 copies of the real AV2 sample through the project's own pipeline (import, filter, normalize,
     features, collate); None when ../shared or a pipeline stage is missing."""
     try:
-        from emp_adapters.av2_map import read_av2_map
-        from emp_adapters.av2_scenario import read_av2_scenario
+        from emp_adapters.argoverse.av2_map import read_av2_map
+        from emp_adapters.argoverse.av2_scenario import read_av2_scenario
         from emp_data.transforms.filter import FilterConfig, filter_scene
         from emp_data.transforms.normalize import normalize_scene
         from emp_model.dataset import collate

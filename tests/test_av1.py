@@ -18,10 +18,10 @@ from av1_fixtures import (
     write_vector_map,
 )
 
-from emp_adapters.av1 import import_av1, load_city_maps
-from emp_adapters.av1_kinematics import derive_motion
-from emp_adapters.av1_map import read_vector_map
-from emp_adapters.av1_scenario import read_av1_csv
+from emp_adapters.argoverse.av1 import import_av1, load_city_maps
+from emp_adapters.argoverse.av1_kinematics import derive_motion
+from emp_adapters.argoverse.av1_map import read_vector_map
+from emp_adapters.argoverse.av1_scenario import read_av1_csv
 from emp_data.errors import InputError
 from emp_data.schema import LinkKind, ObjectType, TrackCategory
 

@@ -24,10 +24,10 @@ from av2_fixtures import (
 )
 from typer.testing import CliRunner
 
-from emp_adapters.av2 import av2_attrs, convert_av2, find_av2_inputs, import_av2
-from emp_adapters.av2_map import read_av2_map
-from emp_adapters.av_import import run_import
+from emp_adapters.argoverse.av2 import av2_attrs, convert_av2, find_av2_inputs, import_av2
+from emp_adapters.argoverse.av2_map import read_av2_map
 from emp_adapters.base import ImportReport
+from emp_adapters.import_loop import run_import
 from emp_data import store as store_module
 from emp_data.errors import InputError
 from emp_data.multistore import MultiStore

@@ -61,8 +61,8 @@ def test_export_mode_gives_the_training_paths_outputs(decoder: str) -> None:
 
 
 def real_scene(av2_sample_dir: Path) -> Scene:
-    from emp_adapters.av2_map import read_av2_map
-    from emp_adapters.av2_scenario import read_av2_scenario
+    from emp_adapters.argoverse.av2_map import read_av2_map
+    from emp_adapters.argoverse.av2_scenario import read_av2_scenario
     from emp_data.transforms.filter import FilterConfig, filter_scene
     from emp_data.transforms.normalize import normalize_scene
 

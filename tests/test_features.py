@@ -365,8 +365,8 @@ def published_reference(scenario_dir: Path) -> dict:
 
 
 def test_real_sample_features_match_the_published_extractor_computed_with_av2(av2_sample_dir: Path) -> None:
-    from emp_adapters.av2_map import read_av2_map
-    from emp_adapters.av2_scenario import read_av2_scenario
+    from emp_adapters.argoverse.av2_map import read_av2_map
+    from emp_adapters.argoverse.av2_scenario import read_av2_scenario
     from emp_data.transforms.filter import FilterConfig, filter_scene
     from emp_data.transforms.normalize import normalize_scene
 

@@ -21,8 +21,8 @@ from logs_synth import (
 )
 from typer.testing import CliRunner
 
-from emp_adapters.logs import import_logs
-from emp_adapters.logs_geo import Projection
+from emp_adapters.logs.geo import Projection
+from emp_adapters.logs.importer import import_logs
 from emp_cli.app import app
 from emp_data.errors import InputError
 from emp_data.schema import LinkKind, ObjectType

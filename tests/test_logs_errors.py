@@ -12,10 +12,10 @@ import pytest
 from logs_synth import MINIMAL_MAPPING
 from typer.testing import CliRunner
 
-from emp_adapters.logs import import_logs
-from emp_adapters.logs_map import load_lanes
-from emp_adapters.logs_mapping import load_mapping, parse_mapping
-from emp_adapters.logs_read import Issues
+from emp_adapters.logs.importer import import_logs
+from emp_adapters.logs.lanes_geojson import load_lanes
+from emp_adapters.logs.mapping import load_mapping, parse_mapping
+from emp_adapters.logs.read import Issues
 from emp_cli.app import app
 from emp_data.errors import ConfigError, InputError
 

@@ -12,9 +12,9 @@ import pytest
 import tomllib
 from logs_synth import fleet_log, write_parquet_ms_compass_kmh
 
-from emp_adapters.logs import import_logs
-from emp_adapters.logs_geo import Projection
-from emp_adapters.logs_mapping import parse_mapping
+from emp_adapters.logs.geo import Projection
+from emp_adapters.logs.importer import import_logs
+from emp_adapters.logs.mapping import parse_mapping
 from emp_data.errors import ConfigError
 
 ISSUE_EXAMPLE = """
@@ -155,7 +155,7 @@ def test_a_log_split_over_two_files_is_one_scene(tmp_path):
 
 
 def test_check_shows_lat_as_north_and_lon_as_east_metres(tmp_path):
-    from emp_adapters.logs_check import check_mapping
+    from emp_adapters.logs.check import check_mapping
 
     t = np.arange(20) * 100
     lat, lon = 48.2 + t * 1e-7, 16.37 + t * 2e-7

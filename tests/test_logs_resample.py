@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from emp_adapters.logs_resample import Grid, TrackRows, derivative, resample
+from emp_adapters.logs.resample import Grid, TrackRows, derivative, resample
 
 EPOCH = 1_700_000_000_000_000_000  # ns, a multiple of 100 ms
 

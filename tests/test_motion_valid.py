@@ -6,7 +6,7 @@ import numpy as np
 from conftest import make_scene, store_attrs
 from test_av1 import make_tracks, step_times, write_sequence_csv
 
-from emp_adapters.av1_scenario import read_av1_csv
+from emp_adapters.argoverse.av1_scenario import read_av1_csv
 from emp_data.store import ScenarioStore, StoreWriter
 from emp_data.validate import validate_store
 

@@ -77,7 +77,7 @@ def test_normalising_twice_changes_nothing_and_origins_compose():
 
 
 def test_real_av2_sample_focal_at_origin_heading_x_at_step_49(av2_sample_dir):
-    from emp_adapters import av2
+    from emp_adapters.argoverse import av2
 
     [item] = av2.find_av2_inputs(av2_sample_dir)
     scene, _ = av2.convert_av2(item)

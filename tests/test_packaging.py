@@ -3,6 +3,7 @@ every module of the source folders adapters/ and cli/ under its installed name."
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import zipfile
 from pathlib import Path
@@ -21,10 +22,17 @@ def wheel(tmp_path_factory) -> zipfile.ZipFile:
     if python is None:
         pytest.skip("no setuptools >= 70.1 (with bdist_wheel) in this or the base interpreter")
     out = tmp_path_factory.mktemp("wheel")
+    # a clean copy of the sources: setuptools reuses a build/ folder, which would ship stale modules
+    src = tmp_path_factory.mktemp("src")
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(REPO / name, src / name)
+    for folder in SOURCE_FOLDERS.values():
+        if (REPO / folder).is_dir():
+            shutil.copytree(REPO / folder, src / folder, ignore=shutil.ignore_patterns("__pycache__"))
     # the build backend called directly: no build isolation, nothing downloaded
     res = subprocess.run(
         [python, "-c", f"from setuptools import build_meta; build_meta.build_wheel({str(out)!r})"],
-        capture_output=True, text=True, cwd=REPO,
+        capture_output=True, text=True, cwd=src,
     )
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
     [path] = out.glob("emp_toolkit-*.whl")

@@ -42,7 +42,7 @@ def test_doc_example_is_a_complete_adapter_in_under_60_lines():
 
 def test_builtin_adapters_use_the_same_entry_points():
     names = {ep.name: ep.value for ep in entry_points(group=ENTRY_POINT_GROUP)}
-    assert names.get("logs") == "emp_adapters.logs:ADAPTER"
+    assert names.get("logs") == "emp_adapters.logs.importer:ADAPTER"
     found, _ = discover_adapters()
     assert isinstance(found["logs"], Adapter) and found["logs"].name == "logs"
 

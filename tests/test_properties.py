@@ -23,7 +23,7 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from logs_synth import MINIMAL_MAPPING
 
-from emp_adapters.logs import import_logs
+from emp_adapters.logs.importer import import_logs
 from emp_data.errors import EmpError
 from emp_data.scene import Scene
 from emp_data.transforms.normalize import normalize_scene, to_global

@@ -290,7 +290,7 @@ def test_window_cli_errors_are_one_line(tmp_path, log_store, capsys):
 
 
 def test_real_av2_scenario_windows_to_itself_with_given_focal(av2_sample_dir):
-    from emp_adapters import av2
+    from emp_adapters.argoverse import av2
 
     [item] = av2.find_av2_inputs(av2_sample_dir)
     scene, _ = av2.convert_av2(item)

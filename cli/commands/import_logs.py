@@ -61,7 +61,7 @@ def _run_import(
     overwrite: bool,
     resume: bool,
 ) -> None:
-    from emp_adapters.logs import import_logs, plan_import
+    from emp_adapters.logs.importer import import_logs, plan_import
 
     t0 = time.perf_counter()
     plan = plan_import(tracks, mapping, strict)  # mapping and file errors show before the progress bar
@@ -94,7 +94,7 @@ def _run_import(
 
 
 def _print_check(tracks: str, mapping: Path, map_path: Path | None, rows: int) -> None:
-    from emp_adapters.logs_check import check_mapping
+    from emp_adapters.logs.check import check_mapping
 
     result = check_mapping(tracks, mapping, map_path, rows)
     t = Table(title=f"{result.file}: first {result.sample_rows} rows ({result.files} file(s) match)")

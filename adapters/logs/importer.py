@@ -1,12 +1,12 @@
 """`emp import logs`: the user's fleet logs, in their own columns and units, into a scenario store.
 
-Pipeline: parse the mapping (logs_mapping) -> find the logs in the files (logs_read.plan_logs) -> read
-the optional lanes GeoJSON once (logs_map) -> convert each log in a worker process (logs_scene:
+Pipeline: parse the mapping (mapping) -> find the logs in the files (read.plan_logs) -> read
+the optional lanes GeoJSON once (lanes_geojson) -> convert each log in a worker process (scene:
 read, check, resample, build the scene) -> write the scenes in log order through StoreWriter, all
 sharing one MapData object so the map is stored once. Each log is read on its own (a contiguous row
 range of a Parquet file reads only its row groups), so memory follows the largest log, not the input.
 
-The plug-in entry point (`emp.adapters`: logs = "emp_adapters.logs:ADAPTER") adds `emp import logs`.
+The plug-in entry point (`emp.adapters`: logs = "emp_adapters.logs.importer:ADAPTER") adds `emp import logs`.
 """
 
 from __future__ import annotations
@@ -25,11 +25,11 @@ from pathlib import Path
 import typer
 
 from emp_adapters.base import Adapter, ImportReport
-from emp_adapters.logs_geo import Projection
-from emp_adapters.logs_map import load_lanes
-from emp_adapters.logs_mapping import Mapping, load_mapping
-from emp_adapters.logs_read import Issues, LogTask, expand_tracks, plan_logs
-from emp_adapters.logs_scene import LogResult, convert_unit
+from emp_adapters.logs.geo import Projection
+from emp_adapters.logs.lanes_geojson import load_lanes
+from emp_adapters.logs.mapping import Mapping, load_mapping
+from emp_adapters.logs.read import Issues, LogTask, expand_tracks, plan_logs
+from emp_adapters.logs.scene import LogResult, convert_unit
 from emp_data.errors import InputError
 from emp_data.lineage import make_lineage
 from emp_data.scene import MapData

@@ -1,6 +1,6 @@
 """Resample the tracks of one log onto a fixed-rate time grid, vectorised over all tracks at once.
 
-Input rows are sorted by (track, time) with no repeated time within a track (logs_read.py guarantees
+Input rows are sorted by (track, time) with no repeated time within a track (read.py guarantees
 it). Every grid step inside a track's time span is interpolated linearly between the two input rows
 around it (heading on the circle), or taken as is when a row falls exactly on the step. A step between
 two rows farther apart than `max_gap`, or on either side of a jump, is invalid: nothing is invented

@@ -16,11 +16,11 @@ from pathlib import Path
 
 import typer
 
-from emp_adapters.av1_kinematics import MIN_SPEED
-from emp_adapters.av1_map import CityMap, find_city_maps, read_vector_map
-from emp_adapters.av1_scenario import AV1_HZ, AV1_OBS_STEPS, AV1_RADIUS_M, attach_map, read_av1_csv
-from emp_adapters.av_import import Item, dedupe, inputs_digest, parse_shard, run_import, select_shard
+from emp_adapters.argoverse.av1_kinematics import MIN_SPEED
+from emp_adapters.argoverse.av1_map import CityMap, find_city_maps, read_vector_map
+from emp_adapters.argoverse.av1_scenario import AV1_HZ, AV1_OBS_STEPS, AV1_RADIUS_M, attach_map, read_av1_csv
 from emp_adapters.base import Adapter, ImportReport
+from emp_adapters.import_loop import Item, dedupe, inputs_digest, parse_shard, run_import, select_shard
 from emp_data.errors import ConfigError, InputError
 from emp_data.lineage import make_lineage
 from emp_data.scene import Scene

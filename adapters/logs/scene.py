@@ -12,10 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from emp_adapters.logs_geo import Projection
-from emp_adapters.logs_mapping import Mapping
-from emp_adapters.logs_read import Issues, LogRows, LogTask, load_log, read_scattered
-from emp_adapters.logs_resample import Resampled, resample
+from emp_adapters.logs.geo import Projection
+from emp_adapters.logs.mapping import Mapping
+from emp_adapters.logs.read import Issues, LogRows, LogTask, load_log, read_scattered
+from emp_adapters.logs.resample import Resampled, resample
 from emp_data.scene import Scene, agent_summaries, as_string_array
 from emp_data.schema import TrackCategory
 

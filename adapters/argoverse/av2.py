@@ -3,7 +3,7 @@
 Finds `<id>/scenario_<id>.parquet` + `<id>/log_map_archive_<id>.json` at any depth under SRC (as the
 dataset ships train/val/test), converts each pair with the direct readers in av2_scenario.py and
 av2_map.py (no av2 import on the hot path; tests prove equality with av2's own loaders), and writes a
-global-frame store through the shared import loop (av_import.py). docs/adapters.md has the field map.
+global-frame store through the shared import loop (emp_adapters.import_loop). docs/adapters.md has the field map.
 """
 
 from __future__ import annotations
@@ -13,10 +13,10 @@ from pathlib import Path
 
 import typer
 
-from emp_adapters.av2_map import read_av2_map
-from emp_adapters.av2_scenario import AV2_HZ, AV2_OBS_STEPS, read_av2_scenario
-from emp_adapters.av_import import Item, dedupe, inputs_digest, parse_shard, run_import, select_shard
+from emp_adapters.argoverse.av2_map import read_av2_map
+from emp_adapters.argoverse.av2_scenario import AV2_HZ, AV2_OBS_STEPS, read_av2_scenario
 from emp_adapters.base import Adapter, ImportReport
+from emp_adapters.import_loop import Item, dedupe, inputs_digest, parse_shard, run_import, select_shard
 from emp_data.errors import InputError
 from emp_data.lineage import make_lineage
 from emp_data.scene import Scene

@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from emp_adapters.logs_geo import Projection
-from emp_adapters.logs_mapping import Mapping
-from emp_adapters.logs_read import Issues
+from emp_adapters.logs.geo import Projection
+from emp_adapters.logs.mapping import Mapping
+from emp_adapters.logs.read import Issues
 from emp_data.errors import ConfigError, InputError
 from emp_data.scene import MapData
 from emp_data.schema import LaneType, LinkKind

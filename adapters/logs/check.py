@@ -13,10 +13,10 @@ from pathlib import Path
 
 import polars as pl
 
-from emp_adapters.logs_geo import Projection
-from emp_adapters.logs_map import load_lanes
-from emp_adapters.logs_mapping import Mapping, load_mapping
-from emp_adapters.logs_read import (
+from emp_adapters.logs.geo import Projection
+from emp_adapters.logs.lanes_geojson import load_lanes
+from emp_adapters.logs.mapping import Mapping, load_mapping
+from emp_adapters.logs.read import (
     ROW,
     Issues,
     canonical_exprs,

@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from emp_adapters.logs_geo import Projection
-from emp_adapters.logs_mapping import NS_PER_UNIT, Mapping, ValueTable
-from emp_adapters.logs_resample import TrackRows
+from emp_adapters.logs.geo import Projection
+from emp_adapters.logs.mapping import NS_PER_UNIT, Mapping, ValueTable
+from emp_adapters.logs.resample import TrackRows
 from emp_data.errors import InputError
 from emp_data.schema import ObjectType
 

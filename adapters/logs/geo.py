@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from emp_adapters.logs_mapping import ProjectionConfig
+from emp_adapters.logs.mapping import ProjectionConfig
 from emp_data.errors import ConfigError
 
 WGS84 = "EPSG:4326"

@@ -5,7 +5,7 @@ TIMESTAMP is read as text and converted digit by digit, so no float rounding cre
 ordered by first appearance in the file; OTHERS may appear or vanish mid-sequence (missing steps are
 invalid). Roles map as follows (AV1 has no object types): AGENT -> vehicle, FOCAL category; AV ->
 vehicle, UNSCORED category, track id "AV" (AV1 writes the constant all-zero UUID; AV2 names its ego
-"AV"); OTHERS -> unknown type, UNSCORED. Velocity and heading are derived (adapters/av1_kinematics.py).
+"AV"); OTHERS -> unknown type, UNSCORED. Velocity and heading are derived (adapters/argoverse/av1_kinematics.py).
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.csv as pacsv
 
-from emp_adapters.av1_kinematics import MIN_SPEED, derive_motion
-from emp_adapters.av1_map import CityMap
+from emp_adapters.argoverse.av1_kinematics import MIN_SPEED, derive_motion
+from emp_adapters.argoverse.av1_map import CityMap
 from emp_data.errors import InputError
 from emp_data.scene import Scene
 from emp_data.schema import ObjectType, TrackCategory
