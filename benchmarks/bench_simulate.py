@@ -31,7 +31,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None, help="keep the output here (default: a temp dir)")
     args = parser.parse_args()
 
-    from emp_adapters.sumo import simulate
+    from emp_sim.sumo import simulate
 
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out or Path(tmp) / "sim"

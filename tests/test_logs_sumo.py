@@ -14,11 +14,11 @@ from typer.testing import CliRunner
 
 pytest.importorskip("sumo", reason="Eclipse SUMO (extra 'sim') is not installed")
 
-from emp_adapters.sumo import simulate  # noqa: E402
 from emp_cli.app import app  # noqa: E402
 from emp_data.schema import LinkKind, ObjectType  # noqa: E402
 from emp_data.store import open_store  # noqa: E402
 from emp_data.validate import validate_store  # noqa: E402
+from emp_sim.sumo import simulate  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -20,10 +20,10 @@ import pytest
 import tomllib
 from filelock import FileLock
 
-from emp_adapters.sumo import EPOCH_MS, TRACK_COLUMNS, SimulationResult, load_simulation, simulate
-from emp_adapters.sumo_demand import CLASS_VALUES, Reachability
-from emp_adapters.sumo_pose import body_pose, smooth_walker_jumps
 from emp_data.schema import LaneType, ObjectType
+from emp_sim.demand import CLASS_VALUES, Reachability
+from emp_sim.pose import body_pose, smooth_walker_jumps
+from emp_sim.sumo import EPOCH_MS, TRACK_COLUMNS, SimulationResult, load_simulation, simulate
 
 REPO = Path(__file__).resolve().parents[1]
 OUTPUT_FILES = ("tracks.parquet", "lanes.geojson", "mapping.toml", "meta.json")

@@ -28,7 +28,7 @@ HELP = (
 
 def _require_sumo() -> object:
     """find_sumo(), printing its error without rich markup: the extra's name `[sim]` is a markup tag."""
-    from emp_adapters.sumo_env import find_sumo
+    from emp_sim.env import find_sumo
 
     try:
         return find_sumo()
@@ -55,8 +55,8 @@ def register(app: typer.Typer) -> None:
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace a simulation already in --out."),
         list_networks: bool = typer.Option(False, "--list-networks", help="List the networks and exit."),
     ) -> None:
-        from emp_adapters.sumo import check_options, simulate
-        from emp_adapters.sumo_networks import GENERATORS, available_networks, check_network_name
+        from emp_sim.networks import GENERATORS, available_networks, check_network_name
+        from emp_sim.sumo import check_options, simulate
 
         if list_networks:
             install = _require_sumo()

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from emp_adapters.sumo_env import SumoInstall
 from emp_data.errors import ConfigError
+from emp_sim.env import SumoInstall
 
 GENERATORS = ("grid", "spider", "random")
 

@@ -33,19 +33,19 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 import polars as pl
 
-from emp_adapters.sumo_demand import AGENT_TYPES, CLASS_VALUES, draw_trips, write_routes
-from emp_adapters.sumo_env import SumoInstall, find_sumo, import_sumolib
-from emp_adapters.sumo_lanes import LANE_TYPE_VALUES, write_lanes_geojson
-from emp_adapters.sumo_mapping import write_mapping
-from emp_adapters.sumo_networks import (
+from emp_data.errors import ConfigError, InputError
+from emp_sim.demand import AGENT_TYPES, CLASS_VALUES, draw_trips, write_routes
+from emp_sim.env import SumoInstall, find_sumo, import_sumolib
+from emp_sim.lanes_geojson import LANE_TYPE_VALUES, write_lanes_geojson
+from emp_sim.mapping import write_mapping
+from emp_sim.networks import (
     ResolvedNetwork,
     add_walking_areas,
     check_network_name,
     needs_walking_areas,
     resolve_network,
 )
-from emp_adapters.sumo_pose import body_pose, smooth_walker_jumps
-from emp_data.errors import ConfigError, InputError
+from emp_sim.pose import body_pose, smooth_walker_jumps
 
 # Timestamps are logger-style epoch milliseconds; the recording starts on a Monday morning (UTC).
 EPOCH_MS = 1_717_401_600_000  # 2024-06-03T08:00:00Z
@@ -144,7 +144,7 @@ def simulate(
     """Simulate `minutes` of traffic on `network` and write the fleet log into `out_dir`.
 
     network: "grid" | "spider" | "random" (netgenerate, sizes drawn from the seed), a shipped real
-    network's name (see emp_adapters.sumo_networks.SHIPPED_NETWORKS) or a path to a .net.xml(.gz) file.
+    network's name (see emp_sim.networks.SHIPPED_NETWORKS) or a path to a .net.xml(.gz) file.
     The first `warmup_s` seconds fill the empty network and are not recorded; the recording is cut into
     logs of `log_minutes`. fcd_format "xml" reads SUMO's XML FCD instead of its Parquet FCD (for SUMO
     builds without Parquet support).
