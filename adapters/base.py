@@ -1,8 +1,11 @@
-"""What every adapter shares: the per-run status table and the plug-in mechanism.
+"""What every adapter shares: the converter interface of a plug-in and the run's report (status table).
 
-Adapters are registered under the entry-point group `emp.adapters`; each entry point names an
-`Adapter` object. `emp import` loads them all at start-up and asks each to add its own subcommand, so
-a user's package adds `emp import <name>` by declaring, in its own pyproject.toml:
+An adapter is a converter: a function that imports a source into a store and returns its
+`ImportReport`, taking an optional `on_progress(done, total)` callback. It knows nothing of the command
+line; `emp import` (emp_cli.commands.import_) builds the `emp import <name>` command from the
+function's signature and docstring, or uses the Typer command a plug-in ships in its own package.
+Adapters are found under the entry-point group `emp.adapters`, each naming an `Adapter` object, so a
+user's package adds `emp import <name>` by declaring, in its own pyproject.toml:
 
     [project.entry-points."emp.adapters"]
     mysource = "my_package.adapter:ADAPTER"
@@ -17,21 +20,30 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 from pathlib import Path
-
-import typer
+from typing import Any
 
 from emp_data.errors import InputError
 
 ENTRY_POINT_GROUP = "emp.adapters"
 
+ProgressCallback = Callable[[int, int], None]  # on_progress(done, total): inputs (or rows) done so far
+
 
 @dataclass(frozen=True)
 class Adapter:
-    """A source format. `register(import_app)` adds the `emp import <name>` subcommand."""
+    """A source format: its name, a one-line help and its converter.
+
+    `run(...)` imports and returns the run's `ImportReport` (or `(store, report)`); its parameters
+    become the command's arguments (no default) and options (with a default), its docstring the
+    command's help. A parameter named `on_progress` receives a `ProgressCallback`, one named `log` a
+    function for one-line notes; neither is shown. `register(import_app)`, when given, adds the
+    command instead: a plug-in that wants its own Typer command ships it from its own package.
+    """
 
     name: str
     help: str
-    register: Callable[[typer.Typer], None]
+    run: Callable[..., Any] | None = None
+    register: Callable[[Any], None] | None = None
 
 
 def discover_adapters() -> tuple[dict[str, Adapter], list[str]]:
@@ -46,6 +58,9 @@ def discover_adapters() -> tuple[dict[str, Adapter], list[str]]:
             continue
         if not isinstance(adapter, Adapter):
             problems.append(f"adapter plug-in {ep.name!r} ({ep.value}) is not an emp_adapters.base.Adapter")
+            continue
+        if adapter.run is None and adapter.register is None:
+            problems.append(f"adapter plug-in {ep.name!r} ({ep.value}) has neither run nor register")
             continue
         if adapter.name in found:
             problems.append(f"adapter name {adapter.name!r} is declared twice; keeping the first ({ep.value} ignored)")
@@ -108,28 +123,6 @@ class ImportReport:
     def reasons(self) -> Counter:
         return Counter(p.reason.split(":")[0] for p in self.problems)
 
-    def print_summary(self, console, store_path: str | Path | None = None, size_bytes: int | None = None) -> None:
-        from rich.table import Table
-
-        seconds = time.perf_counter() - self.started
-        rate = self.scenes_written / seconds if seconds > 0 else 0.0
-        line = f"[bold]{self.scenes_written}[/] scenes written, [bold]{self.skipped}[/] skipped in {seconds:.1f} s"
-        line += f" ({rate:,.1f} scenes/s)"
-        if size_bytes is not None and size_bytes >= 0:
-            line += f", {size_bytes / 1e6:,.1f} MB on disk"
-        if store_path is not None:
-            line += f" -> {store_path}"
-        console.print(line, highlight=False)
-        if self.problems:
-            t = Table(title="skipped scenes (first 10; all in the status table)", show_lines=False)
-            for col in ("scene", "file", "reason"):
-                t.add_column(col, overflow="fold")
-            for p in self.problems[:10]:
-                t.add_row(p.scene_id, p.file, p.reason)
-            console.print(t)
-            if store_path is not None:
-                console.print(f"status table: {self.status_path(store_path)}", highlight=False)
-        if self.counters:
-            console.print(
-                "counted: " + ", ".join(f"{k} {v:,}" for k, v in sorted(self.counters.items())), highlight=False
-            )
+    @property
+    def seconds(self) -> float:
+        return time.perf_counter() - self.started

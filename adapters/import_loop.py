@@ -20,7 +20,6 @@ import hashlib
 import json
 import multiprocessing as mp
 import os
-import time
 from collections import Counter, deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -29,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from emp_adapters.base import ImportReport, Problem
+from emp_adapters.base import ImportReport, Problem, ProgressCallback
 from emp_data.errors import ConfigError, EmpError, InputError
 from emp_data.scene import Scene
 from emp_data.store import ScenarioStore, StoreWriter, _partial_dir
@@ -174,7 +173,7 @@ def run_import(
     overwrite: bool = False,
     init: Callable[..., None] | None = None,
     initargs: tuple = (),
-    progress=None,
+    on_progress: ProgressCallback | None = None,
     log: Callable[[str], None] = print,
     batch: int = BATCH,
 ) -> ScenarioStore:
@@ -208,9 +207,9 @@ def run_import(
 
     todo = [(i, items[i]) for i in range(start, len(items))]
     batches = [todo[k : k + batch] for k in range(0, len(todo), batch)]
-    task = progress.add_task("importing", total=len(items), completed=start, rate="") if progress else None
-    t0 = time.perf_counter()
-    done = 0
+    done = start
+    if on_progress is not None:
+        on_progress(done, len(items))
     try:
         with open(journal_path, "a", encoding="utf-8") as journal:
 
@@ -234,12 +233,8 @@ def run_import(
                 writer.append(scenes)
                 report.scenes_written += len(scenes)
                 done += len(results)
-                if progress is not None:
-                    from emp_cli.console import rate_text
-
-                    progress.update(
-                        task, advance=len(results), rate=rate_text(done, time.perf_counter() - t0, "scenes")
-                    )
+                if on_progress is not None:
+                    on_progress(done, len(items))
 
             if workers == 1 or len(batches) <= 1:
                 _init_worker(convert, init, initargs)

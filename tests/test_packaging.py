@@ -63,3 +63,17 @@ def test_wheel_entry_points_name_installed_modules(wheel):
     assert "emp = emp_cli.app:main" in text
     targets = [line.split("=", 1)[1].strip() for line in text.splitlines() if "=" in line]
     assert targets and all(t.startswith("emp_") for t in targets), targets
+
+
+def test_no_typer_or_rich_below_the_cli():
+    """Adapters and the simulator are converters: progress reaches the CLI through a callback."""
+    import ast
+
+    found = []
+    for folder in ("adapters", "emp_sim", "emp_data"):
+        for f in (REPO / folder).rglob("*.py"):
+            for node in ast.walk(ast.parse(f.read_text(encoding="utf-8"))):
+                names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+                    [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+                found += [f"{f.relative_to(REPO)}: {n}" for n in names if n.split(".")[0] in ("typer", "rich", "click")]
+    assert not found, found

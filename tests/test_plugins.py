@@ -16,7 +16,7 @@ import typer
 from build_tools import wheel_python
 from typer.testing import CliRunner
 
-from emp_adapters.base import ENTRY_POINT_GROUP, Adapter, discover_adapters
+from emp_adapters.base import ENTRY_POINT_GROUP, Adapter, ImportReport, discover_adapters
 from emp_cli.commands import import_ as import_cmd
 from emp_data.store import open_store
 
@@ -37,6 +37,7 @@ def test_doc_example_is_a_complete_adapter_in_under_60_lines():
     module, pyproject = _doc_blocks()
     assert len(module.strip().splitlines()) < 60
     assert "ADAPTER = Adapter(" in module and 'ethucy = "emp_ethucy:ADAPTER"' in pyproject
+    assert "typer" not in module and "rich" not in module  # a converter: the CLI builds its command
     compile(module, "emp_ethucy.py", "exec")
 
 
@@ -123,3 +124,51 @@ def test_pip_installed_plugin_adds_a_command_and_imports(tmp_path, monkeypatch):
     np.testing.assert_allclose(d["vx"][0, 2:12], 0.16 * 2.5, atol=1e-4)
     status = (tmp_path / "eth.emp.status.csv").read_text()
     assert "broken" in status and "expected 4 columns" in status
+
+
+def _plugin_app(adapter: Adapter, monkeypatch) -> typer.Typer:
+    """`emp import` with one extra adapter, as if an installed package's entry point named it."""
+    found, problems = discover_adapters()
+    monkeypatch.setattr(import_cmd, "discover_adapters", lambda: ({**found, adapter.name: adapter}, problems))
+    app = typer.Typer()
+    import_cmd.register(app)
+    return app
+
+
+def test_a_plugin_may_ship_its_own_typer_command(tmp_path, monkeypatch):
+    def register(import_app: typer.Typer) -> None:
+        @import_app.command("hello")
+        def hello(name: str = typer.Option(..., "--name")) -> None:
+            """Say hello (the plug-in's own command)."""
+            typer.echo(f"hello {name}")
+
+    app = _plugin_app(Adapter(name="hello", help="greets", register=register), monkeypatch)
+    res = CliRunner().invoke(app, ["import", "hello", "--name", "emp"])
+    assert res.exit_code == 0 and "hello emp" in res.output
+
+
+def test_generic_command_takes_arguments_options_and_reports_progress(tmp_path, monkeypatch):
+    calls = []
+
+    def import_counts(files: list[Path], *, out: Path, scale: float = 1.0, on_progress=None) -> ImportReport:
+        """Count files. Example: emp import counts a b --out x"""
+        report = ImportReport()
+        for k, f in enumerate(files):
+            report.count("files")
+            on_progress(k + 1, len(files))
+            calls.append((f.name, out.name, scale))
+        report.write(out)
+        return report
+
+    app = _plugin_app(Adapter(name="counts", help="counts files", run=import_counts), monkeypatch)
+    runner = CliRunner()
+    helps = runner.invoke(app, ["import", "counts", "--help"], env={"COLUMNS": "200"})
+    assert helps.exit_code == 0 and "--scale" in helps.output and "Example: emp import counts" in helps.output
+    assert "on-progress" not in helps.output
+    missing = runner.invoke(app, ["import", "counts", "a"])
+    assert missing.exit_code == 2 and "--out" in missing.output  # a keyword-only parameter without default
+    res = runner.invoke(app, ["import", "counts", "a", "b", "--out", str(tmp_path / "x"), "--scale", "2"])
+    assert res.exit_code == 0, res.output
+    assert calls == [("a", "x", 2.0), ("b", "x", 2.0)]
+    assert "0 scenes written, 0 skipped" in res.output and "files 2" in res.output
+    assert (tmp_path / "x.status.csv").exists()

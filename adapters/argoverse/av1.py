@@ -14,12 +14,10 @@ import os
 import time
 from pathlib import Path
 
-import typer
-
 from emp_adapters.argoverse.av1_kinematics import MIN_SPEED
 from emp_adapters.argoverse.av1_map import CityMap, find_city_maps, read_vector_map
 from emp_adapters.argoverse.av1_scenario import AV1_HZ, AV1_OBS_STEPS, AV1_RADIUS_M, attach_map, read_av1_csv
-from emp_adapters.base import Adapter, ImportReport
+from emp_adapters.base import Adapter, ImportReport, ProgressCallback
 from emp_adapters.import_loop import Item, dedupe, inputs_digest, parse_shard, run_import, select_shard
 from emp_data.errors import ConfigError, InputError
 from emp_data.lineage import make_lineage
@@ -124,7 +122,7 @@ def import_av1(
     strict: bool = False,
     overwrite: bool = False,
     resume: bool = True,
-    progress=None,
+    on_progress: ProgressCallback | None = None,
     log=print,
     city_maps: dict[str, CityMap] | None = None,
 ) -> tuple[ScenarioStore | None, ImportReport]:
@@ -179,7 +177,7 @@ def import_av1(
             overwrite=overwrite,
             init=_set_city_maps,
             initargs=(maps, str(map_dir)),
-            progress=progress,
+            on_progress=on_progress,
             log=log,
         )
     finally:
@@ -188,44 +186,8 @@ def import_av1(
     return store, report
 
 
-def _register(app: typer.Typer) -> None:
-    @app.command("av1")
-    def av1_command(
-        src: Path = typer.Argument(..., help="Folder holding AV1 forecasting CSVs (any depth)."),
-        map_dir: Path = typer.Option(..., "--map-dir", help="Folder with the AV1 map_files/ (vector-map XML)."),
-        out: Path = typer.Option(..., "--out", "-o", help="Store to write (a folder)."),
-        split: str = typer.Option("", "--split", help="Split name to record; default: the enclosing "
-                                  "train/val/test_obs folder name."),
-        radius: float = typer.Option(AV1_RADIUS_M, "--radius", help="Keep lanes within this many metres "
-                                     "of the focal agent."),
-        workers: int = typer.Option(1, "--workers", "-j", help="Worker processes (output identical for any N)."),
-        shard: str = typer.Option(None, "--shard", help="Import only the K-th of N disjoint parts, e.g. 2/8."),
-        strict: bool = typer.Option(False, "--strict", help="Stop at the first bad sequence."),
-        overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store."),
-        resume: bool = typer.Option(True, "--resume/--no-resume", help="Finish an interrupted import "
-                                    "(default) or start over."),
-    ) -> None:
-        """Import Argoverse 1 forecasting CSVs with their city's vector map into a store.
-
-        AGENT becomes the focal agent, AV the ego (track id "AV"), OTHERS keep their partial tracks;
-        velocity and heading are derived from positions; each scene gets the lanes within --radius m
-        of the focal agent. Bad sequences are listed in STORE.status.csv; the rest is imported.
-
-        Example: emp import av1 ~/data/av1/train --map-dir ~/data/av1/map_files --out av1-train -j 4
-        """
-        from emp_cli.console import console, err_console
-        from emp_cli.console import progress as make_progress
-
-        with make_progress() as bar:
-            store, report = import_av1(
-                src, map_dir, out, split=split, radius=radius, workers=workers, shard=shard,
-                strict=strict, overwrite=overwrite, resume=resume, progress=bar, log=err_console.print,
-            )
-        report.print_summary(console, out, store.size_on_disk() if store is not None else None)
-
-
 ADAPTER = Adapter(
     name="av1",
     help="Argoverse 1 forecasting (CSV sequences + city vector-map XML).",
-    register=_register,
+    run=import_av1,
 )

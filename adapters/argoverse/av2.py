@@ -11,11 +11,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import typer
-
 from emp_adapters.argoverse.av2_map import read_av2_map
 from emp_adapters.argoverse.av2_scenario import AV2_HZ, AV2_OBS_STEPS, read_av2_scenario
-from emp_adapters.base import Adapter, ImportReport
+from emp_adapters.base import Adapter, ImportReport, ProgressCallback
 from emp_adapters.import_loop import Item, dedupe, inputs_digest, parse_shard, run_import, select_shard
 from emp_data.errors import InputError
 from emp_data.lineage import make_lineage
@@ -99,7 +97,7 @@ def import_av2(
     strict: bool = False,
     overwrite: bool = False,
     resume: bool = True,
-    progress=None,
+    on_progress: ProgressCallback | None = None,
     log=print,
 ) -> tuple[ScenarioStore | None, ImportReport]:
     """Import an AV2 folder into a store; the status table is written next to it whatever happens."""
@@ -120,7 +118,7 @@ def import_av2(
             workers=workers,
             resume=resume,
             overwrite=overwrite,
-            progress=progress,
+            on_progress=on_progress,
             log=log,
         )
     finally:
@@ -129,43 +127,8 @@ def import_av2(
     return store, report
 
 
-def _register(app: typer.Typer) -> None:
-    @app.command("av2")
-    def av2_command(
-        src: Path = typer.Argument(..., help="Folder holding AV2 scenario folders (any depth: train/val/test)."),
-        out: Path = typer.Option(..., "--out", "-o", help="Store to write (a folder)."),
-        split: str = typer.Option("", "--split", help="Split name to record; default: the enclosing "
-                                  "train/val/test folder name."),
-        workers: int = typer.Option(1, "--workers", "-j", help="Worker processes (output identical for any N)."),
-        shard: str = typer.Option(None, "--shard", help="Import only the K-th of N disjoint parts, e.g. 2/8."),
-        strict: bool = typer.Option(False, "--strict", help="Stop at the first bad scenario."),
-        overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store."),
-        resume: bool = typer.Option(True, "--resume/--no-resume", help="Finish an interrupted import "
-                                    "(default) or start over."),
-    ) -> None:
-        """Import Argoverse 2 motion-forecasting scenarios (parquet + map JSON) into a store.
-
-        Every track and state is kept with its type and category, exact timestamps, the focal agent
-        and current step 49, and the map's lanes (centerline, boundaries, links), drivable areas and
-        crossings. Bad scenarios are listed in STORE.status.csv; the rest is imported.
-
-        Example: emp import av2 ~/data/av2/train --out av2-train --workers 4
-
-        Example (4 machines): emp import av2 train --out av2-train-2 --shard 2/4
-        """
-        from emp_cli.console import console, err_console
-        from emp_cli.console import progress as make_progress
-
-        with make_progress() as bar:
-            store, report = import_av2(
-                src, out, split=split, workers=workers, shard=shard, strict=strict,
-                overwrite=overwrite, resume=resume, progress=bar, log=err_console.print,
-            )
-        report.print_summary(console, out, store.size_on_disk() if store is not None else None)
-
-
 ADAPTER = Adapter(
     name="av2",
     help="Argoverse 2 motion forecasting (scenario parquet + map JSON).",
-    register=_register,
+    run=import_av2,
 )

@@ -6,7 +6,8 @@ read, check, resample, build the scene) -> write the scenes in log order through
 sharing one MapData object so the map is stored once. Each log is read on its own (a contiguous row
 range of a Parquet file reads only its row groups), so memory follows the largest log, not the input.
 
-The plug-in entry point (`emp.adapters`: logs = "emp_adapters.logs.importer:ADAPTER") adds `emp import logs`.
+The entry point (`emp.adapters`: logs = "emp_adapters.logs.importer:ADAPTER") names this converter;
+the command `emp import logs` is emp_cli.commands.import_logs.
 """
 
 from __future__ import annotations
@@ -21,8 +22,6 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-
-import typer
 
 from emp_adapters.base import Adapter, ImportReport
 from emp_adapters.logs.geo import Projection
@@ -295,15 +294,8 @@ def _merge(report: ImportReport, issues: Issues, scene_id: str) -> None:
         report.count(note, 1)
 
 
-def _register(import_app: typer.Typer) -> None:
-    # the command lives with the CLI; the adapter only points at it, like a plug-in would
-    from emp_cli.commands.import_logs import register
-
-    register(import_app)
-
-
 ADAPTER = Adapter(
     name="logs",
     help="Your fleet logs (Parquet / CSV / Arrow / NDJSON + a TOML column mapping) into a scenario store.",
-    register=_register,
+    run=import_logs,
 )

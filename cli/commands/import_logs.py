@@ -9,6 +9,7 @@ import typer
 from rich.table import Table
 
 from emp_cli.console import console, err_console, progress, rate_text
+from emp_cli.import_report import print_import_summary, store_size
 
 HELP = (
     "Import your fleet logs (one row per log, time and object) into a scenario store, one scene per log.\n\n"
@@ -85,8 +86,7 @@ def _run_import(
             log=lambda message: err_console.print(message, highlight=False),
         )
     report.write(out)
-    size = sum(f.stat().st_size for f in Path(out).rglob("*") if f.is_file())
-    report.print_summary(console, out, size)
+    print_import_summary(report, console, out, store_size(out))
     rows = report.counters.get("input rows", 0)
     seconds = time.perf_counter() - t0
     console.print(f"{rows:,} input rows in {seconds:.1f} s ({rate_text(rows, seconds, 'rows')})", highlight=False)

@@ -1,0 +1,62 @@
+"""What every `emp import` command shows: a progress bar while it runs, then the summary (scenes written
+and skipped, the first problems, the counters)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from emp_adapters.base import ImportReport, ProgressCallback
+from emp_cli.console import progress, rate_text
+
+
+def print_import_summary(
+    report: ImportReport, console: Console, store_path: str | Path | None = None, size_bytes: int | None = None
+) -> None:
+    seconds = report.seconds
+    rate = report.scenes_written / seconds if seconds > 0 else 0.0
+    line = f"[bold]{report.scenes_written}[/] scenes written, [bold]{report.skipped}[/] skipped in {seconds:.1f} s"
+    line += f" ({rate:,.1f} scenes/s)"
+    if size_bytes is not None and size_bytes >= 0:
+        line += f", {size_bytes / 1e6:,.1f} MB on disk"
+    if store_path is not None:
+        line += f" -> {store_path}"
+    console.print(line, highlight=False)
+    if report.problems:
+        t = Table(title="skipped scenes (first 10; all in the status table)", show_lines=False)
+        for col in ("scene", "file", "reason"):
+            t.add_column(col, overflow="fold")
+        for p in report.problems[:10]:
+            t.add_row(p.scene_id, p.file, p.reason)
+        console.print(t)
+        if store_path is not None:
+            console.print(f"status table: {report.status_path(store_path)}", highlight=False)
+    if report.counters:
+        console.print(
+            "counted: " + ", ".join(f"{k} {v:,}" for k, v in sorted(report.counters.items())), highlight=False
+        )
+
+
+def store_size(path: str | Path) -> int | None:
+    p = Path(path)
+    if not p.is_dir():
+        return None
+    return sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
+
+
+@contextmanager
+def import_progress(description: str = "importing", unit: str = "scenes") -> Iterator[ProgressCallback]:
+    """A rich progress bar, given to an adapter as its `on_progress(done, total)` callback."""
+    t0 = time.perf_counter()
+    with progress(unit) as bar:
+        task = bar.add_task(description, total=None, rate="")
+
+        def on_progress(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total, rate=rate_text(done, time.perf_counter() - t0, unit))
+
+        yield on_progress
