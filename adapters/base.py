@@ -78,7 +78,8 @@ class Problem:
 
 @dataclass
 class ImportReport:
-    """Every scene that could not be converted (with why), plus counters; nothing is dropped silently.
+    """What a run (or one input of it) could not convert, with why, plus counters and notes; nothing is
+    dropped silently. The whole import has one; so has each log while a worker converts it.
 
     With `strict=True` the first problem raises an InputError carrying the same message.
     """
@@ -86,18 +87,29 @@ class ImportReport:
     strict: bool = False
     problems: list[Problem] = field(default_factory=list)
     counters: Counter = field(default_factory=Counter)
+    notes: list[str] = field(default_factory=list)  # informational, e.g. unmapped labels (counted once each)
     scenes_written: int = 0
     started: float = field(default_factory=time.perf_counter)
 
     def add_problem(self, scene_id: str, file: str | Path, reason: str) -> None:
         problem = Problem(str(scene_id), str(file), reason)
         if self.strict:
-            raise InputError(f"{problem.file}: scene {problem.scene_id}: {reason}")
+            scene = f"scene {problem.scene_id}: " if problem.scene_id else ""
+            raise InputError(f"{problem.file}: {scene}{reason}")
         self.problems.append(problem)
+
+    def problem(self, file: str | Path, reason: str) -> None:
+        """A problem of no one scene yet (a file, a row range): the caller knows the file, not the scene."""
+        self.add_problem("", file, reason)
+
+    def merge(self, other: ImportReport) -> None:
+        self.problems.extend(other.problems)
+        self.notes.extend(other.notes)
+        self.counters.update(other.counters)
 
     def count(self, key: str, n: int = 1) -> None:
         if n:
-            self.counters[key] += n
+            self.counters[key] += int(n)
 
     @property
     def skipped(self) -> int:

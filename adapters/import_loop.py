@@ -1,52 +1,110 @@
-"""The import loop shared by the AV1 and AV2 adapters: shards, worker processes, resume, status table.
+"""The one import loop every adapter runs: units of work in worker processes, a journal, resume.
 
-Inputs are `Item`s sorted by scene id; `--shard K/N` keeps the K-th of N contiguous blocks of that
-order, so the N shard stores concatenated equal the full import. Workers convert fixed batches of items
-and the parent appends the results to one `StoreWriter` in input order, batch by batch, so the store
-is the same bytes for any worker count. At most `2 * workers` batches are in flight: a slow writer
-throttles the workers instead of piling converted scenes up in memory.
+An import is a list of inputs in canonical order (AV scenario files sorted by scene id, fleet logs in
+plan order), cut into units of work: a batch of source files, one log, or several logs scattered over
+one file. A `Unit` carries its inputs and its converter; both are picklable, so a unit runs the same in
+this process, in a worker (`emp_data.execution.map_ordered`) or on a cluster. Converting a unit gives
+one `Outcome` per input: its scene, or none, with the problems and counters that input produced. The
+parent appends the scenes to one `StoreWriter` in input order, unit by unit, so the store is the same
+bytes for any worker count; at most two units per worker are in flight, so a slow writer throttles
+the workers instead of piling converted scenes up in memory.
 
-Resume. The writer keeps whole parts after a crash and says how many scenes are durable; inputs that
-were reported as problems wrote no scene, so they are journalled (index, id, file, reason) in the
-writer's partial folder before any later scene is appended. On resume the durable count and the
-journal give the exact input to restart from; the journal's problems go back into the report. The
-lineage config holds a hash of the input list, so a changed SRC (or option) does not resume: the
-writer starts over and the run says why.
+Journal and resume. Every outcome is journalled (index, id, scene or not, problems, counters, weight)
+in the writer's partial folder, and fsynced before its scene is appended: a journalled scene may be
+lost in a crash, an unjournalled one is never kept. On resume the writer's durable scene count and the
+journal give the exact input to restart from, and the journal's problems and counters go back into the
+report. The lineage config holds a hash of the inputs, so a changed SRC (or option) does not resume:
+the writer starts over and the run says why.
+
+`--shard K/N` (parse_shard, select_shard) keeps the K-th of N contiguous blocks of the canonical order,
+so the N shard stores concatenated equal the full import.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import multiprocessing as mp
 import os
-from collections import Counter, deque
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from emp_adapters.base import ImportReport, Problem, ProgressCallback
 from emp_data.errors import ConfigError, EmpError, InputError
+from emp_data.execution import map_ordered
 from emp_data.scene import Scene
 from emp_data.store import ScenarioStore, StoreWriter, _partial_dir
 
-JOURNAL = "import-problems.jsonl"
-BATCH = 16  # items per worker task: amortises inter-process overhead, keeps latency low
+JOURNAL = "import-journal.jsonl"
+BATCH = 16  # source files per unit of work: amortises inter-process overhead, keeps latency low
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What converting one input gave: its scene (None when it could not be converted) and its report."""
+
+    input_id: str  # the scene (or log) id the status table names
+    scene: Scene | None
+    problems: tuple[Problem, ...] = ()
+    counts: dict[str, int] = field(default_factory=dict)
+    weight: int = 1  # progress units this input stands for (1 input, or its rows)
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One unit of work: some inputs and the picklable converter that gives one Outcome per input."""
+
+    convert: Callable[[Sequence[Any]], list[Outcome]]
+    inputs: tuple
+
+
+def run_unit(unit: Unit) -> list[Outcome]:
+    """What a worker runs (a top-level function, so it pickles by name)."""
+    outcomes = unit.convert(unit.inputs)
+    if len(outcomes) != len(unit.inputs):
+        raise RuntimeError(f"a converter gave {len(outcomes)} outcomes for {len(unit.inputs)} inputs")
+    return outcomes
 
 
 @dataclass(frozen=True)
 class Item:
-    """One input: the scene id it should give, the file the status table names, converter arguments."""
+    """One source file: the scene id it should give, the file the status table names, converter arguments."""
 
     scene_id: str
     file: str
     args: tuple = ()
 
 
-Converter = Callable[[Item], tuple[Scene, dict[str, int]]]
+ItemConverter = Callable[[Item], tuple[Scene, dict[str, int]]]
+
+
+@dataclass(frozen=True)
+class PerItem:
+    """A unit converter from a per-file one: each item's InputError becomes that item's problem."""
+
+    convert: ItemConverter
+
+    def __call__(self, items: Sequence[Item]) -> list[Outcome]:
+        return [self._one(item) for item in items]
+
+    def _one(self, item: Item) -> Outcome:
+        try:
+            scene, counters = self.convert(item)
+            return Outcome(item.scene_id, scene, (), dict(counters))
+        except InputError as err:
+            reason = _strip_file(str(err), item.file)
+        except EmpError as err:
+            reason = str(err)
+        except Exception as err:  # an input our checks did not anticipate: report it, never crash the run
+            reason = f"unexpected error ({type(err).__name__}: {err}); please report"
+        return Outcome(item.scene_id, None, (Problem(item.scene_id, item.file, reason),))
+
+
+def _strip_file(message: str, file: str) -> str:
+    """The status table has a file column: drop a leading 'FILE: ' from the message."""
+    prefix = f"{file}: "
+    return message[len(prefix) :] if message.startswith(prefix) else message
 
 
 def parse_shard(spec: str | None) -> tuple[int, int] | None:
@@ -94,154 +152,137 @@ def inputs_digest(items: Sequence[Item]) -> str:
 
 
 # --- worker side --------------------------------------------------------------------------------
-_convert: Converter | None = None
 
 
-def _init_worker(
-    convert: Converter, init: Callable[..., None] | None, initargs: tuple, in_pool: bool = False
-) -> None:
-    global _convert
-    _convert = convert
-    if init is not None:
-        init(*initargs)
-    if in_pool:  # worker processes must not oversubscribe the cores with arrow threads
-        import pyarrow as pa
-
-        pa.set_cpu_count(1)
+def batches(inputs: Sequence[Any], size: int = BATCH) -> list[list[Any]]:
+    return [list(inputs[k : k + size]) for k in range(0, len(inputs), size)]
 
 
-def _convert_batch(batch: list[tuple[int, Item]]) -> list[tuple[int, Scene | None, str | None, dict]]:
-    out = []
-    for index, item in batch:
-        try:
-            scene, counters = _convert(item)  # type: ignore[misc]
-            out.append((index, scene, None, counters))
-        except InputError as err:
-            out.append((index, None, _strip_file(str(err), item.file), {}))
-        except EmpError as err:
-            out.append((index, None, str(err), {}))
-        except Exception as err:  # an input our checks did not anticipate: report it, never crash the run
-            out.append((index, None, f"unexpected error ({type(err).__name__}: {err}); please report", {}))
-    return out
+# --- the journal --------------------------------------------------------------------------------
+def _entry(index: int, o: Outcome) -> dict:
+    return {
+        "index": index,
+        "id": o.input_id,
+        "scene": o.scene is not None,
+        "problems": [[p.scene_id, p.file, p.reason] for p in o.problems],
+        "counts": o.counts,
+        "weight": o.weight,
+    }
 
 
-def _strip_file(message: str, file: str) -> str:
-    """The status table has a file column: drop a leading 'FILE: ' from the message."""
-    prefix = f"{file}: "
-    return message[len(prefix) :] if message.startswith(prefix) else message
+def _replay(report: ImportReport, entry: dict) -> None:
+    for scene_id, file, reason in entry["problems"]:
+        report.add_problem(scene_id, file, reason)
+    for key, n in entry["counts"].items():
+        report.count(key, n)
+    report.scenes_written += int(entry["scene"])
 
 
-# --- parent side --------------------------------------------------------------------------------
-def _load_journal(path: Path) -> dict[int, Problem]:
-    out: dict[int, Problem] = {}
-    if not path.exists():
-        return out
-    for line in path.read_text(encoding="utf-8").splitlines():
-        try:
-            rec = json.loads(line)
-            out[int(rec["index"])] = Problem(rec["scene_id"], rec["file"], rec["reason"])
-        except (ValueError, KeyError):
-            break  # a torn last line after a crash: everything before it is whole
-    return out
+def _load_journal(path: Path) -> list[dict]:
+    entries: list[dict] = []
+    if path.exists():
+        for line in path.read_text(encoding="utf-8").splitlines():
+            try:
+                entries.append(json.loads(line))
+            except ValueError:
+                break  # a torn last line after a crash: everything before it is whole
+    return entries
 
 
-def _resume_point(n_items: int, problems: dict[int, Problem], durable: int) -> int | None:
-    """Index of the first input not yet accounted for, given `durable` scenes and the problem inputs."""
-    is_problem = np.zeros(n_items, dtype=bool)
-    is_problem[[i for i in problems if i < n_items]] = True
-    start = 0
-    if durable > 0:
-        written_after = np.cumsum(~is_problem)  # scenes written once input i is done
-        hit = int(np.searchsorted(written_after, durable))
-        if hit >= n_items or written_after[hit] != durable:
-            return None  # the partial store holds more scenes than these inputs can give: not ours
-        start = hit + 1
-    while start < n_items and is_problem[start]:  # journalled problems right after: already reported
-        start += 1
-    return start
+def resume_point(entries: list[dict], durable: int) -> tuple[int, list[dict]] | None:
+    """(first input to convert, the journal entries before it) given `durable` written scenes; None
+    when the journal cannot account for them (the partial store is not this import's)."""
+    kept: list[dict] = []
+    scenes = 0
+    for k, e in enumerate(entries):
+        if e.get("index") != k:
+            break
+        if e["scene"] and scenes == durable:
+            break  # its scene was only buffered: convert it again
+        scenes += int(e["scene"])
+        kept.append(e)
+    if scenes != durable:
+        return None
+    return len(kept), kept
 
 
-def run_import(
-    items: Sequence[Item],
-    convert: Converter,
+# --- the loop -----------------------------------------------------------------------------------
+def run_units(
+    inputs: Sequence[Any],
+    convert: Callable[[Sequence[Any]], list[Outcome]],
     *,
     out: Path,
     attrs: dict[str, Any],
     report: ImportReport,
+    group: Callable[[Sequence[Any]], list[list[Any]]] = batches,
+    weights: Sequence[int] | None = None,
     workers: int = 1,
+    start_method: str | None = None,
     resume: bool = True,
     overwrite: bool = False,
     init: Callable[..., None] | None = None,
     initargs: tuple = (),
+    on_scene: Callable[[Scene], Scene] | None = None,
     on_progress: ProgressCallback | None = None,
     log: Callable[[str], None] = print,
-    batch: int = BATCH,
+    noun: str = "inputs",
+    empty_error: str | None = None,
 ) -> ScenarioStore:
-    """Convert `items` (canonical order) into the store at `out`; problems go to `report`."""
+    """Convert `inputs` (canonical order) into the store at `out`; problems and counters go to `report`.
+
+    `group` cuts the inputs still to do into units of work; `convert` (picklable) turns a unit's inputs
+    into one Outcome each. `init(*initargs)` runs once per worker process (state shared by every unit,
+    e.g. parsed city maps); `on_scene` finishes each scene in this process before it is written (e.g.
+    attaching a shared map); `empty_error`, when given, is raised (InputError) if no scene was written.
+    """
     if workers < 1:
         raise ConfigError(f"--workers {workers}: must be at least 1")
     out = Path(out)
     partial_existed = _partial_dir(out.absolute()).exists()
     writer = StoreWriter(out, attrs, overwrite=overwrite, resume=resume)
     journal_path = writer.partial / JOURNAL
-    start = 0
-    journalled: dict[int, Problem] = {}
+    start, kept = 0, []
     if resume and partial_existed:
-        journalled = _load_journal(journal_path)
-        point = _resume_point(len(items), journalled, writer.scenes_written)
+        point = resume_point(_load_journal(journal_path), writer.scenes_written)
         if point is None:
             log(f"restarting: the interrupted import at {out} does not match these inputs")
             writer.abort()
             writer = StoreWriter(out, attrs, overwrite=overwrite, resume=False)
             journal_path = writer.partial / JOURNAL
-            journalled = {}
-        elif writer.scenes_written == 0 and not journalled:
-            log("starting from the first input: the interrupted import had no finished part "
-                "or was made with other inputs or options")
         else:
-            start = point
-            for i in sorted(j for j in journalled if j < start):
-                report.problems.append(journalled[i])
-            log(f"resuming: {writer.scenes_written} scenes already written, {start} of {len(items)} inputs done")
-    _write_journal(journal_path, {i: p for i, p in journalled.items() if i < start})
-
-    todo = [(i, items[i]) for i in range(start, len(items))]
-    batches = [todo[k : k + batch] for k in range(0, len(todo), batch)]
-    done = start
+            start, kept = point
+            if start:
+                log(f"resuming: {writer.scenes_written} scenes already written, {start} of {len(inputs)} {noun} done")
+    for entry in kept:
+        _replay(report, entry)
+    total = sum(weights) if weights is not None else len(inputs)
+    done = sum(e["weight"] for e in kept)
     if on_progress is not None:
-        on_progress(done, len(items))
+        on_progress(done, total)
+    units = [Unit(convert, tuple(u)) for u in group(inputs[start:])]
+    index = start
     try:
-        with open(journal_path, "a", encoding="utf-8") as journal:
-
-            def consume(results: list[tuple[int, Scene | None, str | None, dict]]) -> None:
-                nonlocal done
+        with open(journal_path, "w", encoding="utf-8") as journal:
+            journal.writelines(json.dumps(e) + "\n" for e in kept)
+            for outcomes in _outcomes(units, workers, start_method, init, initargs):
+                entries = [_entry(index + k, o) for k, o in enumerate(outcomes)]
+                index += len(outcomes)
+                # journalled (and durable) before the append: a journalled scene may be lost, never an
+                # unjournalled one kept
+                journal.writelines(json.dumps(e) + "\n" for e in entries)
+                journal.flush()
+                os.fsync(journal.fileno())
                 scenes = []
-                for index, scene, reason, counters in results:
-                    if scene is None:
-                        item = items[index]
-                        report.add_problem(item.scene_id, item.file, reason or "unknown problem")
-                        journal.write(
-                            json.dumps({"index": index, "scene_id": item.scene_id, "file": item.file, "reason": reason})
-                            + "\n"
-                        )
-                        journal.flush()
-                        os.fsync(journal.fileno())
-                    else:
-                        scenes.append(scene)
-                        for key, n in counters.items():
-                            report.count(key, n)
+                for o, e in zip(outcomes, entries, strict=True):
+                    _replay(report, e)  # under --strict the first problem raises here
+                    if o.scene is not None:
+                        scenes.append(on_scene(o.scene) if on_scene is not None else o.scene)
+                    done += o.weight
                 writer.append(scenes)
-                report.scenes_written += len(scenes)
-                done += len(results)
                 if on_progress is not None:
-                    on_progress(done, len(items))
-
-            if workers == 1 or len(batches) <= 1:
-                _init_worker(convert, init, initargs)
-                for b in batches:
-                    consume(_convert_batch(b))
-            else:
-                _run_pool(batches, consume, convert, init, initargs, workers)
+                    on_progress(done, total)
+        if empty_error is not None and report.scenes_written == 0:
+            raise InputError(empty_error)
         store = writer.commit()
         report.scenes_written = len(store)
         return store
@@ -250,38 +291,33 @@ def run_import(
         raise
 
 
-def _run_pool(batches, consume, convert, init, initargs, workers: int) -> None:
-    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(convert, init, initargs, True)) as pool:
-        pending: deque = deque()
-        it = iter(batches)
-        for b in it:
-            pending.append(pool.apply_async(_convert_batch, (b,)))
-            if len(pending) >= 2 * workers:
-                break
-        while pending:
-            results = pending.popleft().get()
-            nxt = next(it, None)
-            if nxt is not None:
-                pending.append(pool.apply_async(_convert_batch, (nxt,)))
-            consume(results)
+def _outcomes(units: list[Unit], workers: int, start_method, init, initargs) -> Iterator[list[Outcome]]:
+    pool_workers = min(workers, max(1, len(units)))  # one unit needs no pool
+    yield from map_ordered(
+        run_unit,
+        units,
+        workers=pool_workers,
+        start_method=start_method,
+        initializer=_init_worker,
+        initargs=(init, initargs, pool_workers > 1),
+    )
 
 
-def _write_journal(path: Path, problems: dict[int, Problem]) -> None:
-    """Rewrite the journal with the problems already accounted for (later ones will be found again)."""
-    tmp = path.with_suffix(".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        for i in sorted(problems):
-            f.write(_journal_line(i, problems[i]))
-    tmp.replace(path)
+def _init_worker(init: Callable[..., None] | None, initargs: tuple, in_pool: bool) -> None:
+    if init is not None:
+        init(*initargs)
+    if in_pool:  # worker processes must not oversubscribe the cores with arrow threads
+        import pyarrow as pa
+
+        pa.set_cpu_count(1)
 
 
-def _journal_line(index: int, p: Problem) -> str:
-    return json.dumps({"index": index, "scene_id": p.scene_id, "file": p.file, "reason": p.reason}) + "\n"
-
-
-def sum_counters(dicts: Sequence[dict[str, int]]) -> dict[str, int]:
-    total: Counter = Counter()
-    for d in dicts:
-        total.update(d)
-    return dict(total)
+def run_import(
+    items: Sequence[Item],
+    convert: ItemConverter,
+    *,
+    batch: int = BATCH,
+    **options: Any,
+) -> ScenarioStore:
+    """`run_units` over source files, `batch` per unit, each converted by `convert(item)` (picklable)."""
+    return run_units(items, PerItem(convert), group=lambda todo: batches(todo, batch), **options)

@@ -22,9 +22,12 @@ U = TypeVar("U")
 R = TypeVar("R")
 
 
-def _pool_context() -> mp.context.BaseContext:
+def _pool_context(start_method: str | None = None) -> mp.context.BaseContext:
     # fork: workers inherit what the parent already imported (torch, polars), which makes a pool start in
-    # milliseconds instead of seconds; spawn where fork does not exist.
+    # milliseconds instead of seconds; spawn where fork does not exist, or where the caller asks for it
+    # (a parent that already ran polars' thread pool should not fork it).
+    if start_method is not None:
+        return mp.get_context(start_method)
     return mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context("spawn")
 
 
@@ -36,6 +39,7 @@ def map_ordered(
     prefetch: int = 2,
     initializer: Callable[..., None] | None = None,
     initargs: tuple[Any, ...] = (),
+    start_method: str | None = None,
 ) -> Iterator[R]:
     """Yield `fn(unit)` for every unit, in the units' order, computed by `workers` processes."""
     if workers < 1:
@@ -46,7 +50,7 @@ def map_ordered(
         for unit in units:
             yield fn(unit)
         return
-    ctx = _pool_context()
+    ctx = _pool_context(start_method)
     with ctx.Pool(workers, initializer=initializer, initargs=initargs) as pool:
         pending: list = []  # AsyncResults in unit order; the head is always the next to yield
         it = iter(units)

@@ -12,10 +12,10 @@ import pytest
 from logs_synth import MINIMAL_MAPPING
 from typer.testing import CliRunner
 
+from emp_adapters.base import ImportReport
 from emp_adapters.logs.importer import import_logs
 from emp_adapters.logs.lanes_geojson import load_lanes
 from emp_adapters.logs.mapping import load_mapping, parse_mapping
-from emp_adapters.logs.read import Issues
 from emp_cli.app import app
 from emp_data.errors import ConfigError, InputError
 
@@ -247,7 +247,7 @@ def test_polygon_instead_of_linestring_names_the_feature(tmp_path):
     m = parse_mapping(__import__("tomllib").loads(MAP), "m.toml")
     p = _map_file(tmp_path, [_feature("a", next=["b"]), _feature("b", "Polygon", ((0, 0), (1, 0), (1, 1)))])
     with pytest.raises(InputError) as err:
-        load_lanes(p, m, None, Issues())
+        load_lanes(p, m, None, ImportReport())
     assert str(err.value) == f"{p} feature 1 (id 'b'): geometry is Polygon, expected a LineString lane centre line"
 
 
@@ -255,16 +255,16 @@ def test_map_property_no_feature_has_is_a_config_error(tmp_path):
     m = parse_mapping(__import__("tomllib").loads(MAP.replace('"next"', '"nxt"')), "m.toml")
     p = _map_file(tmp_path, [_feature("a", next=["b"]), _feature("b")])
     with pytest.raises(ConfigError, match=r"m\.toml: \[map\] successors = 'nxt', but no feature .* has that property"):
-        load_lanes(p, m, None, Issues())
+        load_lanes(p, m, None, ImportReport())
 
 
 def test_map_feature_without_id_and_short_line(tmp_path):
     m = parse_mapping(__import__("tomllib").loads(MAP), "m.toml")
     no_id = _feature(None, next=[])
     with pytest.raises(InputError, match=r"feature 0: lane has no property 'id'"):
-        load_lanes(_map_file(tmp_path, [no_id]), m, None, Issues())
+        load_lanes(_map_file(tmp_path, [no_id]), m, None, ImportReport())
     short = _feature("a", coords=((0, 0),), next=[])
     with pytest.raises(InputError, match=r"feature 0 \(id 'a'\): a lane centre line needs at least 2"):
-        load_lanes(_map_file(tmp_path, [short]), m, None, Issues())
+        load_lanes(_map_file(tmp_path, [short]), m, None, ImportReport())
     with pytest.raises(InputError, match="ids must be unique"):
-        load_lanes(_map_file(tmp_path, [_feature("a", next=[]), _feature("a", next=[])]), m, None, Issues())
+        load_lanes(_map_file(tmp_path, [_feature("a", next=[]), _feature("a", next=[])]), m, None, ImportReport())

@@ -13,12 +13,12 @@ from pathlib import Path
 
 import polars as pl
 
+from emp_adapters.base import ImportReport
 from emp_adapters.logs.geo import Projection
 from emp_adapters.logs.lanes_geojson import load_lanes
 from emp_adapters.logs.mapping import Mapping, load_mapping
 from emp_adapters.logs.read import (
     ROW,
-    Issues,
     canonical_exprs,
     check_rows,
     expand_tracks,
@@ -46,7 +46,7 @@ class CheckResult:
     files: int
     sample_rows: int
     rows: list[CheckRow] = field(default_factory=list)
-    issues: Issues = field(default_factory=Issues)
+    issues: ImportReport = field(default_factory=ImportReport)
     notes: list[str] = field(default_factory=list)
 
 

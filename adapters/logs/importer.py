@@ -14,25 +14,23 @@ from __future__ import annotations
 
 import hashlib
 import json
-import multiprocessing as mp
 import os
-from collections import deque
-from collections.abc import Callable, Iterator
-from concurrent.futures import Future, ProcessPoolExecutor
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from emp_adapters.base import Adapter, ImportReport
+from emp_adapters.base import Adapter, ImportReport, Problem
+from emp_adapters.import_loop import Outcome, run_units
 from emp_adapters.logs.geo import Projection
 from emp_adapters.logs.lanes_geojson import load_lanes
 from emp_adapters.logs.mapping import Mapping, load_mapping
-from emp_adapters.logs.read import Issues, LogTask, expand_tracks, plan_logs
+from emp_adapters.logs.read import LogTask, expand_tracks, plan_logs
 from emp_adapters.logs.scene import LogResult, convert_unit
 from emp_data.errors import InputError
 from emp_data.lineage import make_lineage
-from emp_data.scene import MapData
-from emp_data.store import ScenarioStore, StoreWriter
+from emp_data.scene import MapData, Scene
+from emp_data.store import ScenarioStore
 
 SOURCE = "logs"
 
@@ -45,7 +43,7 @@ class LogsPlan:
     files: list[Path]
     tasks: list[LogTask]
     projection: Projection | None
-    issues: Issues
+    issues: ImportReport
 
     @property
     def rows(self) -> int:
@@ -55,10 +53,10 @@ class LogsPlan:
 def plan_import(tracks: str, mapping_path: str | Path, strict: bool = False) -> LogsPlan:
     mapping = load_mapping(mapping_path)
     files = expand_tracks(str(tracks))
-    issues = Issues(strict=strict)
+    issues = ImportReport(strict=strict)
     tasks, centre = plan_logs(files, mapping, issues)
     if not tasks:
-        reasons = "; ".join(f"{f}: {r}" for f, r in issues.problems[:3])
+        reasons = "; ".join(f"{p.file}: {p.reason}" for p in issues.problems[:3])
         raise InputError(f"{tracks}: no logs to import" + (f" ({reasons})" if reasons else ""))
     projection = None
     if mapping.tracks.geographic:
@@ -136,31 +134,28 @@ def work_units(tasks: list[LogTask]) -> list[list[LogTask]]:
     return units
 
 
-def _results(plan: LogsPlan, strict: bool, workers: int, start: int = 0) -> Iterator[LogResult]:
-    """Converted logs in plan order from log `start`; at most 2 units per worker in flight (bounded memory)."""
-    args = (plan.mapping, plan.projection, strict)
-    units = work_units(plan.tasks[start:])
-    if workers <= 1 or len(units) <= 1:
-        for unit in units:
-            yield from convert_unit(unit, *args)
-        return
-    with _worker_env(workers), ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-        pending: deque[Future] = deque()
-        todo = iter(units)
-        try:
-            for unit in todo:
-                pending.append(pool.submit(convert_unit, unit, *args))
-                if len(pending) >= 2 * workers:
-                    break
-            while pending:
-                results = pending.popleft().result()
-                nxt = next(todo, None)
-                if nxt is not None:
-                    pending.append(pool.submit(convert_unit, nxt, *args))
-                yield from results
-        finally:
-            for f in pending:
-                f.cancel()
+@dataclass(frozen=True)
+class LogConverter:
+    """The unit converter of the import loop: a unit's logs -> one Outcome each (picklable)."""
+
+    mapping: Mapping
+    projection: Projection | None
+    strict: bool
+
+    def __call__(self, tasks: Sequence[LogTask]) -> list[Outcome]:
+        return [_outcome(r) for r in convert_unit(list(tasks), self.mapping, self.projection, self.strict)]
+
+
+def _outcome(result: LogResult) -> Outcome:
+    counts = dict(result.issues.counters)
+    counts["input rows"] = result.input_rows
+    for note in result.issues.notes:
+        counts[note] = counts.get(note, 0) + 1
+    if result.scene is not None:
+        counts["tracks"] = result.tracks
+        counts["states"] = len(result.scene.states["valid"])
+    problems = tuple(Problem(result.log_id, p.file, p.reason) for p in result.issues.problems)
+    return Outcome(result.log_id, result.scene, problems, counts, weight=result.input_rows)
 
 
 def import_logs(
@@ -187,108 +182,45 @@ def import_logs(
     report = ImportReport(strict=strict)
     if plan is None:
         plan = plan_import(tracks, mapping_path, strict)
-    _merge(report, plan.issues, "")
+    _merge(report, plan.issues)
     shared_map = MapData()
     if map_path is not None:
-        map_issues = Issues(strict=strict)
+        map_issues = ImportReport(strict=strict)
         shared_map = load_lanes(map_path, plan.mapping, plan.projection, map_issues)
-        _merge(report, map_issues, "")
+        _merge(report, map_issues)
         report.count("lanes", shared_map.num_lanes)
-    attrs = store_attrs(plan, tracks, map_path)
-    writer = StoreWriter(out, attrs, overwrite=overwrite, resume=resume)
-    journal_path = writer.partial / JOURNAL
-    start, replayed = _resume_point(journal_path, writer.scenes_written) if resume else (0, [])
-    if start is None:  # the partial store does not match its journal: not ours to continue
-        log(f"restarting: the interrupted import at {out} cannot be resumed")
-        writer.abort()
-        writer = StoreWriter(out, attrs, overwrite=overwrite, resume=False)
-        journal_path, start, replayed = writer.partial / JOURNAL, 0, []
-    elif start:
-        log(f"resuming: {writer.scenes_written} scenes already written, {start} of {len(plan.tasks)} logs done")
-    for entry in replayed:
-        _replay(report, entry)
-    done = sum(t.rows for t in plan.tasks[:start])
-    try:
-        with open(journal_path, "w", encoding="utf-8") as journal:
-            journal.writelines(json.dumps(e) + "\n" for e in replayed)
-            for k, result in enumerate(_results(plan, strict, workers, start), start):
-                entry = _journal_entry(k, result)
-                # journalled before the append: a journalled scene may be lost, never an unjournalled one kept
-                journal.write(json.dumps(entry) + "\n")
-                journal.flush()
-                _replay(report, entry)
-                if result.scene is not None:
-                    result.scene.map = shared_map
-                    writer.append([result.scene])
-                done += result.input_rows
-                if on_progress is not None:
-                    on_progress(done, plan.rows)
-        if report.scenes_written == 0:
-            raise InputError(f"{tracks}: no log had usable rows; nothing to write (see the problems above)")
-        store = writer.commit()
-        report.scenes_written = len(store)
-    except BaseException as err:
-        writer.__exit__(type(err), err, err.__traceback__)  # keeps whole parts for a resume
-        raise
+    with _worker_env(workers):
+        store = run_units(
+            plan.tasks,
+            LogConverter(plan.mapping, plan.projection, strict),
+            out=Path(out),
+            attrs=store_attrs(plan, tracks, map_path),
+            report=report,
+            group=work_units,
+            weights=[t.rows for t in plan.tasks],
+            workers=workers,
+            start_method="spawn",  # the parent ran polars' thread pool (planning): never fork it
+            resume=resume,
+            overwrite=overwrite,
+            on_scene=lambda scene: _with_map(scene, shared_map),
+            on_progress=on_progress,
+            log=log,
+            noun="logs",
+            empty_error=f"{tracks}: no log had usable rows; nothing to write (see the problems above)",
+        )
     return store, report
 
 
-JOURNAL = "logs-journal.jsonl"
+def _with_map(scene: Scene, shared: MapData) -> Scene:
+    scene.map = shared  # one MapData object for every scene: the store keeps one copy of the map
+    return scene
 
 
-def _journal_entry(index: int, result: LogResult) -> dict:
-    counts = dict(result.issues.counts)
-    counts["input rows"] = result.input_rows
-    for note in result.issues.notes:
-        counts[note] = counts.get(note, 0) + 1
-    if result.scene is not None:
-        counts["tracks"] = result.tracks
-        counts["states"] = len(result.scene.states["valid"])
-    return {
-        "index": index,
-        "log_id": result.log_id,
-        "scene": result.scene is not None,
-        "problems": [list(p) for p in result.issues.problems],
-        "counts": counts,
-    }
-
-
-def _replay(report: ImportReport, entry: dict) -> None:
-    for file, reason in entry["problems"]:
-        report.add_problem(entry["log_id"], file, reason)
-    for key, n in entry["counts"].items():
-        report.count(key, n)
-    report.scenes_written += int(entry["scene"])
-
-
-def _resume_point(path: Path, durable: int) -> tuple[int | None, list[dict]]:
-    """(first log to convert, journal entries of the logs before it) given `durable` written scenes;
-    (None, []) when the journal cannot account for them."""
-    entries: list[dict] = []
-    if path.exists():
-        for line in path.read_text(encoding="utf-8").splitlines():
-            try:
-                entries.append(json.loads(line))
-            except ValueError:
-                break  # a torn last line after a crash: everything before it is whole
-    kept: list[dict] = []
-    scenes = 0
-    for k, e in enumerate(entries):
-        if e.get("index") != k:
-            return (None, []) if durable else (0, [])
-        if e["scene"] and scenes == durable:
-            break  # its scene was only buffered: convert it again
-        scenes += int(e["scene"])
-        kept.append(e)
-    if scenes != durable:
-        return None, []
-    return len(kept), kept
-
-
-def _merge(report: ImportReport, issues: Issues, scene_id: str) -> None:
-    for file, reason in issues.problems:
-        report.add_problem(scene_id, file, reason)
-    for key, n in issues.counts.items():
+def _merge(report: ImportReport, issues: ImportReport) -> None:
+    """Planning's and the map's problems and counters into the run's report (notes are counted)."""
+    for p in issues.problems:
+        report.add_problem(p.scene_id, p.file, p.reason)
+    for key, n in issues.counters.items():
         report.count(key, n)
     for note in issues.notes:
         report.count(note, 1)

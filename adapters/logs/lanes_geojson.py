@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
+from emp_adapters.base import ImportReport
 from emp_adapters.logs.geo import Projection
 from emp_adapters.logs.mapping import Mapping
-from emp_adapters.logs.read import Issues
 from emp_data.errors import ConfigError, InputError
 from emp_data.scene import MapData
 from emp_data.schema import LaneType, LinkKind
@@ -65,7 +65,7 @@ def _flag(value: Any, where: str) -> bool:
     raise InputError(f"{where}: expected true/false, got {value!r}")
 
 
-def load_lanes(path: str | Path, mapping: Mapping, projection: Projection | None, issues: Issues) -> MapData:
+def load_lanes(path: str | Path, mapping: Mapping, projection: Projection | None, issues: ImportReport) -> MapData:
     """Read a lanes GeoJSON; coordinates are metres, or lon/lat projected with the tracks' projection."""
     p = Path(path)
     try:
@@ -162,7 +162,7 @@ def _add_sided_neighbours(
     lines: list[np.ndarray],
     sideless: list[list[str]],
     links: dict[LinkKind, list[list[str]]],
-    issues: Issues,
+    issues: ImportReport,
 ) -> None:
     """Sort side-less neighbour ids into left / right: the side of the neighbour's nearest point to
     the lane's middle, seen along the lane's direction there (one lane at a time; maps are small)."""

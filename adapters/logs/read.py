@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import glob
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import polars as pl
 
+from emp_adapters.base import ImportReport
 from emp_adapters.logs.geo import Projection
 from emp_adapters.logs.mapping import NS_PER_UNIT, Mapping, ValueTable
 from emp_adapters.logs.resample import TrackRows
@@ -37,35 +38,6 @@ SUFFIXES = {
     ".jsonl": "ndjson",
 }
 ROW = "__row"
-
-
-# ----------------------------------------------------------------------------------------------------
-# Problems: counted and reported, fatal under --strict
-
-
-@dataclass
-class Issues:
-    """Problems and counters of one log (or of planning); `strict` makes the first problem fatal."""
-
-    strict: bool = False
-    problems: list[tuple[str, str]] = field(default_factory=list)  # (file, reason)
-    counts: dict[str, int] = field(default_factory=dict)
-    notes: list[str] = field(default_factory=list)  # informational, e.g. unmapped labels
-
-    def problem(self, file: str | Path, reason: str) -> None:
-        if self.strict:
-            raise InputError(f"{file}: {reason}")
-        self.problems.append((str(file), reason))
-
-    def count(self, key: str, n: int = 1) -> None:
-        if n:
-            self.counts[key] = self.counts.get(key, 0) + int(n)
-
-    def merge(self, other: Issues) -> None:
-        self.problems.extend(other.problems)
-        self.notes.extend(other.notes)
-        for k, v in other.counts.items():
-            self.count(k, v)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -152,7 +124,7 @@ class LogTask:
     rows: int
 
 
-def plan_logs(files: list[Path], mapping: Mapping, issues: Issues) -> tuple[list[LogTask], tuple | None]:
+def plan_logs(files: list[Path], mapping: Mapping, issues: ImportReport) -> tuple[list[LogTask], tuple | None]:
     """Find every log and its row ranges; returns the tasks (in first-seen order) and, for lat/lon
     logs, the data's centre (lat, lon) for the default projection."""
     tasks: dict[str, LogTask] = {}
@@ -349,7 +321,7 @@ def _row_checks(mapping: Mapping) -> list[tuple[str, pl.Expr, str, str]]:
     return checks
 
 
-def check_rows(df: pl.DataFrame, file: Path, mapping: Mapping, issues: Issues) -> pl.DataFrame:
+def check_rows(df: pl.DataFrame, file: Path, mapping: Mapping, issues: ImportReport) -> pl.DataFrame:
     """Drop the rows no check accepts, each reported (first row, how many) and counted once."""
     checks = _row_checks(mapping)
     # every check in one pass over the frame; the usual clean frame costs one select and no filter
@@ -373,7 +345,7 @@ def check_rows(df: pl.DataFrame, file: Path, mapping: Mapping, issues: Issues) -
     return df.filter(pl.Series(~dropped))
 
 
-def _drop_bad(df: pl.DataFrame, mask: pl.Expr, file: Path, what: str, issues: Issues, key: str) -> pl.DataFrame:
+def _drop_bad(df: pl.DataFrame, mask: pl.Expr, file: Path, what: str, issues: ImportReport, key: str) -> pl.DataFrame:
     bad = df.select(mask.alias("m"))["m"].fill_null(True)
     n = int(bad.sum())
     if n == 0:
@@ -384,7 +356,7 @@ def _drop_bad(df: pl.DataFrame, mask: pl.Expr, file: Path, what: str, issues: Is
     return df.filter(~bad)
 
 
-def label_codes(labels: pl.Series, table: ValueTable | None, issues: Issues) -> np.ndarray:
+def label_codes(labels: pl.Series, table: ValueTable | None, issues: ImportReport) -> np.ndarray:
     """ObjectType code per row: the mapping's value table, then canonical names, else the default;
     every label that falls to the default is counted."""
     if table is None:
@@ -422,7 +394,7 @@ def load_log(
     task: LogTask,
     mapping: Mapping,
     projection: Projection | None,
-    issues: Issues,
+    issues: ImportReport,
     frames: list[pl.DataFrame] | None = None,
 ) -> LogRows:
     """One log's rows, checked, sorted and de-duplicated; `frames` are its pieces when already read."""
@@ -517,7 +489,7 @@ def load_log(
     return LogRows(task.log_id, rows, track_ids, object_type, length, width, task.rows)
 
 
-def _jumps(pos, track, t, x, y, track_ids, mapping: Mapping, files: list[Path], issues: Issues) -> np.ndarray:
+def _jumps(pos, track, t, x, y, track_ids, mapping: Mapping, files: list[Path], issues: ImportReport) -> np.ndarray:
     """Row i -> i+1 of the same track faster than checks.max_speed: reported once per track, and never
     interpolated across (the resampler treats it like a gap)."""
     n = len(t)

@@ -12,9 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from emp_adapters.base import ImportReport
 from emp_adapters.logs.geo import Projection
 from emp_adapters.logs.mapping import Mapping
-from emp_adapters.logs.read import Issues, LogRows, LogTask, load_log, read_scattered
+from emp_adapters.logs.read import LogRows, LogTask, load_log, read_scattered
 from emp_adapters.logs.resample import Resampled, resample
 from emp_data.scene import Scene, agent_summaries, as_string_array
 from emp_data.schema import TrackCategory
@@ -24,7 +25,7 @@ from emp_data.schema import TrackCategory
 class LogResult:
     log_id: str
     scene: Scene | None  # None when the log has no usable rows (reported in `issues`)
-    issues: Issues
+    issues: ImportReport
     input_rows: int
     tracks: int
     files: tuple[str, ...]
@@ -78,7 +79,7 @@ def convert_log(
     frames: list | None = None,
 ) -> LogResult:
     """Read, check, resample and build one log's scene (run in a worker process)."""
-    issues = Issues(strict=strict)
+    issues = ImportReport(strict=strict)
     files = tuple(str(p.file) for p in task.pieces)
     log = load_log(task, mapping, projection, issues, frames)
     if log.rows.n_tracks == 0:

@@ -106,9 +106,9 @@ def _print_check(tracks: str, mapping: Path, map_path: Path | None, rows: int) -
     console.print(t)
     for note in result.notes:
         console.print(note, highlight=False)
-    for file, reason in result.issues.problems:
-        err_console.print(f"[yellow]problem:[/] {file}: {reason}", highlight=False, soft_wrap=True)
-    for key, n in result.issues.counts.items():
+    for p in result.issues.problems:
+        err_console.print(f"[yellow]problem:[/] {p.file}: {p.reason}", highlight=False, soft_wrap=True)
+    for key, n in result.issues.counters.items():
         console.print(f"in the sample: {key}: {n}", highlight=False)
     if any(not r.ok for r in result.rows):
         raise typer.Exit(1)
