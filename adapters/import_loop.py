@@ -26,11 +26,12 @@ import hashlib
 import json
 import os
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from emp_adapters.base import ImportReport, Problem, ProgressCallback
+from emp_adapters.map_checks import map_coordinate_problem
 from emp_data.errors import ConfigError, EmpError, InputError
 from emp_data.execution import map_ordered
 from emp_data.scene import Scene
@@ -49,6 +50,7 @@ class Outcome:
     problems: tuple[Problem, ...] = ()
     counts: dict[str, int] = field(default_factory=dict)
     weight: int = 1  # progress units this input stands for (1 input, or its rows)
+    file: str = ""  # the input's file, for a problem found after conversion
 
 
 @dataclass(frozen=True)
@@ -91,7 +93,7 @@ class PerItem:
     def _one(self, item: Item) -> Outcome:
         try:
             scene, counters = self.convert(item)
-            return Outcome(item.scene_id, scene, (), dict(counters))
+            return Outcome(item.scene_id, scene, (), dict(counters), file=item.file)
         except InputError as err:
             reason = _strip_file(str(err), item.file)
         except EmpError as err:
@@ -261,10 +263,12 @@ def run_units(
         on_progress(done, total)
     units = [Unit(convert, tuple(u)) for u in group(inputs[start:])]
     index = start
+    checked = _MapCheck()
     try:
         with open(journal_path, "w", encoding="utf-8") as journal:
             journal.writelines(json.dumps(e) + "\n" for e in kept)
             for outcomes in _outcomes(units, workers, start_method, init, initargs):
+                outcomes = [checked(o, on_scene) for o in outcomes]
                 entries = [_entry(index + k, o) for k, o in enumerate(outcomes)]
                 index += len(outcomes)
                 # journalled (and durable) before the append: a journalled scene may be lost, never an
@@ -276,7 +280,7 @@ def run_units(
                 for o, e in zip(outcomes, entries, strict=True):
                     _replay(report, e)  # under --strict the first problem raises here
                     if o.scene is not None:
-                        scenes.append(on_scene(o.scene) if on_scene is not None else o.scene)
+                        scenes.append(o.scene)
                     done += o.weight
                 writer.append(scenes)
                 if on_progress is not None:
@@ -289,6 +293,27 @@ def run_units(
     except BaseException as err:
         writer.__exit__(type(err), err, err.__traceback__)  # keeps whole parts for a resume, unlocks
         raise
+
+
+class _MapCheck:
+    """Finishes each scene (`on_scene`) and refuses one whose map `emp validate` would refuse (non-finite
+    or absurd lane / polygon points): the input is reported instead. A map shared by consecutive scenes
+    (a fleet log's) is checked once."""
+
+    def __init__(self) -> None:
+        self._last: object = None
+        self._problem: str | None = None
+
+    def __call__(self, o: Outcome, on_scene: Callable[[Scene], Scene] | None) -> Outcome:
+        if o.scene is None:
+            return o
+        scene = on_scene(o.scene) if on_scene is not None else o.scene
+        if scene.map is not self._last:
+            self._last, self._problem = scene.map, map_coordinate_problem(scene.map)
+        if self._problem is None:
+            return replace(o, scene=scene)
+        problem = Problem(o.input_id, o.file, f"map: {self._problem}")
+        return replace(o, scene=None, problems=(*o.problems, problem))
 
 
 def _outcomes(units: list[Unit], workers: int, start_method, init, initargs) -> Iterator[list[Outcome]]:

@@ -27,7 +27,16 @@ import polars as pl
 import pyarrow as pa
 import pytest
 from av1_fixtures import EGO_UUID, grid_city, map_file_name, straight_track, write_sequence_csv, write_vector_map
-from av2_fixtures import SAMPLE_MAP, SAMPLE_PARQUET, make_copies, nan_at, sample_table, with_column, write_scenario
+from av2_fixtures import (
+    SAMPLE_MAP,
+    SAMPLE_PARQUET,
+    copy_id,
+    make_copies,
+    nan_at,
+    sample_table,
+    with_column,
+    write_scenario,
+)
 from logs_synth import MINIMAL_MAPPING
 
 from emp_cli.app import app
@@ -234,6 +243,55 @@ def _geojson(geometry: dict, props: dict | None = None) -> str:
         {"type": "Feature", "properties": props or {"id": "lane-1"}, "geometry": geometry}]})
 
 
+GEO_MAPPING = MAPPING.replace('x = "px"\ny = "py"', 'lat = "lat"\nlon = "lon"')
+
+
+def _geographic(df: pl.DataFrame) -> pl.DataFrame:
+    """The fleet in lat/lon near Munich (about 1.1 m per 1e-5 degree)."""
+    return df.with_columns((48.1 + pl.col("py") * 1e-5).alias("lat"), (11.5 + pl.col("px") * 1e-5).alias("lon"))
+
+
+def geo_logs(edit: Callable[[pl.DataFrame], pl.DataFrame] | None = None, *, mapping: str = GEO_MAPPING,
+             lanes: str | None = None):
+    return logs(lambda df: _geographic(df) if edit is None else edit(_geographic(df)), mapping=mapping, lanes=lanes)
+
+
+def _lane(coordinates: list) -> str:
+    return json.dumps({"type": "FeatureCollection", "features": [
+        {"type": "Feature", "id": "lane-1", "properties": {}, "geometry": {"type": "LineString",
+                                                                          "coordinates": coordinates}}]})
+
+
+LANE_LONLAT = _lane([[11.5010, 48.1020], [11.5014, 48.1020]])  # beside the geographic fleet
+LANE_UTM_METRES = _lane([[691000.0, 5330000.0], [691050.0, 5330000.0]])  # the same place, in projected metres
+
+
+def _far_lane_point(doc: dict) -> dict:
+    lane = next(iter(doc["lane_segments"].values()))
+    lane["centerline"][0]["x"] = 1e12  # finite, but no position on Earth
+    return doc
+
+
+def _far_area_point(doc: dict) -> dict:
+    area = next(iter(doc["drivable_areas"].values()))
+    area["area_boundary"][0]["y"] = -1e12
+    return doc
+
+
+def av2_empty(d: Path) -> list[str]:
+    (d / "src" / "train").mkdir(parents=True)
+    return ["import", "av2", str(d / "src")]
+
+
+def av2_linked(d: Path) -> list[str]:
+    """One scenario folder in SRC, one linked into it from elsewhere, and a link back up to SRC (a loop)."""
+    make_copies(d / "src", 1)
+    [linked] = make_copies(d / "elsewhere", 1, start=7)
+    (d / "src" / "linked").symlink_to(d / "elsewhere" / linked, target_is_directory=True)
+    (d / "src" / "loop").symlink_to(d / "src", target_is_directory=True)
+    return ["import", "av2", str(d / "src")]
+
+
 LINE = {"type": "LineString", "coordinates": [[100.0, 200.0], [140.0, 200.0], [180.0, 201.0]]}
 POLYGON = {"type": "Polygon", "coordinates": [[[100.0, 200.0], [140.0, 200.0], [140.0, 210.0], [100.0, 200.0]]]}
 LONG_ID = "Ünïcødé-🚗-" + "y" * 500
@@ -339,6 +397,25 @@ CASES = [
          "lanes.geojson feature 0: geometry is Polygon, expected a LineString lane centre line"),
     Case("logs-geojson-not-json", "logs", "lanes file that is not JSON", logs(lanes="{ nope"), "error",
          "lanes.geojson: not valid JSON"),
+    Case("logs-geojson-projected-metres", "logs", "lanes GeoJSON in projected metres, tracks in lat/lon",
+         geo_logs(lanes=LANE_UTM_METRES), "error", "is not [lon, lat] in degrees"),
+    Case("logs-one-column-two-fields", "logs", "mapping reads lat and lon from one column (lon = \"lat\")",
+         geo_logs(mapping=GEO_MAPPING.replace('lon = "lon"', 'lon = "lat"')), "error",
+         "[tracks] lat and lon both read column 'lat'"),
+    Case("logs-lat-beyond-90", "logs", "every lat above 90 degrees",
+         geo_logs(lambda df: df.with_columns(pl.col("lat") + 60.0)), "error",
+         "no valid lat/lon values in columns 'lat'/'lon' (lat must lie in -90..90"),
+    Case("logs-lat-lon-swapped", "logs", "lat and lon swapped in the mapping, lanes beside the true positions",
+         geo_logs(mapping=GEO_MAPPING.replace('lat = "lat"\nlon = "lon"', 'lat = "lon"\nlon = "lat"'),
+                  lanes=LANE_LONLAT), "imports", "tracks' extent does not overlap the map's extent 1"),
+    Case("av2-map-lane-point-1e12", "av2", "a lane centre-line point at x = 1e12 in the map JSON",
+         av2(av2_map(_far_lane_point)), "reported", "map: lane "),
+    Case("av2-map-area-point-1e12", "av2", "a drivable-area point at y = -1e12 in the map JSON",
+         av2(av2_map(_far_area_point)), "reported", "map: polygon "),
+    Case("av2-no-scenarios", "av2", "a SRC folder with no scenario in it", av2_empty, "error",
+         "no AV2 scenarios (scenario_<id>.parquet) found at any depth"),
+    Case("av2-symlinked-folders", "av2", "a scenario folder linked into SRC, and a link back up to SRC",
+         av2_linked, "imports", "id:" + copy_id(7)),
     Case("logs-unicode-long-ids", "logs", "unicode, 500+ character track and log ids",
          logs(lambda df: df.with_columns(pl.col("obj") + LONG_ID, pl.col("trip") + "-ログ")), "imports",
          "id:" + LONG_ID),
@@ -370,6 +447,7 @@ def test_bad_input(case: Case, tmp_path, capsys, request):
         assert len(lines) == 1, stderr
         assert case.expect in lines[0], lines[0]
         assert not out.exists()
+        assert not (out.parent / f"{out.name}.status.csv").exists(), "a failed import leaves no status table"
         return
     assert code == 0, stderr
     report = validate_store(str(out))

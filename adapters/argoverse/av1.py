@@ -10,13 +10,13 @@ workers. docs/adapters.md has the field map.
 from __future__ import annotations
 
 import hashlib
-import os
 import time
 from pathlib import Path
 
 from emp_adapters.argoverse.av1_kinematics import MIN_SPEED
 from emp_adapters.argoverse.av1_map import CityMap, find_city_maps, read_vector_map
 from emp_adapters.argoverse.av1_scenario import AV1_HZ, AV1_OBS_STEPS, AV1_RADIUS_M, attach_map, read_av1_csv
+from emp_adapters.argoverse.walk import walk_files
 from emp_adapters.base import Adapter, ImportReport, ProgressCallback
 from emp_adapters.import_loop import Item, dedupe, inputs_digest, parse_shard, run_import, select_shard
 from emp_data.errors import ConfigError, InputError
@@ -46,14 +46,12 @@ def infer_split(path: Path, src: Path) -> str:
     return ""
 
 
-def find_av1_inputs(src: Path, split: str = "") -> list[Item]:
+def find_av1_inputs(src: Path, split: str = "", report: ImportReport | None = None) -> list[Item]:
     src = Path(src)
     if not src.exists():
         raise InputError(f"{src}: no such folder")
     items: list[Item] = []
-    walk = [(str(src.parent), [], [src.name])] if src.is_file() else os.walk(src)
-    for root, dirs, files in walk:
-        dirs.sort()
+    for root, files in walk_files(src, report):
         for name in files:
             if name.endswith(".csv"):
                 path = Path(root) / name
@@ -131,8 +129,9 @@ def import_av1(
         raise ConfigError(f"--radius {radius}: must be positive")
     report = ImportReport(strict=strict)
     store = None
+    started = False
     try:
-        found = find_av1_inputs(Path(src), split)
+        found = find_av1_inputs(Path(src), split, report)
         if not found:
             raise InputError(f"{src}: no AV1 forecasting CSVs (*.csv) found at any depth")
         shard_spec = parse_shard(shard)
@@ -166,6 +165,7 @@ def import_av1(
             },
             "lineage": make_lineage([str(Path(src).absolute())], "emp import av1", config),
         }
+        started = True
         store = run_import(
             items,
             _Convert(radius, min_speed),
@@ -181,7 +181,9 @@ def import_av1(
             log=log,
         )
     finally:
-        if Path(out).parent.exists():
+        # written once inputs were read (it then lists what went wrong); a run that failed before reading
+        # anything (no such folder, no inputs, a bad option) leaves no status table behind
+        if (started or report.problems) and Path(out).parent.exists():
             report.write(out)
     return store, report
 

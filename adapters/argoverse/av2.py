@@ -8,11 +8,11 @@ global-frame store through the shared import loop (emp_adapters.import_loop). do
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 from emp_adapters.argoverse.av2_map import read_av2_map
 from emp_adapters.argoverse.av2_scenario import AV2_HZ, AV2_OBS_STEPS, read_av2_scenario
+from emp_adapters.argoverse.walk import walk_files
 from emp_adapters.base import Adapter, ImportReport, ProgressCallback
 from emp_adapters.import_loop import Item, dedupe, inputs_digest, parse_shard, run_import, select_shard
 from emp_data.errors import InputError
@@ -33,15 +33,13 @@ def infer_split(path: Path, src: Path) -> str:
     return ""
 
 
-def find_av2_inputs(src: Path, split: str = "") -> list[Item]:
+def find_av2_inputs(src: Path, split: str = "", report: ImportReport | None = None) -> list[Item]:
     """Every scenario parquet under `src` (any depth) with its map path and split, unsorted."""
     src = Path(src)
     if not src.exists():
         raise InputError(f"{src}: no such folder")
     items: list[Item] = []
-    walk = [(str(src.parent), [], [src.name])] if src.is_file() else os.walk(src)
-    for root, dirs, files in walk:
-        dirs.sort()
+    for root, files in walk_files(src, report):
         for name in files:
             if not (name.startswith("scenario_") and name.endswith(".parquet")):
                 continue
@@ -103,12 +101,14 @@ def import_av2(
     """Import an AV2 folder into a store; the status table is written next to it whatever happens."""
     report = ImportReport(strict=strict)
     store = None
+    started = False
     try:
-        found = find_av2_inputs(Path(src), split)
+        found = find_av2_inputs(Path(src), split, report)
         if not found:
             raise InputError(f"{src}: no AV2 scenarios (scenario_<id>.parquet) found at any depth")
         shard_spec = parse_shard(shard)
         items = select_shard(dedupe(found, report), shard_spec)
+        started = True
         store = run_import(
             items,
             convert_av2,
@@ -122,7 +122,9 @@ def import_av2(
             log=log,
         )
     finally:
-        if Path(out).parent.exists():
+        # written once inputs were read (it then lists what went wrong); a run that failed before reading
+        # anything (no such folder, no inputs, a bad option) leaves no status table behind
+        if (started or report.problems) and Path(out).parent.exists():
             report.write(out)
     return store, report
 

@@ -20,6 +20,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from emp_adapters.base import Adapter, ImportReport, Problem
 from emp_adapters.import_loop import Outcome, run_units
 from emp_adapters.logs.geo import Projection
@@ -62,7 +64,8 @@ def plan_import(tracks: str, mapping_path: str | Path, strict: bool = False) -> 
     if mapping.tracks.geographic:
         if centre is None and mapping.projection.origin is None and mapping.projection.crs is None:
             raise InputError(
-                f"{tracks}: no valid lat/lon values in columns {mapping.tracks.lat!r}/{mapping.tracks.lon!r}"
+                f"{tracks}: no valid lat/lon values in columns {mapping.tracks.lat!r}/{mapping.tracks.lon!r} "
+                "(lat must lie in -90..90 and lon in -180..180 degrees: swapped, or positions in metres?)"
             )
         projection = Projection.from_config(mapping.projection, centre, mapping.path)
     return LogsPlan(mapping, files, tasks, projection, issues)
@@ -155,7 +158,8 @@ def _outcome(result: LogResult) -> Outcome:
         counts["tracks"] = result.tracks
         counts["states"] = len(result.scene.states["valid"])
     problems = tuple(Problem(result.log_id, p.file, p.reason) for p in result.issues.problems)
-    return Outcome(result.log_id, result.scene, problems, counts, weight=result.input_rows)
+    file = result.files[0] if result.files else ""
+    return Outcome(result.log_id, result.scene, problems, counts, weight=result.input_rows, file=file)
 
 
 def import_logs(
@@ -189,6 +193,7 @@ def import_logs(
         shared_map = load_lanes(map_path, plan.mapping, plan.projection, map_issues)
         _merge(report, map_issues)
         report.count("lanes", shared_map.num_lanes)
+    extent = Extent()
     with _worker_env(workers):
         store = run_units(
             plan.tasks,
@@ -202,13 +207,56 @@ def import_logs(
             start_method="spawn",  # the parent ran polars' thread pool (planning): never fork it
             resume=resume,
             overwrite=overwrite,
-            on_scene=lambda scene: _with_map(scene, shared_map),
+            on_scene=lambda scene: extent.add(_with_map(scene, shared_map)),
             on_progress=on_progress,
             log=log,
             noun="logs",
             empty_error=f"{tracks}: no log had usable rows; nothing to write (see the problems above)",
         )
+    if shared_map.num_lanes and extent.seen:
+        tracks_box = extent.box
+        map_box = Extent.of(shared_map.lane_points["x"], shared_map.lane_points["y"])
+        if not boxes_overlap(tracks_box, map_box, OVERLAP_MARGIN_M):
+            report.count(NO_OVERLAP, 1)
+            log(f"warning: the tracks ({_box_text(tracks_box)}) and the map ({_box_text(map_box)}) do not overlap: "
+                "lat/lon swapped, or the map of another place?")
     return store, report
+
+
+OVERLAP_MARGIN_M = 1000.0  # tracks may leave the mapped area a little; kilometres apart is a mistake
+NO_OVERLAP = "tracks' extent does not overlap the map's extent"
+
+
+class Extent:
+    """The bounding box of the valid positions of the scenes seen so far."""
+
+    def __init__(self) -> None:
+        self.box = (np.inf, np.inf, -np.inf, -np.inf)
+
+    @property
+    def seen(self) -> bool:
+        return bool(np.isfinite(self.box[0]))
+
+    @staticmethod
+    def of(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float, float]:
+        if not len(x):
+            return (np.inf, np.inf, -np.inf, -np.inf)
+        return (float(np.min(x)), float(np.min(y)), float(np.max(x)), float(np.max(y)))
+
+    def add(self, scene: Scene) -> Scene:
+        valid = np.asarray(scene.states["valid"], dtype=bool)
+        x0, y0, x1, y1 = self.of(np.asarray(scene.states["x"])[valid], np.asarray(scene.states["y"])[valid])
+        b = self.box
+        self.box = (min(b[0], x0), min(b[1], y0), max(b[2], x1), max(b[3], y1))
+        return scene
+
+
+def boxes_overlap(a: tuple, b: tuple, margin: float) -> bool:
+    return a[0] <= b[2] + margin and b[0] <= a[2] + margin and a[1] <= b[3] + margin and b[1] <= a[3] + margin
+
+
+def _box_text(b: tuple) -> str:
+    return f"x {b[0]:,.0f}..{b[2]:,.0f} m, y {b[1]:,.0f}..{b[3]:,.0f} m"
 
 
 def _with_map(scene: Scene, shared: MapData) -> Scene:

@@ -21,6 +21,7 @@ from emp_adapters.logs.mapping import Mapping
 from emp_data.errors import ConfigError, InputError
 from emp_data.scene import MapData
 from emp_data.schema import LaneType, LinkKind
+from emp_data.validate import COORD_BOUND
 
 LINK_KEYS = {
     LinkKind.SUCCESSOR: "successors",
@@ -114,8 +115,17 @@ def load_lanes(path: str | Path, mapping: Mapping, projection: Projection | None
         if pts.ndim != 2 or pts.shape[0] < 2 or pts.shape[1] not in (2, 3) or not np.isfinite(pts).all():
             raise InputError(f"{where}: a lane centre line needs at least 2 finite [x, y] or [x, y, z] points")
         if lonlat:
-            x, y = projection.to_xy(pts[:, 1], pts[:, 0])
+            lon, lat = pts[:, 0], pts[:, 1]
+            if (np.abs(lat) > 90).any() or (np.abs(lon) > 180).any():
+                k = int(np.flatnonzero((np.abs(lat) > 90) | (np.abs(lon) > 180))[0])
+                raise InputError(
+                    f"{where}: point {k} [{lon[k]:g}, {lat[k]:g}] is not [lon, lat] in degrees (the tracks are "
+                    "lat/lon, so GeoJSON coordinates must be too; a file in projected metres needs x/y tracks)"
+                )
+            x, y = projection.to_xy(lat, lon)
             pts = np.column_stack([x, y, pts[:, 2]] if pts.shape[1] == 3 else [x, y])
+        if (np.abs(pts[:, :2]) > COORD_BOUND).any():
+            raise InputError(f"{where}: a point lies beyond +-{COORD_BOUND:g} m of the frame origin (wrong unit?)")
         ids.append(str(fid))
         lines.append(pts)
         if type_table is None:

@@ -429,6 +429,18 @@ SECTIONS = {
 }
 
 
+def _refuse_shared_columns(mapping: Mapping) -> None:
+    """One column read as two fields (`lon = "lat"`) is a typo, never a mapping: refuse it, naming both."""
+    first: dict[str, str] = {}
+    for target, column in mapping.tracks.source_columns().items():
+        if column in first:
+            raise ConfigError(
+                f"{mapping.path}: [tracks] {first[column]} and {target} both read column {column!r}; "
+                "each field needs its own column"
+            )
+        first[column] = target
+
+
 def parse_mapping(data: dict[str, Any], path: str = "<mapping>") -> Mapping:
     """Validate a parsed TOML document and build the `Mapping`."""
     for key in data:
@@ -440,6 +452,7 @@ def parse_mapping(data: dict[str, Any], path: str = "<mapping>") -> Mapping:
         raise ConfigError(f"{path}: a [tracks] section is required")
     parts = {name: fn(path, data[name]) for name, fn in SECTIONS.items() if name in data}
     mapping = Mapping(path=path, **parts)
+    _refuse_shared_columns(mapping)
     if mapping.projection.origin is not None or mapping.projection.crs is not None:
         if not mapping.tracks.geographic:
             raise ConfigError(f"{path}: [projection] only applies to lat/lon positions; [tracks] uses x/y")

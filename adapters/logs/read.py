@@ -160,16 +160,20 @@ def plan_logs(files: list[Path], mapping: Mapping, issues: ImportReport) -> tupl
             task.pieces.append(piece)
             task.rows += int(n)
         if tm.geographic:
+            # the centre of the in-range values only: an out-of-range row is reported by the row checks,
+            # and a file of them (lat/lon swapped, metres) finds no centre and says so
+            lat, lon = pl.col(tm.lat).cast(pl.Float64, strict=False), pl.col(tm.lon).cast(pl.Float64, strict=False)
+            ok = (lat.abs() <= 90.0) & (lon.abs() <= 180.0)
             b = lf.select(
-                pl.col(tm.lat).cast(pl.Float64).min().alias("a"),
-                pl.col(tm.lat).cast(pl.Float64).max().alias("b"),
-                pl.col(tm.lon).cast(pl.Float64).min().alias("c"),
-                pl.col(tm.lon).cast(pl.Float64).max().alias("d"),
+                lat.filter(ok).min().alias("a"),
+                lat.filter(ok).max().alias("b"),
+                lon.filter(ok).min().alias("c"),
+                lon.filter(ok).max().alias("d"),
             ).collect()
             a, bb, c, d = (b.item(0, i) for i in range(4))
             if None not in (a, bb, c, d):
-                lat_lo, lat_hi = min(lat_lo, max(a, -90.0)), max(lat_hi, min(bb, 90.0))
-                lon_lo, lon_hi = min(lon_lo, max(c, -180.0)), max(lon_hi, min(d, 180.0))
+                lat_lo, lat_hi = min(lat_lo, a), max(lat_hi, bb)
+                lon_lo, lon_hi = min(lon_lo, c), max(lon_hi, d)
     centre = None
     if tm.geographic and math.isfinite(lat_lo):
         centre = ((lat_lo + lat_hi) / 2, (lon_lo + lon_hi) / 2)
