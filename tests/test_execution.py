@@ -28,3 +28,11 @@ def test_results_come_back_in_unit_order_with_any_worker_count():
 def test_zero_workers_is_refused():
     with pytest.raises(ConfigError, match="--workers 0"):
         list(map_ordered(_slow_square, range(3), workers=0))
+
+
+def test_spawned_workers_give_the_same_results_in_the_same_order():
+    # spawn: for parents that must not fork (polars' thread pool already running); nothing is inherited
+    forked = list(map_ordered(_slow_square, range(6), workers=2))
+    spawned = list(map_ordered(_slow_square, range(6), workers=2, start_method="spawn"))
+    assert [r for r, _ in spawned] == [r for r, _ in forked] == [x * x for x in range(6)]
+    assert all(pid != os.getpid() for _, pid in spawned)
