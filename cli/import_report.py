@@ -9,6 +9,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from rich.console import Console
+from rich.progress import Progress
 from rich.table import Table
 
 from emp_adapters.base import ImportReport, ProgressCallback
@@ -51,12 +52,23 @@ def store_size(path: str | Path) -> int | None:
 
 @contextmanager
 def import_progress(description: str = "importing", unit: str = "scenes") -> Iterator[ProgressCallback]:
-    """A rich progress bar, given to an adapter as its `on_progress(done, total)` callback."""
+    """A rich progress bar, given to an adapter as its `on_progress(done, total)` callback. The bar
+    appears at the first call (once the import has its store and inputs), so a run refused before it
+    starts (the store is locked, SRC is empty) prints its one-line error and nothing else."""
     t0 = time.perf_counter()
-    with progress(unit) as bar:
-        task = bar.add_task(description, total=None, rate="")
+    bar: Progress | None = None
+    task = None
 
-        def on_progress(done: int, total: int) -> None:
-            bar.update(task, completed=done, total=total, rate=rate_text(done, time.perf_counter() - t0, unit))
+    def on_progress(done: int, total: int) -> None:
+        nonlocal bar, task
+        if bar is None:
+            bar = progress(unit)
+            bar.start()
+            task = bar.add_task(description, total=None, rate="")
+        bar.update(task, completed=done, total=total, rate=rate_text(done, time.perf_counter() - t0, unit))
 
+    try:
         yield on_progress
+    finally:
+        if bar is not None:
+            bar.stop()
