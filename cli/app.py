@@ -32,6 +32,7 @@ COMMAND_MODULES = [
     "emp_cli.commands.demo",
     "emp_cli.commands.import_",
     "emp_cli.commands.simulate",
+    "emp_cli.commands.split_lanes",
     "emp_cli.commands.window",
     "emp_cli.commands.filter",
     "emp_cli.commands.normalize",
