@@ -21,7 +21,7 @@ from emp_cli.commands import import_ as import_cmd
 from emp_data.store import open_store
 
 REPO = Path(__file__).resolve().parents[1]
-DOC = REPO / "docs" / "emp_adapters.md"
+DOC = REPO / "docs" / "adapters.md"
 
 
 def _doc_blocks() -> tuple[str, str]:
