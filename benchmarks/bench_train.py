@@ -16,7 +16,7 @@ Per step both wall time and this process's CPU time (all threads) are taken; the
 over the measured steps of --rounds interleaved rounds (M, D, M, D, ...), because other processes on this
 machine stall single steps for seconds. The CPU-time figure is no cure for a busy machine: OpenMP
 threads spin while they wait for a core, so contention inflates CPU time too; read the wall figures.
-- `emp train --bucket-by-size` (size-bucketed batches, emp_model/bucketing.py), same store and steps;
+- `emp train --bucket-by-size` (size-bucketed batches, emp_model/samplers.py), same store and steps;
 - the loader alone (store read + features + collate), to show how much of a step is data.
 All of them with `keep_freed_memory()` (what `emp train` does on CPU by default).
 The machine is shared: figures are noisy; compare the ratios within one run.
@@ -79,8 +79,9 @@ def synthetic_store(work: Path, n: int) -> Path:
 
 def lightning_steps(store: Path, decoder: str, work: Path, args, bucket: bool = False) -> list[tuple[float, float]]:
     """(wall s, CPU s) of the measured steps of a real `emp train` run (epoch 1 of 2, from steps.csv)."""
+    from emp_model.config import TrainConfig
     from emp_model.run_log import read_csv
-    from emp_model.training import TrainConfig, fit
+    from emp_model.training import fit
 
     run = work / f"run-{decoder}{'-bucket' if bucket else ''}"
     cfg = TrainConfig(dataset=str(store), out=str(run), decoder=decoder, epochs=2,
@@ -100,7 +101,7 @@ def plain_steps(store: Path, decoder: str, args) -> tuple[list[tuple[float, floa
     from emp_model.loss import emp_loss
     from emp_model.model import EMP, EMPConfig
     from emp_model.optim import build_optimizer
-    from emp_model.training import inspect_dataset
+    from emp_model.training_data import inspect_dataset
 
     info = inspect_dataset(str(store), "bench")
     torch.manual_seed(0)
@@ -156,6 +157,9 @@ def main() -> None:
     ap.add_argument("--synthetic", action="store_true", help="AV2-sized synthetic scenes instead of a simulation")
     ap.add_argument("--fresh", action="store_true", help="rebuild the cached store")
     args = ap.parse_args()
+    from machine import describe  # benchmarks/machine.py
+
+    print(describe())  # the CPU these figures come from
 
     import torch
 
