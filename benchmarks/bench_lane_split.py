@@ -30,7 +30,7 @@ def token_distances(scenes) -> tuple[list[int], list[float], list[float], int]:
     focal agent (its nearest centre line); scenes without lanes."""
     import numpy as np
 
-    from adapters.av2_map import interp_arc
+    from emp_adapters.argoverse.av2_map import interp_arc
     from emp_data.transforms.filter import distance_to_centerlines
     from emp_data.transforms.select import state_rows_at
 
@@ -62,12 +62,12 @@ def main() -> None:
 
     import numpy as np
 
-    from adapters.logs import import_logs
-    from adapters.sumo import simulate
+    from emp_adapters.logs.importer import import_logs
     from emp_data.store import open_store
     from emp_data.transforms.filter import FilterConfig, filter_scene
     from emp_data.transforms.lanes import LaneSplitReport, split_map
     from emp_data.transforms.window import WindowConfig, window_scenes
+    from emp_sim.sumo import simulate
 
     try:
         cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
@@ -78,7 +78,7 @@ def main() -> None:
     window = WindowConfig(history_s=2, future_s=3, stride_s=2, focal="moving", min_motion=5, max_focal_per_window=6)
     cfg = FilterConfig(radius=60.0, lane_radius=60.0)
     with tempfile.TemporaryDirectory(prefix="emp-lanesplit-") as tmp:
-        from adapters.sumo_noise import NoiseConfig
+        from emp_sim.noise import NoiseConfig
 
         sim = simulate(Path(tmp) / "sim", args.network, args.minutes, args.seed, warmup_s=30, noise=NoiseConfig())
         for label, length in (("lanes as SUMO gives them", None), ("split at 30 m", 30.0)):

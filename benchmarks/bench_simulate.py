@@ -34,7 +34,7 @@ def main() -> None:
 
     print(describe())  # the CPU these figures come from
 
-    from adapters.sumo import simulate
+    from emp_sim.sumo import simulate
 
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out or Path(tmp) / "sim"

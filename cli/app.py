@@ -14,7 +14,7 @@ import typer
 import typer.main
 from typer.core import TyperGroup
 
-from cli.console import GuardedGroup, run_guarded, state
+from emp_cli.console import GuardedGroup, run_guarded, state
 
 app = typer.Typer(
     name="emp",
@@ -32,22 +32,22 @@ app = typer.Typer(
 
 # Order is the order of `emp --help`.
 COMMAND_MODULES = [
-    "cli.commands.demo",
-    "cli.commands.simulate",
-    "cli.commands.split_lanes",
-    "cli.commands.window",
-    "cli.commands.filter",
-    "cli.commands.normalize",
-    "cli.commands.shape",
-    "cli.commands.stats",
-    "cli.commands.query",
-    "cli.commands.datasets",
-    "cli.commands.validate",
-    "cli.commands.train",
-    "cli.commands.finetune",
-    "cli.commands.eval",
-    "cli.commands.predict",
-    "cli.commands.export",
+    "emp_cli.commands.demo",
+    "emp_cli.commands.simulate",
+    "emp_cli.commands.split_lanes",
+    "emp_cli.commands.window",
+    "emp_cli.commands.filter",
+    "emp_cli.commands.normalize",
+    "emp_cli.commands.shape",
+    "emp_cli.commands.stats",
+    "emp_cli.commands.query",
+    "emp_cli.commands.datasets",
+    "emp_cli.commands.validate",
+    "emp_cli.commands.train",
+    "emp_cli.commands.finetune",
+    "emp_cli.commands.eval",
+    "emp_cli.commands.predict",
+    "emp_cli.commands.export",
 ]
 
 
@@ -106,7 +106,7 @@ def lazy_group(module: str, name: str, help_text: str) -> None:
 
 for _name in COMMAND_MODULES:
     importlib.import_module(_name).register(app)
-lazy_group("cli.commands.import_", "import", (
+lazy_group("emp_cli.commands.import_", "import", (
     "Import a source (av2, av1, logs or a plug-in adapter) into a scenario store.\n\n"
     "Example: emp import av2 ~/data/av2/val --out av2-val --workers 4"
 ))

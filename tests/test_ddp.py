@@ -50,7 +50,7 @@ def test_two_cpu_processes_split_the_data_and_match_one_process(tmp_path) -> Non
     ddp = tmp_path / "ddp"
     sets = [a for k, v in opts.items() if k not in ("progress", "batch_size", "devices") for a in ("--set", f"{k}={v}")]
     res = subprocess.run(
-        [sys.executable, "-m", "cli.app", "train", "--dataset", str(train_path), "--val", str(val_path),
+        [sys.executable, "-m", "emp_cli.app", "train", "--dataset", str(train_path), "--val", str(val_path),
          "--out", str(ddp), "--devices", "2", "--batch-size", str(GLOBAL_BATCH // 2), "--no-progress", *sets],
         cwd=REPO, capture_output=True, text=True, timeout=600, env={**os.environ, "PYTHONPATH": str(REPO)},
     )
@@ -111,7 +111,7 @@ class Task:
         env.update(PYTHONPATH=str(REPO), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), SLURM_JOB_ID=job,
                    SLURM_JOB_NAME="emp-ddp-test", SLURM_NTASKS="2", SLURM_NTASKS_PER_NODE="1", SLURM_NNODES="2",
                    SLURM_NODEID=str(rank), SLURM_PROCID=str(rank), SLURM_LOCALID="0", SLURM_NODELIST="127.0.0.1")
-        self.proc = subprocess.Popen([sys.executable, "-m", "cli.app", *args], cwd=REPO, env=env, text=True,
+        self.proc = subprocess.Popen([sys.executable, "-m", "emp_cli.app", *args], cwd=REPO, env=env, text=True,
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
         self.lines: list[str] = []
         self._reader = threading.Thread(target=lambda: self.lines.extend(self.proc.stdout), daemon=True)

@@ -109,7 +109,7 @@ def city(tmp_path_factory):
     pytest.importorskip("sumo", reason="Eclipse SUMO (extra 'sim') is not installed")
     from typer.testing import CliRunner
 
-    from cli.app import app
+    from emp_cli.app import app
 
     d = tmp_path_factory.mktemp("city")
     runner = CliRunner()
@@ -177,7 +177,7 @@ def test_city_shapes_with_default_options_inside_the_disk_budget(city, tmp_path,
 
 
 def _emp(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "cli.app", *args], cwd=REPO, stdout=subprocess.DEVNULL,
+    return subprocess.Popen([sys.executable, "-m", "emp_cli.app", *args], cwd=REPO, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)
 
 

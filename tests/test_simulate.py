@@ -20,10 +20,10 @@ import pytest
 import tomllib
 from filelock import FileLock
 
-from adapters.sumo import EPOCH_MS, TRACK_COLUMNS, SimulationResult, load_simulation, simulate
-from adapters.sumo_demand import CLASS_VALUES, Reachability
-from adapters.sumo_pose import body_pose, smooth_walker_jumps
 from emp_data.schema import LaneType, ObjectType
+from emp_sim.demand import CLASS_VALUES, Reachability
+from emp_sim.pose import body_pose, smooth_walker_jumps
+from emp_sim.sumo import EPOCH_MS, TRACK_COLUMNS, SimulationResult, load_simulation, simulate
 
 REPO = Path(__file__).resolve().parents[1]
 OUTPUT_FILES = ("tracks.parquet", "lanes.geojson", "mapping.toml", "meta.json")
@@ -336,7 +336,7 @@ def test_emp_import_logs_reads_the_simulation_as_written(sims, tmp_path, capsys)
     expected = {int(ObjectType.parse(CLASS_VALUES[c])) for c in t.get_column("class").unique()}
     assert set(agents.get_column("object_type").unique().to_list()) == expected
     # one map, stored once for both logs, its lanes longer than 30 m cut into pieces (the default)
-    from adapters.sumo_lane_split import split_lane_features
+    from emp_sim.lane_split import split_lane_features
 
     assert store.polars("lanes").height == len(split_lane_features(lanes(result), 30.0)[0]) > result.lane_count
     links = store.polars("lane_links")
@@ -419,8 +419,8 @@ def test_network_file_path_is_accepted(tmp_path, sims):
 
 def emp_in_process(capsys, *args: str) -> tuple[int, str, str]:
     """The CLI exactly as `emp` runs it (one-line error policy included), without a new interpreter."""
-    from cli.app import app
-    from cli.console import run_guarded
+    from emp_cli.app import app
+    from emp_cli.console import run_guarded
 
     code = run_guarded(lambda: app(list(args), standalone_mode=False))
     captured = capsys.readouterr()
@@ -474,7 +474,7 @@ def test_missing_sumo_names_the_extra_to_install(tmp_path):
     """Without the eclipse-sumo and sumolib packages (and no SUMO_HOME) the command says what to install."""
     code = (
         "import sys; sys.modules['sumo'] = None; sys.modules['sumolib'] = None\n"  # None: import fails
-        "from cli.app import main\n"
+        "from emp_cli.app import main\n"
         f"sys.argv = ['emp', 'simulate', '--out', {str(tmp_path / 'x')!r}]\n"
         "main()\n"
     )

@@ -1,4 +1,4 @@
-"""Perception noise of `emp simulate` (adapters/sumo_noise.py): seeded, its statistics where configured,
+"""Perception noise of `emp simulate` (emp_sim/noise.py): seeded, its statistics where configured,
 and a noisy simulation imports through `emp import logs` with its problems counted, nothing dropped."""
 
 from __future__ import annotations
@@ -7,9 +7,9 @@ import numpy as np
 import polars as pl
 import pytest
 
-from adapters.sumo_noise import NoiseConfig, add_noise, measure_tracks, parse_noise, smooth_noise
 from emp_data.errors import ConfigError
 from emp_data.scene import Scene
+from emp_sim.noise import NoiseConfig, add_noise, measure_tracks, parse_noise, smooth_noise
 
 HZ = 10.0
 
@@ -119,9 +119,9 @@ def test_off_and_overrides_parse_and_bad_values_are_one_line_errors():
 @pytest.mark.slow
 def test_noisy_simulation_is_seeded_and_imports_with_its_problems_counted(tmp_path):
     pytest.importorskip("sumo", reason="Eclipse SUMO (the extra 'sim') is not installed")
-    from adapters.logs import import_logs
-    from adapters.sumo import simulate
+    from emp_adapters.logs.importer import import_logs
     from emp_data.validate import validate_store
+    from emp_sim.sumo import simulate
 
     kw = dict(warmup_s=20, noise=NoiseConfig(), max_lane_length=30.0)
     a = simulate(tmp_path / "a", "grid", 0.4, 6, **kw)

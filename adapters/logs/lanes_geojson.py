@@ -15,12 +15,13 @@ from typing import Any
 
 import numpy as np
 
-from adapters.logs_geo import Projection
-from adapters.logs_mapping import Mapping
-from adapters.logs_read import Issues
+from emp_adapters.base import ImportReport
+from emp_adapters.logs.geo import Projection
+from emp_adapters.logs.mapping import Mapping
 from emp_data.errors import ConfigError, InputError
 from emp_data.scene import MapData
 from emp_data.schema import LaneType, LinkKind
+from emp_data.validate import COORD_BOUND
 
 LINK_KEYS = {
     LinkKind.SUCCESSOR: "successors",
@@ -65,7 +66,7 @@ def _flag(value: Any, where: str) -> bool:
     raise InputError(f"{where}: expected true/false, got {value!r}")
 
 
-def load_lanes(path: str | Path, mapping: Mapping, projection: Projection | None, issues: Issues) -> MapData:
+def load_lanes(path: str | Path, mapping: Mapping, projection: Projection | None, issues: ImportReport) -> MapData:
     """Read a lanes GeoJSON; coordinates are metres, or lon/lat projected with the tracks' projection."""
     p = Path(path)
     try:
@@ -114,8 +115,17 @@ def load_lanes(path: str | Path, mapping: Mapping, projection: Projection | None
         if pts.ndim != 2 or pts.shape[0] < 2 or pts.shape[1] not in (2, 3) or not np.isfinite(pts).all():
             raise InputError(f"{where}: a lane centre line needs at least 2 finite [x, y] or [x, y, z] points")
         if lonlat:
-            x, y = projection.to_xy(pts[:, 1], pts[:, 0])
+            lon, lat = pts[:, 0], pts[:, 1]
+            if (np.abs(lat) > 90).any() or (np.abs(lon) > 180).any():
+                k = int(np.flatnonzero((np.abs(lat) > 90) | (np.abs(lon) > 180))[0])
+                raise InputError(
+                    f"{where}: point {k} [{lon[k]:g}, {lat[k]:g}] is not [lon, lat] in degrees (the tracks are "
+                    "lat/lon, so GeoJSON coordinates must be too; a file in projected metres needs x/y tracks)"
+                )
+            x, y = projection.to_xy(lat, lon)
             pts = np.column_stack([x, y, pts[:, 2]] if pts.shape[1] == 3 else [x, y])
+        if (np.abs(pts[:, :2]) > COORD_BOUND).any():
+            raise InputError(f"{where}: a point lies beyond +-{COORD_BOUND:g} m of the frame origin (wrong unit?)")
         ids.append(str(fid))
         lines.append(pts)
         if type_table is None:
@@ -162,7 +172,7 @@ def _add_sided_neighbours(
     lines: list[np.ndarray],
     sideless: list[list[str]],
     links: dict[LinkKind, list[list[str]]],
-    issues: Issues,
+    issues: ImportReport,
 ) -> None:
     """Sort side-less neighbour ids into left / right: the side of the neighbour's nearest point to
     the lane's middle, seen along the lane's direction there (one lane at a time; maps are small)."""
