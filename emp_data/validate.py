@@ -361,3 +361,17 @@ def _check_map(store, c: _Collector, s, rows, scene) -> None:
     pst, pct = polys["point_start"].astype(np.int64), polys["point_count"].astype(np.int64)
     c.check("polygon point ranges in bounds", (pst < 0) | (pct < 0) | (pst + pct > rows["polygon_points"]),
             lambda i: f"polygon row {i}")
+
+
+def require_valid(store, command: str) -> None:
+    """Refuse to transform a store (or any shard of a dataset) that fails `emp validate`.
+
+    A transform would otherwise carry NaN positions, a broken rate or a dangling lane link into a new
+    store that looks derived and trustworthy; the message is validate's own for the first problem."""
+    for shard in getattr(store, "shards", [store]):
+        report = validate_store(str(shard.path))
+        if not report.ok:
+            first = report.violations[0]
+            more = len(report.violations) - 1
+            extra = f" (and {more} more problem(s): run emp validate {report.path})" if more else ""
+            raise EmpError(f"{report.path}: not a valid store, emp {command} refuses it: {first}{extra}")

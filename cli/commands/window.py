@@ -39,10 +39,12 @@ def run_shaping(
     from emp_data.paths import check_output_paths
     from emp_data.store import open_store
     from emp_data.transforms.driver import run_transform
+    from emp_data.validate import require_valid
 
     store = open_store(src)
     # refused before the progress bar starts (the driver checks again, for Python callers)
     check_output_paths([str(p.path) for p in getattr(store, "shards", [store])], out)
+    require_valid(store, command)
     t0 = time.perf_counter()
     with progress(unit) as bar:
         task = bar.add_task(f"emp {command}", total=len(store) if produce is None else None, rate="")
@@ -62,7 +64,7 @@ def run_shaping(
         result = run_transform(
             store, out, command=command, config=config, transform=transform, attrs=attrs,
             name=name, overwrite=overwrite, on_progress=on_progress, resume=resume, stages=stages,
-            produce=None if produce is None else (lambda s: produce(s, on_block)),
+            produce=None if produce is None else (lambda s: produce(s, on_block)), input_validated=True,
         )
     seconds = time.perf_counter() - t0
     console.print(

@@ -18,6 +18,7 @@ from typing import Any
 from emp_data.errors import ConfigError
 from emp_data.lineage import make_lineage
 from emp_data.paths import check_output_paths
+from emp_data.validate import require_valid
 from emp_data.scene import Scene
 from emp_data.store import ScenarioStore, StoreWriter, open_store
 
@@ -100,6 +101,7 @@ def run_transform(
     resume: bool = False,
     stages: Sequence[Stage] | None = None,
     produce: Callable[[ScenarioStore], Iterator[Scene]] | None = None,
+    input_validated: bool = False,
 ) -> ScenarioStore:
     """Write `transform(source scenes)` (or `produce(source)`) to `out`; returns the committed store.
 
@@ -118,6 +120,8 @@ def run_transform(
 
         check_name(name)
     check_output_paths([str(p.path) for p in getattr(src, "shards", [src])], out)
+    if not input_validated:  # a caller that already ran require_valid (the CLI, before its bar) skips a 2nd pass
+        require_valid(src, command)
     stages = list(stages) if stages is not None else [Stage(command, config, attrs or {})]
     store_attrs = chained_attrs(src, stages)
     writer = StoreWriter(out, store_attrs, overwrite=overwrite, resume=resume)
