@@ -18,9 +18,9 @@ from typing import Any
 from emp_data.errors import ConfigError
 from emp_data.lineage import make_lineage
 from emp_data.paths import check_output_paths
-from emp_data.validate import require_valid
 from emp_data.scene import Scene
 from emp_data.store import ScenarioStore, StoreWriter, open_store
+from emp_data.validate import require_valid
 
 # Attributes a derived store takes over from its parent (the writer adds schema, code tables, counts).
 # precision and compression too: a store cut from a rounded one holds the same rounded values.
