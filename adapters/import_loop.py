@@ -34,6 +34,7 @@ from emp_adapters.base import ImportReport, Problem, ProgressCallback
 from emp_adapters.map_checks import map_coordinate_problem
 from emp_data.errors import ConfigError, EmpError, InputError
 from emp_data.execution import map_ordered
+from emp_data.paths import check_output_paths
 from emp_data.scene import Scene
 from emp_data.store import ScenarioStore, StoreWriter, _partial_dir
 
@@ -229,6 +230,7 @@ def run_units(
     log: Callable[[str], None] = print,
     noun: str = "inputs",
     empty_error: str | None = None,
+    sources: Sequence[str | os.PathLike] = (),
 ) -> ScenarioStore:
     """Convert `inputs` (canonical order) into the store at `out`; problems and counters go to `report`.
 
@@ -236,9 +238,12 @@ def run_units(
     into one Outcome each. `init(*initargs)` runs once per worker process (state shared by every unit,
     e.g. parsed city maps); `on_scene` finishes each scene in this process before it is written (e.g.
     attaching a shared map); `empty_error`, when given, is raised (InputError) if no scene was written.
+    `sources` are the folders and files read: the output may not be one, lie inside one or contain one
+    (an `--overwrite` there would delete the very data being imported).
     """
     if workers < 1:
         raise ConfigError(f"--workers {workers}: must be at least 1")
+    check_output_paths(sources, out)
     out = Path(out)
     partial_existed = _partial_dir(out.absolute()).exists()
     writer = StoreWriter(out, attrs, overwrite=overwrite, resume=resume)

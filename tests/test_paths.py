@@ -67,3 +67,21 @@ def test_every_shaping_command_refuses_its_own_input(store, tmp_path, capsys, co
         assert code != 0 and "the output" in err and len(err.strip().splitlines()) == 1, err
     assert files_bytes(tmp_path / "vict") == before  # nothing written into, over or beside it
     assert not any(p.name.startswith(".inner") for p in (tmp_path / "vict").iterdir())
+
+
+@pytest.mark.parametrize("where", ["is the input", "inside", "contains"])
+def test_an_import_never_writes_into_over_or_around_its_source(av2_sample_dir, tmp_path, where):
+    """`emp import av2 data --out data --overwrite` would delete the very scenarios being imported."""
+    from typer.testing import CliRunner
+
+    from emp_cli.app import app
+
+    src = tmp_path / "data" / "val"
+    shutil.copytree(av2_sample_dir, src / av2_sample_dir.name)
+    os.symlink(src, tmp_path / "alias")
+    out = {"is the input": tmp_path / "alias", "inside": src / "store", "contains": tmp_path / "data"}[where]
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    res = CliRunner().invoke(app, ["import", "av2", str(src), "--out", str(out), "--overwrite"])
+    assert res.exit_code == 1, res.output
+    assert where in res.output
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before  # nothing written or removed

@@ -21,6 +21,7 @@ from emp_adapters.base import Adapter, ImportReport, ProgressCallback
 from emp_adapters.import_loop import Item, dedupe, inputs_digest, parse_shard, run_import, select_shard
 from emp_data.errors import ConfigError, InputError
 from emp_data.lineage import make_lineage
+from emp_data.paths import check_output_paths
 from emp_data.scene import Scene
 from emp_data.store import ScenarioStore
 
@@ -165,11 +166,13 @@ def import_av1(
             },
             "lineage": make_lineage([str(Path(src).absolute())], "emp import av1", config),
         }
+        check_output_paths([src, map_dir], out)  # before `started`: a refused output leaves no status table
         started = True
         store = run_import(
             items,
             _Convert(radius, min_speed),
             out=Path(out),
+            sources=[src, map_dir],
             attrs=attrs,
             report=report,
             workers=workers,

@@ -17,6 +17,7 @@ from emp_adapters.base import Adapter, ImportReport, ProgressCallback
 from emp_adapters.import_loop import Item, dedupe, inputs_digest, parse_shard, run_import, select_shard
 from emp_data.errors import InputError
 from emp_data.lineage import make_lineage
+from emp_data.paths import check_output_paths
 from emp_data.scene import Scene
 from emp_data.store import ScenarioStore
 
@@ -108,11 +109,13 @@ def import_av2(
             raise InputError(f"{src}: no AV2 scenarios (scenario_<id>.parquet) found at any depth")
         shard_spec = parse_shard(shard)
         items = select_shard(dedupe(found, report), shard_spec)
+        check_output_paths([src], out)  # before `started`: a refused output leaves no status table
         started = True
         store = run_import(
             items,
             convert_av2,
             out=Path(out),
+            sources=[src],
             attrs=av2_attrs(Path(src), items, shard_spec, split),
             report=report,
             workers=workers,

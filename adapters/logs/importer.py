@@ -225,6 +225,7 @@ def import_logs(
             log=log,
             noun="logs",
             empty_error=f"{tracks}: no log had usable rows; nothing to write (see the problems above)",
+            sources=[*plan.files, *([] if map_path is None else [map_path])],
         )
     if shared_map.num_lanes and extent.seen:
         tracks_box = extent.box
