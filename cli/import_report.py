@@ -3,6 +3,7 @@ and skipped, the first problems, the counters)."""
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -15,10 +16,35 @@ from rich.table import Table
 from emp_adapters.base import ImportReport, ProgressCallback
 from emp_cli.console import progress, rate_text
 
+JSON_HELP = "Print the summary as one JSON object on stdout (progress and notes stay on stderr)."
+
+
+def import_summary(report: ImportReport, store_path: str | Path | None = None, size_bytes: int | None = None) -> dict:
+    """The summary as data: what `--json` prints, every problem included (not only the first 10)."""
+    return {
+        "store": None if store_path is None else str(store_path),
+        "scenes_written": report.scenes_written,
+        "skipped": report.skipped,
+        "seconds": round(report.seconds, 3),
+        "bytes_on_disk": size_bytes,
+        "problems": [{"scene": p.scene_id, "file": str(p.file), "reason": p.reason} for p in report.problems],
+        "status_table": str(report.status_path(store_path)) if report.problems and store_path is not None else None,
+        "counters": dict(sorted(report.counters.items())),
+        "notes": list(report.notes),
+    }
+
 
 def print_import_summary(
-    report: ImportReport, console: Console, store_path: str | Path | None = None, size_bytes: int | None = None
+    report: ImportReport,
+    console: Console,
+    store_path: str | Path | None = None,
+    size_bytes: int | None = None,
+    as_json: bool = False,
 ) -> None:
+    if as_json:
+        # plain print: rich would wrap long lines and colour the JSON
+        print(json.dumps(import_summary(report, store_path, size_bytes), indent=2), flush=True)
+        return
     seconds = report.seconds
     rate = report.scenes_written / seconds if seconds > 0 else 0.0
     line = f"[bold]{report.scenes_written}[/] scenes written, [bold]{report.skipped}[/] skipped in {seconds:.1f} s"

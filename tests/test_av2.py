@@ -340,3 +340,13 @@ def test_timestamps_stay_exact_when_stored_as_integers(tmp_path, av2_sample_dir)
     write_scenario(tmp_path / "src", "ints", t)
     store, _ = import_av2(tmp_path / "src", tmp_path / "o.zarr", log=lambda m: None)
     np.testing.assert_array_equal(store[0].timestamps_ns, start + np.arange(110) * 100_000_000)
+
+
+def test_import_av2_json_summary(av2_sample_dir, tmp_path):
+    from emp_cli.app import app
+
+    res = CliRunner().invoke(app, ["import", "av2", str(av2_sample_dir.parent), "--out", str(tmp_path / "j"), "--json"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    assert summary["scenes_written"] == 1 and summary["skipped"] == 0 and summary["problems"] == []
+    assert summary["counters"]["lanes"] == open_store(tmp_path / "j").num_rows("lanes")

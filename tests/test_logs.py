@@ -335,3 +335,15 @@ def test_interrupted_import_resumes_without_duplicates(tmp_path, monkeypatch):
     assert store.attrs["lineage"]["content_hash"] == full.attrs["lineage"]["content_hash"]
     assert [(p.scene_id, p.reason) for p in report.problems] == [(p.scene_id, p.reason) for p in full_report.problems]
     assert report.counters == full_report.counters and report.scenes_written == 7
+
+
+def test_cli_import_json_summary_is_one_object_on_stdout(tmp_path, log_df):
+    mapping = write_parquet_ms_compass_kmh(log_df, tmp_path / "log.parquet")
+    out = tmp_path / "j.emp"
+    res = CliRunner().invoke(app, ["import", "logs", "--tracks", str(tmp_path / "log.parquet"), "--mapping",
+                                   str(mapping), "--out", str(out), "--json"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)  # stdout holds the JSON alone: progress and notes go to stderr
+    assert summary["scenes_written"] == len(open_store(out)) == 3
+    assert summary["store"] == str(out) and summary["bytes_on_disk"] > 0
+    assert summary["counters"]["input rows"] == log_df.height

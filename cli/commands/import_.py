@@ -21,7 +21,7 @@ import typer
 from emp_adapters.base import Adapter, ImportReport, discover_adapters
 from emp_cli.commands import import_av1, import_av2, import_logs
 from emp_cli.console import console, err_console
-from emp_cli.import_report import import_progress, print_import_summary, store_size
+from emp_cli.import_report import JSON_HELP, import_progress, print_import_summary, store_size
 
 BUILTIN_COMMANDS: dict[str, Callable[[typer.Typer], None]] = {
     "av1": import_av1.register,
@@ -65,6 +65,9 @@ def _help(adapter: Adapter) -> str:
     return doc if doc else adapter.help
 
 
+JSON_PARAM = "emp_json_summary"  # a name no converter's own parameter will have
+
+
 def command_from_converter(adapter: Adapter) -> Callable[..., None]:
     """A Typer command for `adapter.run`: positional parameters become arguments, keyword-only ones
     (after `*`) `--options`, required where they have no default, all typed by their annotations; it
@@ -86,6 +89,7 @@ def command_from_converter(adapter: Adapter) -> Callable[..., None]:
             raise TypeError(f"{adapter.name}: the converter's *args / **kwargs cannot become options")
 
     def command(**options: Any) -> None:
+        as_json = options.pop(JSON_PARAM, False)
         extra: dict[str, Any] = {}
         if "log" in signature.parameters:
             extra["log"] = lambda message: err_console.print(message, highlight=False)
@@ -96,11 +100,14 @@ def command_from_converter(adapter: Adapter) -> Callable[..., None]:
         report = result[-1] if isinstance(result, tuple) else result
         out = options.get("out")
         if isinstance(report, ImportReport):
-            print_import_summary(report, console, out, store_size(out) if isinstance(out, (str, Path)) else None)
+            print_import_summary(report, console, out, store_size(out) if isinstance(out, (str, Path)) else None,
+                                 as_json=as_json)
 
     # keyword-only in the wrapper's signature: Typer reads it, and the call passes every value by name
+    json_option = inspect.Parameter(JSON_PARAM, inspect.Parameter.KEYWORD_ONLY, annotation=bool,
+                                    default=typer.Option(False, "--json", help=JSON_HELP))
     command.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
-        [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in shown]
+        [*(p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in shown), json_option]
     )
     command.__name__ = adapter.name
     return command

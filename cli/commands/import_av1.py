@@ -12,7 +12,7 @@ import typer
 from emp_adapters.argoverse.av1 import import_av1
 from emp_adapters.argoverse.av1_scenario import AV1_RADIUS_M
 from emp_cli.console import console, err_console
-from emp_cli.import_report import import_progress, print_import_summary
+from emp_cli.import_report import JSON_HELP, import_progress, print_import_summary
 
 
 def register(app: typer.Typer) -> None:
@@ -31,6 +31,7 @@ def register(app: typer.Typer) -> None:
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store."),
         resume: bool = typer.Option(True, "--resume/--no-resume", help="Finish an interrupted import "
                                     "(default) or start over."),
+        as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
     ) -> None:
         """Import Argoverse 1 forecasting CSVs with their city's vector map into a store.
 
@@ -45,4 +46,4 @@ def register(app: typer.Typer) -> None:
                 src, map_dir, out, split=split, radius=radius, workers=workers, shard=shard,
                 strict=strict, overwrite=overwrite, resume=resume, on_progress=on_progress, log=err_console.print,
             )
-        print_import_summary(report, console, out, store.size_on_disk() if store is not None else None)
+        print_import_summary(report, console, out, store.size_on_disk() if store is not None else None, as_json=as_json)

@@ -11,7 +11,7 @@ import typer
 
 from emp_adapters.argoverse.av2 import import_av2
 from emp_cli.console import console, err_console
-from emp_cli.import_report import import_progress, print_import_summary
+from emp_cli.import_report import JSON_HELP, import_progress, print_import_summary
 
 
 def register(app: typer.Typer) -> None:
@@ -27,6 +27,7 @@ def register(app: typer.Typer) -> None:
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store."),
         resume: bool = typer.Option(True, "--resume/--no-resume", help="Finish an interrupted import "
                                     "(default) or start over."),
+        as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
     ) -> None:
         """Import Argoverse 2 motion-forecasting scenarios (parquet + map JSON) into a store.
 
@@ -43,4 +44,4 @@ def register(app: typer.Typer) -> None:
                 src, out, split=split, workers=workers, shard=shard, strict=strict,
                 overwrite=overwrite, resume=resume, on_progress=on_progress, log=err_console.print,
             )
-        print_import_summary(report, console, out, store.size_on_disk() if store is not None else None)
+        print_import_summary(report, console, out, store.size_on_disk() if store is not None else None, as_json=as_json)

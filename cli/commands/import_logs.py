@@ -9,7 +9,7 @@ import typer
 from rich.table import Table
 
 from emp_cli.console import console, err_console, progress, rate_text
-from emp_cli.import_report import print_import_summary, store_size
+from emp_cli.import_report import JSON_HELP, print_import_summary, store_size
 
 HELP = (
     "Import your fleet logs (one row per log, time and object) into a scenario store, one scene per log.\n\n"
@@ -49,6 +49,7 @@ def register(import_app: typer.Typer) -> None:
             "--resume/--no-resume",
             help="Finish an interrupted import of the same inputs (default) or start over.",
         ),
+        as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
     ) -> None:
         if check:
             _print_check(tracks, mapping, map_path, check_rows)
@@ -58,7 +59,7 @@ def register(import_app: typer.Typer) -> None:
         from emp_data.transforms.lanes import parse_max_lane_length
 
         max_length = parse_max_lane_length(max_lane_length)
-        _run_import(tracks, mapping, map_path, out, strict, workers, overwrite, resume, max_length)
+        _run_import(tracks, mapping, map_path, out, strict, workers, overwrite, resume, max_length, as_json)
 
 
 def _run_import(
@@ -71,6 +72,7 @@ def _run_import(
     overwrite: bool,
     resume: bool,
     max_lane_length: float | None = None,
+    as_json: bool = False,
 ) -> None:
     from emp_adapters.logs.importer import import_logs, plan_import
 
@@ -97,7 +99,9 @@ def _run_import(
             max_lane_length=max_lane_length,
         )
     report.write(out)
-    print_import_summary(report, console, out, store_size(out))
+    print_import_summary(report, console, out, store_size(out), as_json=as_json)
+    if as_json:
+        return
     rows = report.counters.get("input rows", 0)
     seconds = time.perf_counter() - t0
     console.print(f"{rows:,} input rows in {seconds:.1f} s ({rate_text(rows, seconds, 'rows')})", highlight=False)
