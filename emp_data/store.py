@@ -9,7 +9,7 @@ from emp_data.storage.files import OpenFiles, raise_open_file_limit, shared_open
 from emp_data.storage.reader import ChunkCache, ChunkReader, RangePlan, Rows, ScenarioStore, is_url
 from emp_data.storage.writer import PART_SCENES, PART_STATES, StoreWriter, default_attrs, partial_dir
 
-_partial_dir = partial_dir  # (adapters/import_loop.py imports the old name)
+_partial_dir = partial_dir  # the name emp_adapters.import_loop imports
 
 __all__ = [
     "BLOSC", "COMPRESSORS", "ChunkCache", "ChunkReader", "MultiStore", "OpenFiles", "PART_SCENES", "PART_STATES",

@@ -3,6 +3,10 @@
 - window: long scenes (fleet logs) -> fixed-length scenarios with a focal agent (`window_scenes`).
 - filter: agents / lanes around the focal agent (`filter_scene`).
 - normalize: the focal agent's frame, with the inverse transform kept (`normalize_scene`, `to_global`).
+- lanes: long lanes cut into chained pieces (`emp split-lanes`, the import default).
+- quantize: the `--precision mm` grids of `emp normalize`.
+- shape: window -> filter -> normalize in one pass (`emp shape`), in blocks (blocks.py).
+- resample, select: the track runs and subsets the stages above share.
 - driver: `run_transform` writes the result as a new store with lineage.
 """
 
