@@ -34,7 +34,9 @@ from typing import Any
 
 from rich.console import Console
 
-from emp_data.errors import ConfigError
+from emp_data.errors import ConfigError, EmpError
+from emp_data.paths import check_output_paths
+from emp_data.registry import resolve_paths
 from emp_model.config import CONFIG_TOML, PUBLISHED_STEPS, TrainConfig, parse_devices, to_toml
 from emp_model.training_data import DatasetInfo, check_same_window, inspect_dataset
 
@@ -61,6 +63,8 @@ def _prepare_run_dir(config: TrainConfig, *, resume: bool, overwrite: bool, rank
     last = run / CHECKPOINT_DIR / "last.ckpt"
     if resume:
         return last if last.is_file() else None
+    # --overwrite deletes the run's files: the data and the checkpoint it starts from must lie elsewhere
+    check_output_paths(_run_inputs(config), run)
     if rank == 0:
         busy = [name for name in RUN_FILES if (run / name).exists()]
         if busy and not overwrite:
@@ -73,6 +77,18 @@ def _prepare_run_dir(config: TrainConfig, *, resume: bool, overwrite: bool, rank
             shutil.rmtree(p) if p.is_dir() else p.unlink()
         run.mkdir(parents=True, exist_ok=True)
     return None
+
+
+def _run_inputs(config: TrainConfig) -> list[str]:
+    """The paths a run reads: its stores (registered names resolved) and the checkpoint it starts from."""
+    paths = [config.init_from] if config.init_from else []
+    for name in (config.dataset, config.val):
+        if name:
+            try:
+                paths.extend(resolve_paths(name))
+            except EmpError:
+                pass  # an unknown name is the data loader's error to report, in its own words
+    return paths
 
 
 def _resolve_workers(config: TrainConfig, on_gpu: bool, procs: int) -> int:

@@ -165,3 +165,17 @@ def test_end_to_end_finetune_loads_the_checkpoint_checks_its_horizon_and_trains(
     # it trained: the weights moved and the loss on the fine-tuning data went down
     assert not torch.equal(base_model.state_dict()["h_proj.weight"], model.state_dict()["h_proj.weight"])
     assert mean_loss(model) < mean_loss(base_model)
+
+
+def test_a_run_never_overwrites_the_checkpoint_or_data_it_reads(base, fleet, tmp_path) -> None:
+    """`--overwrite` deletes a run's files: a run directory holding its own --from checkpoint, or the
+    store it trains on, is refused before anything is deleted (and so is an export over its checkpoint)."""
+    run_dir = base.parent.parent  # .../base, which holds checkpoints/last.ckpt
+    before = base.read_bytes()
+    code, out = cli("finetune", "--from", str(base), "--dataset", str(fleet), *cpu_args(run_dir), "--overwrite")
+    assert code == 1 and "contains the input" in out, out
+    code, out = cli("train", "--dataset", str(fleet), *cpu_args(fleet.parent), "--overwrite")
+    assert code == 1 and "contains the input" in out, out
+    code, out = cli("export", "--checkpoint", str(base), "--out", str(base), "--overwrite")
+    assert code == 1 and "is the input" in out, out
+    assert base.read_bytes() == before and fleet.is_dir()

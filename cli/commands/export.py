@@ -59,9 +59,11 @@ def register(app: typer.Typer) -> None:
 
         Example: emp export --checkpoint runs/emp-m/checkpoints/best.ckpt --out emp-m.onnx --dataset av2-val
         """
+        from emp_data.paths import check_output_paths
         from emp_model.checkpoint import load_model
         from emp_model.export import export_onnx, max_differences
 
+        check_output_paths([checkpoint], out)  # --overwrite must never replace the checkpoint itself
         if out.exists() and not overwrite:
             raise ConfigError(f"{out}: already exists (pass --overwrite to replace it)")
         model, config, meta = load_model(checkpoint, map_location="cpu")

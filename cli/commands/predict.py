@@ -41,6 +41,11 @@ def register(app: typer.Typer) -> None:
 
         if fmt not in FORMATS:
             raise ConfigError(f"--format {fmt!r}: choose one of {', '.join(FORMATS)}")
+        from emp_data.paths import check_output_paths
+        from emp_data.registry import resolve_paths
+
+        # --overwrite must never replace the checkpoint or write into the store being predicted
+        check_output_paths([checkpoint, *resolve_paths(dataset)], out)
         if out.exists() and not overwrite:
             raise ConfigError(f"{out}: already exists (pass --overwrite to replace it)")
         model, config, meta, store, ds, dev = load_for_dataset(checkpoint, dataset, device, bf16)
