@@ -39,7 +39,7 @@ import numpy as np
 import pyarrow as pa
 
 from emp_data.columnar import REFERENCES
-from emp_data.errors import StoreError
+from emp_data.errors import EmpError, StoreError
 from emp_data.schema import CHUNK_ELEMENTS, CHUNKS_PER_SHARD, TABLES
 from emp_data.sql_sandbox import SandboxedConnection
 from emp_data.storage.codec import ArrayMeta, check_schema_dtype, decode_shard, parse_meta
@@ -227,6 +227,9 @@ class LazyTable:
         self.schema = table_schema(table)
         self.owners = owners
         self.needed: set[str] | None = None  # None: every column
+        # a store error raised while duckdb pulls batches reaches the caller wrapped in duckdb's own
+        # error with a whole Python traceback flattened into it: keep the original to raise instead
+        self.failure: EmpError | None = None
         self.batch_rows = CHUNK_ELEMENTS[table] * CHUNKS_PER_SHARD  # one zarr shard per batch
 
     def __arrow_c_stream__(self, requested_schema: Any = None) -> Any:
@@ -234,6 +237,13 @@ class LazyTable:
         return reader.__arrow_c_stream__(requested_schema)
 
     def _batches(self, needed: set[str] | None) -> Iterator[pa.RecordBatch]:
+        try:
+            yield from self._shard_batches(needed)
+        except EmpError as err:
+            self.failure = err
+            raise
+
+    def _shard_batches(self, needed: set[str] | None) -> Iterator[pa.RecordBatch]:
         base = {t: 0 for t in TABLES}
         for shard, owners in zip(shards_of(self.store), self.owners, strict=True):
             n = shard.num_rows(self.table)
@@ -413,6 +423,15 @@ class StoreSQL:
         needed = self._plan_columns(query)
         for t in self.tables.values():
             t.needed = None if needed is None else {c for c in t.schema.names if c in needed}
+            t.failure = None
+
+    def _error(self, err: Exception) -> EmpError:
+        """The one line to raise for `err`: a store's own error (it names store, array and file) when a
+        table stream failed underneath duckdb, else the sandbox's reading of the SQL error."""
+        for t in self.tables.values():
+            if t.failure is not None:
+                return t.failure
+        return self._box.sql_error(err)
 
     def sql(self, query: str) -> duckdb.DuckDBPyConnection:
         """Run `query` now and return the cursor (fetchall / fetchone). A SQL error, a refused
@@ -422,7 +441,7 @@ class StoreSQL:
             with self._box.limit():
                 return self._con.execute(query)
         except duckdb.Error as err:
-            raise self._box.sql_error(err) from err
+            raise self._error(err) from err
 
     def arrow(self, query: str) -> pa.Table:
         """The whole result as an Arrow table."""
@@ -432,7 +451,7 @@ class StoreSQL:
                 rel = self._con.sql(query)  # statements other than queries run here and give None
                 return pa.table({}) if rel is None else rel.to_arrow_table()
         except duckdb.Error as err:
-            raise self._box.sql_error(err) from err
+            raise self._error(err) from err
 
     def batches(self, query: str, rows_per_batch: int = 65536) -> tuple[pa.Schema, Iterator[pa.RecordBatch]]:
         """The result as a stream of record batches (csv / json / parquet output never hold it whole).
@@ -447,13 +466,13 @@ class StoreSQL:
             reader = rel.to_arrow_reader(rows_per_batch)
         except duckdb.Error as err:
             stop()
-            raise self._box.sql_error(err) from err
+            raise self._error(err) from err
 
         def gen() -> Iterator[pa.RecordBatch]:
             try:
                 yield from reader
             except (duckdb.Error, pa.ArrowException, OSError) as err:  # duckdb's, as Arrow's in a stream
-                raise self._box.sql_error(err) from err
+                raise self._error(err) from err
             finally:
                 stop()
 

@@ -254,3 +254,20 @@ def test_bit_flip_changes_no_value_silently(store) -> None:
     with pytest.raises(StoreError, match="fails its checksum"):
         np.testing.assert_array_equal(ScenarioStore(store).column("states", "x"), before)
     assert "fails its checksum" in str(validate_store(str(store)).violations)
+
+
+@pytest.mark.parametrize("case", [c for c in CASES if c.file and c.file.endswith("/c/0") and "states/x" in c.array],
+                         ids=lambda c: c.id)
+def test_emp_query_on_a_corrupt_store_prints_the_stores_one_line(case: Case, store: Path) -> None:
+    """Damage found while duckdb pulls a table's stream used to come back as duckdb's error with a whole
+    Python traceback flattened into its 'one line'; it is now the store's own line."""
+    from typer.testing import CliRunner
+
+    from emp_cli.app import app
+
+    case.damage(store)
+    res = CliRunner().invoke(app, ["query", str(store), "SELECT sum(x) FROM states"])
+    assert res.exit_code == 1, res.output
+    line = res.output.strip()
+    assert "Traceback" not in line and "\n" not in line, line
+    assert case.message in line and str(store / case.file) in line, line
