@@ -1,7 +1,7 @@
 """What the real AV2 sample says about lane lengths and track noise, next to `emp simulate`'s output.
 
 Prints (1) the AV2 sample's lane-segment lengths (the default of lane splitting comes from them) and
-(2) `adapters.sumo_noise.measure_tracks` on the AV2 sample's tracks and, with --simulate, on a short
+(2) `emp_sim.noise.measure_tracks` on the AV2 sample's tracks and, with --simulate, on a short
 SUMO run imported without noise and with the default noise (docs/simulate.md's table).
 
     python benchmarks/calibrate_av2.py                 # AV2 only (seconds)
@@ -31,7 +31,7 @@ def cpu_model() -> str:
 
 
 def av2_scene():
-    from adapters.av2 import convert_av2, find_av2_inputs
+    from emp_adapters.argoverse.av2 import convert_av2, find_av2_inputs
 
     items = find_av2_inputs(SAMPLE)
     if not items:
@@ -43,11 +43,11 @@ def network_lane_lengths(network: str, seed: int, tmp: Path):
     """Centre-line lengths of a SUMO network's lanes as `emp simulate` writes them, unsplit."""
     import numpy as np
 
-    from adapters.sumo import _read_net
-    from adapters.sumo_env import find_sumo, import_sumolib
-    from adapters.sumo_lanes import lane_features
-    from adapters.sumo_networks import add_walking_areas, needs_walking_areas, resolve_network
     from emp_data.transforms.lanes import polyline_length
+    from emp_sim.env import find_sumo, import_sumolib
+    from emp_sim.lanes_geojson import lane_features
+    from emp_sim.networks import add_walking_areas, needs_walking_areas, resolve_network
+    from emp_sim.sumo import _read_net
 
     install = find_sumo()
     sumolib = import_sumolib(install)
@@ -60,9 +60,9 @@ def network_lane_lengths(network: str, seed: int, tmp: Path):
 
 
 def simulated_scenes(tmp: Path, noise, minutes: float, seed: int) -> list:
-    from adapters.logs import import_logs
-    from adapters.sumo import simulate
+    from emp_adapters.logs.importer import import_logs
     from emp_data.store import open_store
+    from emp_sim.sumo import simulate
 
     name = "noisy" if noise is not None else "clean"
     sim = simulate(tmp / name, "grid", minutes, seed, warmup_s=30, noise=noise)
@@ -87,8 +87,8 @@ def main() -> None:
 
     import numpy as np
 
-    from adapters.sumo_noise import NoiseConfig, measure_tracks
     from emp_data.transforms.lanes import DEFAULT_MAX_LANE_LENGTH, lane_lengths, piece_counts
+    from emp_sim.noise import NoiseConfig, measure_tracks
 
     print(f"CPU: {cpu_model()}")
     scene = av2_scene()

@@ -24,10 +24,10 @@ from av2_fixtures import (
 )
 from typer.testing import CliRunner
 
-from adapters.av2 import av2_attrs, convert_av2, find_av2_inputs, import_av2
-from adapters.av2_map import read_av2_map
-from adapters.av_import import run_import
-from adapters.base import ImportReport
+from emp_adapters.argoverse.av2 import av2_attrs, convert_av2, find_av2_inputs, import_av2
+from emp_adapters.argoverse.av2_map import read_av2_map
+from emp_adapters.base import ImportReport
+from emp_adapters.import_loop import run_import
 from emp_data.datasets import register_dataset
 from emp_data.errors import InputError
 from emp_data.multistore import MultiStore
@@ -316,7 +316,7 @@ def test_strict_stops_at_the_first_problem_with_its_message(bad_src, tmp_path):
 
 
 def test_cli_import_summary_and_strict_exit(bad_src, tmp_path):
-    from cli.app import app
+    from emp_cli.app import app
 
     src, _ = bad_src
     runner = CliRunner()
@@ -340,3 +340,13 @@ def test_timestamps_stay_exact_when_stored_as_integers(tmp_path, av2_sample_dir)
     write_scenario(tmp_path / "src", "ints", t)
     store, _ = import_av2(tmp_path / "src", tmp_path / "o.zarr", log=lambda m: None)
     np.testing.assert_array_equal(store[0].timestamps_ns, start + np.arange(110) * 100_000_000)
+
+
+def test_import_av2_json_summary(av2_sample_dir, tmp_path):
+    from emp_cli.app import app
+
+    res = CliRunner().invoke(app, ["import", "av2", str(av2_sample_dir.parent), "--out", str(tmp_path / "j"), "--json"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    assert summary["scenes_written"] == 1 and summary["skipped"] == 0 and summary["problems"] == []
+    assert summary["counters"]["lanes"] == open_store(tmp_path / "j").num_rows("lanes")

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import typer
 
-from cli.commands.filter import filter_config, filter_rows
-from cli.commands.window import (
+from emp_cli.commands.filter import filter_config, filter_rows
+from emp_cli.commands.window import (
     NAME_HELP,
     RESUME_HELP,
     WORKERS_HELP,
@@ -15,7 +15,7 @@ from cli.commands.window import (
     window_config,
     window_rows,
 )
-from cli.console import console, err_console
+from emp_cli.console import console, err_console
 from emp_data.errors import ConfigError
 
 
