@@ -1,13 +1,16 @@
-"""Quality on an unseen real city: EMP-M and EMP-D trained on simulated roads vs constant velocity.
+"""Quality on an unseen real city at AV2's horizon: EMP-M and EMP-D trained on simulated roads vs CV.
 
 Usage: python benchmarks/quality.py [--out bench-out/quality] [--minutes 8] [--train-steps 1000] [--epochs 10]
 
-Runs `emp demo` at a larger scale (more simulated traffic on the generated training networks, longer
-EMP-M training), then trains EMP-D on the same stores with the same budget and evaluates both on the
-held-out real city (braunschweig), which no training scene comes from. Prints minFDE_6, MR_6 and
-brier-minFDE_6 of both models next to constant velocity, and the relative improvement. Threads: torch
-uses all cores (--threads in `emp train`); the figure to read is quality, not speed. The defaults fit the
-issue's 30 minutes on 2 idle cores (data ~3 min, each model ~12 min with size-bucketed batches).
+Runs `emp demo` at AV2's horizon (5 s history, 6 s future at 10 Hz, the published 150 m filter with the
+segment lane test, lanes split into pieces of at most 30 m) and a larger scale (longer EMP-M training),
+then trains EMP-D on the same stores with the same recipe and step budget (cli/commands/demo.py RECIPE:
+per-step warm-up + cosine, drop path scaled to the run, best checkpoint by brier-minFDE6, moving average
+of the weights). Both are evaluated on the held-out real city (braunschweig), which no training scene
+comes from. Prints minFDE6, MR6, minFDE1 and brier-minFDE6 of both next to constant velocity, their
+ratios to it and the targets of issue 16 (EMP-M <= 0.70x / 0.60x / 1.0x CV in minFDE6 / MR6 / minFDE1;
+EMP-D <= EMP-M in minFDE6), the CPU and the load average. Torch uses all cores. The budget is 60
+minutes on 2 idle cores.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from cli.commands.demo import VAL_BATCHES  # noqa: E402  (EMP-D validates like the demo's EMP-M)
+from cli.commands.demo import RECIPE, VAL_BATCHES  # noqa: E402  (EMP-D trains like the demo's EMP-M)
 
 
 def emp(*args: str, capture: bool = False, env: dict | None = None) -> str:
@@ -41,8 +44,9 @@ def main() -> None:
     out = Path(args.out).absolute()
     env = {**os.environ, "EMP_HOME": str(out / "emp_home")}
     t0 = time.perf_counter()
+    load_before = os.getloadavg()
     emp("demo", "--out", str(out), "--minutes", f"{args.minutes:g}", "--train-steps", str(args.train_steps),
-        "--epochs", str(args.epochs), "--overwrite", env=env)
+        "--epochs", str(args.epochs), "--history", "5", "--future", "6", "--radius", "150", "--overwrite", env=env)
     demo_s = time.perf_counter() - t0
     # EMP-D with the same data, schedule and step budget as the demo's EMP-M run
     m_config = (out / "runs" / "emp-m" / "config.toml").read_text()
@@ -50,10 +54,8 @@ def main() -> None:
                  if line.startswith("limit_train_batches"))
     t1 = time.perf_counter()
     emp("train", "--dataset", "demo-train", "--val", "demo-val", "--decoder", "detr", "--out",
-        str(out / "runs" / "emp-d"), "--epochs", str(args.epochs), "--warmup-epochs", "1", "--batch-size", "32",
-        "--limit-train-batches", str(int(float(limit))), "--limit-val-batches", str(VAL_BATCHES), "--bucket-by-size",
-        "--threads", str(os.cpu_count() or 1),
-        "--overwrite", "--no-progress", env=env)
+        str(out / "runs" / "emp-d"), "--epochs", str(args.epochs), "--limit-train-batches", str(int(float(limit))),
+        "--limit-val-batches", str(VAL_BATCHES), *RECIPE, "--overwrite", "--no-progress", env=env)
     detr_s = time.perf_counter() - t1
     reports = {}
     for name in ("emp-m", "emp-d"):
@@ -63,13 +65,27 @@ def main() -> None:
         (out / f"eval_test_{name}.json").write_text(text)
     cv = reports["emp-m"]["metrics"]["constant_velocity"]["overall"]
     print(f"\nheld-out city: {reports['emp-m']['scenarios']} scenarios; demo + EMP-M {demo_s / 60:.1f} min, "
-          f"EMP-D {detr_s / 60:.1f} min, total {(time.perf_counter() - t0) / 60:.1f} min")
-    print(f"{'metric':16s} {'const. vel.':>12s} {'EMP-M':>10s} {'vs CV':>8s} {'EMP-D':>10s} {'vs CV':>8s}")
+          f"EMP-D {detr_s / 60:.1f} min, total {(time.perf_counter() - t0) / 60:.1f} min; CPU {cpu_model()}, "
+          f"{os.cpu_count()} cores, load average {load_before[0]:.1f} before, {os.getloadavg()[0]:.1f} after")
+    targets = {"minFDE6": 0.70, "MR6": 0.60, "minFDE1": 1.0}
+    print(f"{'metric':16s} {'const. vel.':>12s} {'EMP-M':>10s} {'x CV':>6s} {'EMP-D':>10s} {'x CV':>6s} target")
     for key in ("minADE6", "minFDE6", "MR6", "brier-minFDE6", "minFDE1"):
         m = reports["emp-m"]["metrics"]["model"]["overall"][key]
         d = reports["emp-d"]["metrics"]["model"]["overall"][key]
         b = cv[key]
-        print(f"{key:16s} {b:12.3f} {m:10.3f} {(m - b) / b * 100:+7.0f}% {d:10.3f} {(d - b) / b * 100:+7.0f}%")
+        target = ""
+        if key in targets:
+            target = f"EMP-M <= {targets[key]:.2f}x: {'met' if m <= targets[key] * b else 'NOT met'}"
+        print(f"{key:16s} {b:12.3f} {m:10.3f} {m / b:6.2f} {d:10.3f} {d / b:6.2f} {target}")
+    m6, d6 = (reports[n]["metrics"]["model"]["overall"]["minFDE6"] for n in ("emp-m", "emp-d"))
+    print(f"EMP-D <= EMP-M in minFDE6: {'met' if d6 <= m6 else 'NOT met'} ({d6:.3f} vs {m6:.3f})")
+
+
+def cpu_model() -> str:
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return "unknown"
 
 
 if __name__ == "__main__":

@@ -30,7 +30,7 @@ def test_tiny_demo_runs_every_stage_and_reports_the_held_out_city(tmp_path: Path
         assert f"test-braunschweig-{stage}" in stores and f"train-berlin-{stage}" in stores
     # simulated with the default perception noise and lanes split to AV2's scale, filtered with the
     # segment lane test
-    meta = json.loads((out / "sim" / "train-grid" / "meta.json").read_text())
+    meta = json.loads((out / "sim" / "train-grid11" / "meta.json").read_text())
     assert meta["noise"]["config"]["position_m"] > 0 and meta["noise"]["rows_out"] < meta["noise"]["rows_in"]
     assert meta["lanes"]["split"]["max_lane_length"] == 30.0 and meta["lanes"]["split"]["lanes_split"] > 0
     from emp_data.store import open_store

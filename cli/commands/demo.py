@@ -26,23 +26,44 @@ from rich.table import Table
 from cli.console import console
 from emp_data.errors import EmpError
 
-# (split, network, seed, share of --minutes): training on two generated networks and one real city
-# (Berlin), validation on another generated network, test on a second real city (Braunschweig) that no
-# training or validation scene comes from. With generated roads alone EMP-M beat constant velocity on
-# generated validation roads but not on the real city (docs/demo.md).
+# (split, network, seed, share of --minutes, focal agents per window): training on four generated
+# networks and one real city (Berlin), validation on another generated network, test on a second real
+# city (Braunschweig) that no training or validation scene comes from; no other shipped city is used.
+# Training takes few focal agents from many windows of more simulated traffic: scenarios of the same
+# window share their whole scene, so more minutes and networks give more distinct data for the same
+# number of scenarios. Validation and test keep 6 focal agents per window, as the figures before them
+# (docs/demo.md).
 SPLITS = [
-    ("train", "grid", 11, 1.0),
-    ("train", "spider", 12, 1.0),
-    ("train", "berlin", 14, 0.5),
-    ("val", "random", 13, 0.5),
-    ("test", "braunschweig", 15, 0.5),
+    ("train", "grid", 11, 1.0, 3),
+    ("train", "spider", 12, 1.0, 3),
+    ("train", "grid", 21, 0.5, 3),
+    ("train", "spider", 22, 0.5, 3),
+    ("train", "berlin", 14, 1.0, 3),
+    ("val", "random", 13, 0.5, 6),
+    ("test", "braunschweig", 15, 0.5, 6),
 ]
 
-# Focal agents per window (the ones that moved most): 12 gave twice the scenarios but added slow and
-# stopping agents that neither EMP-M nor constant velocity predicts well in a short run (docs/demo.md).
-FOCAL_PER_WINDOW = 6
 # Validation batches per epoch: bounds the time spent choosing the best checkpoint.
 VAL_BATCHES = 16
+
+# The training recipe for a run of a few hundred steps (docs/training.md), shared with
+# benchmarks/quality.py and benchmarks/finetune_table.py.
+RECIPE = [
+    "--batch-size", "32",
+    # the learning rate warms up over the first 10 % of the steps and anneals to its minimum at the last
+    "--schedule", "step", "--warmup-fraction", "0.1",
+    # drop path scaled to the run's length: 0.2 is sized for the published 125k steps and keeps the mode
+    # classifier from fitting in a few hundred
+    "--scale-drop-path",
+    # the best checkpoint by AV2's ranking metric, which also scores the mode probabilities
+    "--best-by", "brier-minFDE6",
+    # scenes from several road networks differ 5x in lane count: similar-size batches halve the padding
+    # work
+    "--bucket-by-size", "--threads", str(max(os.cpu_count() or 1, 1)),
+    # a moving average of the weights with a decay growing with the step: short runs at lr 1e-3 otherwise
+    # end wherever the last steps land (docs/demo.md)
+    "--set", "ema_decay=0.99",
+]
 
 
 @dataclass
@@ -80,6 +101,11 @@ def register(app: typer.Typer) -> None:
         train_steps: int = typer.Option(400, "--train-steps", help="Optimizer steps of EMP-M (batch 32)."),
         epochs: int = typer.Option(5, "--epochs", help="Epochs the training steps are spread over."),
         seed: int = typer.Option(0, "--seed", help="Added to every simulation seed (other roads, other traffic)."),
+        train_seed: int = typer.Option(2333, "--train-seed", help="Seed of EMP-M's training (same data)."),
+        history: float = typer.Option(2.0, "--history", help="History seconds (AV2: 5)."),
+        future: float = typer.Option(3.0, "--future", help="Future seconds (AV2: 6)."),
+        radius: float = typer.Option(
+            60.0, "--radius", help="Filter region around the focal agent, metres (the published filter: 150)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an earlier demo in --out."),
     ) -> None:
         """Run the embedded default end to end on this machine's CPU, in 6-8 minutes on 2 idle cores.
@@ -111,8 +137,9 @@ def register(app: typer.Typer) -> None:
             return text
 
         normalized: dict[str, list[str]] = {"train": [], "val": [], "test": []}
-        for split, network, net_seed, share in SPLITS:
-            name = f"{split}-{network}"
+        for split, network, net_seed, share, focal in SPLITS:
+            generated = network in {"grid", "spider", "random"}  # one network per seed: name it by its seed
+            name = f"{split}-{network}{net_seed}" if generated else f"{split}-{network}"
             sim = out / "sim" / name
             stores = out / "stores"
             step(f"{name}: simulate {minutes * share:g} min on '{network}'",
@@ -123,16 +150,17 @@ def register(app: typer.Typer) -> None:
             step(f"{name}: import the fleet log",
                  ["import", "logs", "--tracks", str(sim / "tracks.parquet"), "--mapping", str(sim / "mapping.toml"),
                   "--map", str(sim / "lanes.geojson"), "--out", str(stores / f"{name}-logs"), *force])
-            step(f"{name}: window into 2 s + 3 s scenarios",
+            step(f"{name}: window into {history:g} s + {future:g} s scenarios",
                  ["window", str(stores / f"{name}-logs"), "--out", str(stores / f"{name}-windows"), "--history",
-                  "2", "--future", "3", "--stride", "2", "--focal", "moving", "--min-motion", "5",
-                  "--max-focal-per-window", str(FOCAL_PER_WINDOW), *force])
-            # 3 s futures cover at most ~50 m: a 60 m region keeps what matters at a third of the lanes.
+                  f"{history:g}", "--future", f"{future:g}", "--stride", "2", "--focal", "moving", "--min-motion", "5",
+                  "--max-focal-per-window", str(focal), *force])
+            # 3 s futures cover at most ~50 m: a 60 m region keeps what matters at a third of the lanes of
+            # the published 150 m.
             # The segment lane test (the default): with lanes split into pieces of at most 30 m, every
             # kept lane token is centred within the region plus half a piece (docs/demo.md).
-            step(f"{name}: filter (60 m around the focal agent, 5 m off-lane as published)",
+            step(f"{name}: filter ({radius:g} m around the focal agent, 5 m off-lane as published)",
                  ["filter", str(stores / f"{name}-windows"), "--out", str(stores / f"{name}-filtered"),
-                  "--radius", "60", "--lane-radius", "60", "--lane-test", "segments", *force])
+                  "--radius", f"{radius:g}", "--lane-radius", f"{radius:g}", "--lane-test", "segments", *force])
             step(f"{name}: normalize into the focal frame",
                  ["normalize", str(stores / f"{name}-filtered"), "--out", str(stores / f"{name}-normalized"),
                   *force])
@@ -147,16 +175,8 @@ def register(app: typer.Typer) -> None:
         batches = max(1, min(train_steps // max(epochs, 1), max(scenarios // 32, 1)))
         step(f"train EMP-M on {scenarios:,} training scenarios ({epochs} epochs x {batches} steps of 32)",
              ["train", "--dataset", "demo-train", "--val", "demo-val", "--decoder", "mlp", "--out", str(run_dir),
-              "--epochs", str(epochs), "--warmup-epochs", "1", "--batch-size", "32",
-              "--limit-val-batches", str(VAL_BATCHES), "--limit-train-batches",
-              # scenes from three road networks differ 5x in lane count: similar-size batches halve the
-              # padding work (docs/training.md)
-              str(batches), "--bucket-by-size", "--threads", str(max(os.cpu_count() or 1, 1)),
-              # a moving average of the weights: 400 steps at lr 1e-3 otherwise end wherever the last steps
-              # land (three training seeds gave +25 %, -15 %, -9 % held-out minFDE6 vs constant velocity,
-              # and a change in the last bits of the gradients moved the default seed from -6 % to +25 %);
-              # with it: -6 %, -9 %, -2 % (docs/demo.md)
-              "--set", "ema_decay=0.99",
+              "--epochs", str(epochs), "--seed", str(train_seed), "--limit-val-batches", str(VAL_BATCHES),
+              "--limit-train-batches", str(batches), *RECIPE,
               *(["--overwrite"] if overwrite else [])])
         ckpt = run_dir / "checkpoints" / "best.ckpt"
         report = step("evaluate on the held-out real city (braunschweig) against constant velocity",

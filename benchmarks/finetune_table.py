@@ -1,0 +1,174 @@
+"""Does fine-tuning on a small custom set pay off? Zero-shot, from scratch and fine-tuned, on the test city.
+
+Usage: python benchmarks/finetune_table.py --checkpoint emp-demo/runs/emp-m/checkpoints/best.ckpt
+           [--out bench-out/finetune] [--minutes 10] [--sizes 0.05,0.2] [--steps 150] [--lr 3e-4]
+
+The checkpoint is one trained on simulated roads only (`emp demo`'s EMP-M: generated networks and
+Berlin). The custom set is a fresh SUMO simulation of the Braunschweig city network, shaped exactly as
+the demo's test split (2 s history, 3 s future, 60 m, segment lane test). It is split by time with no
+overlap: the first `size` share of the recorded minutes is the small training set, the last 75 % (after a
+gap longer than a window) the test part, the same for every size. For each size three predictors are
+evaluated on the test part next to constant velocity:
+
+- zero-shot: the checkpoint as it is;
+- scratch: EMP-M trained from random weights on the small set, the demo's recipe, `--steps` steps;
+- fine-tuned: `emp finetune --from CHECKPOINT` on the small set, the same steps, peak lr `--lr`.
+
+No validation set is carved from the small set (it is small): both trained predictors are evaluated at
+their last step (the moving average of the weights the demo's recipe keeps). Prints a markdown table of
+minFDE6, MR6, minFDE1 and brier-minFDE6 (docs/training.md, "Fine-tuning on a small custom set").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import polars as pl
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from cli.commands.demo import RECIPE  # noqa: E402  (the demo's training recipe)
+
+TEST_SHARE = 0.75  # the last 75 % of the recorded time is the test part, for every size
+GAP_S = 10.0  # seconds left out between the training and the test part: longer than a 5 s window
+METRICS = ("minFDE6", "MR6", "minFDE1", "brier-minFDE6")
+
+
+def emp(*args: str, capture: bool = False) -> str:
+    print("$ emp " + " ".join(args), flush=True)
+    res = subprocess.run([sys.executable, "-m", "cli.app", *args], check=True, text=True, capture_output=capture)
+    return res.stdout if capture else ""
+
+
+def split_by_time(tracks: Path, sizes: list[float], out: Path) -> dict[str, Path]:
+    """tracks.parquet cut by time: 'train-<size>' the first size share of the recording, 'test' the last
+    TEST_SHARE of it. Each part keeps its log ids with a suffix, so no window spans the cut."""
+    df = pl.read_parquet(tracks)
+    t0, t1 = int(df["t_ms"].min()), int(df["t_ms"].max())
+    span = t1 - t0
+    test_from = t1 - TEST_SHARE * span
+    if max(sizes) * span + GAP_S * 1000 > test_from - t0:
+        raise SystemExit(f"sizes {sizes} leave no {GAP_S:g} s gap before the test part ({TEST_SHARE:.0%} of the time)")
+    parts = {"test": df.filter(pl.col("t_ms") >= test_from)}
+    for size in sizes:
+        parts[f"train-{size:g}"] = df.filter(pl.col("t_ms") < t0 + size * span)
+    paths = {}
+    out.mkdir(parents=True, exist_ok=True)
+    for name, part in parts.items():
+        path = out / f"tracks-{name}.parquet"
+        part.with_columns(pl.col("log") + f"-{name}").write_parquet(path)
+        paths[name] = path
+    print(f"recorded {span / 60000:.1f} min: " + ", ".join(f"{k} {v.height:,} rows" for k, v in parts.items()))
+    return paths
+
+
+def shape(sim: Path, tracks: Path, name: str, stores: Path) -> Path:
+    """The demo's test-split shaping (cli/commands/demo.py) of one part."""
+    s = stores / name
+    if Path(f"{s}-normalized").is_dir():  # shaped by an earlier run in the same --out (delete --out to redo)
+        return Path(f"{s}-normalized")
+    emp("import", "logs", "--tracks", str(tracks), "--mapping", str(sim / "mapping.toml"), "--map",
+        str(sim / "lanes.geojson"), "--out", f"{s}-logs", "--overwrite")
+    emp("window", f"{s}-logs", "--out", f"{s}-windows", "--history", "2", "--future", "3", "--stride", "2",
+        "--focal", "moving", "--min-motion", "5", "--max-focal-per-window", "6", "--overwrite")
+    emp("filter", f"{s}-windows", "--out", f"{s}-filtered", "--radius", "60", "--lane-radius", "60",
+        "--lane-test", "segments", "--overwrite")
+    emp("normalize", f"{s}-filtered", "--out", f"{s}-normalized", "--overwrite")
+    return Path(f"{s}-normalized")
+
+
+def scenes(store: Path) -> int:
+    return int(json.loads(emp("datasets", "info", str(store), "--json", capture=True))["counts"]["scenes"])
+
+
+def evaluate(ckpt: Path, test: Path) -> dict:
+    return json.loads(emp("eval", "--checkpoint", str(ckpt), "--dataset", str(test), "--json", capture=True))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", help="EMP-M trained on simulated roads (emp demo's best.ckpt)")
+    ap.add_argument("--out", default="bench-out/finetune")
+    ap.add_argument("--network", default="braunschweig")
+    ap.add_argument("--minutes", type=float, default=10.0, help="simulated minutes of the custom set")
+    ap.add_argument("--seed", type=int, default=115, help="simulation seed (the demo's test split uses 15)")
+    ap.add_argument("--sizes", default="0.05,0.2", help="small training set shares of the recorded time")
+    ap.add_argument("--steps", type=int, default=150, help="optimiser steps of both trained predictors")
+    ap.add_argument("--lr", type=float, default=3e-4, help="peak learning rate of the fine-tuning")
+    ap.add_argument("--scratch-lr", type=float, default=1e-3, help="peak learning rate from scratch (the demo's)")
+    ap.add_argument("--freeze", default=None, help="'encoders': fine-tune only the heads")
+    ap.add_argument("--data-only", action="store_true", help="simulate and shape the custom set, then stop")
+    args = ap.parse_args()
+    sizes = [float(s) for s in args.sizes.split(",")]
+    out = Path(args.out).absolute()
+    out.mkdir(parents=True, exist_ok=True)
+    os.environ["EMP_HOME"] = str(out / "emp_home")
+    started = time.perf_counter()
+
+    sim = out / "sim"
+    if not (sim / "tracks.parquet").is_file():
+        emp("simulate", "--out", str(sim), "--network", args.network, "--minutes", f"{args.minutes:g}", "--seed",
+            str(args.seed), "--noise", "default", "--max-lane-length", "30", "--overwrite")
+    parts = split_by_time(sim / "tracks.parquet", sizes, out / "parts")
+    stores = {name: shape(sim, path, name, out / "stores") for name, path in parts.items()}
+    if args.data_only:
+        return
+    if not args.checkpoint:
+        raise SystemExit("--checkpoint is required (unless --data-only)")
+    test = stores["test"]
+    counts = {name: scenes(s) for name, s in stores.items()}
+
+    rows: list[tuple[str, str, dict]] = []
+    zero = evaluate(Path(args.checkpoint), test)
+    cv = zero["metrics"]["constant_velocity"]["overall"]
+    for size in sizes:
+        small = stores[f"train-{size:g}"]
+        n = counts[f"train-{size:g}"]
+        epochs = max(1, math.ceil(args.steps / max(1, math.ceil(n / 32))))
+        common = ["--dataset", str(small), "--epochs", str(epochs), "--max-steps", str(args.steps), "--no-progress",
+                  "--overwrite"]
+        scratch_dir = out / "runs" / f"scratch-{size:g}"
+        emp("train", *common, "--decoder", "mlp", "--out", str(scratch_dir), "--lr", f"{args.scratch_lr:g}",
+            *RECIPE)
+        ft_dir = out / "runs" / f"finetune-{size:g}"
+        recipe = [a for a in RECIPE if a != "--scale-drop-path"]  # finetune keeps the checkpoint's drop path
+        emp("finetune", "--from", args.checkpoint, *common, "--out", str(ft_dir), "--lr", f"{args.lr:g}",
+            *(["--freeze", args.freeze] if args.freeze else []), *recipe)
+        label = f"{size:.0%} ({n:,} scenarios)"
+        rows.append((label, "zero-shot", zero["metrics"]["model"]["overall"]))
+        rows.append((label, "from scratch", evaluate(scratch_dir / "checkpoints" / "last.ckpt", test)
+                     ["metrics"]["model"]["overall"]))
+        rows.append((label, "fine-tuned", evaluate(ft_dir / "checkpoints" / "last.ckpt", test)
+                     ["metrics"]["model"]["overall"]))
+
+    print(f"\n{args.network}: test part {counts['test']:,} scenarios (the last {TEST_SHARE:.0%} of "
+          f"{args.minutes:g} simulated minutes); {args.steps} steps of 32, fine-tuning lr {args.lr:g}"
+          f"{', heads only' if args.freeze else ''}; {(time.perf_counter() - started) / 60:.1f} min; CPU "
+          f"{cpu_model()}\n")
+    print("| small training set | predictor | " + " | ".join(METRICS) + " |")
+    print("|---|---|" + "---|" * len(METRICS))
+    print("| - | constant velocity | " + " | ".join(f"{cv[k]:.3f}" for k in METRICS) + " |")
+    for label, name, m in rows:
+        print(f"| {label} | {name} | " + " | ".join(f"{m[k]:.3f} ({m[k] / cv[k]:.2f}x)" for k in METRICS) + " |")
+    (out / "table.json").write_text(json.dumps({"cv": cv, "rows": rows, "counts": counts, "args": vars(args)},
+                                               indent=1))
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown"
+
+
+if __name__ == "__main__":
+    main()
