@@ -6,8 +6,9 @@ Usage: python benchmarks/finetune_table.py --checkpoint emp-demo/runs/emp-m/chec
 The checkpoint is one trained on simulated roads only (`emp demo`'s EMP-M: generated networks and
 Berlin). The custom set is a fresh SUMO simulation of the Braunschweig city network, shaped exactly as
 the demo's test split (2 s history, 3 s future, 60 m, segment lane test). It is split by time with no
-overlap: the first `size` share of the recorded minutes is the small training set, the last 75 % (after a
-gap longer than a window) the test part, the same for every size. For each size three predictors are
+overlap: the recording up to the time that holds the first `size` share of its observations is the small
+training set, the recording after the time that leaves the last 75 % of them is the test part (the same for
+every size; at least a window's length apart). For each size three predictors are
 evaluated on the test part next to constant velocity:
 
 - zero-shot: the checkpoint as it is;
@@ -47,24 +48,29 @@ def emp(*args: str, capture: bool = False) -> str:
 
 
 def split_by_time(tracks: Path, sizes: list[float], out: Path) -> dict[str, Path]:
-    """tracks.parquet cut by time: 'train-<size>' the first size share of the recording, 'test' the last
-    TEST_SHARE of it. Each part keeps its log ids with a suffix, so no window spans the cut."""
+    """tracks.parquet cut by time: 'train-<size>' the recording up to the time that holds the first size
+    share of its rows (the traffic fills the network in the first minutes, so a share of the time would
+    give far fewer scenarios), 'test' the rows after the time that leaves TEST_SHARE of them. Each part
+    gets its own log ids (a suffix), so no window spans the cut; GAP_S separates the parts at least."""
     df = pl.read_parquet(tracks)
-    t0, t1 = int(df["t_ms"].min()), int(df["t_ms"].max())
-    span = t1 - t0
-    test_from = t1 - TEST_SHARE * span
-    if max(sizes) * span + GAP_S * 1000 > test_from - t0:
-        raise SystemExit(f"sizes {sizes} leave no {GAP_S:g} s gap before the test part ({TEST_SHARE:.0%} of the time)")
+    t = df["t_ms"].sort()
+    test_from = int(t[int((1 - TEST_SHARE) * len(t))])
+    cuts = {size: int(t[int(size * len(t))]) for size in sizes}
+    if max(cuts.values()) + GAP_S * 1000 > test_from:
+        raise SystemExit(f"sizes {sizes} leave no {GAP_S:g} s gap before the test part (the last {TEST_SHARE:.0%})")
     parts = {"test": df.filter(pl.col("t_ms") >= test_from)}
-    for size in sizes:
-        parts[f"train-{size:g}"] = df.filter(pl.col("t_ms") < t0 + size * span)
+    for size, cut in cuts.items():
+        parts[f"train-{size:g}"] = df.filter(pl.col("t_ms") < cut)
     paths = {}
     out.mkdir(parents=True, exist_ok=True)
     for name, part in parts.items():
         path = out / f"tracks-{name}.parquet"
         part.with_columns(pl.col("log") + f"-{name}").write_parquet(path)
         paths[name] = path
-    print(f"recorded {span / 60000:.1f} min: " + ", ".join(f"{k} {v.height:,} rows" for k, v in parts.items()))
+    t0 = int(t[0])
+    print("parts (seconds of the recording): " + ", ".join(
+        f"{k} {(int(v['t_ms'].min()) - t0) / 1000:.0f}-{(int(v['t_ms'].max()) - t0) / 1000:.0f} s, {v.height:,} rows"
+        for k, v in parts.items()))
     return paths
 
 
@@ -87,6 +93,17 @@ def scenes(store: Path) -> int:
     return int(json.loads(emp("datasets", "info", str(store), "--json", capture=True))["counts"]["scenes"])
 
 
+def train_once(command: str, small: Path, n: int, run: Path, steps: int, options: list[str]) -> None:
+    """`emp train` or `emp finetune` for `steps` optimiser steps on the small set; a run already finished in
+    --out is reused (delete it to redo)."""
+    if (run / "checkpoints" / "last.ckpt").is_file():
+        print(f"reusing {run}", flush=True)
+        return
+    epochs = max(1, math.ceil(steps / max(1, math.ceil(n / 32))))
+    emp(command, "--dataset", str(small), "--out", str(run), "--epochs", str(epochs), "--max-steps", str(steps),
+        "--no-progress", "--overwrite", *options)
+
+
 def evaluate(ckpt: Path, test: Path) -> dict:
     return json.loads(emp("eval", "--checkpoint", str(ckpt), "--dataset", str(test), "--json", capture=True))
 
@@ -103,9 +120,15 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=3e-4, help="peak learning rate of the fine-tuning")
     ap.add_argument("--scratch-lr", type=float, default=1e-3, help="peak learning rate from scratch (the demo's)")
     ap.add_argument("--freeze", default=None, help="'encoders': fine-tune only the heads")
-    ap.add_argument("--data-only", action="store_true", help="simulate and shape the custom set, then stop")
+    ap.add_argument("--threads", type=int, default=0,
+                    help="torch threads of every run (0: the demo's, all cores; 1 on a machine others load)")
+    ap.add_argument("--phase", choices=("data", "scratch", "all"), default="all",
+                    help="stop after simulating and shaping (data) or after the scratch runs (scratch)")
     args = ap.parse_args()
     sizes = [float(s) for s in args.sizes.split(",")]
+    recipe = list(RECIPE)
+    if args.threads:
+        recipe[recipe.index("--threads") + 1] = str(args.threads)
     out = Path(args.out).absolute()
     out.mkdir(parents=True, exist_ok=True)
     os.environ["EMP_HOME"] = str(out / "emp_home")
@@ -117,38 +140,39 @@ def main() -> None:
             str(args.seed), "--noise", "default", "--max-lane-length", "30", "--overwrite")
     parts = split_by_time(sim / "tracks.parquet", sizes, out / "parts")
     stores = {name: shape(sim, path, name, out / "stores") for name, path in parts.items()}
-    if args.data_only:
+    if args.phase == "data":
         return
-    if not args.checkpoint:
-        raise SystemExit("--checkpoint is required (unless --data-only)")
     test = stores["test"]
     counts = {name: scenes(s) for name, s in stores.items()}
 
-    rows: list[tuple[str, str, dict]] = []
+    runs = out / "runs"
+    for size in sizes:  # the scratch runs first: they need no checkpoint (--phase scratch)
+        n = counts[f"train-{size:g}"]
+        train_once("train", stores[f"train-{size:g}"], n, runs / f"scratch-{size:g}", args.steps,
+                   ["--decoder", "mlp", "--lr", f"{args.scratch_lr:g}", *recipe])
+    if args.phase == "scratch":
+        return
+    if not args.checkpoint:
+        raise SystemExit("--checkpoint is required (unless --phase data or scratch)")
+    # emp finetune takes the options emp train has no short flag for through --set
+    ft_recipe = [{"--bucket-by-size": "--set=bucket_by_size=true", "--scale-drop-path": "--set=scale_drop_path=true"}
+                 .get(a, a) for a in recipe]
     zero = evaluate(Path(args.checkpoint), test)
     cv = zero["metrics"]["constant_velocity"]["overall"]
+    rows: list[tuple[str, str, dict]] = []
     for size in sizes:
-        small = stores[f"train-{size:g}"]
         n = counts[f"train-{size:g}"]
-        epochs = max(1, math.ceil(args.steps / max(1, math.ceil(n / 32))))
-        common = ["--dataset", str(small), "--epochs", str(epochs), "--max-steps", str(args.steps), "--no-progress",
-                  "--overwrite"]
-        scratch_dir = out / "runs" / f"scratch-{size:g}"
-        emp("train", *common, "--decoder", "mlp", "--out", str(scratch_dir), "--lr", f"{args.scratch_lr:g}",
-            *RECIPE)
-        ft_dir = out / "runs" / f"finetune-{size:g}"
-        recipe = [a for a in RECIPE if a != "--scale-drop-path"]  # finetune keeps the checkpoint's drop path
-        emp("finetune", "--from", args.checkpoint, *common, "--out", str(ft_dir), "--lr", f"{args.lr:g}",
-            *(["--freeze", args.freeze] if args.freeze else []), *recipe)
+        ft_dir = runs / f"finetune-{size:g}"
+        train_once("finetune", stores[f"train-{size:g}"], n, ft_dir, args.steps,
+                   ["--from", args.checkpoint, "--lr", f"{args.lr:g}",
+                    *(["--freeze", args.freeze] if args.freeze else []), *ft_recipe])
         label = f"{size:.0%} ({n:,} scenarios)"
         rows.append((label, "zero-shot", zero["metrics"]["model"]["overall"]))
-        rows.append((label, "from scratch", evaluate(scratch_dir / "checkpoints" / "last.ckpt", test)
-                     ["metrics"]["model"]["overall"]))
-        rows.append((label, "fine-tuned", evaluate(ft_dir / "checkpoints" / "last.ckpt", test)
-                     ["metrics"]["model"]["overall"]))
+        for name, run in (("from scratch", runs / f"scratch-{size:g}"), ("fine-tuned", ft_dir)):
+            rows.append((label, name, evaluate(run / "checkpoints" / "last.ckpt", test)["metrics"]["model"]["overall"]))
 
-    print(f"\n{args.network}: test part {counts['test']:,} scenarios (the last {TEST_SHARE:.0%} of "
-          f"{args.minutes:g} simulated minutes); {args.steps} steps of 32, fine-tuning lr {args.lr:g}"
+    print(f"\n{args.network}: test part {counts['test']:,} scenarios (the last {TEST_SHARE:.0%} of the "
+          f"observations of {args.minutes:g} simulated minutes); {args.steps} steps of 32, fine-tuning lr {args.lr:g}"
           f"{', heads only' if args.freeze else ''}; {(time.perf_counter() - started) / 60:.1f} min; CPU "
           f"{cpu_model()}\n")
     print("| small training set | predictor | " + " | ".join(METRICS) + " |")
