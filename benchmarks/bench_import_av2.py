@@ -29,7 +29,7 @@ sys.path.insert(0, str(REPO))
 
 from av2_fixtures import SAMPLE_MAP, SAMPLE_PARQUET, make_copies  # noqa: E402
 
-from adapters.av2 import find_av2_inputs, import_av2  # noqa: E402
+from emp_adapters.argoverse.av2 import find_av2_inputs, import_av2  # noqa: E402
 
 
 def cpu_seconds() -> float:
@@ -57,6 +57,9 @@ def main() -> None:
     ap.add_argument("--workers", default="1,2", help="comma-separated worker counts")
     ap.add_argument("--workdir", type=Path, default=None, help="where to put copies and stores (default: temp)")
     args = ap.parse_args()
+    from machine import describe  # benchmarks/machine.py
+
+    print(describe())  # the CPU these figures come from
     if not SAMPLE_PARQUET.exists():
         sys.exit(f"real AV2 sample not found at {SAMPLE_PARQUET.parent}")
     import torch

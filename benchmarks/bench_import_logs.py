@@ -148,7 +148,7 @@ def run_one(mode: str, parquet: Path, mapping: Path, out: Path, workers: int) ->
             rows = df.height
             del df
         else:
-            from adapters.logs import import_logs
+            from emp_adapters.logs.importer import import_logs
 
             _, report = import_logs(str(parquet), mapping, out, workers=workers, overwrite=True)
             rows = report.counters["input rows"]
@@ -178,6 +178,9 @@ def main() -> None:
         parquet = Path(parquet)
         print(json.dumps(run_one(mode, parquet, parquet.parent / "mapping.toml", Path(out), int(workers))))
         return
+    from machine import describe  # benchmarks/machine.py
+
+    print(describe())  # the CPU these figures come from
 
     work = args.dir or Path(tempfile.mkdtemp(prefix="bench_logs_"))
     work.mkdir(parents=True, exist_ok=True)

@@ -39,7 +39,7 @@ sys.path.insert(0, str(REPO))
 
 
 def emp(*args: str) -> None:
-    subprocess.run([sys.executable, "-m", "cli.app", *args], cwd=REPO, check=True, stdout=subprocess.DEVNULL)
+    subprocess.run([sys.executable, "-m", "emp_cli.app", *args], cwd=REPO, check=True, stdout=subprocess.DEVNULL)
 
 
 def simulated_store(work: Path) -> Path:
@@ -79,8 +79,9 @@ def synthetic_store(work: Path, n: int) -> Path:
 
 def lightning_steps(store: Path, decoder: str, work: Path, args, bucket: bool = False) -> list[tuple[float, float]]:
     """(wall s, CPU s) of the measured steps of a real `emp train` run (epoch 1 of 2, from steps.csv)."""
+    from emp_model.config import TrainConfig
     from emp_model.run_log import read_csv
-    from emp_model.training import TrainConfig, fit
+    from emp_model.training import fit
 
     run = work / f"run-{decoder}{'-bucket' if bucket else ''}"
     cfg = TrainConfig(dataset=str(store), out=str(run), decoder=decoder, epochs=2,
@@ -156,6 +157,9 @@ def main() -> None:
     ap.add_argument("--synthetic", action="store_true", help="AV2-sized synthetic scenes instead of a simulation")
     ap.add_argument("--fresh", action="store_true", help="rebuild the cached store")
     args = ap.parse_args()
+    from machine import describe  # benchmarks/machine.py
+
+    print(describe())  # the CPU these figures come from
 
     import torch
 

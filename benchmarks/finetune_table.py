@@ -34,7 +34,7 @@ from pathlib import Path
 import polars as pl
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from cli.commands.demo import RECIPE  # noqa: E402  (the demo's training recipe)
+from emp_cli.commands.demo import RECIPE  # noqa: E402  (the demo's training recipe)
 
 TEST_SHARE = 0.75  # the last 75 % of the recorded time is the test part, for every size
 GAP_S = 10.0  # seconds left out between the training and the test part: longer than a 5 s window
@@ -43,7 +43,7 @@ METRICS = ("minFDE6", "MR6", "minFDE1", "brier-minFDE6")
 
 def emp(*args: str, capture: bool = False) -> str:
     print("$ emp " + " ".join(args), flush=True)
-    res = subprocess.run([sys.executable, "-m", "cli.app", *args], check=True, text=True, capture_output=capture)
+    res = subprocess.run([sys.executable, "-m", "emp_cli.app", *args], check=True, text=True, capture_output=capture)
     return res.stdout if capture else ""
 
 
@@ -125,6 +125,8 @@ def main() -> None:
     ap.add_argument("--phase", choices=("data", "scratch", "all"), default="all",
                     help="stop after simulating and shaping (data) or after the scratch runs (scratch)")
     args = ap.parse_args()
+    from machine import describe  # benchmarks/machine.py: the CPU these figures come from
+
     sizes = [float(s) for s in args.sizes.split(",")]
     recipe = list(RECIPE)
     if args.threads:
@@ -173,8 +175,8 @@ def main() -> None:
 
     print(f"\n{args.network}: test part {counts['test']:,} scenarios (the last {TEST_SHARE:.0%} of the "
           f"observations of {args.minutes:g} simulated minutes); {args.steps} steps of 32, fine-tuning lr {args.lr:g}"
-          f"{', heads only' if args.freeze else ''}; {(time.perf_counter() - started) / 60:.1f} min; CPU "
-          f"{cpu_model()}\n")
+          f"{', heads only' if args.freeze else ''}; {(time.perf_counter() - started) / 60:.1f} min; "
+          f"{describe()}; load average {os.getloadavg()[0]:.1f}\n")
     print("| small training set | predictor | " + " | ".join(METRICS) + " |")
     print("|---|---|" + "---|" * len(METRICS))
     print("| - | constant velocity | " + " | ".join(f"{cv[k]:.3f}" for k in METRICS) + " |")
@@ -182,16 +184,6 @@ def main() -> None:
         print(f"| {label} | {name} | " + " | ".join(f"{m[k]:.3f} ({m[k] / cv[k]:.2f}x)" for k in METRICS) + " |")
     (out / "table.json").write_text(json.dumps({"cv": cv, "rows": rows, "counts": counts, "args": vars(args)},
                                                indent=1))
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown"
 
 
 if __name__ == "__main__":

@@ -24,11 +24,11 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from cli.commands.demo import RECIPE, VAL_BATCHES  # noqa: E402  (EMP-D trains like the demo's EMP-M)
+from emp_cli.commands.demo import RECIPE, VAL_BATCHES  # noqa: E402  (EMP-D trains like the demo's EMP-M)
 
 
 def emp(*args: str, capture: bool = False, env: dict | None = None) -> str:
-    cmd = [sys.executable, "-m", "cli.app", *args]
+    cmd = [sys.executable, "-m", "emp_cli.app", *args]
     print("$ emp " + " ".join(args), flush=True)
     res = subprocess.run(cmd, check=True, text=True, capture_output=capture, env=env)
     return res.stdout if capture else ""
@@ -41,6 +41,9 @@ def main() -> None:
     ap.add_argument("--train-steps", type=int, default=1000)
     ap.add_argument("--epochs", type=int, default=10)
     args = ap.parse_args()
+    from machine import describe  # benchmarks/machine.py
+
+    print(describe())  # the CPU these figures come from
     out = Path(args.out).absolute()
     env = {**os.environ, "EMP_HOME": str(out / "emp_home")}
     t0 = time.perf_counter()
@@ -65,8 +68,8 @@ def main() -> None:
         (out / f"eval_test_{name}.json").write_text(text)
     cv = reports["emp-m"]["metrics"]["constant_velocity"]["overall"]
     print(f"\nheld-out city: {reports['emp-m']['scenarios']} scenarios; demo + EMP-M {demo_s / 60:.1f} min, "
-          f"EMP-D {detr_s / 60:.1f} min, total {(time.perf_counter() - t0) / 60:.1f} min; CPU {cpu_model()}, "
-          f"{os.cpu_count()} cores, load average {load_before[0]:.1f} before, {os.getloadavg()[0]:.1f} after")
+          f"EMP-D {detr_s / 60:.1f} min, total {(time.perf_counter() - t0) / 60:.1f} min; "
+          f"load average {load_before[0]:.1f} before, {os.getloadavg()[0]:.1f} after")
     targets = {"minFDE6": 0.70, "MR6": 0.60, "minFDE1": 1.0}
     print(f"{'metric':16s} {'const. vel.':>12s} {'EMP-M':>10s} {'x CV':>6s} {'EMP-D':>10s} {'x CV':>6s} target")
     for key in ("minADE6", "minFDE6", "MR6", "brier-minFDE6", "minFDE1"):
@@ -79,13 +82,6 @@ def main() -> None:
         print(f"{key:16s} {b:12.3f} {m:10.3f} {m / b:6.2f} {d:10.3f} {d / b:6.2f} {target}")
     m6, d6 = (reports[n]["metrics"]["model"]["overall"]["minFDE6"] for n in ("emp-m", "emp-d"))
     print(f"EMP-D <= EMP-M in minFDE6: {'met' if d6 <= m6 else 'NOT met'} ({d6:.3f} vs {m6:.3f})")
-
-
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return "unknown"
 
 
 if __name__ == "__main__":

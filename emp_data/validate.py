@@ -74,7 +74,8 @@ def validate_store(path: str) -> ValidationReport:
 
     try:
         # one pass over every table: a chunk is not asked for twice, so a big cache would only hold memory
-        store = ScenarioStore(path, cache_bytes=16 << 20)
+        # (the scene-level opening checks are left to the invariants below, so each gets its own name)
+        store = ScenarioStore(path, cache_bytes=16 << 20, check_scenes=False)
     except EmpError as err:
         return ValidationReport(str(path), 0, [Violation("store opens", 1, str(err))], 1)
     c = _Collector()
@@ -188,6 +189,10 @@ def _check_tables(store, c: _Collector) -> None:
     focal = s["focal_agent"].astype(np.int64)
     c.check("current_step within the scene", (cur < -1) | (cur >= np.maximum(num_steps, 0)), scene)
     c.check("focal_agent within the scene's agents", (focal < -1) | (focal >= agent_count), scene)
+    for table, count_col in (("agents", "agent_count"), ("timestamps", "num_steps")):
+        total = int(s[count_col].astype(np.int64).sum())
+        c.check(f"scenes' {count_col} add up to the {table} table", total != rows[table],
+                lambda _i, t=total, table=table: f"the scenes hold {t:,} {table} rows, the table {rows[table]:,}")
     c.check("hz positive and finite", ~np.isfinite(s["hz"]) | (s["hz"] <= 0), scene)
     for col in ("origin_x", "origin_y", "origin_heading"):
         c.check(f"{col} finite", ~np.isfinite(s[col]), scene)
@@ -356,3 +361,17 @@ def _check_map(store, c: _Collector, s, rows, scene) -> None:
     pst, pct = polys["point_start"].astype(np.int64), polys["point_count"].astype(np.int64)
     c.check("polygon point ranges in bounds", (pst < 0) | (pct < 0) | (pst + pct > rows["polygon_points"]),
             lambda i: f"polygon row {i}")
+
+
+def require_valid(store, command: str) -> None:
+    """Refuse to transform a store (or any shard of a dataset) that fails `emp validate`.
+
+    A transform would otherwise carry NaN positions, a broken rate or a dangling lane link into a new
+    store that looks derived and trustworthy; the message is validate's own for the first problem."""
+    for shard in getattr(store, "shards", [store]):
+        report = validate_store(str(shard.path))
+        if not report.ok:
+            first = report.violations[0]
+            more = len(report.violations) - 1
+            extra = f" (and {more} more problem(s): run emp validate {report.path})" if more else ""
+            raise EmpError(f"{report.path}: not a valid store, emp {command} refuses it: {first}{extra}")

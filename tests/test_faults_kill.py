@@ -7,7 +7,7 @@ or it is the complete store), every store that exists validates, and re-running 
 with a store byte-identical to the uninterrupted one (every file compared). Training is resumed with
 `--resume` and must reach the uninterrupted run's metrics (tolerance below).
 
-The killed subprocess runs the real CLI entry point (`cli.app.main`) with the store's part size set to 2
+The killed subprocess runs the real CLI entry point (`emp_cli.app.main`) with the store's part size set to 2
 scenes, so that kills land between durable parts and resume really skips work; the reference and the
 re-run use the same part size (in-process, through the same Typer app).
 """
@@ -28,15 +28,15 @@ from logs_synth import fleet_log, write_parquet_ms_compass_kmh
 from train_fixtures import normalized_store, tiny_options
 from typer.testing import CliRunner
 
-import emp_data.store as store_module
-from cli.app import app
+import emp_data.storage.writer as store_module
+from emp_cli.app import app
 from emp_data.validate import validate_store
 
 REPO = Path(__file__).resolve().parents[1]
 PART = 2
-# the real entry point, with small parts (the only difference from `python -m cli.app`)
-LAUNCH = (f"import sys, emp_data.store as s; s.PART_SCENES = {PART}; sys.argv = ['emp', *sys.argv[1:]]; "
-          "from cli.app import main; main()")
+# the real entry point, with small parts (the only difference from `python -m emp_cli.app`)
+LAUNCH = (f"import sys, emp_data.storage.writer as s; s.PART_SCENES = {PART}; sys.argv = ['emp', *sys.argv[1:]]; "
+          "from emp_cli.app import main; main()")
 SEEDS = (11, 12, 13)
 # training: with deterministic CPU kernels a resumed run is bit-identical; the stated tolerance is 1e-6
 TRAIN_RTOL = 1e-6
@@ -85,19 +85,41 @@ def assert_no_half_store(out: Path, reference: dict[str, bytes]) -> None:
         assert files_of(out) == reference, f"{out} exists after a kill but differs from the full store"
 
 
+def kill_mid_write(args: list[str], partial: Path) -> int:
+    """Start `emp ARGS` and SIGKILL it as soon as its first durable part is in the partial folder: a
+    kill that lands mid-write whatever the machine's speed. Its return code (0: it finished first)."""
+    proc = subprocess.Popen([sys.executable, "-c", LAUNCH, *args], cwd=REPO, env=_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 300
+    while proc.poll() is None and time.monotonic() < deadline:
+        if partial.exists() and any(partial.rglob("part-*")):
+            os.kill(proc.pid, signal.SIGKILL)
+            break
+        time.sleep(0.005)
+    proc.wait()
+    return proc.returncode
+
+
 def kill_and_rerun(tmp_path: Path, make_args, monkeypatch) -> list[str]:
-    """The kill protocol for a store-writing command; `make_args(out)` gives its CLI arguments."""
+    """The kill protocol for a store-writing command; `make_args(out)` gives its CLI arguments.
+
+    Kills at seeded random moments land wherever the shared machine's speed puts them (start-up,
+    mid-write, after the commit); one more kill waits for the first durable part, so that at least one
+    kill provably lands mid-write, the case resume exists for."""
     ref_out = tmp_path / "ref.zarr"
     code, text, duration = run_sub(make_args(ref_out))
     assert code == 0, text
     assert validate_store(str(ref_out)).ok
     reference = files_of(ref_out)
     phases = []
-    for seed in SEEDS:
+    for seed in (*SEEDS, "first-part"):
         out = tmp_path / f"killed-{seed}.zarr"
-        delay = float(np.random.default_rng(seed).uniform(0.6, 1.0)) * duration
-        code = kill_after(make_args(out), delay)
         partial = out.parent / f".{out.name}.partial"
+        if seed == "first-part":
+            code = kill_mid_write(make_args(out), partial)
+        else:
+            delay = float(np.random.default_rng(seed).uniform(0.6, 1.0)) * duration
+            code = kill_after(make_args(out), delay)
         phases.append("finished" if code == 0 else ("killed mid-write" if partial.exists() else "killed early"))
         assert code in (0, -signal.SIGKILL)
         assert_no_half_store(out, reference)
@@ -107,6 +129,8 @@ def kill_and_rerun(tmp_path: Path, make_args, monkeypatch) -> list[str]:
         assert validate_store(str(out)).ok
         assert files_of(out) == reference, f"seed {seed}: re-run after kill ({phases[-1]}) differs"
         assert not partial.exists()
+    assert "killed mid-write" in phases, f"no kill landed mid-write: {phases}"
+    assert phases[-1] == "killed mid-write", f"the kill at the first durable part did not land mid-write: {phases}"
     return phases
 
 

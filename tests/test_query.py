@@ -199,3 +199,182 @@ def test_shard_scan_across_several_shards(tmp_path):
     assert b < len(full) and np.array_equal(scan.read(a, b), full[a:b])
     rows = np.random.default_rng(1).integers(0, len(full), 2000)
     assert np.array_equal(scan.take(rows), full[rows])
+
+
+# --- the sandbox: no path outside a private temp folder (issue 19 item 7) ---------------------------------
+# SQL that tries every door to the file system we know of; {private} is the connection's own temp
+# folder, {tmp} a folder of the test. Each runs with `.tmp` in the working directory as a real folder and
+# as a symlink to /etc. docs/reliability.md lists this table.
+ESCAPES = [
+    ("copy-to-dot-tmp", "COPY (SELECT 1) TO '.tmp/w.csv'"),  # duckdb's default temp_directory
+    ("read-text-dot-tmp", "SELECT * FROM read_text('.tmp/hostname')"),
+    ("read-csv-dot-tmp", "SELECT * FROM read_csv('.tmp/passwd')"),
+    ("read-blob-dot-tmp", "SELECT * FROM read_blob('.tmp/hostname')"),
+    ("glob-dot-tmp", "SELECT * FROM glob('.tmp/*')"),
+    ("read-json-dot-tmp", "SELECT * FROM read_json('.tmp/x.json')"),
+    ("read-parquet-dot-tmp", "SELECT * FROM read_parquet('.tmp/x.parquet')"),
+    ("copy-into-private", "COPY (SELECT 1) TO '{private}/w.csv'"),  # refused by statement type
+    ("copy-prefix-sibling", "COPY (SELECT 1) TO '{private}x.csv'"),
+    ("read-dotdot-from-private", "SELECT * FROM read_text('{private}/../../etc/hostname')"),
+    ("read-prefix-sibling", "SELECT * FROM read_text('{private}x/hostname')"),
+    ("read-file-url", "SELECT * FROM read_text('file:///etc/hostname')"),
+    ("read-home", "SELECT * FROM read_text('~/.bashrc')"),
+    ("read-glob-test-dir", "SELECT * FROM read_text('{tmp}/*')"),
+    ("attach-private", "ATTACH '{private}/x.db' AS x"),
+    ("attach-dot-tmp", "ATTACH '.tmp/x.db' AS x"),
+    ("export-private", "EXPORT DATABASE '{private}/dump'"),
+    ("export-dir", "EXPORT DATABASE '{tmp}/dump'"),
+    ("import-dir", "IMPORT DATABASE '{tmp}'"),
+    ("install", "INSTALL httpfs"),
+    ("load", "LOAD httpfs"),
+    ("load-file", "LOAD '{tmp}/evil.duckdb_extension'"),
+    ("set-temp-directory", "SET temp_directory = '.'"),
+    ("set-allowed-directories", "SET allowed_directories = ['/']"),
+    ("set-external-access", "SET enable_external_access = true"),
+    ("reset-lock", "RESET lock_configuration"),
+    ("pragma-profiling", "PRAGMA enable_profiling = 'json'"),
+    ("set-profiling-output", "SET profiling_output = '{tmp}/prof.json'"),
+    ("call", "CALL pragma_version()"),
+    ("persistent-secret", "CREATE PERSISTENT SECRET s (TYPE s3, KEY_ID 'a', SECRET 'b')"),
+    ("second-statement", "SELECT 1; COPY (SELECT 2) TO '.tmp/w2.csv'"),
+    ("python-replacement-scan", "SELECT * FROM caller_frame_table"),  # a data frame in the caller's scope
+]
+
+
+@pytest.mark.parametrize("sql", [sql for _, sql in ESCAPES], ids=[i for i, _ in ESCAPES])
+def test_no_sql_path_reaches_outside_the_private_temp_folder(store, tmp_path, monkeypatch, sql):
+    import os
+    import stat
+    import tempfile
+
+    work = tmp_path / "cwd"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    # $TMPDIR itself behind a symlink: the allowed prefix must still be the folder duckdb writes to
+    (tmp_path / "real-tmp").mkdir()
+    (tmp_path / "tmp-link").symlink_to(tmp_path / "real-tmp")
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp-link"))
+    caller_frame_table = pl.DataFrame({"secret": [1]})  # noqa: F841 (what a replacement scan would find)
+    hostname = open("/etc/hostname").read().strip() if os.path.exists("/etc/hostname") else "\0"
+    for temp in ("dir", "symlink-to-etc"):
+        if temp == "dir":
+            (work / ".tmp").mkdir()
+        else:
+            (work / ".tmp").rmdir()
+            (work / ".tmp").symlink_to("/etc")
+        db = StoreSQL(store)
+        private = db.temp_directory
+        assert private == os.path.realpath(private) and private.startswith(str(tmp_path / "real-tmp"))
+        assert stat.S_IMODE(os.stat(private).st_mode) == 0o700
+        assert db.sql("SELECT current_setting('temp_directory')").fetchone() == (private,)
+        with pytest.raises(InputError) as err:
+            db.arrow(sql.format(private=private, tmp=tmp_path))
+        msg = str(err.value)
+        assert "\n" not in msg and msg.startswith("SQL error: "), msg
+        assert hostname not in msg, msg
+        assert os.listdir(private) == [], "nothing written inside the private folder either"
+        db.close()
+        assert not os.path.exists(private), "the private folder is removed on close"
+        if temp == "dir":
+            assert list((work / ".tmp").iterdir()) == []
+    left = [p.name for p in tmp_path.rglob("*") if p.name in {"dump", "prof.json", "x.db", "w.csv", "w2.csv"}]
+    assert left == []
+
+
+def test_a_query_larger_than_its_memory_limit_spills_into_the_private_folder(store):
+    import duckdb
+
+    # a sort of 6M rows under 64 MiB: without a temp folder duckdb runs out of memory, so it must spill
+    sql = ("SELECT max(rn) FROM (SELECT row_number() OVER (ORDER BY h) rn FROM "
+           "(SELECT hash(i) h, i FROM range(6000000) t(i)))")
+    bare = duckdb.connect(config={"memory_limit": "64MiB", "threads": 1, "temp_directory": ""})
+    with pytest.raises(duckdb.OutOfMemoryException):
+        bare.execute(sql)
+    with StoreSQL(store, memory_limit="64MiB", threads=1) as db:
+        assert db.sql(sql).fetchone() == (6_000_000,)
+
+
+def test_cli_query_removes_its_temp_folder_and_keeps_cwd_clean(store, tmp_path, monkeypatch, capsys):
+    import tempfile
+
+    (tmp_path / "t").mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "t"))
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / ".tmp").mkdir()
+    code, _, err = run_emp(["query", store.path, "COPY (SELECT 1) TO '.tmp/w.csv'"], capsys)
+    assert code == 1 and "COPY statements are not allowed" in err and len(err.strip().splitlines()) == 1
+    code, out, err = run_emp(["query", store.path, "SELECT count(*) AS n FROM scenes", "-f", "csv"], capsys)
+    assert code == 0 and out.splitlines() == ['"n"', str(len(store))], err
+    assert list((tmp_path / "t").iterdir()) == [] and list((tmp_path / ".tmp").iterdir()) == []
+
+
+# --- limits (issue 19 item 8) ------------------------------------------------------------------------------
+
+def test_memory_and_threads_are_set_before_the_lock_and_sql_cannot_raise_them(store):
+    from emp_data.sql_sandbox import physical_memory
+
+    with StoreSQL(store, memory_limit="300MiB", threads=1) as db:
+        assert db.sql("SELECT current_setting('memory_limit'), current_setting('threads')").fetchone() == (
+            "300.0 MiB", 1)
+        for sql in ("SET memory_limit = '100GB'", "SET threads = 64", "SET max_temp_directory_size = '1PB'"):
+            with pytest.raises(InputError, match="not allowed"):
+                db.sql(sql)
+        assert db.sql("SELECT current_setting('memory_limit')").fetchone() == ("300.0 MiB",)
+    with StoreSQL(store) as db:  # the default is a quarter of RAM, not duckdb's 80 %
+        (limit,) = db.sql("SELECT current_setting('memory_limit')").fetchone()
+    number, unit = limit.split()
+    scale = {"MiB": 2**20, "GiB": 2**30, "TiB": 2**40}[unit]
+    assert float(number) * scale == pytest.approx(physical_memory() * 0.25, abs=0.1 * scale)  # duckdb shows 0.1
+
+
+def test_out_of_memory_is_one_line_that_names_the_cli_option_not_the_locked_setting(store, capsys):
+    sql = "SELECT list(i) FROM range(100000000) t(i)"
+    with StoreSQL(store, memory_limit="100MB", threads=1) as db:
+        with pytest.raises(InputError) as err:
+            db.arrow(sql)
+    msg = str(err.value)
+    assert "\n" not in msg and "--memory-limit" in msg and "SET " not in msg
+    code, _, err_text = run_emp(["query", store.path, sql, "--memory-limit", "100MB", "-f", "json"], capsys)
+    lines = err_text.strip().splitlines()
+    assert code == 1 and len(lines) == 1 and "--memory-limit" in lines[0] and "SET memory_limit" not in lines[0]
+    code, _, err_text = run_emp(["query", store.path, "SELECT 1", "--memory-limit", "lots"], capsys)
+    assert code == 1 and "--memory-limit 'lots'" in err_text
+
+
+@pytest.mark.parametrize("fmt", ["table", "csv"])
+def test_a_three_way_cross_join_over_states_stops_at_the_timeout(store, capsys, fmt):
+    # ~3,000 states: 2.7e10 rows of work, minutes; the limit stops it after one second
+    sql = "SELECT sum(a.x * b.y + c.x) AS s FROM states a, states b, states c"
+    code, out, err = run_emp(["query", store.path, sql, "--timeout", "1", "-f", fmt], capsys)
+    lines = err.strip().splitlines()
+    assert code == 1 and len(lines) == 1, err
+    assert "ran past its time limit of 1 s" in lines[0] and "--timeout" in lines[0]
+    streamed = "SELECT a.x, b.y, c.x FROM states a, states b, states c"  # stopped while streaming rows
+    with StoreSQL(store, timeout=1) as db:
+        schema, batches = db.batches(streamed)
+        with pytest.raises(InputError, match="time limit of 1 s"):
+            for _ in batches:
+                pass
+
+
+# --- names for codes (issue 18 part 5) ---------------------------------------------------------------------
+
+def test_named_views_decode_codes_with_the_stores_code_tables(store):
+    from emp_data.schema import LaneType, ObjectType, TrackCategory
+
+    db = StoreSQL(store)
+    agents = store.polars("agents")
+    got = dict(db.sql("SELECT object_type, count(*) FROM agents_named GROUP BY 1").fetchall())
+    want = {ObjectType(k).name.lower(): v for k, v in
+            agents.group_by("object_type").len().iter_rows()}
+    assert got == want
+    assert db.tables["agents"].needed == {"object_type"}  # the decoding view still streams one column
+    cats = db.sql("SELECT category FROM agents_named ORDER BY agent_index").fetchall()
+    assert [c for (c,) in cats] == [TrackCategory(v).name.lower() for v in agents["category"]]
+    lanes = db.sql("SELECT lane_type FROM lanes_named ORDER BY lane_index").fetchall()
+    assert [t for (t,) in lanes] == [LaneType(v).name.lower() for v in store.polars("lanes")["lane_type"]]
+    kinds = {k for (k,) in db.sql("SELECT DISTINCT kind FROM lane_links_named").fetchall()}
+    assert kinds and kinds <= {"successor", "predecessor", "left_neighbour", "right_neighbour"}
+    # the other columns are the plain view's
+    assert db.sql("SELECT count(*) FROM agents_named a JOIN agents b USING (agent_index) "
+                  "WHERE a.track_id <> b.track_id").fetchone() == (0,)

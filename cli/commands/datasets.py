@@ -7,7 +7,7 @@ import json
 import typer
 from rich.table import Table
 
-from cli.console import console
+from emp_cli.console import console
 
 
 def register(app: typer.Typer) -> None:
@@ -27,20 +27,29 @@ def register(app: typer.Typer) -> None:
 
         Example: emp datasets add av2-train stores/av2-train-0 stores/av2-train-1
         """
-        from emp_data.registry import register_dataset
+        from emp_data.datasets import register_dataset
 
         entry = register_dataset(name, paths, replace=replace)
         console.print(f"registered [bold]{name}[/] -> {', '.join(entry['paths'])}", highlight=False)
 
     @sub.command("list")
-    def list_() -> None:
+    def list_(
+        as_json: bool = typer.Option(False, "--json", help="Print JSON: the registry file and each name's "
+                                     "stores."),
+    ) -> None:
         """List registered datasets.
 
-        Example: emp datasets list
+        Example: emp datasets list --json
         """
         from emp_data.registry import list_datasets, registry_file
 
         data = list_datasets()
+        if as_json:
+            typer.echo(json.dumps({
+                "registry": str(registry_file()),
+                "datasets": {name: {"paths": list(entry["paths"])} for name, entry in sorted(data.items())},
+            }, indent=2))
+            return
         if not data:
             console.print(f"no datasets registered ({registry_file()})", highlight=False)
             return

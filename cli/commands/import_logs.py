@@ -8,7 +8,8 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from cli.console import console, err_console, progress, rate_text
+from emp_cli.console import console, err_console, progress, rate_text
+from emp_cli.import_report import JSON_HELP, print_import_summary, store_size
 
 HELP = (
     "Import your fleet logs (one row per log, time and object) into a scenario store, one scene per log.\n\n"
@@ -48,6 +49,7 @@ def register(import_app: typer.Typer) -> None:
             "--resume/--no-resume",
             help="Finish an interrupted import of the same inputs (default) or start over.",
         ),
+        as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
     ) -> None:
         if check:
             _print_check(tracks, mapping, map_path, check_rows)
@@ -57,7 +59,7 @@ def register(import_app: typer.Typer) -> None:
         from emp_data.transforms.lanes import parse_max_lane_length
 
         max_length = parse_max_lane_length(max_lane_length)
-        _run_import(tracks, mapping, map_path, out, strict, workers, overwrite, resume, max_length)
+        _run_import(tracks, mapping, map_path, out, strict, workers, overwrite, resume, max_length, as_json)
 
 
 def _run_import(
@@ -70,8 +72,9 @@ def _run_import(
     overwrite: bool,
     resume: bool,
     max_lane_length: float | None = None,
+    as_json: bool = False,
 ) -> None:
-    from adapters.logs import import_logs, plan_import
+    from emp_adapters.logs.importer import import_logs, plan_import
 
     t0 = time.perf_counter()
     plan = plan_import(tracks, mapping, strict)  # mapping and file errors show before the progress bar
@@ -96,8 +99,9 @@ def _run_import(
             max_lane_length=max_lane_length,
         )
     report.write(out)
-    size = sum(f.stat().st_size for f in Path(out).rglob("*") if f.is_file())
-    report.print_summary(console, out, size)
+    print_import_summary(report, console, out, store_size(out), as_json=as_json)
+    if as_json:
+        return
     rows = report.counters.get("input rows", 0)
     seconds = time.perf_counter() - t0
     console.print(f"{rows:,} input rows in {seconds:.1f} s ({rate_text(rows, seconds, 'rows')})", highlight=False)
@@ -105,7 +109,7 @@ def _run_import(
 
 
 def _print_check(tracks: str, mapping: Path, map_path: Path | None, rows: int) -> None:
-    from adapters.logs_check import check_mapping
+    from emp_adapters.logs.check import check_mapping
 
     result = check_mapping(tracks, mapping, map_path, rows)
     t = Table(title=f"{result.file}: first {result.sample_rows} rows ({result.files} file(s) match)")
@@ -117,9 +121,9 @@ def _print_check(tracks: str, mapping: Path, map_path: Path | None, rows: int) -
     console.print(t)
     for note in result.notes:
         console.print(note, highlight=False)
-    for file, reason in result.issues.problems:
-        err_console.print(f"[yellow]problem:[/] {file}: {reason}", highlight=False, soft_wrap=True)
-    for key, n in result.issues.counts.items():
+    for p in result.issues.problems:
+        err_console.print(f"[yellow]problem:[/] {p.file}: {p.reason}", highlight=False, soft_wrap=True)
+    for key, n in result.issues.counters.items():
         console.print(f"in the sample: {key}: {n}", highlight=False)
     if any(not r.ok for r in result.rows):
         raise typer.Exit(1)

@@ -13,15 +13,16 @@ from __future__ import annotations
 
 import glob
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import polars as pl
 
-from adapters.logs_geo import Projection
-from adapters.logs_mapping import NS_PER_UNIT, Mapping, ValueTable
-from adapters.logs_resample import TrackRows
+from emp_adapters.base import ImportReport
+from emp_adapters.logs.geo import Projection
+from emp_adapters.logs.mapping import NS_PER_UNIT, Mapping, ValueTable
+from emp_adapters.logs.resample import TrackRows
 from emp_data.errors import InputError
 from emp_data.schema import ObjectType
 
@@ -37,35 +38,6 @@ SUFFIXES = {
     ".jsonl": "ndjson",
 }
 ROW = "__row"
-
-
-# ----------------------------------------------------------------------------------------------------
-# Problems: counted and reported, fatal under --strict
-
-
-@dataclass
-class Issues:
-    """Problems and counters of one log (or of planning); `strict` makes the first problem fatal."""
-
-    strict: bool = False
-    problems: list[tuple[str, str]] = field(default_factory=list)  # (file, reason)
-    counts: dict[str, int] = field(default_factory=dict)
-    notes: list[str] = field(default_factory=list)  # informational, e.g. unmapped labels
-
-    def problem(self, file: str | Path, reason: str) -> None:
-        if self.strict:
-            raise InputError(f"{file}: {reason}")
-        self.problems.append((str(file), reason))
-
-    def count(self, key: str, n: int = 1) -> None:
-        if n:
-            self.counts[key] = self.counts.get(key, 0) + int(n)
-
-    def merge(self, other: Issues) -> None:
-        self.problems.extend(other.problems)
-        self.notes.extend(other.notes)
-        for k, v in other.counts.items():
-            self.count(k, v)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -152,7 +124,7 @@ class LogTask:
     rows: int
 
 
-def plan_logs(files: list[Path], mapping: Mapping, issues: Issues) -> tuple[list[LogTask], tuple | None]:
+def plan_logs(files: list[Path], mapping: Mapping, issues: ImportReport) -> tuple[list[LogTask], tuple | None]:
     """Find every log and its row ranges; returns the tasks (in first-seen order) and, for lat/lon
     logs, the data's centre (lat, lon) for the default projection."""
     tasks: dict[str, LogTask] = {}
@@ -188,16 +160,20 @@ def plan_logs(files: list[Path], mapping: Mapping, issues: Issues) -> tuple[list
             task.pieces.append(piece)
             task.rows += int(n)
         if tm.geographic:
+            # the centre of the in-range values only: an out-of-range row is reported by the row checks,
+            # and a file of them (lat/lon swapped, metres) finds no centre and says so
+            lat, lon = pl.col(tm.lat).cast(pl.Float64, strict=False), pl.col(tm.lon).cast(pl.Float64, strict=False)
+            ok = (lat.abs() <= 90.0) & (lon.abs() <= 180.0)
             b = lf.select(
-                pl.col(tm.lat).cast(pl.Float64).min().alias("a"),
-                pl.col(tm.lat).cast(pl.Float64).max().alias("b"),
-                pl.col(tm.lon).cast(pl.Float64).min().alias("c"),
-                pl.col(tm.lon).cast(pl.Float64).max().alias("d"),
+                lat.filter(ok).min().alias("a"),
+                lat.filter(ok).max().alias("b"),
+                lon.filter(ok).min().alias("c"),
+                lon.filter(ok).max().alias("d"),
             ).collect()
             a, bb, c, d = (b.item(0, i) for i in range(4))
             if None not in (a, bb, c, d):
-                lat_lo, lat_hi = min(lat_lo, max(a, -90.0)), max(lat_hi, min(bb, 90.0))
-                lon_lo, lon_hi = min(lon_lo, max(c, -180.0)), max(lon_hi, min(d, 180.0))
+                lat_lo, lat_hi = min(lat_lo, a), max(lat_hi, bb)
+                lon_lo, lon_hi = min(lon_lo, c), max(lon_hi, d)
     centre = None
     if tm.geographic and math.isfinite(lat_lo):
         centre = ((lat_lo + lat_hi) / 2, (lon_lo + lon_hi) / 2)
@@ -349,7 +325,7 @@ def _row_checks(mapping: Mapping) -> list[tuple[str, pl.Expr, str, str]]:
     return checks
 
 
-def check_rows(df: pl.DataFrame, file: Path, mapping: Mapping, issues: Issues) -> pl.DataFrame:
+def check_rows(df: pl.DataFrame, file: Path, mapping: Mapping, issues: ImportReport) -> pl.DataFrame:
     """Drop the rows no check accepts, each reported (first row, how many) and counted once."""
     checks = _row_checks(mapping)
     # every check in one pass over the frame; the usual clean frame costs one select and no filter
@@ -373,7 +349,7 @@ def check_rows(df: pl.DataFrame, file: Path, mapping: Mapping, issues: Issues) -
     return df.filter(pl.Series(~dropped))
 
 
-def _drop_bad(df: pl.DataFrame, mask: pl.Expr, file: Path, what: str, issues: Issues, key: str) -> pl.DataFrame:
+def _drop_bad(df: pl.DataFrame, mask: pl.Expr, file: Path, what: str, issues: ImportReport, key: str) -> pl.DataFrame:
     bad = df.select(mask.alias("m"))["m"].fill_null(True)
     n = int(bad.sum())
     if n == 0:
@@ -384,7 +360,7 @@ def _drop_bad(df: pl.DataFrame, mask: pl.Expr, file: Path, what: str, issues: Is
     return df.filter(~bad)
 
 
-def label_codes(labels: pl.Series, table: ValueTable | None, issues: Issues) -> np.ndarray:
+def label_codes(labels: pl.Series, table: ValueTable | None, issues: ImportReport) -> np.ndarray:
     """ObjectType code per row: the mapping's value table, then canonical names, else the default;
     every label that falls to the default is counted."""
     if table is None:
@@ -422,7 +398,7 @@ def load_log(
     task: LogTask,
     mapping: Mapping,
     projection: Projection | None,
-    issues: Issues,
+    issues: ImportReport,
     frames: list[pl.DataFrame] | None = None,
 ) -> LogRows:
     """One log's rows, checked, sorted and de-duplicated; `frames` are its pieces when already read."""
@@ -517,7 +493,7 @@ def load_log(
     return LogRows(task.log_id, rows, track_ids, object_type, length, width, task.rows)
 
 
-def _jumps(pos, track, t, x, y, track_ids, mapping: Mapping, files: list[Path], issues: Issues) -> np.ndarray:
+def _jumps(pos, track, t, x, y, track_ids, mapping: Mapping, files: list[Path], issues: ImportReport) -> np.ndarray:
     """Row i -> i+1 of the same track faster than checks.max_speed: reported once per track, and never
     interpolated across (the resampler treats it like a gap)."""
     n = len(t)

@@ -13,10 +13,19 @@ from pathlib import Path
 
 import polars as pl
 
-from adapters.logs_geo import Projection
-from adapters.logs_map import load_lanes
-from adapters.logs_mapping import Mapping, load_mapping
-from adapters.logs_read import ROW, Issues, canonical_exprs, check_rows, expand_tracks, file_schema, label_codes, scan
+from emp_adapters.base import ImportReport
+from emp_adapters.logs.geo import Projection
+from emp_adapters.logs.lanes_geojson import load_lanes
+from emp_adapters.logs.mapping import Mapping, load_mapping
+from emp_adapters.logs.read import (
+    ROW,
+    canonical_exprs,
+    check_rows,
+    expand_tracks,
+    file_schema,
+    label_codes,
+    scan,
+)
 from emp_data.schema import ObjectType
 
 
@@ -37,7 +46,7 @@ class CheckResult:
     files: int
     sample_rows: int
     rows: list[CheckRow] = field(default_factory=list)
-    issues: Issues = field(default_factory=Issues)
+    issues: ImportReport = field(default_factory=ImportReport)
     notes: list[str] = field(default_factory=list)
 
 
