@@ -96,16 +96,24 @@ def scenes(store: Path) -> int:
 def train_once(command: str, small: Path, n: int, run: Path, steps: int, options: list[str]) -> None:
     """`emp train` or `emp finetune` for `steps` optimiser steps on the small set; a run already finished in
     --out is reused (delete it to redo)."""
-    if (run / "checkpoints" / "last.ckpt").is_file():
+    done = run / "finetune_table.done"  # last.ckpt alone is written after every epoch, also by a killed run
+    if done.is_file():
         print(f"reusing {run}", flush=True)
         return
     epochs = max(1, math.ceil(steps / max(1, math.ceil(n / 32))))
     emp(command, "--dataset", str(small), "--out", str(run), "--epochs", str(epochs), "--max-steps", str(steps),
         "--no-progress", "--overwrite", *options)
+    done.write_text(f"{steps} steps\n")
 
 
 def evaluate(ckpt: Path, test: Path) -> dict:
-    return json.loads(emp("eval", "--checkpoint", str(ckpt), "--dataset", str(test), "--json", capture=True))
+    """`emp eval --json` of a checkpoint on the test part; kept beside the checkpoint and reused."""
+    cached = ckpt.with_name(f"{ckpt.stem}.eval-{test.name}.json")
+    if cached.is_file() and cached.stat().st_mtime > ckpt.stat().st_mtime:
+        return json.loads(cached.read_text())
+    text = emp("eval", "--checkpoint", str(ckpt), "--dataset", str(test), "--json", capture=True)
+    cached.write_text(text)
+    return json.loads(text)
 
 
 def main() -> None:
@@ -153,6 +161,8 @@ def main() -> None:
         train_once("train", stores[f"train-{size:g}"], n, runs / f"scratch-{size:g}", args.steps,
                    ["--decoder", "mlp", "--lr", f"{args.scratch_lr:g}", *recipe])
     if args.phase == "scratch":
+        for size in sizes:
+            evaluate(runs / f"scratch-{size:g}" / "checkpoints" / "last.ckpt", test)
         return
     if not args.checkpoint:
         raise SystemExit("--checkpoint is required (unless --phase data or scratch)")

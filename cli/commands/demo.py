@@ -108,11 +108,11 @@ def register(app: typer.Typer) -> None:
             60.0, "--radius", help="Filter region around the focal agent, metres (the published filter: 150)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an earlier demo in --out."),
     ) -> None:
-        """Run the embedded default end to end on this machine's CPU, in 6-8 minutes on 2 idle cores.
+        """Run the embedded default end to end on this machine's CPU (what it costs and gives: docs/demo.md).
 
-        Simulates fleets with SUMO (training on two generated networks and Berlin, validation on a third
+        Simulates fleets with SUMO (training on four generated networks and Berlin, validation on a fifth
         generated network, test on the Braunschweig city network, never seen in training), imports,
-        windows (2 s history, 3 s future at 10 Hz), filters and normalizes them, trains EMP-M, evaluates
+        windows (2 s history, 3 s future at 10 Hz by default), filters and normalizes them, trains EMP-M, evaluates
         it on the held-out city next to constant velocity, writes plots, and prints where everything is.
 
         Example: emp demo --out emp-demo
