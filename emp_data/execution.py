@@ -1,25 +1,54 @@
 """The execution layer: run independent units of work (a source file, a log, a block of scenes) in worker
-processes, and hand their results back in the units' own order.
+processes, local or on a Dask cluster, and hand their results back in the units' own order.
 
 Imports and shaping both go through `map_ordered`, so the bytes of a result never depend on how many
-workers ran it or in what order they finished: a unit's result is placed by its index, not by when it
-arrived. The function and its units must be picklable (a top-level function, plain data).
+workers ran it, on which machines, or in what order they finished: a unit's result is placed by its
+index, not by when it arrived. The function and its units must be picklable (a top-level function, plain
+data; on a cluster the workers must be able to import the function's module).
 
-`workers <= 1` runs every unit in this process, with no pool (the reference the parallel runs must
-equal). At most `prefetch` units per worker are in flight, so memory is bounded by a few units' results,
-not by the whole job.
+- `workers <= 1` runs every unit in this process, with no pool (the reference the parallel runs must
+  equal); `workers = N` runs them in N local processes.
+- `scheduler="tcp://host:8786"` (or the `EMP_SCHEDULER` environment variable) submits the same units as
+  Dask futures to that cluster. A worker that dies mid-task loses nothing: the scheduler hands its units
+  to another worker (Dask reschedules the tasks of a lost worker), and a task that raises is retried
+  `retries` times before its error reaches the caller.
+
+At most `prefetch` units per worker (per worker thread on a cluster) are in flight, so memory is bounded
+by a few units' results, not by the whole job. `on_done(done, total)` is called in the caller's thread
+as units finish, in the order they finish (`total` is None for an iterable of unknown length): the CLI's
+progress bar hangs on it.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
+import threading
+import uuid
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any, TypeVar
 
-from emp_data.errors import ConfigError
+from emp_data.errors import ConfigError, EmpError
 
 U = TypeVar("U")
 R = TypeVar("R")
+
+SCHEDULER_ENV = "EMP_SCHEDULER"
+_POLL_S = 0.2  # how often a wait for the next result in order looks at what else has finished
+_CONNECT_TIMEOUT_S = 30.0
+
+Progress = Callable[[int, int | None], None]
+
+
+def scheduler_address(option: str | None = None) -> str | None:
+    """The cluster to run on: `option` (a --scheduler value) if given, else $EMP_SCHEDULER, else None.
+
+    An empty string means "run locally" even where EMP_SCHEDULER is set.
+    """
+    if option is None:
+        option = os.environ.get(SCHEDULER_ENV)
+    return option or None
 
 
 def _pool_context() -> mp.context.BaseContext:
@@ -36,19 +65,55 @@ def map_ordered(
     prefetch: int = 2,
     initializer: Callable[..., None] | None = None,
     initargs: tuple[Any, ...] = (),
+    scheduler: str | None = None,
+    on_done: Progress | None = None,
+    retries: int = 1,
 ) -> Iterator[R]:
-    """Yield `fn(unit)` for every unit, in the units' order, computed by `workers` processes."""
+    """Yield `fn(unit)` for every unit, in the units' order, computed locally or on a Dask cluster.
+
+    `scheduler` None reads $EMP_SCHEDULER; "" forces a local run. `workers` is ignored on a cluster (the
+    cluster's worker threads are the pool). `initializer(*initargs)` runs once per worker process before
+    its first unit (once per job on a cluster worker, which outlives jobs).
+    """
     if workers < 1:
         raise ConfigError(f"--workers {workers}: must be at least 1")
-    if workers == 1:
+    total = len(units) if isinstance(units, Sequence) else None
+    address = scheduler_address(scheduler)
+    if address is not None:
+        yield from _map_on_cluster(fn, units, address, prefetch, initializer, initargs, on_done, total, retries)
+    elif workers == 1:
         if initializer is not None:
             initializer(*initargs)
-        for unit in units:
-            yield fn(unit)
-        return
+        for done, unit in enumerate(units, start=1):
+            result = fn(unit)
+            if on_done is not None:
+                on_done(done, total)
+            yield result
+    else:
+        yield from _map_in_pool(fn, units, workers, prefetch, initializer, initargs, on_done, total)
+
+
+class _Counter:
+    """Units finished so far, counted where they finish (a pool's result thread), read by the caller."""
+
+    def __init__(self) -> None:
+        self.finished = 0
+        self.reported = 0
+
+    def add(self, _result: object = None) -> None:
+        self.finished += 1  # only the pool's one result-handler thread writes
+
+    def report(self, on_done: Progress | None, total: int | None) -> None:
+        if on_done is not None and self.finished != self.reported:
+            self.reported = self.finished
+            on_done(self.finished, total)
+
+
+def _map_in_pool(fn, units, workers, prefetch, initializer, initargs, on_done, total) -> Iterator:
     ctx = _pool_context()
+    counter = _Counter()
     with ctx.Pool(workers, initializer=initializer, initargs=initargs) as pool:
-        pending: list = []  # AsyncResults in unit order; the head is always the next to yield
+        pending: deque = deque()  # AsyncResults in unit order; the head is always the next to yield
         it = iter(units)
         limit = max(1, prefetch) * workers
         exhausted = False
@@ -58,10 +123,126 @@ def map_ordered(
                 if unit is _END:
                     exhausted = True
                     break
-                pending.append(pool.apply_async(fn, (unit,)))
+                pending.append(pool.apply_async(fn, (unit,), callback=counter.add, error_callback=counter.add))
+            if not pending:
+                counter.report(on_done, total)
+                return
+            head = pending[0]
+            while not head.ready():
+                head.wait(_POLL_S)
+                counter.report(on_done, total)
+            counter.report(on_done, total)
+            pending.popleft()
+            yield head.get()
+
+
+# --- the Dask backend -----------------------------------------------------------------------------
+_initialised: set[str] = set()  # jobs whose initializer already ran in this (cluster worker) process
+_init_lock = threading.Lock()
+
+
+class _OnWorker:
+    """`fn` with its job's initializer run once per worker process before the first unit.
+
+    Cluster workers are long-lived and run many jobs, so "once" is keyed by a token of this job, not by
+    the process as in a local pool.
+    """
+
+    def __init__(self, fn: Callable, initializer: Callable | None, initargs: tuple, token: str) -> None:
+        self.fn, self.initializer, self.initargs, self.token = fn, initializer, initargs, token
+
+    def __call__(self, unit):
+        if self.initializer is not None and self.token not in _initialised:
+            with _init_lock:
+                if self.token not in _initialised:
+                    self.initializer(*self.initargs)
+                    _initialised.add(self.token)
+        return self.fn(unit)
+
+
+def connect(address: str, timeout: float = _CONNECT_TIMEOUT_S):
+    """A Dask client of the scheduler at `address`, with at least one worker; a clear error otherwise."""
+    try:
+        from distributed import Client
+    except ImportError as err:  # pragma: no cover - distributed is a dependency
+        raise ConfigError("--scheduler needs the 'distributed' package (pip install distributed)") from err
+    try:
+        client = Client(address, timeout=timeout, set_as_default=False)
+    except OSError as err:
+        raise ConfigError(f"--scheduler {address}: cannot reach the Dask scheduler ({err})") from err
+    try:
+        client.wait_for_workers(1, timeout=timeout)
+    except Exception as err:  # distributed raises TimeoutError or its own
+        client.close()
+        raise ConfigError(f"--scheduler {address}: the scheduler has no workers after {timeout:.0f} s") from err
+    return client
+
+
+def _map_on_cluster(fn, units, address, prefetch, initializer, initargs, on_done, total, retries) -> Iterator:
+    from distributed import wait
+
+    client = connect(address)
+    token = uuid.uuid4().hex[:12]
+    task = _OnWorker(fn, initializer, initargs, token)
+    name = getattr(fn, "__name__", "unit")
+    pending: deque = deque()  # futures in unit order
+    finished: set = set()  # keys of futures known to be finished (for on_done)
+    done = 0
+    try:
+        it = iter(units)
+        exhausted = False
+        index = 0
+        while True:
+            # the cluster may grow or shrink while the job runs: size the window on what is there now
+            limit = max(1, prefetch) * max(1, sum(client.nthreads().values()))
+            while not exhausted and len(pending) < limit:
+                unit = next(it, _END)
+                if unit is _END:
+                    exhausted = True
+                    break
+                future = client.submit(task, unit, key=f"emp-{name}-{token}-{index}", pure=False, retries=retries)
+                pending.append((index, future))
+                index += 1
             if not pending:
                 return
-            yield pending.pop(0).get()
+            head_index, head = pending[0]
+            while True:
+                newly = [f for _, f in pending if f.key not in finished and f.done()]
+                for f in newly:
+                    finished.add(f.key)
+                if newly:
+                    done += len(newly)
+                    if on_done is not None:
+                        on_done(done, total)
+                if head.key in finished:
+                    break
+                try:
+                    running = [f for _, f in pending if f.key not in finished]
+                    with client.as_current():  # wait() looks for "the" client; ours is not the default
+                        wait(running, timeout=_POLL_S, return_when="FIRST_COMPLETED")
+                except TimeoutError:
+                    pass
+            pending.popleft()
+            finished.discard(head.key)
+            try:
+                result = head.result()
+            except EmpError:
+                raise
+            except Exception as err:
+                from distributed import KilledWorker
+
+                if isinstance(err, KilledWorker):
+                    raise ConfigError(
+                        f"--scheduler {address}: unit {head_index} killed every worker that ran it "
+                        f"({err}); it is probably too large for a worker's memory"
+                    ) from err
+                raise
+            head.release()  # let the cluster forget the result now, not when the job ends
+            yield result
+    finally:
+        if pending:
+            client.cancel([f for _, f in pending])
+        client.close()
 
 
 _END = object()

@@ -1,0 +1,99 @@
+"""The execution layer on a real Dask cluster (a scheduler and 2 worker processes on 127.0.0.1)."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+from dask_fixtures import dask_cluster  # noqa: F401 - the fixture
+
+from emp_data.execution import map_ordered
+
+_marks: Path | None = None
+
+
+def _set_marks(folder: str) -> None:
+    global _marks
+    _marks = Path(folder)
+
+
+def _square_marked(x: int) -> tuple[int, int]:
+    """x*x and the pid that computed it; a file per (unit, pid) says which processes started the unit.
+
+    Early units are slower, so later ones finish first: the order of results must still hold."""
+    if _marks is not None:
+        (_marks / f"{x}-{os.getpid()}").touch()
+    time.sleep(0.05 * (3 - x % 3))
+    return x * x, os.getpid()
+
+
+def _started(marks: Path) -> dict[int, set[int]]:
+    out: dict[int, set[int]] = {}
+    for f in marks.iterdir():
+        unit, pid = map(int, f.name.split("-"))
+        out.setdefault(unit, set()).add(pid)
+    return out
+
+
+def test_a_cluster_gives_the_local_results_in_unit_order(dask_cluster, tmp_path):  # noqa: F811
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    local = [r for r, _ in map_ordered(_square_marked, range(20), workers=1)]
+    progress: list[tuple[int, int | None]] = []
+    remote = list(
+        map_ordered(_square_marked, range(20), scheduler=dask_cluster.address, initializer=_set_marks,
+                    initargs=(str(marks),), on_done=lambda d, t: progress.append((d, t)))
+    )
+    assert [r for r, _ in remote] == local == [x * x for x in range(20)]
+    pids = {pid for _, pid in remote}
+    assert pids == set(dask_cluster.worker_pids())  # both workers ran units, the client none
+    assert os.getpid() not in pids
+    # the initializer ran on each worker before its units: every unit left its mark
+    assert set(_started(marks)) == set(range(20))
+    # progress: counts rise to the total, whatever order the futures finished in
+    assert progress[-1] == (20, 20)
+    assert [d for d, _ in progress] == sorted({d for d, _ in progress})
+
+
+def test_emp_scheduler_sends_the_same_call_to_the_cluster(dask_cluster, monkeypatch):  # noqa: F811
+    monkeypatch.setenv("EMP_SCHEDULER", dask_cluster.address)
+    remote = list(map_ordered(_square_marked, range(6), workers=2))
+    assert [r for r, _ in remote] == [x * x for x in range(6)]
+    assert {pid for _, pid in remote} <= set(dask_cluster.worker_pids())
+    # an empty --scheduler runs locally even with EMP_SCHEDULER set
+    local = list(map_ordered(_square_marked, range(3), scheduler=""))
+    assert {pid for _, pid in local} == {os.getpid()}
+
+
+def test_a_worker_killed_mid_job_loses_nothing(dask_cluster, tmp_path):  # noqa: F811
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    n = 30
+    expected = [x * x for x in range(n)]
+    victim = None
+    results = []
+    for i, (value, pid) in enumerate(
+        map_ordered(_square_marked, range(n), scheduler=dask_cluster.address, initializer=_set_marks,
+                    initargs=(str(marks),))
+    ):
+        results.append((value, pid))
+        if victim is None and i >= 4:
+            # kill a worker while it is running a unit whose result has not come back yet
+            deadline = time.monotonic() + 30
+            while victim is None and time.monotonic() < deadline:
+                for unit, pids in _started(marks).items():
+                    if unit > i + 1 and len(pids) == 1:
+                        (pid_started,) = pids
+                        if pid_started in dask_cluster.worker_pids():
+                            victim, lost_unit = pid_started, unit
+                            break
+                time.sleep(0.01)
+            assert victim is not None, "no unit was running on a worker"
+            dask_cluster.kill_worker(victim)
+    assert [v for v, _ in results] == expected
+    survivor = ({pid for _, pid in results} - {victim}).pop()
+    # the unit lost with the killed worker was started again on the survivor, which finished it
+    assert _started(marks)[lost_unit] == {victim, survivor}
+    assert results[lost_unit][1] == survivor
+    assert all(pid == survivor for _, pid in results[lost_unit:])
