@@ -1,0 +1,41 @@
+"""Stores on object storage: a real S3-protocol server on 127.0.0.1 (moto), read through fsspec/s3fs."""
+
+from __future__ import annotations
+
+import numpy as np
+from conftest import make_scene, store_attrs
+from s3_fixtures import s3_server  # noqa: F401 - the fixture
+
+from emp_data.store import StoreWriter, open_store
+
+
+def _write_local(path, n=40):
+    with StoreWriter(path, store_attrs()) as w:
+        w.append([make_scene(seed) for seed in range(n)])
+    return open_store(path)
+
+
+def assert_same_table(a, b, name: str) -> None:
+    """Column by column; NaN equals NaN (agents without a known size have NaN length and width)."""
+    assert a.column_names == b.column_names, name
+    for c in a.column_names:
+        x, y = a[c].to_numpy(zero_copy_only=False), b[c].to_numpy(zero_copy_only=False)
+        if x.dtype.kind == "f":
+            np.testing.assert_array_equal(x, y, err_msg=f"{name}.{c}")
+        else:
+            assert x.tolist() == y.tolist(), f"{name}.{c}"
+
+
+def test_a_store_uploaded_to_s3_reads_the_same_as_on_disk(s3_server, tmp_path):  # noqa: F811
+    local = _write_local(tmp_path / "a.zarr")
+    s3_server.filesystem().put(str(tmp_path / "a.zarr"), f"{s3_server.bucket}/a.zarr", recursive=True)
+    remote = open_store(s3_server.url("a.zarr"))
+    assert len(remote) == len(local)
+    assert remote.attrs["lineage"]["content_hash"] == local.attrs["lineage"]["content_hash"]
+    for table in ("scenes", "agents", "states", "lanes", "lane_points"):
+        assert_same_table(remote.table(table), local.table(table), table)
+    for i in (0, 17, 39):
+        a, b = remote[i], local[i]
+        assert a.scene_id == b.scene_id
+        np.testing.assert_array_equal(a.states["x"], b.states["x"])
+        np.testing.assert_array_equal(a.map.lanes["lane_id"], b.map.lanes["lane_id"])
