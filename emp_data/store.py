@@ -35,7 +35,7 @@ from numcodecs import blosc
 if TYPE_CHECKING:
     import polars as pl
 
-from emp_data.columnar import MAP_TABLES, build_map, concat_columns, flatten_scenes
+from emp_data.columnar import MAP_TABLES, REFERENCES, build_map, concat_columns, flatten_scenes
 from emp_data.errors import StoreError
 from emp_data.scene import Columns, MapData, Scene, gather_ranges
 from emp_data.schema import (
@@ -204,22 +204,12 @@ class StoreWriter:
 
     def _write_part(self) -> None:
         known = set(self._map_rows)
-        parts = flatten_scenes(self._pending, self.base, self._map_rows)
+        arrays = part_arrays(self._pending, self.base, self._map_rows)
         for s in self._pending:
             # a map's rows are remembered only while the map object lives: its id can then not be reused
             if id(s.map) not in known:
                 known.add(id(s.map))
                 weakref.finalize(s.map, self._map_rows.pop, id(s.map), None)
-        arrays: dict[str, np.ndarray] = {}
-        for table, cols_list in parts.items():
-            cols = concat_columns(cols_list, table)
-            for name, column in TABLES[table].items():
-                if column.is_string:
-                    data, offsets = encode_strings(cols[name])
-                    arrays[f"{table}/{name}/data"] = data
-                    arrays[f"{table}/{name}/offsets"] = offsets
-                else:
-                    arrays[f"{table}/{name}"] = cols[name]
         target = self.parts_dir / f"part-{self._parts:06d}.npz"
         tmp = target.with_suffix(f".tmp{os.getpid()}")
         with open(tmp, "wb") as f:
@@ -231,13 +221,18 @@ class StoreWriter:
         self._pending = []
         self._pending_states = 0
 
+    def _parts_to_commit(self) -> tuple[list[Path], bool]:
+        """The part files in store order, and whether their row references are part-relative."""
+        return sorted(self.parts_dir.glob("part-*.npz")), False
+
     def commit(self) -> ScenarioStore:
         self._flush()
         staging = self.partial / "store.zarr"
         if staging.exists():
             shutil.rmtree(staging)
         try:
-            content_hash = _write_zarr(staging, sorted(self.parts_dir.glob("part-*.npz")), self.attrs)
+            parts, relative = self._parts_to_commit()
+            content_hash = _write_zarr(staging, parts, self.attrs, relative=relative)
         except OSError as err:
             shutil.rmtree(staging, ignore_errors=True)
             self._release()
@@ -272,6 +267,42 @@ class StoreWriter:
             # keep whole parts for a resume, drop what was only buffered
             self._pending = []
             self._release()
+
+
+def part_arrays(
+    scenes: Sequence[Scene], base: dict[str, int] | None = None, map_rows: dict | None = None
+) -> dict[str, np.ndarray]:
+    """The arrays of one part file (keyed by zarr path) for `scenes`, after `base` rows of each table.
+
+    Without `base` the part's row references start at 0 (a part written alone, by one unit of a job);
+    its row counts are then kept under `_rows` so the commit can place it after the parts before it."""
+    relative = base is None
+    parts = flatten_scenes(scenes, {t: 0 for t in TABLES} if relative else base, {} if map_rows is None else map_rows)
+    arrays: dict[str, np.ndarray] = {}
+    rows = []
+    for table, cols_list in parts.items():
+        cols = concat_columns(cols_list, table)
+        rows.append(len(cols[next(iter(TABLES[table]))]))
+        for name, column in TABLES[table].items():
+            if column.is_string:
+                data, offsets = encode_strings(cols[name])
+                arrays[f"{table}/{name}/data"] = data
+                arrays[f"{table}/{name}/offsets"] = offsets
+            else:
+                arrays[f"{table}/{name}"] = cols[name]
+    if relative:
+        arrays["_rows"] = np.array(rows, dtype=np.int64)  # in TABLES order
+    return arrays
+
+
+def _reference_shifts(parts: list[Path]) -> dict[str, np.ndarray]:
+    """Per table, the rows of all parts before each part: what a part-relative reference is shifted by."""
+    rows = np.zeros((len(parts), len(TABLES)), dtype=np.int64)
+    for k, part in enumerate(parts):
+        with np.load(part, allow_pickle=False) as z:
+            rows[k] = z["_rows"]
+    before = np.cumsum(rows, axis=0) - rows
+    return {table: before[:, j] for j, table in enumerate(TABLES)}
 
 
 def _replace_dir(new: Path, final: Path) -> None:
@@ -366,16 +397,21 @@ class _ShardWriter:
         self.written += len(block)
 
 
-def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any]) -> str:
+def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any], relative: bool = False) -> str:
+    """Stream `parts` (in order) into a zarr group at `target`; `relative`: the parts' row references
+    start at 0 in each part (see `part_arrays`) and are shifted here by the rows of the parts before."""
     import zarr
     from zarr.codecs import BloscCodec
+
+    shifts = _reference_shifts(parts) if relative else {}
 
     hasher = hashlib.blake2b(digest_size=16)
     cname = attrs.get("compression", BLOSC["cname"])
     root = zarr.open_group(str(target), mode="w", zarr_format=3)
     lengths: dict[str, int] = {}
-    for table, _name, path, dtype in _array_names():
+    for table, name, path, dtype in _array_names():
         is_offsets = path.endswith("/offsets")
+        points_into = REFERENCES.get((table, name)) if relative else None
         chunk = _chunk_for(table, path)
         step = chunk * CHUNKS_PER_SHARD
         out = _ShardWriter(target / path / "c", chunk, step, cname)
@@ -393,6 +429,8 @@ def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any]) -> str:
                 a = a if k == 0 else a[1:] + shift
                 if len(a):
                     shift = int(a[-1])
+            if points_into is not None and shifts[points_into][k]:
+                a = a + shifts[points_into][k]
             a = np.ascontiguousarray(a.astype(dtype, copy=False))
             hasher.update(a.tobytes())
             buffer.append(a)

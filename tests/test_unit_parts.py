@@ -1,0 +1,108 @@
+"""Durable unit parts: written by any process (or cluster worker), in any order, any number of times,
+committed in unit order into the same bytes as one writer appending the same scenes."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import pytest
+from conftest import make_scene, store_attrs
+from dask_fixtures import dask_cluster  # noqa: F401 - the fixture
+
+from emp_data.errors import StoreError
+from emp_data.execution import map_ordered
+from emp_data.store import StoreWriter
+from emp_data.unit_parts import UnitStoreWriter, write_unit_part
+
+UNITS = [list(range(k * 5, k * 5 + 5)) for k in range(8)]  # 8 units of 5 scenes (seeds)
+
+
+def store_bytes(path: Path) -> dict[str, bytes]:
+    return {str(f.relative_to(path)): f.read_bytes() for f in sorted(path.rglob("*")) if f.is_file()}
+
+
+def reference_store(path: Path) -> dict[str, bytes]:
+    """The same scenes appended in order by one StoreWriter (parts with absolute row references)."""
+    with StoreWriter(path, store_attrs()) as w:
+        for seeds in UNITS:
+            w.append([make_scene(s, n_agents=4 + s % 5) for s in seeds])
+    return store_bytes(path)
+
+
+def _write_unit(job: tuple[str, int, list[int]]) -> tuple[int, int]:
+    """A unit's task: make its scenes (slow ones first, so later units finish first) and write its part."""
+    parts_dir, index, seeds = job
+    time.sleep(0.03 * (index % 3))
+    r = write_unit_part(parts_dir, index, [make_scene(s, n_agents=4 + s % 5) for s in seeds],
+                        problems=[(f"bad-{index}", "f.parquet", "no focal agent")], counters={"seen": len(seeds)})
+    return r.scenes, os.getpid()
+
+
+def _unit_writer(path: Path, resume: bool = False) -> UnitStoreWriter:
+    return UnitStoreWriter(path, store_attrs(), plan={"test": 1}, n_units=len(UNITS), resume=resume)
+
+
+def _run(path: Path, **where) -> list[tuple[int, int]]:
+    w = _unit_writer(path)
+    jobs = [(str(w.parts_dir), i, seeds) for i, seeds in enumerate(UNITS)]
+    out = list(map_ordered(_write_unit, jobs, **where))
+    w.commit()
+    return out
+
+
+def test_units_written_by_two_processes_commit_to_the_bytes_of_one_writer(tmp_path):
+    expected = reference_store(tmp_path / "ref")
+    out = _run(tmp_path / "two", workers=2)
+    assert len({pid for _, pid in out}) == 2
+    assert store_bytes(tmp_path / "two") == expected
+    _run(tmp_path / "one", workers=1)
+    assert store_bytes(tmp_path / "one") == expected
+
+
+def test_a_retried_unit_changes_nothing_and_resume_skips_durable_units(tmp_path):
+    expected = reference_store(tmp_path / "ref")
+    out = tmp_path / "s"
+    w = _unit_writer(out)
+    for i in (0, 3, 5):
+        _write_unit((str(w.parts_dir), i, UNITS[i]))
+    _write_unit((str(w.parts_dir), 3, UNITS[3]))  # a retry of unit 3, on "another worker"
+    w._release()  # the client is killed here: nothing committed, the parts stay
+    assert not out.exists()
+
+    again = _unit_writer(out, resume=True)
+    done = again.durable()
+    assert sorted(done) == [0, 3, 5]
+    assert done[3].problems == [("bad-3", "f.parquet", "no focal agent")] and done[3].counters == {"seen": 5}
+    before = {i: (again.parts_dir / f"unit-{i:08d}.npz").stat().st_mtime_ns for i in done}
+    for i in range(len(UNITS)):
+        if i not in done:
+            _write_unit((str(again.parts_dir), i, UNITS[i]))
+    # the durable parts were not written again
+    assert {i: (again.parts_dir / f"unit-{i:08d}.npz").stat().st_mtime_ns for i in done} == before
+    again.commit()
+    assert store_bytes(out) == expected
+
+
+def test_a_commit_with_missing_units_is_refused_and_keeps_the_parts(tmp_path):
+    w = _unit_writer(tmp_path / "s")
+    _write_unit((str(w.parts_dir), 0, UNITS[0]))
+    with pytest.raises(StoreError, match=r"7 of 8 units have no part \(first: unit 1\).*--resume"), w:
+        w.commit()
+    assert not (tmp_path / "s").exists()
+    assert sorted(_unit_writer(tmp_path / "s", resume=True).durable()) == [0]
+
+
+def test_a_cluster_with_a_worker_killed_mid_job_commits_the_same_bytes(dask_cluster, tmp_path):  # noqa: F811
+    expected = reference_store(tmp_path / "ref")
+    w = _unit_writer(tmp_path / "s")
+    jobs = [(str(w.parts_dir), i, seeds) for i, seeds in enumerate(UNITS)]
+    pids = []
+    for i, (_, pid) in enumerate(map_ordered(_write_unit, jobs, scheduler=dask_cluster.address, prefetch=1)):
+        pids.append(pid)
+        if i == 1:
+            dask_cluster.kill_worker(pid)  # it may be writing a later unit's part right now
+    w.commit()
+    assert store_bytes(tmp_path / "s") == expected
+    assert os.getpid() not in pids
