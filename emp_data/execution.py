@@ -24,18 +24,20 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import threading
+import time
 import uuid
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any, TypeVar
 
-from emp_data.errors import ConfigError, EmpError
+from emp_data.errors import ConfigError
 
 U = TypeVar("U")
 R = TypeVar("R")
 
 SCHEDULER_ENV = "EMP_SCHEDULER"
 _POLL_S = 0.2  # how often a wait for the next result in order looks at what else has finished
+_RESIZE_S = 2.0  # how often a cluster job asks the scheduler how many worker threads there are
 _CONNECT_TIMEOUT_S = 30.0
 
 Progress = Callable[[int, int | None], None]
@@ -179,22 +181,26 @@ def connect(address: str, timeout: float = _CONNECT_TIMEOUT_S):
 
 
 def _map_on_cluster(fn, units, address, prefetch, initializer, initargs, on_done, total, retries) -> Iterator:
-    from distributed import wait
+    from distributed import as_completed
 
     client = connect(address)
     token = uuid.uuid4().hex[:12]
     task = _OnWorker(fn, initializer, initargs, token)
     name = getattr(fn, "__name__", "unit")
-    pending: deque = deque()  # futures in unit order
-    finished: set = set()  # keys of futures known to be finished (for on_done)
+    pending: deque = deque()  # (unit index, future) in unit order; the head is the next to yield
+    finishing = as_completed([], loop=client.loop)  # futures as they finish, pushed by the client's loop
     done = 0
+    limit_at = -1.0
+    limit = 1
     try:
         it = iter(units)
         exhausted = False
         index = 0
         while True:
-            # the cluster may grow or shrink while the job runs: size the window on what is there now
-            limit = max(1, prefetch) * max(1, sum(client.nthreads().values()))
+            now = time.monotonic()
+            if now - limit_at > _RESIZE_S:  # the cluster may grow or shrink while the job runs
+                limit = max(1, prefetch) * max(1, sum(client.nthreads().values()))
+                limit_at = now
             while not exhausted and len(pending) < limit:
                 unit = next(it, _END)
                 if unit is _END:
@@ -202,47 +208,36 @@ def _map_on_cluster(fn, units, address, prefetch, initializer, initargs, on_done
                     break
                 future = client.submit(task, unit, key=f"emp-{name}-{token}-{index}", pure=False, retries=retries)
                 pending.append((index, future))
+                finishing.add(future)
                 index += 1
             if not pending:
                 return
             head_index, head = pending[0]
-            while True:
-                newly = [f for _, f in pending if f.key not in finished and f.done()]
-                for f in newly:
-                    finished.add(f.key)
-                if newly:
-                    done += len(newly)
-                    if on_done is not None:
-                        on_done(done, total)
-                if head.key in finished:
-                    break
-                try:
-                    running = [f for _, f in pending if f.key not in finished]
-                    with client.as_current():  # wait() looks for "the" client; ours is not the default
-                        wait(running, timeout=_POLL_S, return_when="FIRST_COMPLETED")
-                except TimeoutError:
-                    pass
+            while not head.done():
+                next(finishing)  # blocks until some future finishes (the head among them, sooner or later)
+                done += 1
+                if on_done is not None:
+                    on_done(done, total)
             pending.popleft()
-            finished.discard(head.key)
-            try:
-                result = head.result()
-            except EmpError:
-                raise
-            except Exception as err:
-                from distributed import KilledWorker
-
-                if isinstance(err, KilledWorker):
-                    raise ConfigError(
-                        f"--scheduler {address}: unit {head_index} killed every worker that ran it "
-                        f"({err}); it is probably too large for a worker's memory"
-                    ) from err
-                raise
+            result = _result(head, head_index, address)
             head.release()  # let the cluster forget the result now, not when the job ends
             yield result
     finally:
         if pending:
             client.cancel([f for _, f in pending])
         client.close()
+
+
+def _result(future, index: int, address: str):
+    from distributed import KilledWorker
+
+    try:
+        return future.result()
+    except KilledWorker as err:
+        raise ConfigError(
+            f"--scheduler {address}: unit {index} killed every worker that ran it ({err}); it is probably too "
+            "large for a worker's memory"
+        ) from err
 
 
 _END = object()

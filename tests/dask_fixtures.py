@@ -126,3 +126,13 @@ def dask_cluster(tmp_path):
         yield cluster
     finally:
         cluster.stop()
+
+
+@pytest.fixture(scope="module")
+def shared_dask_cluster(tmp_path_factory):
+    """One cluster for the tests of a module that leave it as they found it (no worker killed)."""
+    cluster = start_cluster(tmp_path_factory.mktemp("dask"))
+    try:
+        yield cluster
+    finally:
+        cluster.stop()

@@ -6,8 +6,10 @@ import os
 import time
 from pathlib import Path
 
-from dask_fixtures import dask_cluster  # noqa: F401 - the fixture
+import pytest
+from dask_fixtures import dask_cluster, shared_dask_cluster  # noqa: F401 - the fixtures
 
+from emp_data.errors import InputError
 from emp_data.execution import map_ordered
 
 _marks: Path | None = None
@@ -36,18 +38,19 @@ def _started(marks: Path) -> dict[int, set[int]]:
     return out
 
 
-def test_a_cluster_gives_the_local_results_in_unit_order(dask_cluster, tmp_path):  # noqa: F811
+def test_a_cluster_gives_the_local_results_in_unit_order(shared_dask_cluster, tmp_path):  # noqa: F811
+    cluster = shared_dask_cluster
     marks = tmp_path / "marks"
     marks.mkdir()
     local = [r for r, _ in map_ordered(_square_marked, range(20), workers=1)]
     progress: list[tuple[int, int | None]] = []
     remote = list(
-        map_ordered(_square_marked, range(20), scheduler=dask_cluster.address, initializer=_set_marks,
+        map_ordered(_square_marked, range(20), scheduler=cluster.address, initializer=_set_marks,
                     initargs=(str(marks),), on_done=lambda d, t: progress.append((d, t)))
     )
     assert [r for r, _ in remote] == local == [x * x for x in range(20)]
     pids = {pid for _, pid in remote}
-    assert pids == set(dask_cluster.worker_pids())  # both workers ran units, the client none
+    assert pids == set(cluster.worker_pids())  # both workers ran units, the client none
     assert os.getpid() not in pids
     # the initializer ran on each worker before its units: every unit left its mark
     assert set(_started(marks)) == set(range(20))
@@ -56,14 +59,29 @@ def test_a_cluster_gives_the_local_results_in_unit_order(dask_cluster, tmp_path)
     assert [d for d, _ in progress] == sorted({d for d, _ in progress})
 
 
-def test_emp_scheduler_sends_the_same_call_to_the_cluster(dask_cluster, monkeypatch):  # noqa: F811
-    monkeypatch.setenv("EMP_SCHEDULER", dask_cluster.address)
+def test_emp_scheduler_sends_the_same_call_to_the_cluster(shared_dask_cluster, monkeypatch):  # noqa: F811
+    cluster = shared_dask_cluster
+    monkeypatch.setenv("EMP_SCHEDULER", cluster.address)
     remote = list(map_ordered(_square_marked, range(6), workers=2))
     assert [r for r, _ in remote] == [x * x for x in range(6)]
-    assert {pid for _, pid in remote} <= set(dask_cluster.worker_pids())
+    assert {pid for _, pid in remote} <= set(cluster.worker_pids())
     # an empty --scheduler runs locally even with EMP_SCHEDULER set
     local = list(map_ordered(_square_marked, range(3), scheduler=""))
     assert {pid for _, pid in local} == {os.getpid()}
+
+
+def _refuse_seven(x: int) -> int:
+    if x == 7:
+        raise InputError(f"unit {x}: no scenes in this file")
+    return x
+
+
+def test_a_unit_that_fails_on_the_cluster_raises_its_own_error_here(shared_dask_cluster):  # noqa: F811
+    got = []
+    with pytest.raises(InputError, match="unit 7: no scenes in this file"):
+        for r in map_ordered(_refuse_seven, range(20), scheduler=shared_dask_cluster.address):
+            got.append(r)
+    assert got == list(range(7))  # everything before the failing unit, in order
 
 
 def test_a_worker_killed_mid_job_loses_nothing(dask_cluster, tmp_path):  # noqa: F811
