@@ -270,14 +270,40 @@ class StoreWriter:
 
 
 def part_arrays(
-    scenes: Sequence[Scene], base: dict[str, int] | None = None, map_rows: dict | None = None
+    scenes: Sequence[Scene], base: dict[str, int] | None = None, map_rows: dict | None = None,
+    shared_map: MapData | None = None,
 ) -> dict[str, np.ndarray]:
     """The arrays of one part file (keyed by zarr path) for `scenes`, after `base` rows of each table.
 
     Without `base` the part's row references start at 0 (a part written alone, by one unit of a job);
-    its row counts are then kept under `_rows` so the commit can place it after the parts before it."""
+    its row counts are then kept under `_rows` so the commit can place it after the parts before it.
+    `shared_map`: every scene uses this one map of the whole job, stored once in the job's map part
+    (`map_part_arrays`), which the commit puts first; the part then holds no map rows and its scenes'
+    lane and polygon references are already final."""
     relative = base is None
-    parts = flatten_scenes(scenes, {t: 0 for t in TABLES} if relative else base, {} if map_rows is None else map_rows)
+    if relative:
+        base, map_rows = {t: 0 for t in TABLES}, {}
+        if shared_map is not None:
+            if any(s.map is not shared_map for s in scenes):
+                raise StoreError("a part with a shared map holds a scene with a map of its own")
+            map_rows[id(shared_map)] = (0, shared_map.num_lanes, 0, len(shared_map.polygons["polygon_id"]))
+    arrays = _encode_part(flatten_scenes(scenes, base, {} if map_rows is None else map_rows))
+    if relative:
+        arrays["_shared_map"] = np.array([shared_map is not None])
+    return arrays
+
+
+def map_part_arrays(shared_map: MapData) -> dict[str, np.ndarray]:
+    """A part of only the map tables of a job's shared map (see `part_arrays`)."""
+    parts: dict[str, list] = {t: [] for t in TABLES}
+    for table in MAP_TABLES:
+        parts[table].append(getattr(shared_map, table))
+    arrays = _encode_part(parts)
+    arrays["_shared_map"] = np.array([False])
+    return arrays
+
+
+def _encode_part(parts: dict[str, list]) -> dict[str, np.ndarray]:
     arrays: dict[str, np.ndarray] = {}
     rows = []
     for table, cols_list in parts.items():
@@ -290,19 +316,24 @@ def part_arrays(
                 arrays[f"{table}/{name}/offsets"] = offsets
             else:
                 arrays[f"{table}/{name}"] = cols[name]
-    if relative:
-        arrays["_rows"] = np.array(rows, dtype=np.int64)  # in TABLES order
+    arrays["_rows"] = np.array(rows, dtype=np.int64)  # in TABLES order (read only for relative parts)
     return arrays
 
 
-def _reference_shifts(parts: list[Path]) -> dict[str, np.ndarray]:
-    """Per table, the rows of all parts before each part: what a part-relative reference is shifted by."""
+_FINAL_WITH_SHARED_MAP = {("scenes", "lane_start"), ("scenes", "polygon_start")}
+
+
+def _reference_shifts(parts: list[Path]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Per table, the rows of all parts before each part (what a part-relative reference is shifted by),
+    and which parts use the job's shared map."""
     rows = np.zeros((len(parts), len(TABLES)), dtype=np.int64)
+    shared = np.zeros(len(parts), dtype=bool)
     for k, part in enumerate(parts):
         with np.load(part, allow_pickle=False) as z:
             rows[k] = z["_rows"]
+            shared[k] = bool(z["_shared_map"][0])
     before = np.cumsum(rows, axis=0) - rows
-    return {table: before[:, j] for j, table in enumerate(TABLES)}
+    return {table: before[:, j] for j, table in enumerate(TABLES)}, shared
 
 
 def _replace_dir(new: Path, final: Path) -> None:
@@ -403,7 +434,7 @@ def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any], relative
     import zarr
     from zarr.codecs import BloscCodec
 
-    shifts = _reference_shifts(parts) if relative else {}
+    shifts, shared = _reference_shifts(parts) if relative else ({}, None)
 
     hasher = hashlib.blake2b(digest_size=16)
     cname = attrs.get("compression", BLOSC["cname"])
@@ -430,7 +461,8 @@ def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any], relative
                 if len(a):
                     shift = int(a[-1])
             if points_into is not None and shifts[points_into][k]:
-                a = a + shifts[points_into][k]
+                if not (shared[k] and (table, name) in _FINAL_WITH_SHARED_MAP):
+                    a = a + shifts[points_into][k]
             a = np.ascontiguousarray(a.astype(dtype, copy=False))
             hasher.update(a.tobytes())
             buffer.append(a)

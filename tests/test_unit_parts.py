@@ -106,3 +106,30 @@ def test_a_cluster_with_a_worker_killed_mid_job_commits_the_same_bytes(dask_clus
     w.commit()
     assert store_bytes(tmp_path / "s") == expected
     assert os.getpid() not in pids
+
+
+def _shared_map_scenes():
+    import dataclasses
+
+    shared = make_scene(999, n_lanes=9).map
+    return shared, [[dataclasses.replace(make_scene(s), map=shared) for s in seeds] for seeds in UNITS]
+
+
+def test_units_of_one_shared_map_store_it_once_as_one_writer_does(tmp_path):
+    shared, units = _shared_map_scenes()
+    with StoreWriter(tmp_path / "ref", store_attrs()) as w:
+        for scenes in units:
+            w.append(scenes)  # one process: the writer stores the map once, with the first scene
+    w = UnitStoreWriter(tmp_path / "s", store_attrs(), plan={}, n_units=len(units), shared_map=True)
+    from emp_data.unit_parts import write_map_part
+
+    for i in reversed(range(len(units))):  # any order
+        write_unit_part(w.parts_dir, i, units[i], shared_map=shared)
+    with pytest.raises(StoreError, match="shared map's part was never written"), w:
+        w.commit()
+    w = UnitStoreWriter(tmp_path / "s", store_attrs(), plan={}, n_units=len(units), shared_map=True, resume=True)
+    assert sorted(w.durable()) == list(range(len(units)))
+    write_map_part(w.parts_dir, shared)
+    store = w.commit()
+    assert store.num_rows("lanes") == shared.num_lanes
+    assert store_bytes(tmp_path / "s") == store_bytes(tmp_path / "ref")
