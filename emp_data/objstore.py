@@ -123,6 +123,7 @@ def upload_store(local: Path, url: str) -> None:
     An existing store at `url` is removed first (readers of it then fail cleanly: an object store has no
     atomic replace of many objects)."""
     fs, root = filesystem(url)
+    fs.invalidate_cache(root)
     if fs.exists(f"{root}/zarr.json"):
         fs.rm(root, recursive=True)
     files = sorted(p for p in local.rglob("*") if p.is_file())
@@ -148,5 +149,6 @@ def put_object(url: str, data: bytes) -> None:
 
 def remove_tree(url: str) -> None:
     fs, root = filesystem(url)
+    fs.invalidate_cache(root)
     if fs.exists(root):
         fs.rm(root, recursive=True)

@@ -20,9 +20,12 @@ units' contents: not on which process, machine or attempt wrote each part, nor o
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
 import os
 import re
+import shutil
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,8 +34,10 @@ from typing import Any
 import numpy as np
 
 from emp_data.errors import StoreError
+from emp_data.objstore import filesystem, is_url, put_object, remove_tree, upload_store
+from emp_data.registry import emp_home
 from emp_data.scene import MapData, Scene
-from emp_data.store import StoreWriter, map_part_arrays, part_arrays
+from emp_data.store import ScenarioStore, StoreWriter, map_part_arrays, part_arrays
 
 _NAME = re.compile(r"^unit-(\d{8})\.npz$")
 MAP_PART = "shared-map.npz"
@@ -71,20 +76,27 @@ def write_unit_part(
 ) -> UnitResult:
     """Write unit `index`'s scenes (and what it found) as one durable part; run by the unit's task.
 
+    `parts_dir`: the writer's `unit_parts` (a folder, or a URL for a store on object storage).
     `shared_map`: the job's one map (see `write_map_part`), which every scene of the unit uses."""
     result = UnitResult(index, len(scenes), list(problems or []), dict(counters or {}))
     arrays = part_arrays(scenes, shared_map=shared_map)
     arrays["_meta"] = np.frombuffer(result.to_json().encode(), dtype=np.uint8)
-    _write_atomically(Path(parts_dir) / unit_part_name(index), arrays, f"unit {index}'s part")
+    _write_part(parts_dir, unit_part_name(index), arrays, f"unit {index}'s part")
     return result
 
 
 def write_map_part(parts_dir: str | os.PathLike, shared_map: MapData) -> None:
     """The job's shared map, once, as the part the commit puts first."""
-    _write_atomically(Path(parts_dir) / MAP_PART, map_part_arrays(shared_map), "the shared map's part")
+    _write_part(parts_dir, MAP_PART, map_part_arrays(shared_map), "the shared map's part")
 
 
-def _write_atomically(target: Path, arrays: dict[str, np.ndarray], what: str) -> None:
+def _write_part(parts_dir: str | os.PathLike, name: str, arrays: dict[str, np.ndarray], what: str) -> None:
+    if is_url(parts_dir):
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        put_object(f"{str(parts_dir).rstrip('/')}/{name}", buf.getvalue())  # one PUT: whole or absent
+        return
+    target = Path(parts_dir) / name
     # unique per attempt: two attempts of one unit (a worker thought dead that was only slow) never share
     tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
     try:
@@ -98,9 +110,16 @@ def _write_atomically(target: Path, arrays: dict[str, np.ndarray], what: str) ->
         raise StoreError(f"{target}: cannot write {what}: {err.strerror or err}") from err
 
 
-def read_unit_result(part: Path) -> UnitResult:
+def read_unit_result(part: Path | io.BytesIO) -> UnitResult:
     with np.load(part, allow_pickle=False) as z:
         return UnitResult.from_json(z["_meta"].tobytes().decode())
+
+
+def staging_for(url: str) -> Path:
+    """Where the client builds a store bound for `url` (the same place on every run, for --resume)."""
+    name = url.rstrip("/").rpartition("/")[2] or "store"
+    key = hashlib.blake2b(url.encode(), digest_size=8).hexdigest()
+    return emp_home() / "staging" / key / name
 
 
 class UnitStoreWriter(StoreWriter):
@@ -108,8 +127,10 @@ class UnitStoreWriter(StoreWriter):
 
     `plan` (e.g. the hash of the input list and the unit size) joins the resume fingerprint: a partial
     folder made for another plan is not resumed. `shared_map`: the job writes a map part (`write_map_part`)
-    that its units refer to. Units may be written by any process that sees
-    `parts_dir` (local workers, or cluster workers on a shared file system).
+    that its units refer to. Tasks write into `unit_parts`: the partial folder beside a local store (seen
+    by local workers, or cluster workers on a shared file system), or for a store at a URL a prefix beside
+    it on the object store, which every cluster worker can reach. A store at a URL is committed in a
+    local staging folder (`staging_for`) and uploaded, its root zarr.json last.
     """
 
     def __init__(
@@ -119,43 +140,107 @@ class UnitStoreWriter(StoreWriter):
         self.plan = {**plan, "units": n_units, "shared_map": shared_map}
         self.n_units = n_units
         self.shared_map = shared_map
-        super().__init__(path, attrs, overwrite=overwrite, resume=resume)
+        self.url = str(path).rstrip("/") if is_url(path) else None
+        if self.url is not None:
+            fs, root = filesystem(self.url)
+            fs.invalidate_cache(root)
+            if fs.exists(f"{root}/zarr.json") and not overwrite:
+                raise StoreError(f"{self.url}: already exists (pass --overwrite to replace it)")
+            parent, _, name = self.url.rpartition("/")
+            self.unit_parts = f"{parent}/.{name}.partial/units"
+            staging = staging_for(self.url)
+            super().__init__(staging, attrs, overwrite=True, resume=resume)
+            self._start_remote(resume)
+        else:
+            super().__init__(path, attrs, overwrite=overwrite, resume=resume)
+            self.unit_parts = str(self.parts_dir)
 
+    # --- the remote prefix of the parts ------------------------------------------------------
+    def _start_remote(self, resume: bool) -> None:
+        fs, root = filesystem(self.unit_parts)
+        plan_key = f"{root}/plan.json"
+        fs.invalidate_cache(root)
+        mine = json.dumps(self._fingerprint(), sort_keys=True)
+        if resume and fs.exists(plan_key) and fs.cat_file(plan_key).decode() == mine:
+            return
+        if fs.exists(root):
+            fs.rm(root, recursive=True)  # another plan's parts, or a fresh start: none of them count
+        put_object(f"{self.unit_parts}/plan.json", mine.encode())
+
+    def _remote_names(self) -> list[str]:
+        fs, root = filesystem(self.unit_parts)
+        fs.invalidate_cache(root)  # other processes (the units' tasks) wrote here since the last listing
+        try:
+            return [e.rstrip("/").rpartition("/")[2] for e in fs.ls(root, detail=False)]
+        except FileNotFoundError:
+            return []
+
+    def _fetch(self, name: str) -> Path:
+        """A remote part, copied into the local partial folder for the commit (once)."""
+        local = self.parts_dir / name
+        if not local.exists():
+            fs, root = filesystem(self.unit_parts)
+            tmp = local.with_name(f".{name}.tmp-{os.getpid()}")
+            fs.get_file(f"{root}/{name}", str(tmp))
+            os.replace(tmp, local)
+        return local
+
+    # --- what the client does ----------------------------------------------------------------
     def _fingerprint(self) -> dict[str, Any]:
         return {**super()._fingerprint(), "plan": self.plan}
 
     def append(self, scenes) -> None:  # the units write the parts; scenes never pass through here
-        raise StoreError(f"{self.final}: a unit store is written by its units (write_unit_part), not append")
+        raise StoreError(f"{self.where}: a unit store is written by its units (write_unit_part), not append")
+
+    @property
+    def where(self) -> str:
+        return self.url or str(self.final)
 
     def durable(self) -> dict[int, UnitResult]:
         """The units whose part is already written (after a crash or a kill: what --resume skips)."""
         out: dict[int, UnitResult] = {}
-        for p in self.parts_dir.iterdir():
-            m = _NAME.match(p.name)
-            if p.name == MAP_PART:
-                continue
+        names = self._remote_names() if self.url else [p.name for p in self.parts_dir.iterdir()]
+        for name in names:
+            m = _NAME.match(name)
             if m is None:
-                if p.name.startswith(".unit-"):
-                    p.unlink(missing_ok=True)  # a dead attempt's temporary file
+                if name.startswith(".unit-"):
+                    (self.parts_dir / name).unlink(missing_ok=True)  # a dead attempt's temporary file
                 continue
             index = int(m.group(1))
             if index >= self.n_units:
-                raise StoreError(f"{p}: unit {index} is beyond this job's {self.n_units} units")
+                raise StoreError(f"{self.unit_parts}/{name}: unit {index} is beyond this job's {self.n_units} units")
             try:
-                out[index] = read_unit_result(p)
+                out[index] = read_unit_result(self._fetch(name) if self.url else self.parts_dir / name)
             except (OSError, ValueError, KeyError):
-                # parts are renamed into place only when whole, so this is damage: redo the unit
-                p.unlink(missing_ok=True)
+                # parts appear only when whole, so this is damage: redo the unit
+                self._forget(name)
         return out
 
+    def _forget(self, name: str) -> None:
+        (self.parts_dir / name).unlink(missing_ok=True)
+        if self.url:
+            fs, root = filesystem(self.unit_parts)
+            fs.rm_file(f"{root}/{name}")
+
     def _parts_to_commit(self) -> tuple[list[Path], bool]:
-        parts = [self.parts_dir / unit_part_name(i) for i in range(self.n_units)]
-        missing = [i for i, p in enumerate(parts) if not p.exists()]
+        names = [unit_part_name(i) for i in range(self.n_units)]
+        present = set(self._remote_names()) if self.url else {p.name for p in self.parts_dir.iterdir()}
+        missing = [i for i, n in enumerate(names) if n not in present]
         if missing:
-            raise StoreError(f"{self.final}: cannot commit, {len(missing)} of {self.n_units} units have no part "
+            raise StoreError(f"{self.where}: cannot commit, {len(missing)} of {self.n_units} units have no part "
                              f"(first: unit {missing[0]}); re-run with --resume to finish them")
         if self.shared_map:
-            if not (self.parts_dir / MAP_PART).exists():
-                raise StoreError(f"{self.final}: cannot commit, the shared map's part was never written")
-            parts.insert(0, self.parts_dir / MAP_PART)
+            if MAP_PART not in present:
+                raise StoreError(f"{self.where}: cannot commit, the shared map's part was never written")
+            names.insert(0, MAP_PART)
+        parts = [self._fetch(n) for n in names] if self.url else [self.parts_dir / n for n in names]
         return parts, True
+
+    def commit(self) -> ScenarioStore:
+        store = super().commit()
+        if self.url is None:
+            return store
+        upload_store(self.final, self.url)
+        shutil.rmtree(self.final.parent, ignore_errors=True)
+        remove_tree(self.unit_parts.rpartition("/")[0])
+        return ScenarioStore(self.url)

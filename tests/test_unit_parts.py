@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 from conftest import make_scene, store_attrs
 from dask_fixtures import dask_cluster  # noqa: F401 - the fixture
+from s3_fixtures import s3_server  # noqa: F401 - the fixture
 
 from emp_data.errors import StoreError
 from emp_data.execution import map_ordered
@@ -133,3 +134,25 @@ def test_units_of_one_shared_map_store_it_once_as_one_writer_does(tmp_path):
     store = w.commit()
     assert store.num_rows("lanes") == shared.num_lanes
     assert store_bytes(tmp_path / "s") == store_bytes(tmp_path / "ref")
+
+
+def test_units_written_to_object_storage_commit_there_to_the_same_bytes(s3_server, tmp_path):  # noqa: F811
+    expected = reference_store(tmp_path / "ref")
+    url = s3_server.url("imports/s.zarr")
+    w = UnitStoreWriter(url, store_attrs(), plan={"test": 1}, n_units=len(UNITS))
+    assert w.unit_parts == s3_server.url("imports/.s.zarr.partial/units")
+    jobs = [(w.unit_parts, i, seeds) for i, seeds in enumerate(UNITS)]
+    for _ in map_ordered(_write_unit, jobs[:5], workers=2):  # then the client is killed
+        pass
+    w._release()
+    fs = s3_server.filesystem()
+    assert not fs.exists(f"{s3_server.bucket}/imports/s.zarr/zarr.json")
+
+    again = UnitStoreWriter(url, store_attrs(), plan={"test": 1}, n_units=len(UNITS), resume=True)
+    assert sorted(again.durable()) == [0, 1, 2, 3, 4]
+    list(map_ordered(_write_unit, [(again.unit_parts, i, UNITS[i]) for i in range(5, 8)], workers=2))
+    store = again.commit()
+    assert len(store) == 40 and store.path == url
+    fs.get(f"{s3_server.bucket}/imports/s.zarr", str(tmp_path / "down"), recursive=True)
+    assert store_bytes(tmp_path / "down") == expected
+    assert not fs.exists(f"{s3_server.bucket}/imports/.s.zarr.partial")  # the parts are gone after the commit
