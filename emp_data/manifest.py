@@ -40,6 +40,7 @@ def shard_entry(store: ScenarioStore, rel: str) -> dict[str, Any]:
         "scenes": len(store),
         "counts": {k: int(v) for k, v in store.attrs.get("counts", {}).items()},
         "content_hash": store.attrs.get("lineage", {}).get("content_hash"),
+        "settings": _settings(store.attrs),  # so the commit checks the shards agree without opening them
     }
 
 
@@ -77,7 +78,12 @@ def write_manifest(folder: str | os.PathLike, shards: Sequence[dict[str, Any]], 
 
 
 def check_same_settings(first: dict[str, Any], other: dict[str, Any], where: str) -> None:
-    a, b = _settings(first), _settings(other)
+    """Two shards' root attributes agree on the settings and shaping one dataset must share."""
+    check_same(_settings(first), _settings(other), where)
+
+
+def check_same(a: dict[str, Any], b: dict[str, Any], where: str) -> None:
+    """The same check on two shards' recorded settings (`shard_entry(...)["settings"]`)."""
     if a != b:
         key = next(k for k in a if a[k] != b[k])
         raise StoreError(f"{where}: {key} is {b[key]!r} but the dataset's first shard has {a[key]!r}; shards of "

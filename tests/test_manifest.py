@@ -85,3 +85,35 @@ def test_shards_with_other_settings_are_refused_before_the_commit(tmp_path):
     b = store_attrs(hz=20.0)
     with pytest.raises(StoreError, match="hz is 20.0 but the dataset's first shard has 10.0"):
         check_same_settings(a, b, "shard-1")
+
+
+def _shard_task(job):
+    from emp_data.shard_jobs import write_shard
+
+    dataset, index, seeds = job
+    return write_shard(dataset, index, [make_scene(s) for s in seeds], store_attrs())
+
+
+def test_tasks_writing_whole_shards_commit_one_dataset_and_resume_keeps_finished_shards(tmp_path):
+    from emp_data.execution import map_ordered
+    from emp_data.shard_jobs import commit_dataset, complete_shards, shard_location
+
+    ds = str(tmp_path / "ds")
+    units = [list(range(k * 3, k * 3 + 3)) for k in range(5)]
+    entries = {k: e for k, e in enumerate(map_ordered(_shard_task, [(ds, k, u) for k, u in enumerate(units[:3])],
+                                                      workers=2))}
+    # the client is killed before the commit: no dataset yet, the 3 shards are complete
+    with pytest.raises(StoreError, match="no dataset manifest here"):
+        ManifestStore(ds)
+    done = complete_shards(ds, len(units))
+    assert sorted(done) == [0, 1, 2] and done == entries
+    mtimes = {k: (tmp_path / "ds" / "shards" / f"shard-{k:05d}.zarr" / "zarr.json").stat().st_mtime_ns for k in done}
+    for k in range(3, 5):
+        done[k] = _shard_task((ds, k, units[k]))
+    commit_dataset(ds, done, len(units))
+    lazy = ManifestStore(ds)
+    assert [lazy[i].scene_id for i in range(len(lazy))] == [make_scene(s).scene_id for u in units for s in u]
+    assert {k: (tmp_path / "ds" / "shards" / f"shard-{k:05d}.zarr" / "zarr.json").stat().st_mtime_ns
+            for k in range(3)} == mtimes  # not rewritten
+    assert ScenarioStore(shard_location(ds, 4)).attrs["lineage"]["content_hash"] == lazy.manifest["shards"][4][
+        "content_hash"]
