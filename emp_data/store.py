@@ -1348,12 +1348,22 @@ def _offsets(counts: np.ndarray) -> np.ndarray:
     return out
 
 
+def _has_root(path: str) -> bool:
+    return not is_url(path) and (Path(path) / "zarr.json").is_file()
+
+
 def open_store(path_or_name: str | os.PathLike) -> ScenarioStore:
     """Open a store by path, fsspec URL, or registered dataset name (several shards read as one)."""
     from emp_data.registry import resolve_paths
 
     paths = resolve_paths(str(path_or_name))
     if len(paths) == 1:
+        from emp_data.manifest import has_manifest
+
+        if not _has_root(paths[0]) and has_manifest(paths[0]):  # a dataset of many shards, committed as one
+            from emp_data.manifest import ManifestStore
+
+            return ManifestStore(paths[0])
         return ScenarioStore(paths[0])
     from emp_data.multistore import MultiStore
 

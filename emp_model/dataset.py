@@ -48,6 +48,8 @@ def _reopen_spec(store: Any) -> Any:
     """What a worker needs to open the same store again: a path, a registered name or shard paths."""
     if isinstance(store, (str, os.PathLike)):
         return str(store)
+    if getattr(store, "manifest", None) is not None:  # a manifest dataset: reopened lazily from its folder
+        return store.path
     shards = getattr(store, "shards", None)
     if shards is not None:
         return [s.path for s in shards]

@@ -29,6 +29,13 @@ class S3Server:
         return s3fs.S3FileSystem(endpoint_url=self.endpoint, skip_instance_cache=True)
 
 
+def _reset(endpoint: str) -> None:
+    # moto keeps its buckets in the process, not in the server: a second server would see the first's
+    import urllib.request
+
+    urllib.request.urlopen(urllib.request.Request(f"{endpoint}/moto-api/reset", method="POST"), timeout=10).close()
+
+
 def _forget_cached_filesystems() -> None:
     # fsspec caches filesystem objects by their arguments: one made for another test's server (another
     # port) would otherwise be reused
@@ -44,9 +51,9 @@ def s3_server(monkeypatch):
 
     server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
     server.start()
+    host, port = server.get_host_and_port()
+    endpoint = f"http://{host}:{port}"
     try:
-        host, port = server.get_host_and_port()
-        endpoint = f"http://{host}:{port}"
         monkeypatch.setenv("AWS_ENDPOINT_URL", endpoint)
         monkeypatch.setenv("AWS_ACCESS_KEY_ID", "testing")
         monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "testing")
@@ -54,9 +61,11 @@ def s3_server(monkeypatch):
         for proxy in ("HTTP_PROXY", "HTTPS_PROXY", "http_proxy", "https_proxy"):
             monkeypatch.delenv(proxy, raising=False)
         _forget_cached_filesystems()
+        _reset(endpoint)
         s3 = S3Server(endpoint=endpoint, bucket=BUCKET)
         s3.filesystem().mkdir(BUCKET)
         yield s3
     finally:
         _forget_cached_filesystems()
+        _reset(endpoint)
         server.stop()
