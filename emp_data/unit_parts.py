@@ -27,6 +27,7 @@ import os
 import re
 import shutil
 import uuid
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from emp_data.errors import StoreError
+from emp_data.execution import map_ordered
 from emp_data.objstore import filesystem, is_url, put_object, remove_tree, upload_store
 from emp_data.registry import emp_home
 from emp_data.scene import MapData, Scene
@@ -244,3 +246,38 @@ class UnitStoreWriter(StoreWriter):
         shutil.rmtree(self.final.parent, ignore_errors=True)
         remove_tree(self.unit_parts.rpartition("/")[0])
         return ScenarioStore(self.url)
+
+
+def run_unit_job(
+    units: Sequence[Any],
+    task: Callable[[tuple[str, int, Any]], UnitResult],
+    writer: UnitStoreWriter,
+    *,
+    workers: int = 1,
+    scheduler: str | None = None,
+    initializer: Callable[..., None] | None = None,
+    initargs: tuple = (),
+    on_unit: Callable[[UnitResult], None] | None = None,
+    on_done: Callable[[int, int], None] | None = None,
+) -> ScenarioStore:
+    """Run the units without a durable part (`task((writer.unit_parts, index, unit))` writes it), then
+    commit. `on_unit` sees every unit's result in unit order, those found durable on --resume included,
+    so a report counts each problem once whichever run found it."""
+    if len(units) != writer.n_units:
+        raise StoreError(f"{writer.where}: {len(units)} units planned for a writer of {writer.n_units}")
+    durable = writer.durable()
+    todo = [(writer.unit_parts, i, u) for i, u in enumerate(units) if i not in durable]
+    base = len(durable)
+    if on_done is not None and base:
+        on_done(base, len(units))
+    fresh = map_ordered(task, todo, workers=workers, scheduler=scheduler, initializer=initializer,
+                        initargs=initargs,
+                        on_done=None if on_done is None else (lambda d, _t: on_done(base + d, len(units))))
+    pending = iter(fresh)
+    for i in range(len(units)):
+        result = durable.get(i) or next(pending)
+        if result.index != i:
+            raise StoreError(f"{writer.where}: unit {i}'s task handed back the result of unit {result.index}")
+        if on_unit is not None:
+            on_unit(result)
+    return writer.commit()

@@ -156,3 +156,26 @@ def test_units_written_to_object_storage_commit_there_to_the_same_bytes(s3_serve
     fs.get(f"{s3_server.bucket}/imports/s.zarr", str(tmp_path / "down"), recursive=True)
     assert store_bytes(tmp_path / "down") == expected
     assert not fs.exists(f"{s3_server.bucket}/imports/.s.zarr.partial")  # the parts are gone after the commit
+
+
+def _task(job: tuple[str, int, list[int]]):
+    parts_dir, index, seeds = job
+    return write_unit_part(parts_dir, index, [make_scene(s, n_agents=4 + s % 5) for s in seeds],
+                           problems=[(f"bad-{index}", "f.parquet", "no focal agent")])
+
+
+def test_a_unit_job_resumed_reports_every_unit_once_and_runs_only_the_missing_ones(tmp_path):
+    from emp_data.unit_parts import run_unit_job
+
+    expected = reference_store(tmp_path / "ref")
+    w = _unit_writer(tmp_path / "s")
+    for i in (1, 4):
+        _task((w.unit_parts, i, UNITS[i]))
+    w._release()  # a killed client
+    seen, progress = [], []
+    w = _unit_writer(tmp_path / "s", resume=True)
+    store = run_unit_job(UNITS, _task, w, workers=2, on_unit=lambda r: seen.append(r.index),
+                         on_done=lambda d, t: progress.append((d, t)))
+    assert seen == list(range(8))
+    assert progress[0] == (2, 8) and progress[-1] == (8, 8)
+    assert len(store) == 40 and store_bytes(tmp_path / "s") == expected
