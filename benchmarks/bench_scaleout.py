@@ -1,0 +1,119 @@
+"""Imports on a Dask cluster against local worker processes, in one run, on the same inputs.
+
+For the 500-copy AV2 set and for a simulated fleet log, runs `--workers 2` and then a `LocalCluster` of 2
+worker processes (1 thread each, on 127.0.0.1) through `--scheduler`, and prints each one's wall time,
+the ratio cluster / local throughput (target >= 0.9x), and whether the two stores are byte-identical.
+The order alternates over `--rounds` so a slow phase of the shared machine does not favour either side.
+
+    python benchmarks/bench_scaleout.py --copies 500 --log-rows 2000000 --rounds 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(var, "1")
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests"))
+sys.path.insert(0, str(REPO / "benchmarks"))
+sys.path.insert(0, str(REPO))
+
+
+def cpu_model() -> str:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.machine()
+
+
+def store_bytes(path: Path) -> dict[str, bytes]:
+    return {str(f.relative_to(path)): f.read_bytes() for f in sorted(path.rglob("*")) if f.is_file()}
+
+
+def timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def compare(name: str, units: int, unit_name: str, run, work: Path, scheduler: str, rounds: int) -> None:
+    """`run(out, workers=..., scheduler=...)` imports into `out`; both ways, alternating, `rounds` times."""
+    local_s, cluster_s = [], []
+    for r in range(rounds):
+        order = [("local", {"workers": 2, "scheduler": ""}), ("cluster", {"workers": 1, "scheduler": scheduler})]
+        for side, kw in order if r % 2 == 0 else order[::-1]:
+            out = work / f"{name}-{side}.zarr"
+            shutil.rmtree(out, ignore_errors=True)
+            (local_s if side == "local" else cluster_s).append(timed(lambda out=out, kw=kw: run(out, **kw)))
+    same = store_bytes(work / f"{name}-local.zarr") == store_bytes(work / f"{name}-cluster.zarr")
+    lo, cl = min(local_s), min(cluster_s)
+    print(f"{name}: {units} {unit_name}; --workers 2: {lo:.1f} s ({units / lo:.0f} {unit_name}/s), LocalCluster 2 "
+          f"processes: {cl:.1f} s ({units / cl:.0f} {unit_name}/s); cluster/local throughput {lo / cl:.2f}x "
+          f"(target >= 0.9); byte-identical: {same}  [best of {rounds}; all: local "
+          f"{', '.join(f'{s:.1f}' for s in local_s)}, cluster {', '.join(f'{s:.1f}' for s in cluster_s)}]")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--copies", type=int, default=500, help="AV2 copies (0: skip AV2)")
+    ap.add_argument("--log-rows", type=int, default=2_000_000, help="fleet-log rows at 20 Hz (0: skip)")
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--workdir", type=Path, default=None)
+    args = ap.parse_args()
+    from distributed import LocalCluster
+
+    print(f"CPU: {cpu_model()}, {os.cpu_count()} cores")
+    work = Path(args.workdir or tempfile.mkdtemp(prefix="bench-scaleout-"))
+    work.mkdir(parents=True, exist_ok=True)
+    try:
+        with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                          dashboard_address=None) as cluster:
+            if args.copies:
+                from av2_fixtures import SAMPLE_PARQUET, make_copies
+
+                from emp_adapters.argoverse.av2 import import_av2
+
+                if not SAMPLE_PARQUET.exists():
+                    sys.exit(f"real AV2 sample not found at {SAMPLE_PARQUET.parent}")
+                src = work / "av2" / "val"
+                make_copies(src, args.copies)
+
+                def run_av2(out, workers, scheduler):
+                    store, report = import_av2(src.parent, out, workers=workers, scheduler=scheduler,
+                                               log=lambda m: None)
+                    assert len(store) == args.copies and report.skipped == 0, report.problems[:3]
+
+                compare("av2", args.copies, "scenes", run_av2, work, cluster.scheduler_address, args.rounds)
+            if args.log_rows:
+                from bench_import_logs import MAPPING, generate
+
+                from emp_adapters.logs.importer import import_logs
+
+                parquet, mapping = work / "fleet.parquet", work / "mapping.toml"
+                generate(parquet, args.log_rows)
+                mapping.write_text(MAPPING)
+
+                def run_logs(out, workers, scheduler):
+                    import_logs(str(parquet), mapping, out, workers=workers, scheduler=scheduler)
+
+                compare("fleet log", args.log_rows, "rows", run_logs, work, cluster.scheduler_address, args.rounds)
+    finally:
+        if args.workdir is None:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
