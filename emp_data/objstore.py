@@ -13,6 +13,7 @@ Credentials and endpoints come from the usual places (for S3: the AWS environmen
 from __future__ import annotations
 
 import os
+import struct
 from pathlib import Path
 from typing import Any
 
@@ -152,3 +153,99 @@ def remove_tree(url: str) -> None:
     fs.invalidate_cache(root)
     if fs.exists(root):
         fs.rm(root, recursive=True)
+
+
+def _chunk_reader():
+    # (the reader module imports this one lazily, on opening a remote store: no import circle)
+    from emp_data.store import ChunkReader
+
+    return ChunkReader
+
+
+class RemoteChunkReader(_chunk_reader()):
+    """`ChunkReader` over an object store: the same decoding and chunk cache, its bytes from ranged GETs.
+
+    On an object store a read costs round trips, not bytes: `prefetch` fetches what a read of several
+    columns needs (shard indexes, then chunks) in two batches of concurrent requests, which the reads
+    then take from memory."""
+
+    def __init__(self, root: RemoteDir, rel: str, cache) -> None:
+        self._prefetched: dict[tuple[int, int], bytes] = {}
+        self._tails: dict[int, tuple[int, bytes]] = {}
+        super().__init__(root, rel, cache)
+
+    def _size(self, shard: int) -> int:
+        try:
+            return self.root.size(self._key(shard))
+        except FileNotFoundError as err:
+            raise StoreError(f"{self.root.path}/{self._key(shard)}: shard {shard} is missing (store damaged)") from err
+
+    def _tail(self, shard: int, size: int) -> tuple[int, bytes]:
+        got = self._tails.pop(shard, None)
+        if got is not None:
+            return got
+        end = self._size(shard)
+        return end, (self.root.read_range(self._key(shard), end - size, size) if end >= size else b"")
+
+    def _read_at(self, shard: int, offset: int, nbytes: int) -> bytes:
+        raw = self._prefetched.pop((shard, offset), None)
+        return raw if raw is not None else self.root.read_range(self._key(shard), offset, nbytes)
+
+    def read(self, start: int, stop: int):
+        if stop - start > self.chunk:
+            prefetch([(self, range(start // self.chunk, (max(stop, start + 1) - 1) // self.chunk + 1))])
+        return super().read(start, stop)
+
+    def read_plan(self, plan):
+        prefetch([(self, plan.needed)])
+        return super().read_plan(plan)
+
+
+_INDEX_BYTES_PER_CHUNK = 16
+_NOT_STORED = (1 << 64) - 1
+
+
+def prefetch(wants) -> None:
+    """For (RemoteChunkReader, chunk numbers) pairs: fetch the missing shard indexes in one batch of
+    concurrent requests, then the missing chunks in another."""
+    wants = [(r, [int(k) for k in ks if (id(r), int(k)) not in r.cache._items]) for r, ks in wants]
+    wants = [(r, ks) for r, ks in wants if ks]
+    if not wants:
+        return
+    tails = []
+    for r, ks in wants:
+        for shard in sorted({k // r.per_shard for k in ks}):
+            if shard not in r._indexes and shard not in r._tails:
+                size = r.per_shard * _INDEX_BYTES_PER_CHUNK + 4
+                end = r._size(shard)
+                tails.append((r, shard, end, max(0, end - size)))
+    if len(tails) > 1:
+        got = _fetch([(r, shard, start, end) for r, shard, end, start in tails])
+        for (r, shard, end, _), raw in zip(tails, got, strict=True):
+            r._tails[shard] = (end, raw)
+    chunks = []
+    for r, ks in wants:
+        for k in ks:
+            shard, within = divmod(k, r.per_shard)
+            index = r._shard_index(shard)
+            raw_index = index if isinstance(index, bytes) else index.raw
+            offset, nbytes = struct.unpack_from("<QQ", raw_index, _INDEX_BYTES_PER_CHUNK * within)
+            if offset != _NOT_STORED and (shard, offset) not in r._prefetched:
+                chunks.append((r, shard, offset, offset + nbytes))
+    if len(chunks) > 1:
+        for (r, shard, offset, _), raw in zip(chunks, _fetch(chunks), strict=True):
+            r._prefetched[(shard, offset)] = raw
+
+
+def _fetch(ranges) -> list[bytes]:
+    """Byte ranges [(reader, shard, start, end)] of one store's objects, as concurrent requests."""
+    root = ranges[0][0].root
+    paths = [root._key(r._key(shard)) for r, shard, _, _ in ranges]
+    try:
+        datas = root.fs.cat_ranges(paths, [s for _, _, s, _ in ranges], [e for _, _, _, e in ranges])
+    except OSError as err:
+        raise StoreError(f"{root.path}: cannot read {len(ranges)} byte ranges ({err})") from err
+    for (r, shard, _, _), raw in zip(ranges, datas, strict=True):
+        if isinstance(raw, Exception):
+            raise StoreError(f"{root.path}/{r._key(shard)}: cannot read ({raw})")
+    return datas

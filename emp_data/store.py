@@ -767,6 +767,18 @@ class ChunkReader:
                 f"{self.dir}: shard {shard} is missing (store damaged, or replaced while open: reopen it)"
             ) from err
 
+    # the two byte reads, apart so that a reader of another medium (objstore.RemoteChunkReader) swaps them
+    def _tail(self, shard: int, size: int) -> tuple[int, bytes]:
+        """(file size, its last `size` bytes) of a shard file."""
+        with self.files.lock:
+            fd = self._fd(shard)
+            end = os.fstat(fd).st_size
+            return end, (os.pread(fd, size, end - size) if end >= size else b"")
+
+    def _read_at(self, shard: int, offset: int, nbytes: int) -> bytes:
+        with self.files.lock:  # no other thread may close the descriptor between the two
+            return os.pread(self._fd(shard), nbytes, offset)
+
     def _shard_index(self, shard: int) -> bytes:
         """The shard's index: (offset, nbytes) as little-endian uint64 pairs, one per chunk.
 
@@ -775,10 +787,7 @@ class ChunkReader:
         idx = self._indexes.get(shard)
         if idx is None:
             size = self.per_shard * 16 + 4  # (offset, nbytes) uint64 pairs + crc32c
-            with self.files.lock:
-                fd = self._fd(shard)
-                end = os.fstat(fd).st_size
-                raw = os.pread(fd, size, end - size) if end >= size else b""
+            end, raw = self._tail(shard, size)
             if len(raw) != size:
                 raise StoreError(f"{self._key(shard)}: shard file is truncated")
             idx = raw[:-4]
@@ -795,8 +804,7 @@ class ChunkReader:
         if offset == _MISSING:
             out = np.full(self.chunk, self.fill, dtype=self.dtype)
         else:
-            with self.files.lock:  # no other thread may close the descriptor between the two
-                raw = os.pread(self._fd(shard), nbytes, offset)
+            raw = self._read_at(shard, offset, nbytes)
             if len(raw) != nbytes:
                 raise StoreError(f"{self._key(shard)}: shard file is truncated")
             if self.compressed:
@@ -946,13 +954,18 @@ class ScenarioStore:
                 raise StoreError(f"{where}: not a zarr v3 group")
             attrs = dict(meta.get("attributes") or {})
         else:
-            import zarr  # only remote stores go through zarr-python (~0.1 s to import)
+            from emp_data.objstore import RemoteDir
 
+            self._dir = RemoteDir(where)
             try:
-                self._group = zarr.open_group(where, mode="r", zarr_format=3)
-                attrs = dict(self._group.attrs)
-            except Exception as err:  # zarr raises many kinds for a damaged store
-                raise StoreError(f"{where}: cannot open the store: {err}") from err
+                meta = json.loads(self._dir.read_bytes("zarr.json"))
+            except FileNotFoundError as err:
+                raise StoreError(f"{where}: no scenario store here (missing zarr.json)") from err
+            except ValueError as err:
+                raise StoreError(f"{where}: zarr.json is not valid JSON ({err})") from err
+            if not isinstance(meta, dict) or meta.get("zarr_format") != 3 or meta.get("node_type") != "group":
+                raise StoreError(f"{where}: not a zarr v3 group")
+            attrs = dict(meta.get("attributes") or {})
         check_schema_version(attrs, where)
         self.attrs: dict[str, Any] = attrs
         self.scene_table = self._read_table_full("scenes")
@@ -969,7 +982,9 @@ class ScenarioStore:
                 if self._local:
                     r = ChunkReader(self._dir, path, self._cache, self._files)
                 else:
-                    r = ZarrReader(self._group[path])
+                    from emp_data.objstore import RemoteChunkReader
+
+                    r = RemoteChunkReader(self._dir, path, self._cache)
             except (OSError, KeyError, ValueError) as err:
                 raise StoreError(f"{self.path}: array {path} is missing or unreadable: {err}") from err
             # (setdefault: of two threads making the same reader, both use the first; a second one that
@@ -1155,6 +1170,8 @@ class ScenarioStore:
         with the chunk arithmetic done once for all of them."""
         out: Columns = {}
         plans: dict[tuple[int, int], RangePlan] = {}  # one per chunk size: shared by the table's columns
+        if not self._local:  # on an object store: every column's chunks in one batch of requests first
+            self._prefetch_columns(table, columns, starts, counts, plans)
         for name in columns:
             col = TABLES[table][name]
             if col.is_string:
@@ -1169,6 +1186,20 @@ class ScenarioStore:
                 plans[key] = RangePlan(reader.chunk, reader.length, starts, counts, reader.dir)
             out[name] = reader.read_plan(plans[key])
         return out
+
+    def _prefetch_columns(self, table, columns, starts, counts, plans) -> None:
+        from emp_data.objstore import prefetch
+
+        wants = []
+        for name in columns:
+            if TABLES[table][name].is_string:
+                continue
+            reader = self._reader(f"{table}/{name}")
+            key = (reader.chunk, reader.length)
+            if key not in plans:
+                plans[key] = RangePlan(reader.chunk, reader.length, starts, counts, reader.dir)
+            wants.append((reader, plans[key].needed))
+        prefetch(wants)
 
     def read_ranges(self, table: str, column: str, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
         """Rows [start, start + count) of one column for many ranges, concatenated; one pass over chunks.
