@@ -67,7 +67,7 @@ import json, resource, sys, time
 t0 = time.perf_counter(); r0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 mode, folder, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
 if mode == "manifest":
-    from emp_data.manifest import ManifestStore
+    from emp_data.datasets import ManifestStore
     ds = ManifestStore(folder)
 else:
     from emp_data.multistore import MultiStore

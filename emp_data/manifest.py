@@ -6,26 +6,21 @@ shards in order, with what a reader needs to know before opening any of them (sc
 table, content hash, settings). The manifest is written to a temporary name and renamed (one PUT on an
 object store), so the dataset appears whole or not at all; shards that no manifest names are never read.
 
-Opening the dataset reads only the manifest. A shard store is opened when one of its scenes or tables is
-read, and at most `open_shards` stay open (least recently used closed first), so memory does not grow
-with the number of shards, and a dataset of 10,000 shards opens in the time of one JSON file.
+Opening the dataset (`emp_data.datasets.ManifestStore`) reads only the manifest; a shard store is opened
+when one of its scenes or tables is read.
 """
 
 from __future__ import annotations
 
 import json
 import os
-from collections import OrderedDict
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from emp_data.errors import StoreError
-from emp_data.multistore import MultiStore
 from emp_data.objstore import filesystem, is_url, put_object
-from emp_data.store import ScenarioStore
+from emp_data.storage.reader import ScenarioStore
 
 MANIFEST = "dataset.json"
 FORMAT = "emp-dataset"
@@ -59,7 +54,7 @@ def write_manifest(folder: str | os.PathLike, shards: Sequence[dict[str, Any]], 
         "format": FORMAT,
         "version": VERSION,
         "attrs": attrs,
-        "counts": _total_counts(shards),
+        "counts": total_counts(shards),
         "shards": list(shards),
     }
     data = json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()
@@ -90,7 +85,7 @@ def check_same(a: dict[str, Any], b: dict[str, Any], where: str) -> None:
                          "one dataset must share their settings and shaping")
 
 
-def _total_counts(shards: Sequence[dict[str, Any]]) -> dict[str, int]:
+def total_counts(shards: Sequence[dict[str, Any]]) -> dict[str, int]:
     total: dict[str, int] = {}
     for s in shards:
         for k, v in s["counts"].items():
@@ -128,85 +123,3 @@ def read_manifest(folder: str | os.PathLike) -> dict[str, Any]:
         if s["path"].startswith("/") or ".." in s["path"].split("/") or "://" in s["path"]:
             raise StoreError(f"{where}: shard entry {k} ({s['path']!r}) must be a path inside the dataset's folder")
     return doc
-
-
-class LazyShards(Sequence):
-    """The dataset's shard stores, opened on first use, at most `limit` open at once (LRU)."""
-
-    def __init__(self, folder: str, entries: list[dict[str, Any]], limit: int) -> None:
-        self.folder, self.entries, self.limit = folder.rstrip("/"), entries, max(1, limit)
-        self._open: OrderedDict[int, ScenarioStore] = OrderedDict()
-
-    def __len__(self) -> int:
-        return len(self.entries)
-
-    def path(self, k: int) -> str:
-        rel = self.entries[k]["path"]
-        return f"{self.folder}/{rel}" if is_url(self.folder) else str(Path(self.folder) / rel)
-
-    def __getitem__(self, k):  # type: ignore[override]
-        if isinstance(k, slice):
-            return [self[i] for i in range(*k.indices(len(self)))]
-        if k < 0:
-            k += len(self)
-        store = self._open.get(k)
-        if store is not None:
-            self._open.move_to_end(k)
-            return store
-        store = ScenarioStore(self.path(k))
-        entry = self.entries[k]
-        if len(store) != entry["scenes"] or (
-            entry.get("content_hash") and store.attrs.get("lineage", {}).get("content_hash") != entry["content_hash"]
-        ):
-            raise StoreError(f"{self.path(k)}: this shard is not the one the dataset's manifest names "
-                             f"({len(store)} scenes, manifest: {entry['scenes']}; or another content hash)")
-        self._open[k] = store
-        while len(self._open) > self.limit:
-            self._open.popitem(last=False)
-        return store
-
-    def __iter__(self) -> Iterator[ScenarioStore]:
-        for k in range(len(self)):
-            yield self[k]
-
-    @property
-    def opened(self) -> int:
-        return len(self._open)
-
-
-class ManifestStore(MultiStore):
-    """A dataset of many shards read as one (`MultiStore`'s API), from its manifest, opening shards lazily.
-
-    `scene_table` is assembled on first use from the shards' scene tables (opened one at a time); the
-    number of scenes, their offsets, the settings and the row counts come from the manifest alone."""
-
-    def __init__(self, folder: str | os.PathLike, open_shards: int = 64) -> None:
-        self.folder = str(folder) if is_url(folder) else str(Path(folder).absolute())
-        doc = read_manifest(self.folder)
-        self.manifest = doc
-        self.shards = LazyShards(self.folder, doc["shards"], open_shards)
-        self.path = self.folder
-        self._offsets = np.cumsum([0] + [int(s["scenes"]) for s in doc["shards"]])
-        self.attrs = dict(doc["attrs"])
-        self.attrs["counts"] = dict(doc.get("counts") or _total_counts(doc["shards"]))
-        self.attrs["shards"] = [self.shards.path(k) for k in range(len(self.shards))]
-        self._scene_table: dict[str, np.ndarray] | None = None
-
-    def __reduce__(self):
-        return (ManifestStore, (self.folder, self.shards.limit))
-
-    @property
-    def scene_table(self) -> dict[str, np.ndarray]:
-        if self._scene_table is None:
-            tables = [self.shards[k].scene_table for k in range(len(self.shards))]
-            self._scene_table = {key: np.concatenate([t[key] for t in tables]) for key in tables[0]}
-        return self._scene_table
-
-    def num_rows(self, table: str) -> int:
-        return int(self.attrs["counts"].get(table, 0))
-
-    def code_table(self, name: str) -> dict[str, int]:
-        return dict(self.attrs.get("code_tables", {}).get(name, {}))
-
-    def __repr__(self) -> str:
-        return f"ManifestStore({self.folder!r}, scenes={len(self)}, shards={len(self.shards)})"

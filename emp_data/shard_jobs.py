@@ -19,7 +19,8 @@ from emp_data.errors import StoreError
 from emp_data.manifest import check_same, shard_entry, write_manifest
 from emp_data.objstore import filesystem, is_url, upload_store
 from emp_data.scene import Scene
-from emp_data.store import ScenarioStore, StoreWriter
+from emp_data.storage.reader import ScenarioStore
+from emp_data.storage.writer import StoreWriter
 
 
 def shard_rel(index: int) -> str:

@@ -39,7 +39,8 @@ from emp_data.execution import map_ordered
 from emp_data.objstore import filesystem, is_url, put_object, remove_tree, upload_store
 from emp_data.registry import emp_home
 from emp_data.scene import MapData, Scene
-from emp_data.store import ScenarioStore, StoreWriter, map_part_arrays, part_arrays
+from emp_data.storage.reader import ScenarioStore
+from emp_data.storage.writer import StoreWriter, map_part_arrays, part_arrays
 
 _NAME = re.compile(r"^unit-(\d{8})\.npz$")
 MAP_PART = "shared-map.npz"

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 from conftest import make_scene, store_attrs
 
+from emp_data.datasets import ManifestStore
 from emp_data.errors import StoreError
-from emp_data.manifest import ManifestStore, check_same_settings, shard_entry, write_manifest
+from emp_data.manifest import check_same_settings, shard_entry, write_manifest
 from emp_data.multistore import MultiStore
 from emp_data.store import ScenarioStore, StoreWriter
 
