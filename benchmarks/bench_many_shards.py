@@ -1,9 +1,9 @@
 """Opening a dataset of many tiny shard stores: the manifest (lazy) against opening every shard (eager).
 
-Makes one tiny store (4 scenes), hard-links it into N shard folders (same bytes, little disk), commits
-them as one manifest, then measures in fresh processes: the time and memory (peak RSS growth) to open
-the dataset and read one scene, for the manifest with N shards and for `MultiStore` over the first
-`--eager` shards (every shard opened, the way a registered list of shards opens).
+Makes one tiny store (4 scenes), links it as N shard folders (a symbolic link each: the same bytes, no
+disk), commits them as one manifest, then measures in fresh processes: the time and the memory (resident
+set growth, from /proc) to open the dataset and read one scene, for the manifest with N shards and for
+`MultiStore` over the first `--eager` shards (every shard opened, the way a registered list opens).
 
     python benchmarks/bench_many_shards.py --shards 10000 --eager 500
 """
@@ -49,28 +49,26 @@ def make_dataset(work: Path, n: int) -> Path:
     folder = work / "ds"
     (folder / "shards").mkdir(parents=True)
     entries = []
-    files = [p.relative_to(seed_store) for p in seed_store.rglob("*") if p.is_file()]
-    dirs = sorted({f.parent for f in files})
+    entry = shard_entry(one, "")
     for k in range(n):
         rel = f"shards/shard-{k:05d}.zarr"
-        for d in dirs:
-            (folder / rel / d).mkdir(parents=True, exist_ok=True)
-        for f in files:
-            os.link(seed_store / f, folder / rel / f)
-        entries.append(shard_entry(one, rel))
+        os.symlink(seed_store, folder / rel)
+        entries.append({**entry, "path": rel})
     write_manifest(folder, entries, one.attrs)
     return folder
 
 
 PROBE = r"""
-import json, resource, sys, time
-t0 = time.perf_counter(); r0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+import json, os, sys, time
+def rss_mb():
+    return int(open("/proc/self/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+t0 = time.perf_counter(); r0 = rss_mb()
 mode, folder, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
 if mode == "manifest":
     from emp_data.datasets import ManifestStore
     ds = ManifestStore(folder)
 else:
-    from emp_data.multistore import MultiStore
+    from emp_data.datasets import MultiStore
     from emp_data.store import ScenarioStore
     ds = MultiStore([ScenarioStore(f"{folder}/shards/shard-{k:05d}.zarr") for k in range(n)])
 t_open = time.perf_counter() - t0
@@ -80,13 +78,13 @@ t1 = time.perf_counter()
 scene = ds[len(ds) // 3]  # another shard: what each further shard costs once the code is warm
 t_next = time.perf_counter() - t1
 print(json.dumps({"scenes": len(ds), "open_s": t_open, "scene_s": t_scene, "next_s": t_next,
-                  "rss_mb": (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - r0) / 1024}))
+                  "rss_mb": rss_mb() - r0}))
 """
 
 
 def probe(mode: str, folder: Path, n: int) -> dict:
     # the imports are timed apart: a fresh process pays them once whatever it opens
-    pre = "import emp_data.store, emp_data.multistore, emp_data.manifest, numpy, pyarrow\n"
+    pre = "import emp_data.store, emp_data.datasets, emp_data.manifest, numpy, pyarrow\n"
     out = subprocess.run([sys.executable, "-c", pre + PROBE, mode, str(folder), str(n)], check=True,
                          capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -106,6 +104,7 @@ def main() -> None:
         size = (folder / "dataset.json").stat().st_size
         took = time.perf_counter() - t0
         print(f"{args.shards} shards linked and committed in {took:.1f} s; manifest {size / 1e6:.2f} MB")
+        print("(memory: the resident set's growth in a fresh process, code imported before)")
         lazy = probe("manifest", folder, args.shards)
         print(f"manifest, {args.shards} shards: open {lazy['open_s'] * 1e3:.0f} ms, "
               f"first scene {lazy['scene_s'] * 1e3:.0f} ms, a scene of another shard {lazy['next_s'] * 1e3:.0f} ms, "

@@ -202,8 +202,7 @@ class LazyShards(Sequence):
         return len(self.entries)
 
     def path(self, k: int) -> str:
-        rel = self.entries[k]["path"]
-        return f"{self.folder}/{rel}" if is_url(self.folder) else str(Path(self.folder) / rel)
+        return f"{self.folder}/{self.entries[k]['path']}"  # (checked relative, without '..', on reading)
 
     def __getitem__(self, k):  # type: ignore[override]
         if isinstance(k, slice):
