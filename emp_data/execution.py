@@ -53,9 +53,12 @@ def scheduler_address(option: str | None = None) -> str | None:
     return option or None
 
 
-def _pool_context() -> mp.context.BaseContext:
+def _pool_context(start_method: str | None = None) -> mp.context.BaseContext:
     # fork: workers inherit what the parent already imported (torch, polars), which makes a pool start in
-    # milliseconds instead of seconds; spawn where fork does not exist.
+    # milliseconds instead of seconds; spawn where fork does not exist, or where the caller asks for it
+    # (a parent that already ran polars' thread pool should not fork it).
+    if start_method is not None:
+        return mp.get_context(start_method)
     return mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context("spawn")
 
 
@@ -70,12 +73,14 @@ def map_ordered(
     scheduler: str | None = None,
     on_done: Progress | None = None,
     retries: int = 1,
+    start_method: str | None = None,
 ) -> Iterator[R]:
     """Yield `fn(unit)` for every unit, in the units' order, computed locally or on a Dask cluster.
 
     `scheduler` None reads $EMP_SCHEDULER; "" forces a local run. `workers` is ignored on a cluster (the
     cluster's worker threads are the pool). `initializer(*initargs)` runs once per worker process before
-    its first unit (once per job on a cluster worker, which outlives jobs).
+    its first unit (once per job on a cluster worker, which outlives jobs). `start_method`: the local
+    pool's ("fork", "spawn"); cluster workers are processes of their own.
     """
     if workers < 1:
         raise ConfigError(f"--workers {workers}: must be at least 1")
@@ -92,7 +97,7 @@ def map_ordered(
                 on_done(done, total)
             yield result
     else:
-        yield from _map_in_pool(fn, units, workers, prefetch, initializer, initargs, on_done, total)
+        yield from _map_in_pool(fn, units, workers, prefetch, initializer, initargs, on_done, total, start_method)
 
 
 class _Counter:
@@ -111,8 +116,8 @@ class _Counter:
             on_done(self.finished, total)
 
 
-def _map_in_pool(fn, units, workers, prefetch, initializer, initargs, on_done, total) -> Iterator:
-    ctx = _pool_context()
+def _map_in_pool(fn, units, workers, prefetch, initializer, initargs, on_done, total, start_method) -> Iterator:
+    ctx = _pool_context(start_method)
     counter = _Counter()
     with ctx.Pool(workers, initializer=initializer, initargs=initargs) as pool:
         pending: deque = deque()  # AsyncResults in unit order; the head is always the next to yield

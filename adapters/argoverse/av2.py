@@ -3,20 +3,18 @@
 Finds `<id>/scenario_<id>.parquet` + `<id>/log_map_archive_<id>.json` at any depth under SRC (as the
 dataset ships train/val/test), converts each pair with the direct readers in av2_scenario.py and
 av2_map.py (no av2 import on the hot path; tests prove equality with av2's own loaders), and writes a
-global-frame store through the shared import loop (av_import.py). docs/adapters.md has the field map.
+global-frame store through the shared import loop (emp_adapters.import_loop). docs/adapters.md has the field map.
 """
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
-import typer
-
-from adapters.av2_map import read_av2_map
-from adapters.av2_scenario import AV2_HZ, AV2_OBS_STEPS, read_av2_scenario
-from adapters.av_import import Item, dedupe, inputs_digest, parse_shard, run_import, select_shard
-from adapters.base import Adapter, ImportReport
+from emp_adapters.argoverse.av2_map import read_av2_map
+from emp_adapters.argoverse.av2_scenario import AV2_HZ, AV2_OBS_STEPS, read_av2_scenario
+from emp_adapters.argoverse.walk import walk_files
+from emp_adapters.base import Adapter, ImportReport, ProgressCallback
+from emp_adapters.import_loop import Item, dedupe, inputs_digest, parse_shard, run_import, select_shard
 from emp_data.errors import InputError
 from emp_data.lineage import make_lineage
 from emp_data.scene import Scene
@@ -35,15 +33,13 @@ def infer_split(path: Path, src: Path) -> str:
     return ""
 
 
-def find_av2_inputs(src: Path, split: str = "") -> list[Item]:
+def find_av2_inputs(src: Path, split: str = "", report: ImportReport | None = None) -> list[Item]:
     """Every scenario parquet under `src` (any depth) with its map path and split, unsorted."""
     src = Path(src)
     if not src.exists():
         raise InputError(f"{src}: no such folder")
     items: list[Item] = []
-    walk = [(str(src.parent), [], [src.name])] if src.is_file() else os.walk(src)
-    for root, dirs, files in walk:
-        dirs.sort()
+    for root, files in walk_files(src, report):
         for name in files:
             if not (name.startswith("scenario_") and name.endswith(".parquet")):
                 continue
@@ -99,18 +95,20 @@ def import_av2(
     strict: bool = False,
     overwrite: bool = False,
     resume: bool = True,
-    progress=None,
+    on_progress: ProgressCallback | None = None,
     log=print,
 ) -> tuple[ScenarioStore | None, ImportReport]:
     """Import an AV2 folder into a store; the status table is written next to it whatever happens."""
     report = ImportReport(strict=strict)
     store = None
+    started = False
     try:
-        found = find_av2_inputs(Path(src), split)
+        found = find_av2_inputs(Path(src), split, report)
         if not found:
             raise InputError(f"{src}: no AV2 scenarios (scenario_<id>.parquet) found at any depth")
         shard_spec = parse_shard(shard)
         items = select_shard(dedupe(found, report), shard_spec)
+        started = True
         store = run_import(
             items,
             convert_av2,
@@ -120,52 +118,19 @@ def import_av2(
             workers=workers,
             resume=resume,
             overwrite=overwrite,
-            progress=progress,
+            on_progress=on_progress,
             log=log,
         )
     finally:
-        if Path(out).parent.exists():
+        # written once inputs were read (it then lists what went wrong); a run that failed before reading
+        # anything (no such folder, no inputs, a bad option) leaves no status table behind
+        if (started or report.problems) and Path(out).parent.exists():
             report.write(out)
     return store, report
-
-
-def _register(app: typer.Typer) -> None:
-    @app.command("av2")
-    def av2_command(
-        src: Path = typer.Argument(..., help="Folder holding AV2 scenario folders (any depth: train/val/test)."),
-        out: Path = typer.Option(..., "--out", "-o", help="Store to write (a folder)."),
-        split: str = typer.Option("", "--split", help="Split name to record; default: the enclosing "
-                                  "train/val/test folder name."),
-        workers: int = typer.Option(1, "--workers", "-j", help="Worker processes (output identical for any N)."),
-        shard: str = typer.Option(None, "--shard", help="Import only the K-th of N disjoint parts, e.g. 2/8."),
-        strict: bool = typer.Option(False, "--strict", help="Stop at the first bad scenario."),
-        overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store."),
-        resume: bool = typer.Option(True, "--resume/--no-resume", help="Finish an interrupted import "
-                                    "(default) or start over."),
-    ) -> None:
-        """Import Argoverse 2 motion-forecasting scenarios (parquet + map JSON) into a store.
-
-        Every track and state is kept with its type and category, exact timestamps, the focal agent
-        and current step 49, and the map's lanes (centerline, boundaries, links), drivable areas and
-        crossings. Bad scenarios are listed in STORE.status.csv; the rest is imported.
-
-        Example: emp import av2 ~/data/av2/train --out av2-train --workers 4
-
-        Example (4 machines): emp import av2 train --out av2-train-2 --shard 2/4
-        """
-        from cli.console import console, err_console
-        from cli.console import progress as make_progress
-
-        with make_progress() as bar:
-            store, report = import_av2(
-                src, out, split=split, workers=workers, shard=shard, strict=strict,
-                overwrite=overwrite, resume=resume, progress=bar, log=err_console.print,
-            )
-        report.print_summary(console, out, store.size_on_disk() if store is not None else None)
 
 
 ADAPTER = Adapter(
     name="av2",
     help="Argoverse 2 motion forecasting (scenario parquet + map JSON).",
-    register=_register,
+    run=import_av2,
 )

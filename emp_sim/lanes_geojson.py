@@ -152,10 +152,10 @@ def lane_features(net: Any) -> tuple[list[dict], LaneSummary]:
 
 def write_lanes_geojson(net: Any, path: Path, name: str, max_lane_length: float | None = None) -> LaneSummary:
     """Write lanes.geojson, one feature per line (diffable, and still one JSON document); lanes longer
-    than `max_lane_length` are cut into pieces (adapters/sumo_lane_split.py)."""
+    than `max_lane_length` are cut into pieces (emp_sim/lane_split.py)."""
     features, summary = lane_features(net)
     if max_lane_length is not None:
-        from adapters.sumo_lane_split import split_lane_features
+        from emp_sim.lane_split import split_lane_features
 
         features, report = split_lane_features(features, max_lane_length)
         summary.lanes = len(features)
