@@ -16,6 +16,12 @@ journal give the exact input to restart from, and the journal's problems and cou
 report. The lineage config holds a hash of the inputs, so a changed SRC (or option) does not resume:
 the writer starts over and the run says why.
 
+On a Dask cluster (`scheduler`, or EMP_SCHEDULER), or for a store at a URL (s3://...), the units are
+planned over all the inputs and each unit's task writes its scenes as one durable part straight into the
+destination (`emp_data.unit_parts`), with its journal entries inside; the client replays the entries in
+unit order and commits. A worker that dies loses only its unit's task, which runs again elsewhere; a
+killed client re-run with --resume runs only the units without a part. The bytes equal the local run's.
+
 `--shard K/N` (parse_shard, select_shard) keeps the K-th of N contiguous blocks of the canonical order,
 so the N shard stores concatenated equal the full import.
 """
@@ -33,8 +39,9 @@ from typing import Any
 from emp_adapters.base import ImportReport, Problem, ProgressCallback
 from emp_adapters.map_checks import map_coordinate_problem
 from emp_data.errors import ConfigError, EmpError, InputError
-from emp_data.execution import map_ordered
-from emp_data.scene import Scene
+from emp_data.execution import map_ordered, scheduler_address
+from emp_data.objstore import is_url
+from emp_data.scene import MapData, Scene
 from emp_data.store import ScenarioStore, StoreWriter, _partial_dir
 
 JOURNAL = "import-journal.jsonl"
@@ -220,6 +227,8 @@ def run_units(
     weights: Sequence[int] | None = None,
     workers: int = 1,
     start_method: str | None = None,
+    scheduler: str | None = None,
+    shared_map: MapData | None = None,
     resume: bool = True,
     overwrite: bool = False,
     init: Callable[..., None] | None = None,
@@ -236,9 +245,20 @@ def run_units(
     into one Outcome each. `init(*initargs)` runs once per worker process (state shared by every unit,
     e.g. parsed city maps); `on_scene` finishes each scene in this process before it is written (e.g.
     attaching a shared map); `empty_error`, when given, is raised (InputError) if no scene was written.
+    `scheduler` (or EMP_SCHEDULER) runs the units on that Dask cluster with durable parts (see the module
+    doc), as does a URL `out`; `shared_map` is then the one map every scene uses (what `on_scene` attaches
+    in the local run), stored once; `on_scene` does not run.
     """
     if workers < 1:
         raise ConfigError(f"--workers {workers}: must be at least 1")
+    address = scheduler_address(scheduler)
+    if address is not None or is_url(out):
+        return _run_durable(
+            inputs, convert, out=str(out), attrs=attrs, report=report, group=group, weights=weights,
+            workers=workers, start_method=start_method, scheduler=address or "", shared_map=shared_map,
+            resume=resume, overwrite=overwrite, init=init, initargs=initargs, on_progress=on_progress, log=log,
+            noun=noun, empty_error=empty_error,
+        )
     out = Path(out)
     partial_existed = _partial_dir(out.absolute()).exists()
     writer = StoreWriter(out, attrs, overwrite=overwrite, resume=resume)
@@ -293,6 +313,88 @@ def run_units(
     except BaseException as err:
         writer.__exit__(type(err), err, err.__traceback__)  # keeps whole parts for a resume, unlocks
         raise
+
+
+# --- durable parts: each unit's task writes its part into the destination -----------------------
+_shared_map: MapData | None = None  # the job's shared map in a worker process (set by its initializer)
+
+
+def _init_durable_worker(init, initargs: tuple, in_pool: bool, shared_map: MapData | None) -> None:
+    global _shared_map
+    _shared_map = shared_map
+    _init_worker(init, initargs, in_pool)
+
+
+def _attach_shared_map(scene: Scene) -> Scene:
+    scene.map = _shared_map  # one MapData object for every scene: stored once, in the job's map part
+    return scene
+
+
+def _durable_unit(job: tuple[str, int, tuple[Unit, int]]):
+    """A unit's task: convert, check the maps, write the scenes and the journal entries as one part."""
+    from emp_data.unit_parts import write_unit_part
+
+    parts, index, (unit, first) = job
+    checked = _MapCheck()
+    on_scene = _attach_shared_map if _shared_map is not None else None
+    outcomes = [checked(o, on_scene) for o in run_unit(unit)]
+    entries = [_entry(first + k, o) for k, o in enumerate(outcomes)]
+    scenes = [o.scene for o in outcomes if o.scene is not None]
+    return write_unit_part(parts, index, scenes, shared_map=_shared_map, entries=entries)
+
+
+def _run_durable(inputs, convert, *, out: str, attrs, report, group, weights, workers, start_method, scheduler,
+                 shared_map, resume, overwrite, init, initargs, on_progress, log, noun, empty_error):
+    from emp_data.unit_parts import UnitStoreWriter, run_unit_job, write_map_part
+
+    # planned over all the inputs, so that unit k is the same unit in every run of this import
+    groups = group(inputs)
+    firsts = [0]
+    for g in groups[:-1]:
+        firsts.append(firsts[-1] + len(g))
+    units = [(Unit(convert, tuple(g)), first) for g, first in zip(groups, firsts, strict=True)]
+    plan = {"inputs": len(inputs), "unit_sizes": [len(g) for g in groups]}
+    writer = UnitStoreWriter(out, attrs, plan=plan, n_units=len(units), shared_map=shared_map is not None,
+                             overwrite=overwrite, resume=resume)
+    total = sum(weights) if weights is not None else len(inputs)
+    done = 0
+
+    def on_unit(result) -> None:
+        nonlocal done
+        for e in result.entries:
+            _replay(report, e)  # under --strict the first problem raises here
+            done += e["weight"]
+        if on_progress is not None:
+            on_progress(done, total)
+
+    try:
+        if resume:
+            durable = len(writer.durable())
+            if durable:
+                log(f"resuming: {durable} of {len(units)} units of {noun} already written")
+        if shared_map is not None:
+            write_map_part(writer.unit_parts, shared_map)
+        if on_progress is not None:
+            on_progress(0, total)
+        pool = min(workers, max(1, len(units)))
+        store = run_unit_job(
+            units, _durable_unit, writer, workers=pool, scheduler=scheduler, start_method=start_method,
+            initializer=_init_durable_worker, initargs=(init, initargs, pool > 1 or bool(scheduler), shared_map),
+            on_unit=on_unit, before_commit=_refuse_empty(report, empty_error),
+        )
+        report.scenes_written = len(store)
+        return store
+    except BaseException as err:
+        writer.__exit__(type(err), err, err.__traceback__)  # keeps the parts for a resume, unlocks
+        raise
+
+
+def _refuse_empty(report: ImportReport, empty_error: str | None) -> Callable[[], None]:
+    def check() -> None:
+        if empty_error is not None and report.scenes_written == 0:
+            raise InputError(empty_error)
+
+    return check
 
 
 class _MapCheck:

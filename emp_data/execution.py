@@ -219,10 +219,16 @@ def _map_on_cluster(fn, units, address, prefetch, initializer, initargs, on_done
                 return
             head_index, head = pending[0]
             while not head.done():
+                if finishing.is_empty():
+                    # a result held by a worker that died is computed again: its future, already seen
+                    # finished once, runs again and must be waited for again
+                    for _, f in pending:
+                        if not f.done():
+                            finishing.add(f)
                 next(finishing)  # blocks until some future finishes (the head among them, sooner or later)
                 done += 1
                 if on_done is not None:
-                    on_done(done, total)
+                    on_done(done if total is None else min(done, total), total)
             pending.popleft()
             result = _result(head, head_index, address)
             head.release()  # let the cluster forget the result now, not when the job ends

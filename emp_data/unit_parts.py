@@ -52,21 +52,24 @@ def unit_part_name(index: int) -> str:
 
 @dataclass(frozen=True)
 class UnitResult:
-    """What a unit's task hands back: its index, scenes written, problems and counters."""
+    """What a unit's task hands back: its index, scenes written, problems and counters, and `entries`:
+    whatever else the job reports per input (plain JSON data, e.g. the import loop's journal entries)."""
 
     index: int
     scenes: int
     problems: list[tuple[str, str, str]] = field(default_factory=list)  # (scene id, file, reason)
     counters: dict[str, int] = field(default_factory=dict)
+    entries: list = field(default_factory=list)
 
     def to_json(self) -> str:
         return json.dumps({"index": self.index, "scenes": self.scenes, "problems": self.problems,
-                           "counters": self.counters}, sort_keys=True)
+                           "counters": self.counters, "entries": self.entries}, sort_keys=True)
 
     @staticmethod
     def from_json(text: str) -> UnitResult:
         d = json.loads(text)
-        return UnitResult(int(d["index"]), int(d["scenes"]), [tuple(p) for p in d["problems"]], dict(d["counters"]))
+        return UnitResult(int(d["index"]), int(d["scenes"]), [tuple(p) for p in d["problems"]], dict(d["counters"]),
+                          list(d.get("entries", [])))
 
 
 def write_unit_part(
@@ -76,12 +79,13 @@ def write_unit_part(
     problems: list[tuple[str, str, str]] | None = None,
     counters: dict[str, int] | None = None,
     shared_map: MapData | None = None,
+    entries: list | None = None,
 ) -> UnitResult:
     """Write unit `index`'s scenes (and what it found) as one durable part; run by the unit's task.
 
     `parts_dir`: the writer's `unit_parts` (a folder, or a URL for a store on object storage).
     `shared_map`: the job's one map (see `write_map_part`), which every scene of the unit uses."""
-    result = UnitResult(index, len(scenes), list(problems or []), dict(counters or {}))
+    result = UnitResult(index, len(scenes), list(problems or []), dict(counters or {}), list(entries or []))
     arrays = part_arrays(scenes, shared_map=shared_map)
     arrays["_meta"] = np.frombuffer(result.to_json().encode(), dtype=np.uint8)
     _write_part(parts_dir, unit_part_name(index), arrays, f"unit {index}'s part")
@@ -260,6 +264,8 @@ def run_unit_job(
     initargs: tuple = (),
     on_unit: Callable[[UnitResult], None] | None = None,
     on_done: Callable[[int, int], None] | None = None,
+    start_method: str | None = None,
+    before_commit: Callable[[], None] | None = None,
 ) -> ScenarioStore:
     """Run the units without a durable part (`task((writer.unit_parts, index, unit))` writes it), then
     commit. `on_unit` sees every unit's result in unit order, those found durable on --resume included,
@@ -272,7 +278,7 @@ def run_unit_job(
     if on_done is not None and base:
         on_done(base, len(units))
     fresh = map_ordered(task, todo, workers=workers, scheduler=scheduler, initializer=initializer,
-                        initargs=initargs,
+                        initargs=initargs, start_method=start_method,
                         on_done=None if on_done is None else (lambda d, _t: on_done(base + d, len(units))))
     pending = iter(fresh)
     for i in range(len(units)):
@@ -281,4 +287,6 @@ def run_unit_job(
             raise StoreError(f"{writer.where}: unit {i}'s task handed back the result of unit {result.index}")
         if on_unit is not None:
             on_unit(result)
+    if before_commit is not None:
+        before_commit()
     return writer.commit()

@@ -21,6 +21,7 @@ from emp_adapters.base import Adapter, ImportReport, ProgressCallback
 from emp_adapters.import_loop import Item, dedupe, inputs_digest, parse_shard, run_import, select_shard
 from emp_data.errors import ConfigError, InputError
 from emp_data.lineage import make_lineage
+from emp_data.objstore import is_url
 from emp_data.scene import Scene
 from emp_data.store import ScenarioStore
 
@@ -116,6 +117,7 @@ def import_av1(
     radius: float = AV1_RADIUS_M,
     min_speed: float = MIN_SPEED,
     workers: int = 1,
+    scheduler: str | None = None,
     shard: str | None = None,
     strict: bool = False,
     overwrite: bool = False,
@@ -169,10 +171,11 @@ def import_av1(
         store = run_import(
             items,
             _Convert(radius, min_speed),
-            out=Path(out),
+            out=out if is_url(out) else Path(out),
             attrs=attrs,
             report=report,
             workers=workers,
+            scheduler=scheduler,
             resume=resume,
             overwrite=overwrite,
             init=_set_city_maps,

@@ -17,6 +17,7 @@ from emp_adapters.base import Adapter, ImportReport, ProgressCallback
 from emp_adapters.import_loop import Item, dedupe, inputs_digest, parse_shard, run_import, select_shard
 from emp_data.errors import InputError
 from emp_data.lineage import make_lineage
+from emp_data.objstore import is_url
 from emp_data.scene import Scene
 from emp_data.store import ScenarioStore
 
@@ -91,6 +92,7 @@ def import_av2(
     *,
     split: str = "",
     workers: int = 1,
+    scheduler: str | None = None,
     shard: str | None = None,
     strict: bool = False,
     overwrite: bool = False,
@@ -112,10 +114,11 @@ def import_av2(
         store = run_import(
             items,
             convert_av2,
-            out=Path(out),
+            out=out if is_url(out) else Path(out),
             attrs=av2_attrs(Path(src), items, shard_spec, split),
             report=report,
             workers=workers,
+            scheduler=scheduler,
             resume=resume,
             overwrite=overwrite,
             on_progress=on_progress,

@@ -31,6 +31,7 @@ from emp_adapters.logs.read import LogTask, expand_tracks, plan_logs
 from emp_adapters.logs.scene import LogResult, convert_unit
 from emp_data.errors import InputError
 from emp_data.lineage import make_lineage
+from emp_data.objstore import is_url
 from emp_data.scene import MapData, Scene
 from emp_data.store import ScenarioStore
 from emp_data.transforms.lanes import LaneSplitReport, check_max_lane_length, split_map
@@ -174,6 +175,7 @@ def import_logs(
     map_path: str | Path | None = None,
     strict: bool = False,
     workers: int = 1,
+    scheduler: str | None = None,
     overwrite: bool = False,
     resume: bool = True,
     on_progress: Callable[[int, int], None] | None = None,
@@ -211,16 +213,18 @@ def import_logs(
         store = run_units(
             plan.tasks,
             LogConverter(plan.mapping, plan.projection, strict),
-            out=Path(out),
+            out=out if is_url(out) else Path(out),
             attrs=store_attrs(plan, tracks, map_path, max_lane_length),
             report=report,
             group=work_units,
             weights=[t.rows for t in plan.tasks],
             workers=workers,
+            scheduler=scheduler,
             start_method="spawn",  # the parent ran polars' thread pool (planning): never fork it
             resume=resume,
             overwrite=overwrite,
             on_scene=lambda scene: extent.add(_with_map(scene, shared_map)),
+            shared_map=shared_map,  # (the same map, when the units run on a cluster)
             on_progress=on_progress,
             log=log,
             noun="logs",

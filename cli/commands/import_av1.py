@@ -20,12 +20,14 @@ def register(app: typer.Typer) -> None:
     def av1_command(
         src: Path = typer.Argument(..., help="Folder holding AV1 forecasting CSVs (any depth)."),
         map_dir: Path = typer.Option(..., "--map-dir", help="Folder with the AV1 map_files/ (vector-map XML)."),
-        out: Path = typer.Option(..., "--out", "-o", help="Store to write (a folder)."),
+        out: str = typer.Option(..., "--out", "-o", help="Store to write (a folder, or s3://bucket/prefix)."),
         split: str = typer.Option("", "--split", help="Split name to record; default: the enclosing "
                                   "train/val/test_obs folder name."),
         radius: float = typer.Option(AV1_RADIUS_M, "--radius", help="Keep lanes within this many metres "
                                      "of the focal agent."),
         workers: int = typer.Option(1, "--workers", "-j", help="Worker processes (output identical for any N)."),
+        scheduler: str = typer.Option(None, "--scheduler", envvar="EMP_SCHEDULER", help="Run on this Dask cluster "
+                                       "(tcp://HOST:8786): each task writes its part into --out; same bytes."),
         shard: str = typer.Option(None, "--shard", help="Import only the K-th of N disjoint parts, e.g. 2/8."),
         strict: bool = typer.Option(False, "--strict", help="Stop at the first bad sequence."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store."),
@@ -42,7 +44,7 @@ def register(app: typer.Typer) -> None:
         """
         with import_progress() as on_progress:
             store, report = import_av1(
-                src, map_dir, out, split=split, radius=radius, workers=workers, shard=shard,
+                src, map_dir, out, split=split, radius=radius, workers=workers, scheduler=scheduler, shard=shard,
                 strict=strict, overwrite=overwrite, resume=resume, on_progress=on_progress, log=err_console.print,
             )
         print_import_summary(report, console, out, store.size_on_disk() if store is not None else None)

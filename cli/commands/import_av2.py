@@ -18,10 +18,12 @@ def register(app: typer.Typer) -> None:
     @app.command("av2")
     def av2_command(
         src: Path = typer.Argument(..., help="Folder holding AV2 scenario folders (any depth: train/val/test)."),
-        out: Path = typer.Option(..., "--out", "-o", help="Store to write (a folder)."),
+        out: str = typer.Option(..., "--out", "-o", help="Store to write (a folder, or s3://bucket/prefix)."),
         split: str = typer.Option("", "--split", help="Split name to record; default: the enclosing "
                                   "train/val/test folder name."),
         workers: int = typer.Option(1, "--workers", "-j", help="Worker processes (output identical for any N)."),
+        scheduler: str = typer.Option(None, "--scheduler", envvar="EMP_SCHEDULER", help="Run on this Dask cluster "
+                                       "(tcp://HOST:8786): each task writes its part into --out; same bytes."),
         shard: str = typer.Option(None, "--shard", help="Import only the K-th of N disjoint parts, e.g. 2/8."),
         strict: bool = typer.Option(False, "--strict", help="Stop at the first bad scenario."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store."),
@@ -37,10 +39,12 @@ def register(app: typer.Typer) -> None:
         Example: emp import av2 ~/data/av2/train --out av2-train --workers 4
 
         Example (4 machines): emp import av2 train --out av2-train-2 --shard 2/4
+
+        Example (a Dask cluster, into S3): emp import av2 train --out s3://fleet/av2-train --scheduler tcp://head:8786
         """
         with import_progress() as on_progress:
             store, report = import_av2(
-                src, out, split=split, workers=workers, shard=shard, strict=strict,
+                src, out, split=split, workers=workers, scheduler=scheduler, shard=shard, strict=strict,
                 overwrite=overwrite, resume=resume, on_progress=on_progress, log=err_console.print,
             )
         print_import_summary(report, console, out, store.size_on_disk() if store is not None else None)

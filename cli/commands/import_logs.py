@@ -33,11 +33,14 @@ def register(import_app: typer.Typer) -> None:
         tracks: str = typer.Option(..., "--tracks", help="Track file, folder or glob (quote globs)."),
         mapping: Path = typer.Option(..., "--mapping", help="TOML mapping of your columns and units."),
         map_path: Path | None = typer.Option(None, "--map", help="Lanes: GeoJSON LineString centre lines."),
-        out: Path | None = typer.Option(None, "--out", help="Store to write (required unless --check)."),
+        out: str | None = typer.Option(None, "--out", help="Store to write (a folder, or s3://bucket/prefix; "
+                                        "required unless --check)."),
         strict: bool = typer.Option(False, "--strict", help="Fail on the first bad row / log instead of reporting it."),
         check: bool = typer.Option(False, "--check", help="Dry-run the mapping on the first rows; write nothing."),
         check_rows: int = typer.Option(10, "--check-rows", min=1, help="Rows --check reads."),
         workers: int = typer.Option(1, "--workers", min=1, help="Worker processes converting logs in parallel."),
+        scheduler: str = typer.Option(None, "--scheduler", envvar="EMP_SCHEDULER", help="Run on this Dask cluster "
+                                       "(tcp://HOST:8786): each task writes its part into --out; same bytes."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store at --out."),
         max_lane_length: str = typer.Option(
             "30", "--max-lane-length",
@@ -58,19 +61,20 @@ def register(import_app: typer.Typer) -> None:
         from emp_data.transforms.lanes import parse_max_lane_length
 
         max_length = parse_max_lane_length(max_lane_length)
-        _run_import(tracks, mapping, map_path, out, strict, workers, overwrite, resume, max_length)
+        _run_import(tracks, mapping, map_path, out, strict, workers, overwrite, resume, max_length, scheduler)
 
 
 def _run_import(
     tracks: str,
     mapping: Path,
     map_path: Path | None,
-    out: Path,
+    out: str,
     strict: bool,
     workers: int,
     overwrite: bool,
     resume: bool,
     max_lane_length: float | None = None,
+    scheduler: str | None = None,
 ) -> None:
     from emp_adapters.logs.importer import import_logs, plan_import
 
@@ -89,6 +93,7 @@ def _run_import(
             map_path=map_path,
             strict=strict,
             workers=workers,
+            scheduler=scheduler,
             overwrite=overwrite,
             resume=resume,
             on_progress=on_progress,
@@ -96,6 +101,9 @@ def _run_import(
             log=lambda message: err_console.print(message, highlight=False),
             max_lane_length=max_lane_length,
         )
+    if "://" in out:  # a store on object storage: its status table stays with the command's output
+        print_import_summary(report, console, None, None)
+        return
     report.write(out)
     print_import_summary(report, console, out, store_size(out))
     rows = report.counters.get("input rows", 0)
