@@ -83,6 +83,7 @@ def main() -> None:
                           dashboard_address=None) as cluster:
             if args.copies:
                 from av2_fixtures import SAMPLE_PARQUET, make_copies
+
                 from emp_adapters.argoverse.av2 import import_av2
 
                 if not SAMPLE_PARQUET.exists():
@@ -98,6 +99,7 @@ def main() -> None:
                 compare("av2", args.copies, "scenes", run_av2, work, cluster.scheduler_address, args.rounds)
             if args.log_rows:
                 from bench_import_logs import MAPPING, generate
+
                 from emp_adapters.logs.importer import import_logs
 
                 parquet, mapping = work / "fleet.parquet", work / "mapping.toml"

@@ -47,7 +47,34 @@ class RemoteDir:
         self._fs: Any = None
         self._root = ""
         self._sizes: dict[str, int] = {}
-        self.fs  # noqa: B018 - fail now, with the URL in the message, if it cannot be opened
+        self._listed: dict[str, dict[str, int]] = {}  # folder -> {name: size}, from the opening listing
+        self._small: dict[str, bytes] = {}  # the metadata files, read at once on opening
+        self._warm()
+
+    def _warm(self) -> None:
+        """One recursive listing (every object's size) and one concurrent read of every zarr.json: opening
+        a store then costs two round trips instead of two per array."""
+        fs = self.fs
+        try:
+            found = fs.find(self._root, detail=True)
+        except OSError as err:
+            raise StoreError(f"{self.path}: cannot list the store ({err})") from err
+        prefix = self._root.rstrip("/") + "/"
+        metas = []
+        for key, info in found.items():
+            if not key.startswith(prefix):
+                continue
+            rel = key[len(prefix):]
+            self._sizes[rel] = int(info.get("size", 0))
+            folder, _, name = rel.rpartition("/")
+            self._listed.setdefault(folder, {})[name] = self._sizes[rel]
+            if rel.endswith("zarr.json"):
+                metas.append(key)
+        if metas:
+            got = fs.cat(metas, on_error="return")
+            for key, raw in got.items():
+                if isinstance(raw, bytes):
+                    self._small[key[len(prefix):]] = raw
 
     @property
     def fs(self):
@@ -60,6 +87,8 @@ class RemoteDir:
         return f"{self._root}/{rel}" if rel else self._root
 
     def read_bytes(self, rel: str) -> bytes:
+        if rel in self._small:
+            return self._small[rel]
         try:
             return self.fs.cat_file(self._key(rel))
         except FileNotFoundError:
@@ -87,6 +116,8 @@ class RemoteDir:
 
     def shard_sizes(self, rel: str) -> dict[str, int]:
         """Name -> size of the objects directly under `rel` (empty if there are none): one listing."""
+        if rel in self._listed:
+            return dict(self._listed[rel])
         try:
             entries = self.fs.ls(self._key(rel), detail=True)
         except FileNotFoundError:
@@ -115,6 +146,12 @@ class RemoteDir:
 
     def __setstate__(self, state) -> None:
         self.__init__(state["path"])
+
+
+def exists_store(url: str) -> bool:
+    fs, root = filesystem(url)
+    fs.invalidate_cache(root)
+    return fs.exists(f"{root}/zarr.json")
 
 
 def upload_store(local: Path, url: str) -> None:

@@ -2,8 +2,8 @@
 
 For data too large for one commit pass on one machine: unit `k`'s task converts its unit and writes the
 shard store `shards/shard-0000k.zarr` under the dataset's folder (a `StoreWriter` of its own: atomic on
-a local or shared disk; on an object store built in the task's local staging folder and uploaded with
-zarr.json last). It hands back the shard's manifest entry. The client checks the shards agree and writes
+a local or shared disk; for an object store staged on the task's machine and uploaded, zarr.json last).
+It hands back the shard's manifest entry. The client checks the shards agree and writes
 the manifest: no pass over the data on any single machine. A retried task writes the same shard again
 (same units, same bytes); on --resume the shards already complete are kept and their tasks not run.
 """
@@ -17,7 +17,7 @@ from typing import Any
 
 from emp_data.errors import StoreError
 from emp_data.manifest import check_same, shard_entry, write_manifest
-from emp_data.objstore import filesystem, is_url, upload_store
+from emp_data.objstore import filesystem, is_url
 from emp_data.scene import Scene
 from emp_data.storage.reader import ScenarioStore
 from emp_data.storage.writer import StoreWriter
@@ -32,18 +32,11 @@ def shard_location(dataset: str, index: int) -> str:
 
 
 def write_shard(dataset: str, index: int, scenes: list[Scene], attrs: dict[str, Any]) -> dict[str, Any]:
-    """Write unit `index`'s scenes as a complete shard store of `dataset`; run by the unit's task."""
-    target = shard_location(dataset, index)
-    if is_url(target):
-        import tempfile
+    """Write unit `index`'s scenes as a complete shard store of `dataset`; run by the unit's task.
 
-        with tempfile.TemporaryDirectory(prefix="emp-shard-") as tmp:
-            local = Path(tmp) / "shard.zarr"
-            with StoreWriter(local, attrs) as w:
-                w.append(scenes)
-            upload_store(local, target)
-            return shard_entry(ScenarioStore(local), shard_rel(index))
-    with StoreWriter(target, attrs, overwrite=True) as w:  # a retry replaces its own earlier attempt
+    (At a URL the writer stages the shard in this machine's staging folder and uploads it.)"""
+    target = shard_location(dataset, index)
+    with StoreWriter(target, attrs, overwrite=True) as w:  # (committed on leaving; a retry replaces its own)
         w.append(scenes)
     return shard_entry(ScenarioStore(target), shard_rel(index))
 

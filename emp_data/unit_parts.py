@@ -20,12 +20,10 @@ units' contents: not on which process, machine or attempt wrote each part, nor o
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import os
 import re
-import shutil
 import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -36,8 +34,7 @@ import numpy as np
 
 from emp_data.errors import StoreError
 from emp_data.execution import map_ordered
-from emp_data.objstore import filesystem, is_url, put_object, remove_tree, upload_store
-from emp_data.registry import emp_home
+from emp_data.objstore import filesystem, is_url, put_object, remove_tree
 from emp_data.scene import MapData, Scene
 from emp_data.storage.reader import ScenarioStore
 from emp_data.storage.writer import StoreWriter, map_part_arrays, part_arrays
@@ -122,13 +119,6 @@ def read_unit_result(part: Path | io.BytesIO) -> UnitResult:
         return UnitResult.from_json(z["_meta"].tobytes().decode())
 
 
-def staging_for(url: str) -> Path:
-    """Where the client builds a store bound for `url` (the same place on every run, for --resume)."""
-    name = url.rstrip("/").rpartition("/")[2] or "store"
-    key = hashlib.blake2b(url.encode(), digest_size=8).hexdigest()
-    return emp_home() / "staging" / key / name
-
-
 class UnitStoreWriter(StoreWriter):
     """A store written by the units of a job: tasks write the parts, this client lists and commits them.
 
@@ -147,19 +137,12 @@ class UnitStoreWriter(StoreWriter):
         self.plan = {**plan, "units": n_units, "shared_map": shared_map}
         self.n_units = n_units
         self.shared_map = shared_map
-        self.url = str(path).rstrip("/") if is_url(path) else None
+        super().__init__(path, attrs, overwrite=overwrite, resume=resume)
         if self.url is not None:
-            fs, root = filesystem(self.url)
-            fs.invalidate_cache(root)
-            if fs.exists(f"{root}/zarr.json") and not overwrite:
-                raise StoreError(f"{self.url}: already exists (pass --overwrite to replace it)")
             parent, _, name = self.url.rpartition("/")
             self.unit_parts = f"{parent}/.{name}.partial/units"
-            staging = staging_for(self.url)
-            super().__init__(staging, attrs, overwrite=True, resume=resume)
             self._start_remote(resume)
         else:
-            super().__init__(path, attrs, overwrite=overwrite, resume=resume)
             self.unit_parts = str(self.parts_dir)
 
     # --- the remote prefix of the parts ------------------------------------------------------
@@ -198,10 +181,6 @@ class UnitStoreWriter(StoreWriter):
 
     def append(self, scenes) -> None:  # the units write the parts; scenes never pass through here
         raise StoreError(f"{self.where}: a unit store is written by its units (write_unit_part), not append")
-
-    @property
-    def where(self) -> str:
-        return self.url or str(self.final)
 
     def durable(self) -> dict[int, UnitResult]:
         """The units whose part is already written (after a crash or a kill: what --resume skips)."""
@@ -245,12 +224,9 @@ class UnitStoreWriter(StoreWriter):
 
     def commit(self) -> ScenarioStore:
         store = super().commit()
-        if self.url is None:
-            return store
-        upload_store(self.final, self.url)
-        shutil.rmtree(self.final.parent, ignore_errors=True)
-        remove_tree(self.unit_parts.rpartition("/")[0])
-        return ScenarioStore(self.url)
+        if self.url is not None:
+            remove_tree(self.unit_parts.rpartition("/")[0])  # the parts on the object store
+        return store
 
 
 def run_unit_job(

@@ -39,3 +39,27 @@ def test_a_store_uploaded_to_s3_reads_the_same_as_on_disk(s3_server, tmp_path): 
         assert a.scene_id == b.scene_id
         np.testing.assert_array_equal(a.states["x"], b.states["x"])
         np.testing.assert_array_equal(a.map.lanes["lane_id"], b.map.lanes["lane_id"])
+
+
+def test_a_store_writer_at_an_s3_url_stages_locally_and_uploads_the_same_bytes(s3_server, tmp_path):  # noqa: F811
+    from emp_data.storage.writer import staging_for
+
+    local = _write_local(tmp_path / "a.zarr")
+    url = s3_server.url("out/b.zarr")
+    w = StoreWriter(url, store_attrs())
+    w.append([make_scene(seed) for seed in range(40)])
+    assert not s3_server.filesystem().exists(f"{s3_server.bucket}/out/b.zarr/zarr.json")  # nothing until commit
+    remote = w.commit()
+    assert remote.path == url and not staging_for(url).exists()
+    s3_server.filesystem().get(f"{s3_server.bucket}/out/b.zarr", str(tmp_path / "down"), recursive=True)
+    files = sorted(p.relative_to(tmp_path / "a.zarr") for p in (tmp_path / "a.zarr").rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(tmp_path / "down") for p in (tmp_path / "down").rglob("*") if p.is_file())
+    for f in files:
+        assert (tmp_path / "down" / f).read_bytes() == (tmp_path / "a.zarr" / f).read_bytes(), f
+    assert len(remote) == len(local)
+    import pytest
+
+    from emp_data.errors import StoreError
+
+    with pytest.raises(StoreError, match="out/b.zarr: already exists"):
+        StoreWriter(url, store_attrs())

@@ -129,6 +129,9 @@ class ScenarioStore:
         check_schema_version(attrs, where)
         self.attrs: dict[str, Any] = attrs
         self._check_arrays()
+        if not self._local:  # the scenes table's columns in one batch of requests, not one by one
+            n = self.num_rows("scenes")
+            self._prefetch_columns("scenes", list(TABLES["scenes"]), np.array([0]), np.array([n]), {})
         self.scene_table = self._read_table_full("scenes")
         self._check_scenes()
 

@@ -94,15 +94,33 @@ def prefetch(wants) -> None:
             r._prefetched[(shard, offset)] = raw
 
 
+_MERGE_GAP = 1 << 20  # bytes: reading a gap this size costs less than another round trip
+
+
 def _fetch(ranges) -> list[bytes]:
-    """Byte ranges [(reader, shard, start, end)] of one store's objects, as concurrent requests."""
+    """Byte ranges [(reader, shard, start, end)] of one store's objects. Ranges of one object that lie
+    close together are read as one (the chunks of a shard are contiguous, so a column's chunks in one
+    shard are usually one request); the requests run concurrently."""
     root = ranges[0][0].root
-    paths = [root._key(r._shard_key(shard)) for r, shard, _, _ in ranges]
+    order = sorted(range(len(ranges)), key=lambda i: (root._key(ranges[i][0]._shard_key(ranges[i][1])), ranges[i][2]))
+    merged: list[list] = []  # [path, start, end, [(i, start, end), ...]]
+    for i in order:
+        r, shard, start, end = ranges[i]
+        path = root._key(r._shard_key(shard))
+        if merged and merged[-1][0] == path and start <= merged[-1][2] + _MERGE_GAP:
+            merged[-1][2] = max(merged[-1][2], end)
+            merged[-1][3].append((i, start, end))
+        else:
+            merged.append([path, start, end, [(i, start, end)]])
     try:
-        datas = root.fs.cat_ranges(paths, [s for _, _, s, _ in ranges], [e for _, _, _, e in ranges])
+        datas = root.fs.cat_ranges([m[0] for m in merged], [m[1] for m in merged], [m[2] for m in merged])
     except OSError as err:
-        raise StoreError(f"{root.path}: cannot read {len(ranges)} byte ranges ({err})") from err
-    for (r, shard, _, _), raw in zip(ranges, datas, strict=True):
+        raise StoreError(f"{root.path}: cannot read {len(merged)} byte ranges ({err})") from err
+    out: list[bytes] = [b""] * len(ranges)
+    for (path, start, _end, members), raw in zip(merged, datas, strict=True):
         if isinstance(raw, Exception):
-            raise StoreError(f"{root.path}/{r._shard_key(shard)}: cannot read ({raw})")
-    return datas
+            raise StoreError(f"{root.path}: cannot read {path} ({raw})")
+        view = memoryview(raw)
+        for i, a, b in members:
+            out[i] = bytes(view[a - start : b - start])
+    return out

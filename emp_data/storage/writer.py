@@ -68,13 +68,22 @@ def default_attrs() -> dict[str, Any]:
 
 
 class StoreWriter:
-    """Append scenes, then `commit()`; see the module doc for the crash and resume guarantees."""
+    """Append scenes, then `commit()`; see the module doc for the crash and resume guarantees.
+
+    A store at a URL (s3://bucket/prefix, any fsspec URL) is written in a local staging folder
+    (`staging_for`, the same one on every run, so --resume works) and uploaded by the commit, its root
+    zarr.json last (`emp_data.objstore.upload_store`): readers see no store there until it is whole."""
 
     def __init__(
         self, path: str | os.PathLike, attrs: dict[str, Any], *, overwrite: bool = False, resume: bool = False
     ) -> None:
-        if is_url(path):
-            raise StoreError(f"{path}: writing to URLs is not supported; write locally and upload the folder")
+        self.url = str(path).rstrip("/") if is_url(path) else None
+        if self.url is not None:
+            from emp_data.objstore import exists_store
+
+            if exists_store(self.url) and not overwrite:
+                raise StoreError(f"{self.url}: already exists (pass --overwrite to replace it)")
+            path, overwrite = staging_for(self.url), True
         missing = [k for k in REQUIRED_ATTRS if k not in attrs]
         if missing:
             raise StoreError(f"{path}: store attributes miss {', '.join(missing)}")
@@ -246,7 +255,18 @@ class StoreWriter:
         self._release()
         store = ScenarioStore(self.final)
         assert store.attrs["lineage"].get("content_hash") == content_hash
-        return store
+        if self.url is None:
+            return store
+        from emp_data.objstore import upload_store
+
+        upload_store(self.final, self.url)
+        shutil.rmtree(self.final.parent, ignore_errors=True)  # the staging folder
+        return ScenarioStore(self.url)
+
+    @property
+    def where(self) -> str:
+        """The store's path or URL, for messages."""
+        return self.url or str(self.final)
 
     def abort(self) -> None:
         shutil.rmtree(self.partial, ignore_errors=True)
@@ -342,6 +362,13 @@ def _reference_shifts(parts: list[Path]) -> tuple[dict[str, np.ndarray], np.ndar
             shared[k] = bool(z["_shared_map"][0])
     before = np.cumsum(rows, axis=0) - rows
     return {table: before[:, j] for j, table in enumerate(TABLES)}, shared
+
+
+def staging_for(url: str) -> Path:
+    """Where this machine builds a store bound for `url` (the same place on every run, for --resume)."""
+    name = url.rstrip("/").rpartition("/")[2] or "store"
+    key = hashlib.blake2b(url.encode(), digest_size=8).hexdigest()
+    return emp_home() / "staging" / key / name
 
 
 def _replace_dir(new: Path, final: Path) -> None:
