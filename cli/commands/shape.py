@@ -47,6 +47,8 @@ def register(app: typer.Typer) -> None:
         max_lane_distance: str = typer.Option("5", help="Drop agents farther than this from every kept lane; 'off'."),
         precision: str = typer.Option("exact", help="'exact' or 'mm' (as emp normalize)."),
         workers: int = typer.Option(1, help=WORKERS_HELP),
+        scheduler: str = typer.Option(None, "--scheduler", envvar="EMP_SCHEDULER", help="Run the blocks on this "
+                                      "Dask cluster (tcp://HOST:8786; its workers read SRC by its path or URL)."),
         resume: bool = typer.Option(False, help=RESUME_HELP),
         name: str = typer.Option(None, help=NAME_HELP),
         overwrite: bool = typer.Option(False, help="Replace an existing output store."),
@@ -94,7 +96,8 @@ def register(app: typer.Typer) -> None:
         run_shaping(
             src, out, command="shape", config={}, attrs={}, name=name, overwrite=overwrite, resume=resume,
             stages=stages,
-            produce=lambda store, on_block: shape_scenes(store, config, report, workers=workers, on_block=on_block),
+            produce=lambda store, on_block: shape_scenes(store, config, report, workers=workers, on_block=on_block,
+                                                         scheduler=scheduler),
         )
         console.print(summary_table("window", window_rows(report.window)))
         console.print(summary_table("filter", filter_rows(report.filter)))

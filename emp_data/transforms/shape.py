@@ -127,11 +127,13 @@ def _run(block: WindowBlock) -> tuple[list[Scene], ShapeReport]:
 
 def shape_scenes(
     store, config: ShapeConfig, report: ShapeReport, *, workers: int = 1, on_block=None,
-    max_blocks: int | None = None,
+    max_blocks: int | None = None, scheduler: str | None = None,
 ) -> Iterator[Scene]:
     """The shaped scenarios of every scene of `store`, in order (see the module docstring).
 
-    `max_blocks` keeps only the first blocks of windows (a prefix of the output: benchmarks, previews)."""
+    `max_blocks` keeps only the first blocks of windows (a prefix of the output: benchmarks, previews).
+    `scheduler` (or EMP_SCHEDULER): the blocks run on that Dask cluster, whose workers open the store by
+    its path (a shared file system, or an s3:// URL); the output is the same."""
     blocks = list(plan_blocks(store, config.window, report.window))  # a few ints per block
     if max_blocks is not None:
         blocks = blocks[:max_blocks]
@@ -139,7 +141,7 @@ def shape_scenes(
     current: tuple[int, MapData] | None = None
     path = os.fspath(store.path)
     for k, (scenes, rep) in enumerate(map_ordered(_run, blocks, workers=workers, initializer=_init,
-                                                  initargs=(path, config))):
+                                                  initargs=(path, config), scheduler=scheduler)):
         report.add(rep)
         if scenes and scenes[0].map is None:
             i = blocks[k].scene
