@@ -123,3 +123,11 @@ def read_manifest(folder: str | os.PathLike) -> dict[str, Any]:
         if s["path"].startswith("/") or ".." in s["path"].split("/") or "://" in s["path"]:
             raise StoreError(f"{where}: shard entry {k} ({s['path']!r}) must be a path inside the dataset's folder")
     return doc
+
+
+def store_paths(path: str) -> list[str]:
+    """The shard stores of a manifest dataset at `path`, in order; `[path]` for a store."""
+    local_store = not is_url(path) and (Path(path) / "zarr.json").is_file()
+    if local_store or not has_manifest(path):
+        return [path]
+    return [f"{path.rstrip('/')}/{s['path']}" for s in read_manifest(path)["shards"]]

@@ -60,3 +60,19 @@ def test_a_tiny_training_run_on_the_s3_dataset(four_shards, tmp_path):
     cfg = TrainConfig.from_dict({**tiny_options(epochs=1, num_workers=1), "dataset": url, "out": str(tmp_path / "run")})
     train(cfg)
     assert (tmp_path / "run" / "last.ckpt").exists() or list((tmp_path / "run").rglob("*.ckpt"))
+
+
+@pytest.mark.parametrize("command, expect", [
+    (["stats"], "20"),  # the dataset's 20 scenes
+    (["validate"], "shard-00003.zarr: 5 scenes"),  # each shard checked
+    (["query", "SELECT count(*) AS n FROM scenes"], "20"),
+])
+def test_store_commands_read_the_s3_dataset(four_shards, command, expect):
+    from typer.testing import CliRunner
+
+    from emp_cli.app import app
+
+    _, url = four_shards
+    res = CliRunner().invoke(app, [command[0], url, *command[1:]])
+    assert res.exit_code == 0, res.output
+    assert expect in res.output

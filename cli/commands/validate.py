@@ -21,10 +21,12 @@ def register(app: typer.Typer) -> None:
 
         Example: emp validate stores/av2-val --json
         """
+        from emp_data.manifest import store_paths
         from emp_data.registry import resolve_paths
         from emp_data.validate import validate_store
 
-        reports = [validate_store(path) for path in resolve_paths(store)]
+        # (a dataset committed as a manifest is validated shard by shard)
+        reports = [validate_store(path) for p in resolve_paths(store) for path in store_paths(p)]
         failed = any(not r.ok for r in reports)
         if as_json:
             typer.echo(json.dumps({
