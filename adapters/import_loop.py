@@ -41,6 +41,7 @@ from emp_adapters.map_checks import map_coordinate_problem
 from emp_data.errors import ConfigError, EmpError, InputError
 from emp_data.execution import map_ordered, scheduler_address
 from emp_data.objstore import is_url
+from emp_data.paths import check_output_paths
 from emp_data.scene import MapData, Scene
 from emp_data.store import ScenarioStore, StoreWriter, _partial_dir
 
@@ -238,6 +239,7 @@ def run_units(
     log: Callable[[str], None] = print,
     noun: str = "inputs",
     empty_error: str | None = None,
+    sources: Sequence[str | os.PathLike] = (),
 ) -> ScenarioStore:
     """Convert `inputs` (canonical order) into the store at `out`; problems and counters go to `report`.
 
@@ -248,10 +250,14 @@ def run_units(
     `scheduler` (or EMP_SCHEDULER) runs the units on that Dask cluster with durable parts (see the module
     doc), as does a URL `out`; `shared_map` is then the one map every scene uses (what `on_scene` attaches
     in the local run), stored once; `on_scene` does not run.
+    `sources` are the folders and files read: the output may not be one, lie inside one or contain one
+    (an `--overwrite` there would delete the very data being imported).
     """
     if workers < 1:
         raise ConfigError(f"--workers {workers}: must be at least 1")
     address = scheduler_address(scheduler)
+    if not is_url(out):
+        check_output_paths(sources, out)
     if address is not None or is_url(out):
         return _run_durable(
             inputs, convert, out=str(out), attrs=attrs, report=report, group=group, weights=weights,
