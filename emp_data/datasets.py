@@ -1,4 +1,5 @@
-"""Datasets: a store, or several shard stores read as one, by path, URL or registered name.
+"""Datasets: a store, several shard stores read as one, or many committed as one manifest, by path, URL
+or registered name.
 
 `open_store` resolves a name through the registry (a pure name table, `emp_data.registry`) and opens
 what it names; `MultiStore` reads ordered shards as one dataset; `check_compatible` is the rule that
@@ -11,7 +12,9 @@ from __future__ import annotations
 import json
 import os
 import warnings
+from collections import OrderedDict
 from collections.abc import Iterator, Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -20,6 +23,8 @@ import pyarrow as pa
 from emp_data import registry
 from emp_data.columnar import REFERENCES
 from emp_data.errors import StoreError
+from emp_data.manifest import has_manifest, read_manifest, total_counts
+from emp_data.objstore import is_url
 from emp_data.scene import Scene
 from emp_data.storage.reader import ScenarioStore
 
@@ -51,8 +56,17 @@ def open_store(path_or_name: str | os.PathLike) -> ScenarioStore | MultiStore:
         warnings.warn(note, ShadowWarning, stacklevel=2)
         return store
     if len(paths) == 1:
-        return ScenarioStore(paths[0])
+        return _open_one(paths[0])
     return MultiStore([ScenarioStore(p) for p in paths])
+
+
+def _open_one(path: str):
+    """A store, or a dataset of many shards committed as one manifest (`emp_data.manifest`, opened lazily)."""
+    local_store = "://" not in path and os.path.isfile(os.path.join(path, "zarr.json"))
+    if not local_store:
+        if has_manifest(path):
+            return ManifestStore(path)
+    return ScenarioStore(path)
 
 
 def register_dataset(name: str, paths: list[str], *, replace: bool = False) -> dict[str, Any]:
@@ -175,3 +189,86 @@ class MultiStore:
 
     def code_table(self, name: str) -> dict[str, int]:
         return self.shards[0].code_table(name)
+
+
+class LazyShards(Sequence):
+    """The dataset's shard stores, opened on first use, at most `limit` open at once (LRU)."""
+
+    def __init__(self, folder: str, entries: list[dict[str, Any]], limit: int) -> None:
+        self.folder, self.entries, self.limit = folder.rstrip("/"), entries, max(1, limit)
+        self._open: OrderedDict[int, ScenarioStore] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def path(self, k: int) -> str:
+        return f"{self.folder}/{self.entries[k]['path']}"  # (checked relative, without '..', on reading)
+
+    def __getitem__(self, k):  # type: ignore[override]
+        if isinstance(k, slice):
+            return [self[i] for i in range(*k.indices(len(self)))]
+        if k < 0:
+            k += len(self)
+        store = self._open.get(k)
+        if store is not None:
+            self._open.move_to_end(k)
+            return store
+        store = ScenarioStore(self.path(k))
+        entry = self.entries[k]
+        if len(store) != entry["scenes"] or (
+            entry.get("content_hash") and store.attrs.get("lineage", {}).get("content_hash") != entry["content_hash"]
+        ):
+            raise StoreError(f"{self.path(k)}: this shard is not the one the dataset's manifest names "
+                             f"({len(store)} scenes, manifest: {entry['scenes']}; or another content hash)")
+        self._open[k] = store
+        while len(self._open) > self.limit:
+            self._open.popitem(last=False)
+        return store
+
+    def __iter__(self) -> Iterator[ScenarioStore]:
+        for k in range(len(self)):
+            yield self[k]
+
+    @property
+    def opened(self) -> int:
+        return len(self._open)
+
+
+class ManifestStore(MultiStore):
+    """A dataset of many shards read as one (`MultiStore`'s API), from its manifest (`emp_data.manifest`),
+    opening shards lazily: at most `open_shards` stay open (least recently used closed first), so memory
+    does not grow with the number of shards, and a dataset of 10,000 shards opens in the time of one file.
+
+    `scene_table` is assembled on first use from the shards' scene tables (opened one at a time); the
+    number of scenes, their offsets, the settings and the row counts come from the manifest alone."""
+
+    def __init__(self, folder: str | os.PathLike, open_shards: int = 64) -> None:
+        self.folder = str(folder) if is_url(folder) else str(Path(folder).absolute())
+        doc = read_manifest(self.folder)
+        self.manifest = doc
+        self.shards = LazyShards(self.folder, doc["shards"], open_shards)
+        self.path = self.folder
+        self._offsets = np.cumsum([0] + [int(s["scenes"]) for s in doc["shards"]])
+        self.attrs = dict(doc["attrs"])
+        self.attrs["counts"] = dict(doc.get("counts") or total_counts(doc["shards"]))
+        self.attrs["shards"] = [self.shards.path(k) for k in range(len(self.shards))]
+        self._scene_table: dict[str, np.ndarray] | None = None
+
+    def __reduce__(self):
+        return (ManifestStore, (self.folder, self.shards.limit))
+
+    @property
+    def scene_table(self) -> dict[str, np.ndarray]:
+        if self._scene_table is None:
+            tables = [self.shards[k].scene_table for k in range(len(self.shards))]
+            self._scene_table = {key: np.concatenate([t[key] for t in tables]) for key in tables[0]}
+        return self._scene_table
+
+    def num_rows(self, table: str) -> int:
+        return int(self.attrs["counts"].get(table, 0))
+
+    def code_table(self, name: str) -> dict[str, int]:
+        return dict(self.attrs.get("code_tables", {}).get(name, {}))
+
+    def __repr__(self) -> str:
+        return f"ManifestStore({self.folder!r}, scenes={len(self)}, shards={len(self.shards)})"

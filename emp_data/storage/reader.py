@@ -3,7 +3,8 @@ range reader (`scene_rows`, which the model's loader calls too).
 
 A local store is read through `ChunkReader`, which decodes the shard files itself (`codec`) with an LRU
 cache of decoded chunks: zarr-python's per-call overhead is ~1.7 ms, too slow for reading 32 random
-scenes per training step (benchmarks/bench_store.py). Remote (fsspec URL) stores use zarr's API.
+scenes per training step (benchmarks/bench_store.py). A remote (fsspec URL) store is read by the same
+code, its bytes from ranged GETs batched across columns (`emp_data.objstore.RemoteChunkReader`).
 
 Opening a store checks what is cheap to check, so that a damaged store is refused with one line naming
 the store, array and file before anything reads it: each array's metadata, dtype and shape against the
@@ -17,7 +18,6 @@ from __future__ import annotations
 
 import json
 import os
-from collections import OrderedDict
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,20 +31,15 @@ if TYPE_CHECKING:
 
 from emp_data.columnar import MAP_TABLES, REFERENCES, build_map
 from emp_data.errors import StoreError
-from emp_data.scene import Columns, MapData, Scene, gather_ranges
+from emp_data.objstore import RemoteDir
+from emp_data.scene import Columns, MapData, Scene
 from emp_data.schema import ADDED_SUMMARIES, TABLES, check_schema_version
+from emp_data.storage.chunks import ChunkCache, ChunkReader, RangePlan
 from emp_data.storage.codec import (
-    MISSING,
-    ArrayMeta,
-    ShardIndex,
-    check_schema_dtype,
-    check_shard_size,
-    decode_chunk,
-    fill_chunk,
-    parse_meta,
     store_arrays,
 )
 from emp_data.storage.files import OpenFiles, StoreDir, shared_open_files
+from emp_data.storage.remote import RemoteChunkReader, prefetch
 from emp_data.strings import decode_strings, strings_to_arrow
 
 
@@ -73,247 +68,6 @@ class Rows:
     columns: Columns
     offsets: np.ndarray
     first: np.ndarray
-
-
-class RangePlan:
-    """Which chunks and which slices of them make the rows [start, start + count) of many ranges.
-
-    Computed once per table and batch: every column of a table has the same chunk size and length, so
-    the index arithmetic (vectorised) is shared and each column only fetches its chunks and slices."""
-
-    def __init__(self, chunk: int, length: int, starts, counts, where: object = "array") -> None:
-        starts = np.asarray(starts, dtype=np.int64)
-        counts = np.asarray(counts, dtype=np.int64)
-        self.chunk, self.length = chunk, length
-        self.needed: list[int] = []
-        self.pieces: list[tuple[int, int, int]] = []
-        if len(counts) == 0:
-            return
-        # (a few numpy calls on ~32 ranges: the per-call overhead, not the arithmetic, is the cost)
-        if counts.min() <= 0:
-            keep = counts > 0
-            if not keep.any():
-                return
-            starts, counts = starts[keep], counts[keep]
-        a, b = starts, starts + counts
-        if a.min() < 0 or b.max() > length:
-            raise StoreError(f"{where}: a row range lies outside the array of {length} rows")
-        k0 = a // chunk
-        k1 = (b - 1) // chunk
-        span = k1 - k0 + 1
-        if span.max() == 1:
-            ks, lo, hi = k0, a - k0 * chunk, b - k0 * chunk
-        else:  # a range across chunk borders becomes one slice per chunk it touches
-            ks = gather_ranges(k0, span)
-            base = ks * chunk
-            lo = np.maximum(np.repeat(a, span), base) - base
-            hi = np.minimum(np.repeat(b, span), base + chunk) - base
-        ks_list = ks.tolist()
-        self.needed = list(dict.fromkeys(ks_list))
-        self.pieces = list(zip(ks_list, lo.tolist(), hi.tolist(), strict=True))
-
-
-class ChunkReader:
-    """Rows of one zarr v3 1-D array, decoding sharded chunks (`codec`) with an LRU cache."""
-
-    def __init__(self, root: StoreDir, rel: str, cache: ChunkCache, files: OpenFiles | None = None) -> None:
-        where = f"{root.path}: array {rel} ({root.path}/{rel}/zarr.json)"
-        try:
-            doc = json.loads(root.read_bytes(f"{rel}/zarr.json"))
-        except FileNotFoundError as err:
-            raise StoreError(f"{root.path}: array {rel} is missing (or the store was replaced while open)") from err
-        except ValueError as err:
-            raise StoreError(f"{where}: not valid JSON ({err})") from err
-        self.meta: ArrayMeta = parse_meta(doc, where)
-        check_schema_dtype(self.meta, rel, where)
-        self.root, self.rel = root, rel
-        self.dir = Path(root.path) / rel
-        self.length, self.dtype, self.chunk = self.meta.length, self.meta.dtype, self.meta.chunk
-        self.shard, self.per_shard = self.meta.shard, self.meta.per_shard
-        self.cache = cache
-        self._indexes: dict[int, ShardIndex] = {}
-        self._prefix = f"{rel}/{self.meta.key_prefix}"
-        self.files = shared_open_files() if files is None else files
-        self._fds: dict[int, int] = {}  # shard -> open descriptor, while the pool keeps the file open
-
-    def _where(self, shard: int) -> str:
-        return f"{self.root.path}: array {self.rel} ({self.root.path}/{self._prefix}{shard})"
-
-    def check_files(self) -> None:
-        """Every shard file the shape needs is there and can hold its index; none lies beyond the shape.
-        (Our writer writes every shard of an array: a missing or empty one is damage, never fill values.)"""
-        if self.meta.key_prefix == "c/":
-            sizes = self.root.shard_sizes(f"{self.rel}/c")
-        else:  # "c.0", "c.1", ... beside zarr.json
-            sizes = {k[2:]: v for k, v in self.root.shard_sizes(self.rel).items() if k.startswith("c.")}
-        present = sorted(int(name) for name in sizes if name.isdigit())
-        n = self.meta.n_shards
-        if present and present[-1] >= n:
-            capacity = n * self.shard
-            raise StoreError(f"{self._where(present[-1])}: a shard file beyond the {self.length:,} rows the "
-                             f"metadata gives (the data holds more than {capacity:,} rows: shape edited?)")
-        if len(present) < n:
-            missing = next(s for s in range(n) if str(s) not in sizes)
-            raise StoreError(f"{self._where(missing)}: the shard file is missing (metadata claims "
-                             f"{self.length:,} rows, {n} shard files)")
-        for s in range(n):
-            check_shard_size(sizes[str(s)], self.meta, self._where(s))
-
-    def _fd(self, shard: int) -> int:
-        fd = self._fds.get(shard)
-        if fd is not None:
-            return fd
-        if not 0 <= shard < self.meta.n_shards:
-            raise StoreError(f"{self._where(shard)}: shard {shard} lies outside the array of {self.length} rows")
-        try:
-            return self.files.open(self.root, f"{self._prefix}{shard}", self._fds, shard)
-        except FileNotFoundError as err:
-            raise StoreError(
-                f"{self._where(shard)}: the shard file is missing (store damaged, or replaced while open: reopen it)"
-            ) from err
-
-    def _shard_index(self, shard: int) -> ShardIndex:
-        """The shard's checked index (kept as raw bytes, 16 per chunk: as Python ints it took ~150 bytes
-        per chunk, ~0.5 GB per process for an AV2-sized store read in random order)."""
-        idx = self._indexes.get(shard)
-        if idx is None:
-            size = self.meta.index_bytes
-            with self.files.lock:
-                fd = self._fd(shard)
-                end = os.fstat(fd).st_size
-                check_shard_size(end, self.meta, self._where(shard))
-                raw = os.pread(fd, size, end - size)
-            if len(raw) != size:
-                raise StoreError(f"{self._where(shard)}: the shard file shrank while being read")
-            idx = self._indexes[shard] = ShardIndex(raw, end, self.meta, self._where(shard))
-        return idx
-
-    def _chunk(self, k: int) -> np.ndarray:
-        key = (id(self), k)
-        hit = self.cache.get(key)
-        if hit is not None:
-            return hit
-        shard, within = divmod(k, self.per_shard)
-        offset, nbytes = self._shard_index(shard).entry(within)
-        if offset == MISSING:
-            out = fill_chunk(self.meta)
-        else:
-            with self.files.lock:  # no other thread may close the descriptor between the two
-                raw = os.pread(self._fd(shard), nbytes, offset)  # (bounded: the index was checked)
-            if len(raw) != nbytes:
-                raise StoreError(f"{self._where(shard)}: the shard file shrank while being read")
-            out = decode_chunk(raw, self.meta, self._where(shard), within)
-        self.cache.put(key, out)
-        return out
-
-    def read(self, start: int, stop: int) -> np.ndarray:
-        if start < 0 or stop > self.length or start > stop:
-            raise StoreError(f"{self.dir}: rows {start}:{stop} outside the array of {self.length} rows")
-        if start == stop:
-            return np.empty(0, dtype=self.dtype)
-        first, last = start // self.chunk, (stop - 1) // self.chunk
-        if first == last:
-            base = first * self.chunk
-            return self._chunk(first)[start - base : stop - base]
-        pieces = [self._chunk(k) for k in range(first, last + 1)]
-        joined = np.concatenate(pieces)
-        base = first * self.chunk
-        return joined[start - base : stop - base]
-
-    def read_ranges(self, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
-        """The concatenation of rows [start, start + count) for many ranges; each chunk decoded once."""
-        return self.read_plan(RangePlan(self.chunk, self.length, starts, counts, self.dir))
-
-    def read_plan(self, plan: RangePlan) -> np.ndarray:
-        """Rows of a RangePlan made for this array's chunk size and length (columns of one table share one)."""
-        if plan.chunk != self.chunk or plan.length != self.length:
-            raise StoreError(f"{self.dir}: a range plan for another chunk size or length")
-        if not plan.pieces:
-            return np.empty(0, dtype=self.dtype)
-        # cache hits inline (a random batch looks up ~1,500 chunks, most of them hits)
-        items, rid, fetch = self.cache._items, id(self), self._chunk
-        got = {}
-        for k in plan.needed:
-            hit = items.get((rid, k))
-            if hit is None:
-                got[k] = fetch(k)
-            else:
-                items.move_to_end((rid, k))
-                got[k] = hit
-        pieces = [got[k][lo:hi] for k, lo, hi in plan.pieces]
-        return pieces[0] if len(pieces) == 1 else np.concatenate(pieces)
-
-    def take(self, rows: np.ndarray) -> np.ndarray:
-        """Rows at arbitrary indices (sorted or not), chunk by chunk."""
-        rows = np.asarray(rows, dtype=np.int64)
-        out = np.empty(len(rows), dtype=self.dtype)
-        if len(rows) == 0:
-            return out
-        if rows.min() < 0 or rows.max() >= self.length:
-            raise StoreError(f"{self.dir}: row index outside the array of {self.length} rows")
-        order = np.argsort(rows, kind="stable")
-        sorted_rows = rows[order]
-        chunks = sorted_rows // self.chunk
-        bounds = np.flatnonzero(np.diff(chunks)) + 1
-        for lo, hi in zip(np.r_[0, bounds].tolist(), np.r_[bounds, len(rows)].tolist(), strict=True):
-            k = int(chunks[lo])
-            out[order[lo:hi]] = self._chunk(k)[sorted_rows[lo:hi] - k * self.chunk]
-        return out
-
-
-class ZarrReader:
-    """Remote stores: zarr-python's own API (which verifies the crc32c codec). Its many kinds of error
-    become one line naming the store and array."""
-
-    def __init__(self, array, where: str) -> None:
-        self.array, self.where = array, where
-        if len(array.shape) != 1:
-            raise StoreError(f"{where}: shape {list(array.shape)} is not one length")
-        self.length = int(array.shape[0])
-        self.dtype = array.dtype
-
-    def _get(self, fn):
-        try:
-            return np.asarray(fn())
-        except StoreError:
-            raise
-        except Exception as err:  # noqa: BLE001 - zarr, fsspec and the codecs raise many kinds
-            raise StoreError(f"{self.where}: cannot read ({type(err).__name__}: {err})".replace("\n", " ")) from err
-
-    def read(self, start: int, stop: int) -> np.ndarray:
-        if start < 0 or stop > self.length or start > stop:
-            raise StoreError(f"{self.where}: rows {start}:{stop} outside the array of {self.length} rows")
-        return self._get(lambda: self.array[start:stop])
-
-    def take(self, rows: np.ndarray) -> np.ndarray:
-        return self._get(lambda: self.array.get_coordinate_selection(np.asarray(rows, dtype=np.int64)))
-
-    def read_ranges(self, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
-        return self.take(gather_ranges(starts, counts))
-
-
-class ChunkCache:
-    """LRU of decoded chunks, bounded in bytes (shared by all columns of a store)."""
-
-    def __init__(self, max_bytes: int = 256 << 20) -> None:
-        self.max_bytes = max_bytes
-        self.bytes = 0
-        self.puts = 0  # chunks decoded into the cache over its life (benchmarks report decodes per scene)
-        self._items: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
-
-    def get(self, key):
-        item = self._items.get(key)
-        if item is not None:
-            self._items.move_to_end(key)
-        return item
-
-    def put(self, key, value: np.ndarray) -> None:
-        self._items[key] = value
-        self.puts += 1
-        self.bytes += value.nbytes
-        while self.bytes > self.max_bytes and len(self._items) > 1:
-            _, old = self._items.popitem(last=False)
-            self.bytes -= old.nbytes
 
 
 class ScenarioStore:
@@ -362,16 +116,22 @@ class ScenarioStore:
                 raise StoreError(f"{where}: not a zarr v3 group")
             attrs = dict(meta.get("attributes") or {})
         else:
-            import zarr  # only remote stores go through zarr-python (~0.1 s to import)
-
+            self._dir = RemoteDir(where)  # an object store: the same reader, by ranged GETs
             try:
-                self._group = zarr.open_group(where, mode="r", zarr_format=3)
-                attrs = dict(self._group.attrs)
-            except Exception as err:  # zarr raises many kinds for a damaged store
-                raise StoreError(f"{where}: cannot open the store: {err}") from err
+                meta = json.loads(self._dir.read_bytes("zarr.json"))
+            except FileNotFoundError as err:
+                raise StoreError(f"{where}: no scenario store here (missing zarr.json)") from err
+            except ValueError as err:
+                raise StoreError(f"{where}: zarr.json is not valid JSON ({err})") from err
+            if not isinstance(meta, dict) or meta.get("zarr_format") != 3 or meta.get("node_type") != "group":
+                raise StoreError(f"{where}: not a zarr v3 group")
+            attrs = dict(meta.get("attributes") or {})
         check_schema_version(attrs, where)
         self.attrs: dict[str, Any] = attrs
         self._check_arrays()
+        if not self._local:  # the scenes table's columns in one batch of requests, not one by one
+            n = self.num_rows("scenes")
+            self._prefetch_columns("scenes", list(TABLES["scenes"]), np.array([0]), np.array([n]), {})
         self.scene_table = self._read_table_full("scenes")
         self._check_scenes()
 
@@ -385,11 +145,7 @@ class ScenarioStore:
             if self._local:
                 self._check_inside(path)
             reader = self._reader(path)
-            if isinstance(reader, ChunkReader):
-                reader.check_files()
-            elif reader.dtype.newbyteorder("<") != _dtype.newbyteorder("<"):
-                raise StoreError(f"{self.path}: array {path}: data_type is {reader.dtype} but the schema "
-                                 f"stores it as {_dtype}")
+            reader.check_files()  # (a remote store's reader too: one listing per array)
             if path.endswith("/data"):
                 continue
             n = reader.length - 1 if path.endswith("/offsets") else reader.length
@@ -467,7 +223,7 @@ class ScenarioStore:
                 if self._local:
                     r = ChunkReader(self._dir, path, self._cache, self._files)
                 else:
-                    r = ZarrReader(self._group[path], f"{self.path}: array {path}")
+                    r = RemoteChunkReader(self._dir, path, self._cache)
             except (OSError, KeyError, ValueError) as err:
                 raise StoreError(f"{self.path}: array {path} is missing or unreadable: {err}") from err
             # (setdefault: of two threads making the same reader, both use the first; a second one that
@@ -727,20 +483,31 @@ class ScenarioStore:
         with the chunk arithmetic done once for all of them."""
         out: Columns = {}
         plans: dict[tuple[int, int], RangePlan] = {}  # one per chunk size: shared by the table's columns
+        if not self._local:  # on an object store: every column's chunks in one batch of requests first
+            self._prefetch_columns(table, columns, starts, counts, plans)
         for name in columns:
             col = TABLES[table][name]
             if col.is_string:
                 out[name] = self._read_string_ranges(f"{table}/{name}", starts, counts)
                 continue
             reader = self._reader(f"{table}/{name}")
-            if not isinstance(reader, ChunkReader):
-                out[name] = reader.read_ranges(starts, counts)
-                continue
             key = (reader.chunk, reader.length)
             if key not in plans:
                 plans[key] = RangePlan(reader.chunk, reader.length, starts, counts, reader.dir)
             out[name] = reader.read_plan(plans[key])
         return out
+
+    def _prefetch_columns(self, table, columns, starts, counts, plans) -> None:
+        wants = []
+        for name in columns:
+            if TABLES[table][name].is_string:
+                continue
+            reader = self._reader(f"{table}/{name}")
+            key = (reader.chunk, reader.length)
+            if key not in plans:
+                plans[key] = RangePlan(reader.chunk, reader.length, starts, counts, reader.dir)
+            wants.append((reader, plans[key].needed))
+        prefetch(wants)
 
     def read_ranges(self, table: str, column: str, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
         """Rows [start, start + count) of one column for many ranges, concatenated; one pass over chunks.
