@@ -26,10 +26,10 @@ from typing import Any
 import numpy as np
 from numcodecs import blosc
 
-from emp_data.columnar import concat_columns, flatten_scenes
+from emp_data.columnar import MAP_TABLES, REFERENCES, concat_columns, flatten_scenes
 from emp_data.errors import StoreError
 from emp_data.registry import emp_home
-from emp_data.scene import Scene
+from emp_data.scene import MapData, Scene
 from emp_data.schema import CHUNKS_PER_SHARD, REQUIRED_ATTRS, SCHEMA_NAME, SCHEMA_VERSION, TABLES
 from emp_data.storage.codec import (
     BLOSC,
@@ -79,13 +79,22 @@ def default_attrs() -> dict[str, Any]:
 
 
 class StoreWriter:
-    """Append scenes, then `commit()`; see the module doc for the crash and resume guarantees."""
+    """Append scenes, then `commit()`; see the module doc for the crash and resume guarantees.
+
+    A store at a URL (s3://bucket/prefix, any fsspec URL) is written in a local staging folder
+    (`staging_for`, the same one on every run, so --resume works) and uploaded by the commit, its root
+    zarr.json last (`emp_data.objstore.upload_store`): readers see no store there until it is whole."""
 
     def __init__(
         self, path: str | os.PathLike, attrs: dict[str, Any], *, overwrite: bool = False, resume: bool = False
     ) -> None:
-        if is_url(path):
-            raise StoreError(f"{path}: writing to URLs is not supported; write locally and upload the folder")
+        self.url = str(path).rstrip("/") if is_url(path) else None
+        if self.url is not None:
+            from emp_data.objstore import exists_store
+
+            if exists_store(self.url) and not overwrite:
+                raise StoreError(f"{self.url}: already exists (pass --overwrite to replace it)")
+            path, overwrite = staging_for(self.url), True
         missing = [k for k in REQUIRED_ATTRS if k not in attrs]
         if missing:
             raise StoreError(f"{path}: store attributes miss {', '.join(missing)}")
@@ -217,22 +226,12 @@ class StoreWriter:
 
     def _write_part(self) -> None:
         known = set(self._map_rows)
-        parts = flatten_scenes(self._pending, self.base, self._map_rows)
+        arrays = part_arrays(self._pending, self.base, self._map_rows)
         for s in self._pending:
             # a map's rows are remembered only while the map object lives: its id can then not be reused
             if id(s.map) not in known:
                 known.add(id(s.map))
                 weakref.finalize(s.map, self._map_rows.pop, id(s.map), None)
-        arrays: dict[str, np.ndarray] = {}
-        for table, cols_list in parts.items():
-            cols = concat_columns(cols_list, table)
-            for name, column in TABLES[table].items():
-                if column.is_string:
-                    data, offsets = encode_strings(cols[name])
-                    arrays.update(part_entry(f"{table}/{name}/data", data))
-                    arrays.update(part_entry(f"{table}/{name}/offsets", offsets))
-                else:
-                    arrays.update(part_entry(f"{table}/{name}", cols[name].astype(column.dtype, copy=False)))
         target = self.parts_dir / f"part-{self._parts:06d}.npz"
         tmp = target.with_suffix(f".tmp{os.getpid()}")
         with open(tmp, "wb") as f:
@@ -244,13 +243,19 @@ class StoreWriter:
         self._pending = []
         self._pending_states = 0
 
+    def _parts_to_commit(self) -> tuple[list[Path], bool]:
+        """The part files in store order, and whether their row references are part-relative (parts
+        written by the units of a job, `emp_data.unit_parts`)."""
+        return sorted(self.parts_dir.glob("part-*.npz")), False
+
     def commit(self) -> ScenarioStore:
         self._flush()
         staging = self.partial / "store.zarr"
         if staging.exists():
             shutil.rmtree(staging)
         try:
-            content_hash = _write_zarr(staging, sorted(self.parts_dir.glob("part-*.npz")), self.attrs)
+            parts, relative = self._parts_to_commit()
+            content_hash = _write_zarr(staging, parts, self.attrs, relative=relative)
         except OSError as err:
             shutil.rmtree(staging, ignore_errors=True)
             self._release()
@@ -261,7 +266,18 @@ class StoreWriter:
         self._release()
         store = ScenarioStore(self.final)
         assert store.attrs["lineage"].get("content_hash") == content_hash
-        return store
+        if self.url is None:
+            return store
+        from emp_data.objstore import upload_store
+
+        upload_store(self.final, self.url)
+        shutil.rmtree(self.final.parent, ignore_errors=True)  # the staging folder
+        return ScenarioStore(self.url)
+
+    @property
+    def where(self) -> str:
+        """The store's path or URL, for messages."""
+        return self.url or str(self.final)
 
     def abort(self) -> None:
         shutil.rmtree(self.partial, ignore_errors=True)
@@ -290,6 +306,80 @@ class StoreWriter:
             # keep whole parts for a resume, drop what was only buffered
             self._pending = []
             self._release()
+
+
+def part_arrays(
+    scenes: Sequence[Scene], base: dict[str, int] | None = None, map_rows: dict | None = None,
+    shared_map: MapData | None = None,
+) -> dict[str, np.ndarray]:
+    """The arrays of one part file (keyed by zarr path) for `scenes`, after `base` rows of each table.
+
+    Without `base` the part's row references start at 0 (a part written alone, by one unit of a job);
+    its row counts are then kept under `_rows` so the commit can place it after the parts before it.
+    `shared_map`: every scene uses this one map of the whole job, stored once in the job's map part
+    (`map_part_arrays`), which the commit puts first; the part then holds no map rows and its scenes'
+    lane and polygon references are already final."""
+    relative = base is None
+    if relative:
+        base, map_rows = {t: 0 for t in TABLES}, {}
+        if shared_map is not None:
+            if any(s.map is not shared_map for s in scenes):
+                raise StoreError("a part with a shared map holds a scene with a map of its own")
+            map_rows[id(shared_map)] = (0, shared_map.num_lanes, 0, len(shared_map.polygons["polygon_id"]))
+    arrays = _encode_part(flatten_scenes(scenes, base, {} if map_rows is None else map_rows))
+    if relative:
+        arrays["_shared_map"] = np.array([shared_map is not None])
+    return arrays
+
+
+def map_part_arrays(shared_map: MapData) -> dict[str, np.ndarray]:
+    """A part of only the map tables of a job's shared map (see `part_arrays`)."""
+    parts: dict[str, list] = {t: [] for t in TABLES}
+    for table in MAP_TABLES:
+        parts[table].append(getattr(shared_map, table))
+    arrays = _encode_part(parts)
+    arrays["_shared_map"] = np.array([False])
+    return arrays
+
+
+def _encode_part(parts: dict[str, list]) -> dict[str, np.ndarray]:
+    arrays: dict[str, np.ndarray] = {}
+    rows = []
+    for table, cols_list in parts.items():
+        cols = concat_columns(cols_list, table)
+        rows.append(len(cols[next(iter(TABLES[table]))]))
+        for name, column in TABLES[table].items():
+            if column.is_string:
+                data, offsets = encode_strings(cols[name])
+                arrays.update(part_entry(f"{table}/{name}/data", data))
+                arrays.update(part_entry(f"{table}/{name}/offsets", offsets))
+            else:
+                arrays.update(part_entry(f"{table}/{name}", cols[name].astype(column.dtype, copy=False)))
+    arrays["_rows"] = np.array(rows, dtype=np.int64)  # in TABLES order (read only for relative parts)
+    return arrays
+
+
+_FINAL_WITH_SHARED_MAP = {("scenes", "lane_start"), ("scenes", "polygon_start")}
+
+
+def _reference_shifts(parts: list[Path]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Per table, the rows of all parts before each part (what a part-relative reference is shifted by),
+    and which parts use the job's shared map."""
+    rows = np.zeros((len(parts), len(TABLES)), dtype=np.int64)
+    shared = np.zeros(len(parts), dtype=bool)
+    for k, part in enumerate(parts):
+        with np.load(part, allow_pickle=False) as z:
+            rows[k] = z["_rows"]
+            shared[k] = bool(z["_shared_map"][0])
+    before = np.cumsum(rows, axis=0) - rows
+    return {table: before[:, j] for j, table in enumerate(TABLES)}, shared
+
+
+def staging_for(url: str) -> Path:
+    """Where this machine builds a store bound for `url` (the same place on every run, for --resume)."""
+    name = url.rstrip("/").rpartition("/")[2] or "store"
+    key = hashlib.blake2b(url.encode(), digest_size=8).hexdigest()
+    return emp_home() / "staging" / key / name
 
 
 # --- part files ---------------------------------------------------------------------------------
@@ -387,15 +477,19 @@ class _ShardWriter:
         self.written += len(block)
 
 
-def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any]) -> str:
+def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any], relative: bool = False) -> str:
+    """Stream `parts` (in order) into a zarr group at `target`; `relative`: the parts' row references
+    start at 0 in each part (see `part_arrays`) and are shifted here by the rows of the parts before."""
     import zarr
 
     hasher = hashlib.blake2b(digest_size=16)
     cname = attrs.get("compression", BLOSC["cname"])
     root = zarr.open_group(str(target), mode="w", zarr_format=3)
     lengths: dict[str, int] = {}
-    for table, _name, path, dtype in store_arrays():
+    shifts, shared = _reference_shifts(parts) if relative else ({}, None)
+    for table, name, path, dtype in store_arrays():
         is_offsets = path.endswith("/offsets")
+        points_into = REFERENCES.get((table, name)) if relative else None
         chunk = chunk_for(table, path)
         step = chunk * CHUNKS_PER_SHARD
         codec, clevel = array_codec(path, cname)
@@ -414,6 +508,9 @@ def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any]) -> str:
                 a = a if k == 0 else a[1:] + shift
                 if len(a):
                     shift = int(a[-1])
+            if points_into is not None and shifts[points_into][k]:
+                if not (shared[k] and (table, name) in _FINAL_WITH_SHARED_MAP):
+                    a = a + shifts[points_into][k]
             a = np.ascontiguousarray(a.astype(dtype, copy=False))
             hasher.update(a.tobytes())
             buffer.append(a)
