@@ -11,7 +11,11 @@ The part also records the unit's problems and counters (`_meta`), so after the c
 `--resume` reads what each durable unit found and runs only the units without a part.
 
 A job whose scenes all use one map (fleet logs with one lanes file) writes that map once, as the map part
-(`write_map_part`, committed first), and its units' parts refer to it instead of holding a copy.
+(`write_map_part`, committed first), and its units' parts refer to it instead of holding a copy. A job
+with one map per log (the windows of `emp window`) writes one keyed map part per log
+(`write_map_part(..., key=)`); each unit's scenes use one of them (its `map_key`), and the commit puts a
+map part just before the first unit whose scenes use it, where a local run writes that map: a map no
+scene uses is not stored.
 
 The commit streams the parts in unit order into the store (`StoreWriter`'s one pass); their row
 references start at 0 in each part and are placed there, so the bytes of the store depend only on the
@@ -40,6 +44,7 @@ from emp_data.storage.reader import ScenarioStore
 from emp_data.storage.writer import StoreWriter, map_part_arrays, part_arrays
 
 _NAME = re.compile(r"^unit-(\d{8})\.npz$")
+_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
 MAP_PART = "shared-map.npz"
 
 
@@ -57,16 +62,18 @@ class UnitResult:
     problems: list[tuple[str, str, str]] = field(default_factory=list)  # (scene id, file, reason)
     counters: dict[str, int] = field(default_factory=dict)
     entries: list = field(default_factory=list)
+    map_key: str | None = None  # the keyed map part its scenes use (None: none, or the job's one map)
 
     def to_json(self) -> str:
         return json.dumps({"index": self.index, "scenes": self.scenes, "problems": self.problems,
-                           "counters": self.counters, "entries": self.entries}, sort_keys=True)
+                           "counters": self.counters, "entries": self.entries, "map_key": self.map_key},
+                          sort_keys=True)
 
     @staticmethod
     def from_json(text: str) -> UnitResult:
         d = json.loads(text)
         return UnitResult(int(d["index"]), int(d["scenes"]), [tuple(p) for p in d["problems"]], dict(d["counters"]),
-                          list(d.get("entries", [])))
+                          list(d.get("entries", [])), d.get("map_key"))
 
 
 def write_unit_part(
@@ -77,21 +84,36 @@ def write_unit_part(
     counters: dict[str, int] | None = None,
     shared_map: MapData | None = None,
     entries: list | None = None,
+    map_key: str | None = None,
 ) -> UnitResult:
     """Write unit `index`'s scenes (and what it found) as one durable part; run by the unit's task.
 
     `parts_dir`: the writer's `unit_parts` (a folder, or a URL for a store on object storage).
-    `shared_map`: the job's one map (see `write_map_part`), which every scene of the unit uses."""
-    result = UnitResult(index, len(scenes), list(problems or []), dict(counters or {}), list(entries or []))
-    arrays = part_arrays(scenes, shared_map=shared_map)
+    `shared_map`: the map every scene of the unit uses, stored in a map part (`write_map_part`): the
+    job's one map, or with `map_key` the map part of that key."""
+    if map_key is not None and shared_map is None:
+        raise StoreError(f"unit {index}: a map key ({map_key!r}) without its shared map")
+    result = UnitResult(index, len(scenes), list(problems or []), dict(counters or {}), list(entries or []),
+                        map_key if scenes else None)
+    if map_key is not None and not scenes:
+        shared_map = map_key = None  # a unit without scenes uses no map: its map part may not be committed
+    arrays = part_arrays(scenes, shared_map=shared_map, map_key=map_key or "")
     arrays["_meta"] = np.frombuffer(result.to_json().encode(), dtype=np.uint8)
     _write_part(parts_dir, unit_part_name(index), arrays, f"unit {index}'s part")
     return result
 
 
-def write_map_part(parts_dir: str | os.PathLike, shared_map: MapData) -> None:
-    """The job's shared map, once, as the part the commit puts first."""
-    _write_part(parts_dir, MAP_PART, map_part_arrays(shared_map), "the shared map's part")
+def map_part_name(key: str | None) -> str:
+    if key and not _KEY.match(key):
+        raise StoreError(f"map key {key!r}: use letters, digits, '-' and '_' only")
+    return f"map-{key}.npz" if key else MAP_PART
+
+
+def write_map_part(parts_dir: str | os.PathLike, shared_map: MapData, key: str | None = None) -> None:
+    """The job's shared map, once, as the part the commit puts first; with `key`, one of the job's
+    keyed maps (put before the first unit whose scenes use it)."""
+    _write_part(parts_dir, map_part_name(key), map_part_arrays(shared_map, key or ""),
+                f"the map part {key or 'of the job'}")
 
 
 def _write_part(parts_dir: str | os.PathLike, name: str, arrays: dict[str, np.ndarray], what: str) -> None:
@@ -137,6 +159,7 @@ class UnitStoreWriter(StoreWriter):
         self.plan = {**plan, "units": n_units, "shared_map": shared_map}
         self.n_units = n_units
         self.shared_map = shared_map
+        self.unit_maps: dict[int, str] = {}  # unit -> the keyed map part its scenes use (set by run_unit_job)
         super().__init__(path, attrs, overwrite=overwrite, resume=resume)
         if self.url is not None:
             parent, _, name = self.url.rpartition("/")
@@ -209,12 +232,21 @@ class UnitStoreWriter(StoreWriter):
             fs.rm_file(f"{root}/{name}")
 
     def _parts_to_commit(self) -> tuple[list[Path], bool]:
-        names = [unit_part_name(i) for i in range(self.n_units)]
         present = set(self._remote_names()) if self.url else {p.name for p in self.parts_dir.iterdir()}
-        missing = [i for i, n in enumerate(names) if n not in present]
+        missing = [i for i in range(self.n_units) if unit_part_name(i) not in present]
         if missing:
             raise StoreError(f"{self.where}: cannot commit, {len(missing)} of {self.n_units} units have no part "
                              f"(first: unit {missing[0]}); re-run with --resume to finish them")
+        names: list[str] = []
+        placed: set[str] = set()
+        for i in range(self.n_units):
+            key = self.unit_maps.get(i)
+            if key is not None and key not in placed:  # where a local run writes the map: at its first use
+                if map_part_name(key) not in present:
+                    raise StoreError(f"{self.where}: cannot commit, unit {i}'s map part {key} was never written")
+                placed.add(key)
+                names.append(map_part_name(key))
+            names.append(unit_part_name(i))
         if self.shared_map:
             if MAP_PART not in present:
                 raise StoreError(f"{self.where}: cannot commit, the shared map's part was never written")
@@ -261,6 +293,8 @@ def run_unit_job(
         result = durable.get(i) or next(pending)
         if result.index != i:
             raise StoreError(f"{writer.where}: unit {i}'s task handed back the result of unit {result.index}")
+        if result.map_key is not None:
+            writer.unit_maps[i] = result.map_key
         if on_unit is not None:
             on_unit(result)
     if before_commit is not None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from emp_cli.commands.window import NAME_HELP, RESUME_HELP, run_shaping
+from emp_cli.commands.window import NAME_HELP, RESUME_HELP, SCHEDULER_HELP, run_shaping
 from emp_cli.console import console
 from emp_data.errors import ConfigError
 
@@ -18,6 +18,9 @@ def register(app: typer.Typer) -> None:
         name: str = typer.Option(None, help=NAME_HELP),
         overwrite: bool = typer.Option(False, help="Replace an existing output store."),
         resume: bool = typer.Option(False, help=RESUME_HELP),
+        scheduler: str = typer.Option(None, "--scheduler", envvar="EMP_SCHEDULER", help=SCHEDULER_HELP),
+        workers: int = typer.Option(1, help="Worker processes for an object-store --out (s3://...); a local "
+                                    "--out streams in this process."),
         precision: str = typer.Option(
             "exact", help="'exact' keeps every float as computed; 'mm' rounds positions to 1/1024 m, velocities "
             "to 1/128 m/s, headings to 1/4096 rad, z to 1/128 m and compresses with zstd: about a third of "
@@ -34,10 +37,14 @@ def register(app: typer.Typer) -> None:
         Example: emp normalize fleet-filtered --out fleet-normalized --name fleet-train
 
         Example (compact training store): emp normalize fleet-filtered --out fleet-mm --precision mm
+
+        Example (a Dask cluster): emp normalize s3://fleet/filtered.zarr --out s3://fleet/train.zarr
+        --scheduler tcp://head:8786
         """
         from emp_data.store import open_store
         from emp_data.transforms.normalize import normalize_scene
         from emp_data.transforms.quantize import COMPRESSION, precision_grid, quantize_scene
+        from emp_data.transforms.units import scene_planner
 
         if frame != "focal":
             raise ConfigError(f"--frame {frame!r}: only 'focal' is supported")
@@ -67,5 +74,6 @@ def register(app: typer.Typer) -> None:
             attrs.update(precision=precision, compression=COMPRESSION[precision])
         run_shaping(
             src, out, command="normalize", config=config, transform=transform,
-            attrs=attrs, name=name, overwrite=overwrite, resume=resume,
+            attrs=attrs, name=name, overwrite=overwrite, resume=resume, scheduler=scheduler,
+            units=scene_planner(precision), workers=workers,
         )

@@ -8,6 +8,7 @@ from emp_cli.commands.filter import filter_config, filter_rows
 from emp_cli.commands.window import (
     NAME_HELP,
     RESUME_HELP,
+    SCHEDULER_HELP,
     WORKERS_HELP,
     run_shaping,
     summary_table,
@@ -47,8 +48,7 @@ def register(app: typer.Typer) -> None:
         max_lane_distance: str = typer.Option("5", help="Drop agents farther than this from every kept lane; 'off'."),
         precision: str = typer.Option("exact", help="'exact' or 'mm' (as emp normalize)."),
         workers: int = typer.Option(1, help=WORKERS_HELP),
-        scheduler: str = typer.Option(None, "--scheduler", envvar="EMP_SCHEDULER", help="Run the blocks on this "
-                                      "Dask cluster (tcp://HOST:8786; its workers read SRC by its path or URL)."),
+        scheduler: str = typer.Option(None, "--scheduler", envvar="EMP_SCHEDULER", help=SCHEDULER_HELP),
         resume: bool = typer.Option(False, help=RESUME_HELP),
         name: str = typer.Option(None, help=NAME_HELP),
         overwrite: bool = typer.Option(False, help="Replace an existing output store."),
@@ -63,10 +63,14 @@ def register(app: typer.Typer) -> None:
         every stage kept and dropped.
 
         Example: emp shape fleet-logs --out fleet-train --stride 1 --radius 150 --workers 2
+
+        Example (a Dask cluster, into object storage): emp shape s3://fleet/logs.zarr --out
+        s3://fleet/train.zarr --scheduler tcp://head:8786
         """
         from emp_data.transforms.driver import Stage
         from emp_data.transforms.quantize import COMPRESSION, precision_grid
         from emp_data.transforms.shape import ShapeConfig, ShapeReport, shape_scenes
+        from emp_data.transforms.units import block_planner
 
         wcfg = window_config(
             history=history, future=future, stride=stride, hz=hz, focal=focal, focal_types=focal_types,
@@ -96,8 +100,8 @@ def register(app: typer.Typer) -> None:
         run_shaping(
             src, out, command="shape", config={}, attrs={}, name=name, overwrite=overwrite, resume=resume,
             stages=stages,
-            produce=lambda store, on_block: shape_scenes(store, config, report, workers=workers, on_block=on_block,
-                                                         scheduler=scheduler),
+            produce=lambda store, on_block: shape_scenes(store, config, report, workers=workers, on_block=on_block),
+            scheduler=scheduler, units=block_planner(config, report), workers=workers,
         )
         console.print(summary_table("window", window_rows(report.window)))
         console.print(summary_table("filter", filter_rows(report.filter)))

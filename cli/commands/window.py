@@ -30,12 +30,13 @@ def parse_types(text: str | None, option: str) -> tuple[int, ...] | None:
 def run_shaping(
     src: str, out: str, *, command: str, config: dict[str, Any], transform=None, attrs: dict[str, Any],
     name: str | None, overwrite: bool, unit: str = "scenarios", resume: bool = False, stages=None,
-    produce=None,
+    produce=None, scheduler: str | None = None, units=None, workers: int = 1,
 ):
     """Run one shaping command with a progress bar (inputs done, outputs written per second).
 
     `produce(store, on_block)` replaces `transform` for the block-wise commands (window, shape): the
-    bar then counts blocks of windows."""
+    bar then counts blocks of windows. `units(store)` plans the same work as units for a cluster
+    (`scheduler`) or an object-store output: the bar then counts the units as their futures finish."""
     from emp_data.paths import check_output_paths
     from emp_data.store import open_store
     from emp_data.transforms.driver import run_transform
@@ -46,14 +47,19 @@ def run_shaping(
     check_output_paths([str(p.path) for p in getattr(store, "shards", [store])], out)
     require_valid(store, command)
     t0 = time.perf_counter()
+    from emp_data.execution import scheduler_address
+    from emp_data.objstore import is_url
+
+    as_units = units is not None and (scheduler_address(scheduler) is not None or is_url(out))
     with progress(unit) as bar:
-        task = bar.add_task(f"emp {command}", total=len(store) if produce is None else None, rate="")
+        task = bar.add_task(f"emp {command}", total=len(store) if produce is None and not as_units else None,
+                            rate="")
         written_box = [0]
 
         def on_progress(done: int, written: int) -> None:
             written_box[0] = written
             rate = f"{written:,} {unit} | " + rate_text(written, time.perf_counter() - t0, unit)
-            if produce is None:
+            if produce is None and not as_units:
                 bar.update(task, completed=done, rate=rate)
             else:
                 bar.update(task, rate=rate)
@@ -65,6 +71,7 @@ def run_shaping(
             store, out, command=command, config=config, transform=transform, attrs=attrs,
             name=name, overwrite=overwrite, on_progress=on_progress, resume=resume, stages=stages,
             produce=None if produce is None else (lambda s: produce(s, on_block)), input_validated=True,
+            scheduler=scheduler, units=units, on_units=on_block, workers=workers,
         )
     seconds = time.perf_counter() - t0
     console.print(
@@ -147,6 +154,8 @@ def summary_table(title: str, rows: list[tuple[str, Any]]) -> Table:
 
 
 NAME_HELP = "Register the output under this dataset name (like 'emp datasets add')."
+SCHEDULER_HELP = ("Run the units on this Dask cluster (tcp://HOST:8786, or $EMP_SCHEDULER); its workers read SRC "
+                  "by its path or URL and write their parts straight into --out (the same bytes as a local run).")
 
 
 def register(app: typer.Typer) -> None:
@@ -181,6 +190,7 @@ def register(app: typer.Typer) -> None:
             "0: keep every agent of the window."
         ),
         workers: int = typer.Option(1, help=WORKERS_HELP),
+        scheduler: str = typer.Option(None, "--scheduler", envvar="EMP_SCHEDULER", help=SCHEDULER_HELP),
         resume: bool = typer.Option(False, help=RESUME_HELP),
         name: str = typer.Option(None, help=NAME_HELP),
         overwrite: bool = typer.Option(False, help="Replace an existing output store."),
@@ -193,8 +203,12 @@ def register(app: typer.Typer) -> None:
         is bounded by a window, not by the log) and the blocks are split across --workers.
 
         Example: emp window fleet-logs --out fleet-scenarios --history 5 --future 6 --stride 1 --workers 2
+
+        Example (a Dask cluster, into object storage): emp window s3://fleet/logs.zarr --out
+        s3://fleet/scenarios.zarr --scheduler tcp://head:8786
         """
         from emp_data.transforms.shape import ShapeConfig, ShapeReport, shape_scenes
+        from emp_data.transforms.units import block_planner
 
         cfg = window_config(
             history=history, future=future, stride=stride, hz=hz, focal=focal, focal_types=focal_types,
@@ -206,6 +220,7 @@ def register(app: typer.Typer) -> None:
             overwrite=overwrite, resume=resume,
             produce=lambda store, on_block: shape_scenes(store, ShapeConfig(cfg), report, workers=workers,
                                                          on_block=on_block),
+            scheduler=scheduler, units=block_planner(ShapeConfig(cfg), report), workers=workers,
         )
         console.print(summary_table("windows", window_rows(report.window)))
         if report.window.scenarios == 0:

@@ -310,7 +310,7 @@ class StoreWriter:
 
 def part_arrays(
     scenes: Sequence[Scene], base: dict[str, int] | None = None, map_rows: dict | None = None,
-    shared_map: MapData | None = None,
+    shared_map: MapData | None = None, map_key: str = "",
 ) -> dict[str, np.ndarray]:
     """The arrays of one part file (keyed by zarr path) for `scenes`, after `base` rows of each table.
 
@@ -318,7 +318,8 @@ def part_arrays(
     its row counts are then kept under `_rows` so the commit can place it after the parts before it.
     `shared_map`: every scene uses this one map of the whole job, stored once in the job's map part
     (`map_part_arrays`), which the commit puts first; the part then holds no map rows and its scenes'
-    lane and polygon references are already final."""
+    lane and polygon references are already final. `map_key` names which map part it is, where a job
+    has several (one per log: `map_part_arrays(m, key)`); the commit points the references at that part."""
     relative = base is None
     if relative:
         base, map_rows = {t: 0 for t in TABLES}, {}
@@ -329,16 +330,18 @@ def part_arrays(
     arrays = _encode_part(flatten_scenes(scenes, base, {} if map_rows is None else map_rows))
     if relative:
         arrays["_shared_map"] = np.array([shared_map is not None])
+        arrays["_map_key"] = np.frombuffer(map_key.encode(), dtype=np.uint8)
     return arrays
 
 
-def map_part_arrays(shared_map: MapData) -> dict[str, np.ndarray]:
-    """A part of only the map tables of a job's shared map (see `part_arrays`)."""
+def map_part_arrays(shared_map: MapData, key: str = "") -> dict[str, np.ndarray]:
+    """A part of only the map tables of a job's shared map `key` (see `part_arrays`)."""
     parts: dict[str, list] = {t: [] for t in TABLES}
     for table in MAP_TABLES:
         parts[table].append(getattr(shared_map, table))
     arrays = _encode_part(parts)
     arrays["_shared_map"] = np.array([False])
+    arrays["_map_part"] = np.frombuffer(key.encode(), dtype=np.uint8)
     return arrays
 
 
@@ -359,20 +362,32 @@ def _encode_part(parts: dict[str, list]) -> dict[str, np.ndarray]:
     return arrays
 
 
-_FINAL_WITH_SHARED_MAP = {("scenes", "lane_start"), ("scenes", "polygon_start")}
+_MAP_REFERENCES = {("scenes", "lane_start"), ("scenes", "polygon_start")}  # into a shared map part
 
 
-def _reference_shifts(parts: list[Path]) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Per table, the rows of all parts before each part (what a part-relative reference is shifted by),
-    and which parts use the job's shared map."""
+def _reference_shifts(parts: list[Path]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Per table, the rows of all parts before each part (what a part-relative reference is shifted by);
+    and for the parts that use a shared map, what their scenes' lane and polygon references are shifted
+    by instead: the rows before that map's part (-1 for the other parts)."""
     rows = np.zeros((len(parts), len(TABLES)), dtype=np.int64)
-    shared = np.zeros(len(parts), dtype=bool)
+    uses: dict[int, str] = {}  # part -> the key of the map part its scenes use
+    map_at: dict[str, int] = {}  # map part key -> its position (the first, when a key repeats)
     for k, part in enumerate(parts):
         with np.load(part, allow_pickle=False) as z:
             rows[k] = z["_rows"]
-            shared[k] = bool(z["_shared_map"][0])
+            if bool(z["_shared_map"][0]):
+                uses[k] = z["_map_key"].tobytes().decode() if "_map_key" in z.files else ""
+            elif "_map_part" in z.files or k == 0:  # (a job's one map part before keys: the first part)
+                map_at.setdefault(z["_map_part"].tobytes().decode() if "_map_part" in z.files else "", k)
     before = np.cumsum(rows, axis=0) - rows
-    return {table: before[:, j] for j, table in enumerate(TABLES)}, shared
+    shifts = {table: before[:, j] for j, table in enumerate(TABLES)}
+    map_shifts = {t: np.full(len(parts), -1, dtype=np.int64) for t in ("lanes", "polygons")}
+    for k, key in uses.items():
+        if key not in map_at:
+            raise StoreError(f"{parts[k]}: its scenes use the map part {key!r}, which is not among the parts")
+        for t in map_shifts:
+            map_shifts[t][k] = shifts[t][map_at[key]]
+    return shifts, map_shifts
 
 
 def staging_for(url: str) -> Path:
@@ -486,7 +501,7 @@ def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any], relative
     cname = attrs.get("compression", BLOSC["cname"])
     root = zarr.open_group(str(target), mode="w", zarr_format=3)
     lengths: dict[str, int] = {}
-    shifts, shared = _reference_shifts(parts) if relative else ({}, None)
+    shifts, map_shifts = _reference_shifts(parts) if relative else ({}, {})
     for table, name, path, dtype in store_arrays():
         is_offsets = path.endswith("/offsets")
         points_into = REFERENCES.get((table, name)) if relative else None
@@ -508,9 +523,11 @@ def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any], relative
                 a = a if k == 0 else a[1:] + shift
                 if len(a):
                     shift = int(a[-1])
-            if points_into is not None and shifts[points_into][k]:
-                if not (shared[k] and (table, name) in _FINAL_WITH_SHARED_MAP):
-                    a = a + shifts[points_into][k]
+            if points_into is not None:
+                shared_at = map_shifts[points_into][k] if (table, name) in _MAP_REFERENCES else -1
+                by = shifts[points_into][k] if shared_at < 0 else shared_at
+                if by:
+                    a = a + by
             a = np.ascontiguousarray(a.astype(dtype, copy=False))
             hasher.update(a.tobytes())
             buffer.append(a)

@@ -16,7 +16,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from emp_data.errors import ConfigError
+from emp_data.execution import scheduler_address
 from emp_data.lineage import make_lineage
+from emp_data.objstore import is_url
 from emp_data.paths import check_output_paths
 from emp_data.scene import Scene
 from emp_data.store import ScenarioStore, StoreWriter, open_store
@@ -29,6 +31,8 @@ INHERITED_ATTRS = ("frame", "hz", "history_steps", "future_steps", "source", "pr
 WRITE_BATCH = 512  # scenes handed to the writer at a time (its part size)
 
 Transform = Callable[[Iterable[Scene]], Iterator[Scene]]
+# source store -> (the job, its units, the report their tasks' counts are added to): emp_data.transforms.units
+UnitPlanner = Callable[[ScenarioStore], tuple[Any, list, Any]]
 
 
 def stage_lineage(parent: Any, command: str, config: dict[str, Any]) -> dict[str, Any]:
@@ -102,6 +106,10 @@ def run_transform(
     stages: Sequence[Stage] | None = None,
     produce: Callable[[ScenarioStore], Iterator[Scene]] | None = None,
     input_validated: bool = False,
+    scheduler: str | None = None,
+    units: UnitPlanner | None = None,
+    on_units: Callable[[int, int], None] | None = None,
+    workers: int = 1,
 ) -> ScenarioStore:
     """Write `transform(source scenes)` (or `produce(source)`) to `out`; returns the committed store.
 
@@ -113,6 +121,11 @@ def run_transform(
     `resume=True` continues from them (the stream is recomputed and the scenes already written are
     skipped: every stage is deterministic, so the result is byte-identical to an uninterrupted run), a
     run without it starts over and removes them.
+
+    `units(source)` plans the same work as units (`emp_data.transforms.units`): given, the units run as
+    tasks that write durable parts into `out` when there is a cluster (`scheduler`, or EMP_SCHEDULER) or
+    `out` is a URL (then in `workers` local processes); `on_units(done, total)` then follows the units, and
+    --resume skips durable units.
     """
     src = source if not isinstance(source, str | os.PathLike) else open_store(source)
     if name is not None:
@@ -124,6 +137,18 @@ def run_transform(
         require_valid(src, command)
     stages = list(stages) if stages is not None else [Stage(command, config, attrs or {})]
     store_attrs = chained_attrs(src, stages)
+    address = scheduler_address(scheduler)
+    if units is not None and (address is not None or is_url(out)):
+        from emp_data.transforms.units import run_shaping_units
+
+        job, planned, report = units(src)
+        store = run_shaping_units(
+            src, out, store_attrs, job=job, units=planned, report=report, scheduler=address or "",
+            workers=workers, overwrite=overwrite, resume=resume, on_done=on_units,
+            on_written=None if on_progress is None else (lambda n: on_progress(0, n)),
+        )
+        _register(name, store, overwrite)
+        return store
     writer = StoreWriter(out, store_attrs, overwrite=overwrite, resume=resume)
     skip = writer.scenes_written if resume else 0
     done = 0
@@ -172,8 +197,12 @@ def run_transform(
         # without --resume removes them
         writer.__exit__(type(err), err, err.__traceback__)
         raise
+    _register(name, store, overwrite)
+    return store
+
+
+def _register(name: str | None, store: ScenarioStore, overwrite: bool) -> None:
     if name is not None:
         from emp_data.registry import register_dataset
 
         register_dataset(name, [store.path], replace=overwrite)
-    return store

@@ -1,0 +1,278 @@
+"""Shaping as units of work whose tasks write durable parts straight into the destination.
+
+What `emp window`, `emp shape` and `emp normalize` run on a Dask cluster (`--scheduler`), and for an
+output on object storage: the client plans units and commits; each unit's task opens the source store
+itself (by its path or URL, once per worker process: `_open`), shapes its unit and writes one part
+(`emp_data.unit_parts`). No scene travels through the client.
+
+- Window and shape: a unit is a run of consecutive window blocks of one source scene (`blocks.py`),
+  as many as keep its output to about `UNIT_STATE_ROWS` state rows.
+- Normalize: a unit is a run of consecutive scenes of about `UNIT_STATE_ROWS` states.
+
+The bytes equal the local run's. The windows of `emp window` share their log's map, which a local run
+stores once per log (`MapShare`: per log id, one map object for equal maps): here each unit's scenes
+use a keyed map part (`write_map_part(..., key)`), written by the first unit of that map, and the commit
+puts it where the local run writes the map. Every other stage gives each scenario a map of its own,
+stored in the scenario's part as a local run stores it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from emp_data.scene import Scene
+from emp_data.transforms.blocks import LogMeta, WindowBlock, plan_blocks
+from emp_data.transforms.filter import FilterReport
+from emp_data.transforms.shape import ShapeConfig, ShapeReport, _Worker, log_map
+from emp_data.transforms.window import WindowReport, _maps_equal
+from emp_data.unit_parts import UnitResult, UnitStoreWriter, run_unit_job, write_map_part, write_unit_part
+
+UNIT_STATE_ROWS = 1 << 21  # ~2 M state rows (~60 MB of scenes) per unit: a task's memory, a part's size
+MAX_BLOCKS_PER_UNIT = 64
+MAX_SCENES_PER_UNIT = 512
+
+
+@dataclass(frozen=True)
+class BlockUnit:
+    """Consecutive window blocks of one source scene; `map_key`: window-only jobs, the key of the map
+    part its scenes use, which the unit writes when `writes_map` (the first unit of that map)."""
+
+    blocks: tuple[WindowBlock, ...]
+    map_key: str | None = None
+    writes_map: bool = False
+
+
+@dataclass(frozen=True)
+class SceneUnit:
+    """Scenes [start, stop) of the source store, each through a per-scene stage."""
+
+    start: int
+    stop: int
+
+
+@dataclass(frozen=True)
+class NormalizeStep:
+    """normalize (then round to `precision`) one scene: what `emp normalize` does to each."""
+
+    precision: str = "exact"
+
+    def __call__(self, scene: Scene) -> Scene:
+        from emp_data.transforms.normalize import normalize_scene
+        from emp_data.transforms.quantize import quantize_scene
+
+        return quantize_scene(normalize_scene(scene), self.precision)
+
+
+@dataclass(frozen=True)
+class Job:
+    """What every task of one shaping job needs: the source and what to do (small, sent with each task)."""
+
+    source: str
+    config: ShapeConfig | None = None  # block jobs (window, shape)
+    step: Callable[[Scene], Scene] | None = None  # scene jobs (normalize)
+
+
+# --- worker side ----------------------------------------------------------------------------------
+_local = threading.local()  # per worker thread: a worker's threads must not share a _Worker's current log
+
+
+def _open(job: Job):
+    """This thread's open source store (and block state) for `job`: opened once per worker, not per task."""
+    key = (job.source, repr(job.config))
+    cache = getattr(_local, "jobs", None)
+    if cache is None or cache[0] != key:
+        if job.config is not None:
+            cache = (key, _Worker(job.source, job.config))
+        else:
+            from emp_data.store import open_store
+
+            cache = (key, open_store(job.source))
+        _local.jobs = cache
+    return cache[1]
+
+
+def run_shape_unit(task: tuple[str, int, tuple[Job, BlockUnit | SceneUnit]]) -> UnitResult:
+    """A unit's task: shape it and write its part into `parts` (a top-level function: it pickles by name)."""
+    parts, index, (job, unit) = task
+    if isinstance(unit, SceneUnit):
+        store = _open(job)
+        assert job.step is not None
+        scenes = [job.step(s) for s in store.scenes(range(unit.start, unit.stop))]
+        return write_unit_part(parts, index, scenes)
+    worker = _open(job)
+    report = ShapeReport()
+    scenes: list[Scene] = []
+    for block in unit.blocks:
+        out, rep = worker.run(block)
+        report.add(rep)
+        scenes.extend(out)
+    entries = [_report_json(report)]
+    if unit.map_key is None:
+        return write_unit_part(parts, index, scenes, entries=entries)
+    shared = worker.map  # the log's map, read once per log by the worker (window-only: scenes come back bare)
+    if unit.writes_map:
+        write_map_part(parts, shared, unit.map_key)
+    for s in scenes:
+        s.map = shared
+    return write_unit_part(parts, index, scenes, entries=entries, shared_map=shared, map_key=unit.map_key)
+
+
+def _report_json(report: ShapeReport) -> dict[str, Any]:
+    return {"window": asdict(report.window), "filter": asdict(report.filter), "blocks": report.blocks}
+
+
+def _report_from(d: dict[str, Any]) -> ShapeReport:
+    return ShapeReport(WindowReport(**d["window"]), FilterReport(**d["filter"]), int(d["blocks"]))
+
+
+# --- the client's plan ----------------------------------------------------------------------------
+def _estimated_rows(meta: LogMeta, block: WindowBlock) -> int:
+    """An upper bound of a block's output state rows: every overlapping agent a focal, each scenario
+    holding every overlapping agent over the block's steps."""
+    first = meta.agents["first_step"].astype(np.int64)
+    last = first + meta.agents["step_count"].astype(np.int64)
+    n = int(np.count_nonzero((last > block.src_start) & (first < block.src_stop)))
+    return max(1, n * n * (block.src_stop - block.src_start) // max(1, block.n_windows))
+
+
+def plan_block_units(store, config: ShapeConfig, report: ShapeReport, window_only: bool) -> list[BlockUnit]:
+    """The units of a window or shape job, in output order; segment counts go to `report` (as locally)."""
+    blocks = list(plan_blocks(store, config.window, report.window))
+    keys = _map_keys(store) if window_only else {}
+    units: list[BlockUnit] = []
+    seen: set[str] = set()
+    run: list[WindowBlock] = []
+    rows = 0
+    meta: LogMeta | None = None
+
+    def close() -> None:
+        nonlocal run, rows
+        if run:
+            key = keys.get(run[0].scene) if window_only else None
+            units.append(BlockUnit(tuple(run), key, key is not None and key not in seen))
+            if key is not None:
+                seen.add(key)
+        run, rows = [], 0
+
+    for b in blocks:
+        if meta is None or meta.index != b.scene:
+            close()
+            meta = LogMeta(store, b.scene)
+        est = _estimated_rows(meta, b)
+        if run and (rows + est > UNIT_STATE_ROWS or len(run) >= MAX_BLOCKS_PER_UNIT):
+            close()
+        run.append(b)
+        rows += est
+    close()
+    return units
+
+
+def _map_keys(store) -> dict[int, str]:
+    """Per source scene, the key of the map its windows use: scenes of one log id with equal maps share
+    one, as `MapShare` makes them share one object in a local run."""
+    s = store.scene_table
+    by_log: dict[str, list[int]] = {}
+    keys: dict[int, str] = {}
+    for i in range(len(store)):
+        firsts = by_log.setdefault(str(s["log_id"][i]), [])
+        for j in firsts:  # (a log id seen before: rare, then its maps are compared)
+            if _same_map(store, i, j):
+                keys[i] = keys[j]
+                break
+        else:
+            firsts.append(i)
+            keys[i] = f"s{i:09d}"
+    return keys
+
+
+def _same_map(store, i: int, j: int) -> bool:
+    s = store.scene_table
+    cols = ("lane_start", "lane_count", "polygon_start", "polygon_count")
+    if all(s[c][i] == s[c][j] for c in cols):
+        return True
+    return _maps_equal(log_map(store, i), log_map(store, j))
+
+
+def plan_scene_units(store) -> list[SceneUnit]:
+    """Runs of consecutive scenes of about UNIT_STATE_ROWS states (at most MAX_SCENES_PER_UNIT)."""
+    s = store.scene_table
+    rows = s["agent_count"].astype(np.int64) * s["num_steps"].astype(np.int64)
+    units, start, acc = [], 0, 0
+    for i, r in enumerate(rows.tolist()):
+        if i > start and (acc + r > UNIT_STATE_ROWS or i - start >= MAX_SCENES_PER_UNIT):
+            units.append(SceneUnit(start, i))
+            start, acc = i, 0
+        acc += r
+    if start < len(rows):
+        units.append(SceneUnit(start, len(rows)))
+    return units
+
+
+def run_shaping_units(
+    store, out: str | os.PathLike, attrs: dict[str, Any], *, job: Job, units: Sequence[BlockUnit | SceneUnit],
+    report: ShapeReport | None = None, scheduler: str | None = None, workers: int = 1, overwrite: bool = False,
+    resume: bool = False, on_done: Callable[[int, int], None] | None = None,
+    on_written: Callable[[int], None] | None = None,
+):
+    """Run `units` of `job` (tasks write the parts), then commit `out`; returns the store."""
+    kind = "blocks" if job.config is not None else "scenes"
+    digest = hashlib.blake2b(json.dumps([_describe(u) for u in units]).encode(), digest_size=16).hexdigest()
+    plan = {"kind": kind, "units_digest": digest}
+    writer = UnitStoreWriter(out, attrs, plan=plan, n_units=len(units), overwrite=overwrite, resume=resume)
+    written = 0
+
+    def on_unit(result: UnitResult) -> None:
+        nonlocal written
+        written += result.scenes
+        if report is not None:
+            for e in result.entries:
+                report.add(_report_from(e))
+        if on_written is not None:
+            on_written(written)
+
+    try:
+        return run_unit_job([(job, u) for u in units], run_shape_unit, writer, workers=workers,
+                            scheduler=scheduler, on_unit=on_unit, on_done=on_done)
+    except BaseException as err:
+        writer.__exit__(type(err), err, err.__traceback__)  # keeps the parts for a resume, unlocks
+        raise
+
+
+def _describe(u: BlockUnit | SceneUnit) -> list:
+    """A unit as plain data for the resume fingerprint (a changed plan never resumes)."""
+    if isinstance(u, SceneUnit):
+        return [u.start, u.stop]
+    return [u.map_key, [[b.scene, b.src_start, b.src_stop, b.n_windows, b.policy] for b in u.blocks]]
+
+
+def block_planner(config: ShapeConfig, report: ShapeReport) -> Callable:
+    """The `units` of `run_transform` for a window (no filter, no normalize) or shape job."""
+    window_only = config.filter is None and not config.normalize
+
+    def plan(store) -> tuple[Job, list[BlockUnit], ShapeReport]:
+        return Job(_source(store), config=config), plan_block_units(store, config, report, window_only), report
+
+    return plan
+
+
+def scene_planner(precision: str = "exact") -> Callable:
+    """The `units` of `run_transform` for `emp normalize` (its scenes, each normalized then rounded)."""
+
+    def plan(store) -> tuple[Job, list[SceneUnit], None]:
+        return Job(_source(store), step=NormalizeStep(precision)), plan_scene_units(store), None
+
+    return plan
+
+
+def _source(store) -> str:
+    """How a worker opens the source: its URL, or its absolute path (workers may run in another folder)."""
+    path = os.fspath(store.path)
+    return path if "://" in path else os.path.abspath(path)
