@@ -1,25 +1,137 @@
-"""`emp shape --scheduler`: the one-pass shaping on a real Dask cluster (2 worker processes on 127.0.0.1)
-writes the bytes of the local run."""
+"""Shaping on a real Dask cluster (a scheduler and 2 worker processes on 127.0.0.1): `emp window`,
+`emp shape` and `emp normalize --scheduler` run their units as tasks that write durable parts into the
+destination; the client plans and commits. The bytes equal the local run's, with a worker killed
+mid-run too, and a client killed mid-run finishes with --resume without redoing the durable units."""
 
 from __future__ import annotations
 
-from dask_fixtures import dask_cluster  # noqa: F401 - the fixture
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
 
+import pytest
+from dask_fixtures import dask_cluster, shared_dask_cluster  # noqa: F401 - the fixtures
+
+import emp_data.transforms.units as units_module
 from emp_data.transforms.testing import fleet_log
 from tests.test_window import files_bytes, run_emp, write_logs
 
+REPO = Path(__file__).resolve().parents[1]
 
-def test_emp_shape_on_a_cluster_writes_the_local_bytes(tmp_path, capsys, dask_cluster):  # noqa: F811
-    write_logs(tmp_path / "logs", [fleet_log("fleet", 0.4, agents_alive=20, seed=7)])
-    opts = ["--radius", "40"]
-    assert run_emp(["shape", tmp_path / "logs", "--out", tmp_path / "local", *opts], capsys)[0] == 0
-    code, _, err = run_emp(["shape", tmp_path / "logs", "--out", tmp_path / "cluster", *opts,
-                            "--scheduler", dask_cluster.address], capsys)
-    assert code == 0, err
-    assert files_bytes(tmp_path / "cluster") == files_bytes(tmp_path / "local")
-    assert len(files_bytes(tmp_path / "local")) > 10
+
+@pytest.fixture
+def logs(tmp_path) -> Path:
+    # two logs (two maps); the short one's windows have no eligible focal in places: units without scenes
+    write_logs(tmp_path / "logs", [fleet_log("fleet", 0.4, agents_alive=20, seed=7),
+                                   fleet_log("quiet", 0.25, agents_alive=6, seed=8)])
+    return tmp_path / "logs"
+
+
+def emp_ok(args, capsys) -> str:
+    code, out, err = run_emp(args, capsys)
+    assert code == 0, out + err
+    return out
+
+
+def test_window_and_normalize_on_a_cluster_write_the_local_bytes(logs, tmp_path, capsys,
+                                                                 shared_dask_cluster):  # noqa: F811
+    addr = shared_dask_cluster.address
+    emp_ok(["window", logs, "--out", tmp_path / "w-local", "--radius", "40"], capsys)
+    emp_ok(["window", logs, "--out", tmp_path / "w-cluster", "--radius", "40", "--scheduler", addr], capsys)
+    local = files_bytes(tmp_path / "w-local")
+    assert files_bytes(tmp_path / "w-cluster") == local and len(local) > 10
+    from emp_data.store import open_store
+
+    # the windows of each log share its one stored map (a local run's layout): 2 maps of 4 lanes
+    assert open_store(tmp_path / "w-cluster").attrs["counts"]["lanes"] == 8
+
+    emp_ok(["normalize", tmp_path / "w-local", "--out", tmp_path / "n-local"], capsys)
+    emp_ok(["normalize", tmp_path / "w-local", "--out", tmp_path / "n-cluster", "--scheduler", addr], capsys)
+    assert files_bytes(tmp_path / "n-cluster") == files_bytes(tmp_path / "n-local")
+    assert not (tmp_path / ".n-cluster.partial").exists()
+
     from distributed import Client
 
-    with Client(dask_cluster.address, set_as_default=False) as client:  # the blocks really ran there
+    with Client(addr, set_as_default=False) as client:  # the units really ran there, as run_shape_unit
         prefixes = client.run_on_scheduler(lambda dask_scheduler: list(dask_scheduler.task_prefixes))
-    assert "emp" in prefixes, prefixes  # (the keys of map_ordered's futures: emp-<function>-<job>-<unit>)
+    assert any(p.startswith("emp-run_shape_unit") or p == "emp" for p in prefixes), prefixes
+
+
+def _kill_a_worker_after_the_first_part(cluster, parts: Path, killed: list) -> threading.Thread:
+    def watch() -> None:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not killed:
+            if parts.exists() and any(parts.glob("unit-*.npz")):
+                pid = cluster.worker_pids()[0]
+                cluster.kill_worker(pid)  # its running unit is lost; the scheduler gives it to the other
+                killed.append(pid)
+            time.sleep(0.005)
+
+    t = threading.Thread(target=watch, daemon=True)
+    t.start()
+    return t
+
+
+def test_emp_shape_with_a_worker_killed_mid_run_writes_the_local_bytes(logs, tmp_path, capsys, monkeypatch,
+                                                                       dask_cluster):  # noqa: F811
+    monkeypatch.setattr(units_module, "MAX_BLOCKS_PER_UNIT", 1)  # many small units (planned by the client)
+    opts = ["--radius", "40"]
+    emp_ok(["shape", logs, "--out", tmp_path / "local", *opts], capsys)
+    killed: list = []
+    watcher = _kill_a_worker_after_the_first_part(dask_cluster, tmp_path / ".cluster.partial" / "parts", killed)
+    out = emp_ok(["shape", logs, "--out", tmp_path / "cluster", *opts, "--scheduler", dask_cluster.address],
+                 capsys)
+    watcher.join(timeout=5)
+    assert killed, "no worker was killed (the job ended before its first part?)"
+    assert files_bytes(tmp_path / "cluster") == files_bytes(tmp_path / "local")
+    assert "scenarios written" in out  # the report's counts came back from the units' tasks
+
+
+DIE_AFTER_FIRST_UNIT = r"""
+import os, signal, sys
+import emp_data.transforms.units as u
+u.MAX_BLOCKS_PER_UNIT = 1
+real = u.run_unit_job
+def dying(*args, on_unit=None, **kw):
+    def die(result):
+        on_unit(result)
+        os.kill(os.getpid(), signal.SIGKILL)  # the client dies; tasks already submitted may still finish
+    return real(*args, on_unit=die, **kw)
+u.run_unit_job = dying
+sys.argv = ["emp", *sys.argv[1:]]
+from emp_cli.app import main
+main()
+"""
+
+
+def test_a_killed_shaping_client_resumes_without_redoing_durable_units(logs, tmp_path, capsys, monkeypatch,
+                                                                       shared_dask_cluster):  # noqa: F811
+    addr = shared_dask_cluster.address
+    args = ["window", str(logs), "--out", str(tmp_path / "w"), "--radius", "40", "--scheduler", addr]
+    proc = subprocess.run([sys.executable, "-c", DIE_AFTER_FIRST_UNIT, *args], cwd=REPO, timeout=300,
+                          env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()[-2000:]
+    assert not (tmp_path / "w").exists()
+    durable = sorted(p.name for p in (tmp_path / ".w.partial" / "parts").glob("unit-*.npz"))
+    assert durable
+    monkeypatch.setattr(units_module, "MAX_BLOCKS_PER_UNIT", 1)  # the same plan as the killed run's
+    first_progress: list = []
+    real = units_module.run_unit_job
+
+    def recording(*a, on_done=None, **kw):
+        def note(done, total):
+            first_progress.append((done, total))
+            on_done(done, total)
+        return real(*a, on_done=note, **kw)
+
+    monkeypatch.setattr(units_module, "run_unit_job", recording)
+    emp_ok([*args, "--resume"], capsys)
+    # the first progress call counts the durable units: they are not submitted again
+    done0, total = first_progress[0]
+    assert done0 >= len(durable) and total > done0, (first_progress[:3], durable)
+    emp_ok(["window", logs, "--out", tmp_path / "w-local", "--radius", "40"], capsys)
+    assert files_bytes(tmp_path / "w") == files_bytes(tmp_path / "w-local")
