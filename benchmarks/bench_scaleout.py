@@ -6,7 +6,12 @@ the ratio cluster / local throughput (target >= 0.9x), and whether the two store
 The order alternates over `--rounds` so a slow phase of the shared machine does not favour either side.
 
     python benchmarks/bench_scaleout.py --copies 500 --log-rows 2000000 --rounds 2
+
+`--map-lanes N` adds the shared-map measurement: a job of `--map-units` trivial units whose initializer
+gets a map of N straight lanes (a fleet job's one lanes file), run on the cluster with the job scattered
+once to every worker (today's `map_ordered`) and sent inside every task (before), in one run.
 """
+
 
 from __future__ import annotations
 
@@ -66,21 +71,59 @@ def compare(name: str, units: int, unit_name: str, run, work: Path, scheduler: s
           f"{', '.join(f'{s:.1f}' for s in local_s)}, cluster {', '.join(f'{s:.1f}' for s in cluster_s)}]")
 
 
+def _keep_map(shared_map) -> None:
+    """The job's initializer: the worker keeps the map, as a fleet import's workers do. (These functions
+    are pickled by value, from __main__, so they share no module globals: the map is kept on `sys`.)"""
+    sys.emp_bench_map = shared_map
+
+
+def _lanes_of(unit: int) -> int:  # a unit that reads the shared map
+    return unit + sys.emp_bench_map.num_lanes
+
+
+def compare_scatter(scheduler: str, lanes: int, units: int, rounds: int) -> None:
+    """The same job with its map scattered once per worker vs inside every task, alternating."""
+    import pickle
+
+    import emp_data.execution as execution
+    from emp_data.transforms.testing import straight_lanes
+
+    shared_map = straight_lanes(n_lanes=lanes, points=201)
+    size = len(pickle.dumps(shared_map))
+    times: dict[bool, list[float]] = {True: [], False: []}
+    for r in range(rounds):
+        for scatter in (True, False) if r % 2 == 0 else (False, True):
+            execution._SCATTER_JOB = scatter
+            t = timed(lambda: list(execution.map_ordered(_lanes_of, range(units), scheduler=scheduler,
+                                                         initializer=_keep_map, initargs=(shared_map,))))
+            times[scatter].append(t)
+    execution._SCATTER_JOB = True
+    on, off = min(times[True]), min(times[False])
+    print(f"shared map: {lanes} lanes ({size / 1e6:.1f} MB pickled), {units} units; scattered once per worker: "
+          f"{on:.2f} s ({units / on:.0f} units/s), inside every task: {off:.2f} s ({units / off:.0f} units/s): "
+          f"{off / on:.1f}x; {size * units / 1e6:.0f} MB less sent  [best of {rounds}; all: scattered "
+          f"{', '.join(f'{t:.2f}' for t in times[True])}, per task {', '.join(f'{t:.2f}' for t in times[False])}]")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--copies", type=int, default=500, help="AV2 copies (0: skip AV2)")
     ap.add_argument("--log-rows", type=int, default=2_000_000, help="fleet-log rows at 20 Hz (0: skip)")
     ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--map-lanes", type=int, default=0, help="lanes of the shared-map measurement (0: skip)")
+    ap.add_argument("--map-units", type=int, default=200)
     ap.add_argument("--workdir", type=Path, default=None)
     args = ap.parse_args()
     from distributed import LocalCluster
 
-    print(f"CPU: {cpu_model()}, {os.cpu_count()} cores")
+    print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     work = Path(args.workdir or tempfile.mkdtemp(prefix="bench-scaleout-"))
     work.mkdir(parents=True, exist_ok=True)
     try:
         with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                           dashboard_address=None) as cluster:
+            if args.map_lanes:
+                compare_scatter(cluster.scheduler_address, args.map_lanes, args.map_units, args.rounds)
             if args.copies:
                 from av2_fixtures import SAMPLE_PARQUET, make_copies
 
@@ -110,6 +153,7 @@ def main() -> None:
                     import_logs(str(parquet), mapping, out, workers=workers, scheduler=scheduler)
 
                 compare("fleet log", args.log_rows, "rows", run_logs, work, cluster.scheduler_address, args.rounds)
+        print(f"load average at the end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     finally:
         if args.workdir is None:
             shutil.rmtree(work, ignore_errors=True)

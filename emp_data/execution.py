@@ -192,12 +192,17 @@ def _map_on_cluster(fn, units, address, prefetch, initializer, initargs, on_done
     token = uuid.uuid4().hex[:12]
     task = _OnWorker(fn, initializer, initargs, token)
     name = getattr(fn, "__name__", "unit")
+    shared = None
     pending: deque = deque()  # (unit index, future) in unit order; the head is the next to yield
     finishing = as_completed([], loop=client.loop)  # futures as they finish, pushed by the client's loop
     done = 0
     limit_at = -1.0
     limit = 1
     try:
+        # The function and its initializer's arguments (a fleet job's shared map: megabytes) go to each
+        # worker once, as scattered data every task names, instead of inside every task's message.
+        if _SCATTER_JOB:
+            shared = client.scatter(task, broadcast=True, hash=False)
         it = iter(units)
         exhausted = False
         index = 0
@@ -211,7 +216,11 @@ def _map_on_cluster(fn, units, address, prefetch, initializer, initargs, on_done
                 if unit is _END:
                     exhausted = True
                     break
-                future = client.submit(task, unit, key=f"emp-{name}-{token}-{index}", pure=False, retries=retries)
+                key = f"emp-{name}-{token}-{index}"
+                if _SCATTER_JOB:
+                    future = client.submit(_run_job, shared, unit, key=key, pure=False, retries=retries)
+                else:
+                    future = client.submit(task, unit, key=key, pure=False, retries=retries)
                 pending.append((index, future))
                 finishing.add(future)
                 index += 1
@@ -236,7 +245,17 @@ def _map_on_cluster(fn, units, address, prefetch, initializer, initargs, on_done
     finally:
         if pending:
             client.cancel([f for _, f in pending])
+        if shared is not None:
+            shared.release()
         client.close()
+
+
+_SCATTER_JOB = True  # False sends the job inside every task, as before (benchmarks/bench_scaleout.py --no-scatter)
+
+
+def _run_job(job: _OnWorker, unit):
+    """A cluster task: the job (scattered once to every worker) applied to one unit."""
+    return job(unit)
 
 
 def _result(future, index: int, address: str):
