@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 from dask_fixtures import dask_cluster, shared_dask_cluster  # noqa: F401 - the fixtures
+from s3_fixtures import s3_server  # noqa: F401 - the fixture
 
 import emp_data.transforms.units as units_module
 from emp_data.transforms.testing import fleet_log
@@ -135,3 +136,28 @@ def test_a_killed_shaping_client_resumes_without_redoing_durable_units(logs, tmp
     assert done0 >= len(durable) and total > done0, (first_progress[:3], durable)
     emp_ok(["window", logs, "--out", tmp_path / "w-local", "--radius", "40"], capsys)
     assert files_bytes(tmp_path / "w") == files_bytes(tmp_path / "w-local")
+
+
+def test_emp_window_on_a_cluster_reads_and_writes_s3(tmp_path, capsys, s3_server, dask_cluster):  # noqa: F811
+    # (s3_server before dask_cluster: the workers start with the server's AWS_* variables)
+    from emp_data.objstore import upload_store
+    from emp_data.store import open_store
+
+    write_logs(tmp_path / "logs", [fleet_log("fleet", 0.25, agents_alive=12, seed=7)])
+    src = s3_server.url("fleet/logs.zarr")
+    upload_store(tmp_path / "logs", src)
+    fs = s3_server.filesystem()
+
+    def download(url: str) -> dict[str, bytes]:
+        target = tmp_path / "down" / url.rpartition("/")[2]
+        fs.get(url.removeprefix("s3://"), str(target), recursive=True)
+        return files_bytes(target)
+
+    # on the cluster: the tasks read s3:// and write their parts (the log's map part too) to the object
+    # store; the reference is a local run from the same source (its URL is in the lineage) into a folder
+    emp_ok(["window", src, "--out", tmp_path / "local", "--radius", "40"], capsys)
+    out = s3_server.url("fleet/windows.zarr")
+    emp_ok(["window", src, "--out", out, "--radius", "40", "--scheduler", dask_cluster.address], capsys)
+    assert download(out) == files_bytes(tmp_path / "local")
+    assert not fs.exists(f"{s3_server.bucket}/fleet/.windows.zarr.partial")  # the parts are gone after the commit
+    assert len(open_store(out)) == len(open_store(tmp_path / "local")) > 0
