@@ -63,17 +63,18 @@ class UnitResult:
     counters: dict[str, int] = field(default_factory=dict)
     entries: list = field(default_factory=list)
     map_key: str | None = None  # the keyed map part its scenes use (None: none, or the job's one map)
+    more: list = field(default_factory=list)  # [map key or None] of each further run (`write_unit_runs`)
 
     def to_json(self) -> str:
         return json.dumps({"index": self.index, "scenes": self.scenes, "problems": self.problems,
-                           "counters": self.counters, "entries": self.entries, "map_key": self.map_key},
-                          sort_keys=True)
+                           "counters": self.counters, "entries": self.entries, "map_key": self.map_key,
+                           "more": self.more}, sort_keys=True)
 
     @staticmethod
     def from_json(text: str) -> UnitResult:
         d = json.loads(text)
         return UnitResult(int(d["index"]), int(d["scenes"]), [tuple(p) for p in d["problems"]], dict(d["counters"]),
-                          list(d.get("entries", [])), d.get("map_key"))
+                          list(d.get("entries", [])), d.get("map_key"), list(d.get("more", [])))
 
 
 def write_unit_part(
@@ -100,6 +101,35 @@ def write_unit_part(
     arrays = part_arrays(scenes, shared_map=shared_map, map_key=map_key or "")
     arrays["_meta"] = np.frombuffer(result.to_json().encode(), dtype=np.uint8)
     _write_part(parts_dir, unit_part_name(index), arrays, f"unit {index}'s part")
+    return result
+
+
+def unit_run_name(index: int, run: int) -> str:
+    return unit_part_name(index) if run == 0 else f"unit-{index:08d}.{run}.npz"
+
+
+def write_unit_runs(
+    parts_dir: str | os.PathLike,
+    index: int,
+    runs: Sequence[tuple[list[Scene], MapData | None, str | None]],
+    entries: list | None = None,
+) -> UnitResult:
+    """Unit `index`'s scenes as consecutive runs, each (scenes, shared map or None, its map key): scenes
+    that share a keyed map (`write_map_part(..., key)`) and scenes with maps of their own, in any order,
+    e.g. the scenes a filter left with their whole (shared) map between those it cut. Run k > 0 is the
+    part `unit-<index>.<k>.npz`, written first; run 0 is the unit's part, written last: when it is there,
+    the unit is durable."""
+    runs = [r for r in runs if r[0]] or [([], None, None)]
+    for k in range(len(runs) - 1, -1, -1):
+        scenes, shared, key = runs[k]
+        if (shared is None) != (key is None):
+            raise StoreError(f"unit {index}: run {k} needs both a shared map and its key, or neither")
+        arrays = part_arrays(scenes, shared_map=shared, map_key=key or "")
+        if k == 0:
+            result = UnitResult(index, sum(len(r[0]) for r in runs), entries=list(entries or []), map_key=key,
+                                more=[r[2] for r in runs[1:]])
+            arrays["_meta"] = np.frombuffer(result.to_json().encode(), dtype=np.uint8)
+        _write_part(parts_dir, unit_run_name(index, k), arrays, f"unit {index}'s part {k}")
     return result
 
 
@@ -159,7 +189,7 @@ class UnitStoreWriter(StoreWriter):
         self.plan = {**plan, "units": n_units, "shared_map": shared_map}
         self.n_units = n_units
         self.shared_map = shared_map
-        self.unit_maps: dict[int, str] = {}  # unit -> the keyed map part its scenes use (set by run_unit_job)
+        self.unit_maps: dict[int, list] = {}  # unit -> [map key or None] of its runs (set by run_unit_job)
         super().__init__(path, attrs, overwrite=overwrite, resume=resume)
         if self.url is not None:
             parent, _, name = self.url.rpartition("/")
@@ -240,13 +270,15 @@ class UnitStoreWriter(StoreWriter):
         names: list[str] = []
         placed: set[str] = set()
         for i in range(self.n_units):
-            key = self.unit_maps.get(i)
-            if key is not None and key not in placed:  # where a local run writes the map: at its first use
-                if map_part_name(key) not in present:
-                    raise StoreError(f"{self.where}: cannot commit, unit {i}'s map part {key} was never written")
-                placed.add(key)
-                names.append(map_part_name(key))
-            names.append(unit_part_name(i))
+            for run, key in enumerate(self.unit_maps.get(i, [None])):
+                if key is not None and key not in placed:  # where a local run writes the map: at its first use
+                    if map_part_name(key) not in present:
+                        raise StoreError(f"{self.where}: cannot commit, unit {i}'s map part {key} was never written")
+                    placed.add(key)
+                    names.append(map_part_name(key))
+                if unit_run_name(i, run) not in present:
+                    raise StoreError(f"{self.where}: cannot commit, unit {i}'s part {run} is missing")
+                names.append(unit_run_name(i, run))
         if self.shared_map:
             if MAP_PART not in present:
                 raise StoreError(f"{self.where}: cannot commit, the shared map's part was never written")
@@ -293,8 +325,8 @@ def run_unit_job(
         result = durable.get(i) or next(pending)
         if result.index != i:
             raise StoreError(f"{writer.where}: unit {i}'s task handed back the result of unit {result.index}")
-        if result.map_key is not None:
-            writer.unit_maps[i] = result.map_key
+        if result.map_key is not None or result.more:
+            writer.unit_maps[i] = [result.map_key, *result.more]
         if on_unit is not None:
             on_unit(result)
     if before_commit is not None:

@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import typer
 
-from emp_cli.commands.window import NAME_HELP, RESUME_HELP, parse_types, run_shaping, summary_table
+from emp_cli.commands.window import (
+    NAME_HELP,
+    RESUME_HELP,
+    SCHEDULER_HELP,
+    UNIT_WORKERS_HELP,
+    parse_types,
+    run_shaping,
+    summary_table,
+)
 from emp_cli.console import console
 from emp_data.errors import ConfigError
 
@@ -50,6 +58,8 @@ def register(app: typer.Typer) -> None:
         keep_unobserved: bool = typer.Option(
             False, help="Keep agents with no valid state at the current step (the published code drops them)."
         ),
+        workers: int = typer.Option(1, help=UNIT_WORKERS_HELP),
+        scheduler: str = typer.Option(None, "--scheduler", envvar="EMP_SCHEDULER", help=SCHEDULER_HELP),
         resume: bool = typer.Option(False, help=RESUME_HELP),
         name: str = typer.Option(None, help=NAME_HELP),
         overwrite: bool = typer.Option(False, help="Replace an existing output store."),
@@ -61,8 +71,12 @@ def register(app: typer.Typer) -> None:
         lanes each rule removed. Defaults are the published EMP preprocessing.
 
         Example: emp filter fleet-scenarios --out fleet-filtered --radius 150 --max-lane-distance 5
+
+        Example (a Dask cluster): emp filter s3://fleet/scenarios.zarr --out s3://fleet/filtered.zarr
+        --scheduler tcp://head:8786
         """
         from emp_data.transforms.filter import FilterReport, filter_scene
+        from emp_data.transforms.units import filter_planner
 
         cfg = filter_config(radius=radius, lane_radius=lane_radius, lane_shape=lane_shape, lane_test=lane_test,
                             types=types, min_history_steps=min_history_steps, max_lane_distance=max_lane_distance,
@@ -75,7 +89,8 @@ def register(app: typer.Typer) -> None:
 
         run_shaping(
             src, out, command="filter", config=cfg.as_dict(), transform=transform,
-            attrs={}, name=name, overwrite=overwrite, resume=resume,
+            attrs={}, name=name, overwrite=overwrite, resume=resume, scheduler=scheduler,
+            units=filter_planner(cfg, report), workers=workers,
         )
         console.print(summary_table("filter", filter_rows(report)))
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from emp_cli.commands.window import NAME_HELP, RESUME_HELP, SCHEDULER_HELP, run_shaping
+from emp_cli.commands.window import NAME_HELP, RESUME_HELP, SCHEDULER_HELP, UNIT_WORKERS_HELP, run_shaping
 from emp_cli.console import console
 from emp_data.errors import ConfigError
 
@@ -19,8 +19,7 @@ def register(app: typer.Typer) -> None:
         overwrite: bool = typer.Option(False, help="Replace an existing output store."),
         resume: bool = typer.Option(False, help=RESUME_HELP),
         scheduler: str = typer.Option(None, "--scheduler", envvar="EMP_SCHEDULER", help=SCHEDULER_HELP),
-        workers: int = typer.Option(1, help="Worker processes for an object-store --out (s3://...); a local "
-                                    "--out streams in this process."),
+        workers: int = typer.Option(1, help=UNIT_WORKERS_HELP),
         precision: str = typer.Option(
             "exact", help="'exact' keeps every float as computed; 'mm' rounds positions to 1/1024 m, velocities "
             "to 1/128 m/s, headings to 1/4096 rad, z to 1/128 m and compresses with zstd: about a third of "

@@ -50,7 +50,8 @@ def run_shaping(
     from emp_data.execution import scheduler_address
     from emp_data.objstore import is_url
 
-    as_units = units is not None and (scheduler_address(scheduler) is not None or is_url(out))
+    as_units = units is not None and (scheduler_address(scheduler) is not None or is_url(out)
+                                      or (workers > 1 and produce is None))
     with progress(unit) as bar:
         task = bar.add_task(f"emp {command}", total=len(store) if produce is None and not as_units else None,
                             rate="")
@@ -154,6 +155,8 @@ def summary_table(title: str, rows: list[tuple[str, Any]]) -> Table:
 
 
 NAME_HELP = "Register the output under this dataset name (like 'emp datasets add')."
+UNIT_WORKERS_HELP = ("Worker processes: above 1, runs of scenes are shaped in parallel as durable parts (the output "
+                     "does not change); 1 streams in this process.")
 SCHEDULER_HELP = ("Run the units on this Dask cluster (tcp://HOST:8786, or $EMP_SCHEDULER); its workers read SRC "
                   "by its path or URL and write their parts straight into --out (the same bytes as a local run).")
 

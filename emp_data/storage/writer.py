@@ -318,19 +318,20 @@ def part_arrays(
     its row counts are then kept under `_rows` so the commit can place it after the parts before it.
     `shared_map`: every scene uses this one map of the whole job, stored once in the job's map part
     (`map_part_arrays`), which the commit puts first; the part then holds no map rows and its scenes'
-    lane and polygon references are already final. `map_key` names which map part it is, where a job
-    has several (one per log: `map_part_arrays(m, key)`); the commit points the references at that part."""
+    lane and polygon references are already final; scenes with another map hold it in the part.
+    `map_key` names which map part it is, where a job has several (one per log: `map_part_arrays(m,
+    key)`); the commit points the references at that part."""
     relative = base is None
     if relative:
         base, map_rows = {t: 0 for t in TABLES}, {}
         if shared_map is not None:
-            if any(s.map is not shared_map for s in scenes):
-                raise StoreError("a part with a shared map holds a scene with a map of its own")
             map_rows[id(shared_map)] = (0, shared_map.num_lanes, 0, len(shared_map.polygons["polygon_id"]))
     arrays = _encode_part(flatten_scenes(scenes, base, {} if map_rows is None else map_rows))
     if relative:
         arrays["_shared_map"] = np.array([shared_map is not None])
         arrays["_map_key"] = np.frombuffer(map_key.encode(), dtype=np.uint8)
+        if shared_map is not None:  # which scenes use it (the others hold maps of their own, in this part)
+            arrays["_map_refs"] = np.array([s.map is shared_map for s in scenes], dtype=bool)
     return arrays
 
 
@@ -365,28 +366,30 @@ def _encode_part(parts: dict[str, list]) -> dict[str, np.ndarray]:
 _MAP_REFERENCES = {("scenes", "lane_start"), ("scenes", "polygon_start")}  # into a shared map part
 
 
-def _reference_shifts(parts: list[Path]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+def _reference_shifts(parts: list[Path]) -> tuple[dict[str, np.ndarray], dict[str, list]]:
     """Per table, the rows of all parts before each part (what a part-relative reference is shifted by);
     and for the parts that use a shared map, what their scenes' lane and polygon references are shifted
-    by instead: the rows before that map's part (-1 for the other parts)."""
+    by instead: the rows before that map's part, per scene where only some use it (None: other parts)."""
     rows = np.zeros((len(parts), len(TABLES)), dtype=np.int64)
-    uses: dict[int, str] = {}  # part -> the key of the map part its scenes use
+    uses: dict[int, tuple[str, np.ndarray | None]] = {}  # part -> (key of its map part, which scenes use it)
     map_at: dict[str, int] = {}  # map part key -> its position (the first, when a key repeats)
     for k, part in enumerate(parts):
         with np.load(part, allow_pickle=False) as z:
             rows[k] = z["_rows"]
             if bool(z["_shared_map"][0]):
-                uses[k] = z["_map_key"].tobytes().decode() if "_map_key" in z.files else ""
+                uses[k] = (z["_map_key"].tobytes().decode() if "_map_key" in z.files else "",
+                           z["_map_refs"] if "_map_refs" in z.files else None)
             elif "_map_part" in z.files or k == 0:  # (a job's one map part before keys: the first part)
                 map_at.setdefault(z["_map_part"].tobytes().decode() if "_map_part" in z.files else "", k)
     before = np.cumsum(rows, axis=0) - rows
     shifts = {table: before[:, j] for j, table in enumerate(TABLES)}
-    map_shifts = {t: np.full(len(parts), -1, dtype=np.int64) for t in ("lanes", "polygons")}
-    for k, key in uses.items():
+    map_shifts: dict[str, list] = {t: [None] * len(parts) for t in ("lanes", "polygons")}
+    for k, (key, refs) in uses.items():
         if key not in map_at:
             raise StoreError(f"{parts[k]}: its scenes use the map part {key!r}, which is not among the parts")
         for t in map_shifts:
-            map_shifts[t][k] = shifts[t][map_at[key]]
+            at = shifts[t][map_at[key]]
+            map_shifts[t][k] = at if refs is None else np.where(refs, at, shifts[t][k])  # per scene
     return shifts, map_shifts
 
 
@@ -448,6 +451,56 @@ def part_length(z, path: str, part: Path) -> int:
     return len(read_part_array(z, path, np.dtype(np.uint8), part))
 
 
+class _PartEntries:
+    """The entries of part files, read at their offsets: each part's zip directory is parsed once per
+    commit, not once per array (a job of many small parts, e.g. one per unit and one per log's map, spent
+    most of its commit parsing them), and no file stays open (stores of thousands of parts)."""
+
+    def __init__(self) -> None:
+        self._index: dict[Path, dict[str, tuple[int, int]]] = {}
+
+    def of(self, part: Path) -> _PartView:
+        index = self._index.get(part)
+        if index is None:
+            index = self._index[part] = _entry_offsets(part)
+        return _PartView(part, index)
+
+
+def _entry_offsets(part: Path) -> dict[str, tuple[int, int]]:
+    """name -> (offset, size) of each stored (uncompressed) .npy entry of an .npz part."""
+    import struct
+    import zipfile
+
+    out: dict[str, tuple[int, int]] = {}
+    with open(part, "rb") as f, zipfile.ZipFile(f) as zf:
+        for info in zf.infolist():
+            if info.compress_type != zipfile.ZIP_STORED:
+                raise StoreError(f"{part}: entry {info.filename} is compressed; this part was not written by a "
+                                 "StoreWriter: delete the partial folder and run again without --resume")
+            f.seek(info.header_offset)
+            header = f.read(30)  # a zip local file header: name and extra-field lengths at bytes 26-29
+            name_len, extra_len = struct.unpack("<HH", header[26:30])
+            name = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+            out[name] = (info.header_offset + 30 + name_len + extra_len, info.file_size)
+    return out
+
+
+class _PartView:
+    """What `read_part_array` reads of a part (`files`, `[name]`), from `_PartEntries`' offsets."""
+
+    def __init__(self, part: Path, index: dict[str, tuple[int, int]]) -> None:
+        self.part, self.index, self.files = part, index, list(index)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        import io
+
+        offset, size = self.index[name]
+        with open(self.part, "rb") as f:
+            f.seek(offset)
+            raw = f.read(size)
+        return np.lib.format.read_array(io.BytesIO(raw), allow_pickle=False)
+
+
 def _replace_dir(new: Path, final: Path) -> None:
     """Move `new` to `final`; an existing `final` is swapped out, so readers see old or new, never a mix."""
     if final.exists():
@@ -502,6 +555,7 @@ def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any], relative
     root = zarr.open_group(str(target), mode="w", zarr_format=3)
     lengths: dict[str, int] = {}
     shifts, map_shifts = _reference_shifts(parts) if relative else ({}, {})
+    entries = _PartEntries()
     for table, name, path, dtype in store_arrays():
         is_offsets = path.endswith("/offsets")
         points_into = REFERENCES.get((table, name)) if relative else None
@@ -516,17 +570,16 @@ def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any], relative
         for k, part in enumerate(parts):
             # each part is opened for one array at a time: holding all of them open ran out of file
             # descriptors on stores of more than ~1,000 parts (~500,000 scenes, or long fleet logs)
-            with np.load(part, allow_pickle=False) as z:
-                a = read_part_array(z, path, dtype, part)
+            a = read_part_array(entries.of(part), path, dtype, part)
             if is_offsets:
                 # parts store 0-based offsets with n+1 entries: chain them into one
                 a = a if k == 0 else a[1:] + shift
                 if len(a):
                     shift = int(a[-1])
             if points_into is not None:
-                shared_at = map_shifts[points_into][k] if (table, name) in _MAP_REFERENCES else -1
-                by = shifts[points_into][k] if shared_at < 0 else shared_at
-                if by:
+                shared_at = map_shifts[points_into][k] if (table, name) in _MAP_REFERENCES else None
+                by = shifts[points_into][k] if shared_at is None else shared_at
+                if np.any(by):
                     a = a + by
             a = np.ascontiguousarray(a.astype(dtype, copy=False))
             hasher.update(a.tobytes())

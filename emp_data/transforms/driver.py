@@ -124,8 +124,8 @@ def run_transform(
 
     `units(source)` plans the same work as units (`emp_data.transforms.units`): given, the units run as
     tasks that write durable parts into `out` when there is a cluster (`scheduler`, or EMP_SCHEDULER) or
-    `out` is a URL (then in `workers` local processes); `on_units(done, total)` then follows the units, and
-    --resume skips durable units.
+    `out` is a URL (then in `workers` local processes), or for a per-scene `transform` when `workers` > 1;
+    `on_units(done, total)` then follows the units, and --resume skips durable units.
     """
     src = source if not isinstance(source, str | os.PathLike) else open_store(source)
     if name is not None:
@@ -138,7 +138,8 @@ def run_transform(
     stages = list(stages) if stages is not None else [Stage(command, config, attrs or {})]
     store_attrs = chained_attrs(src, stages)
     address = scheduler_address(scheduler)
-    if units is not None and (address is not None or is_url(out)):
+    # (a streaming transform has no pool of its own: with workers > 1 it runs as units in local processes)
+    if units is not None and (address is not None or is_url(out) or (workers > 1 and produce is None)):
         from emp_data.transforms.units import run_shaping_units
 
         job, planned, report = units(src)

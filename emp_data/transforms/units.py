@@ -30,10 +30,17 @@ import numpy as np
 
 from emp_data.scene import Scene
 from emp_data.transforms.blocks import LogMeta, WindowBlock, plan_blocks
-from emp_data.transforms.filter import FilterReport
+from emp_data.transforms.filter import FilterConfig, FilterReport, filter_scene
 from emp_data.transforms.shape import ShapeConfig, ShapeReport, _Worker, log_map
 from emp_data.transforms.window import WindowReport, _maps_equal
-from emp_data.unit_parts import UnitResult, UnitStoreWriter, run_unit_job, write_map_part, write_unit_part
+from emp_data.unit_parts import (
+    UnitResult,
+    UnitStoreWriter,
+    run_unit_job,
+    write_map_part,
+    write_unit_part,
+    write_unit_runs,
+)
 
 UNIT_STATE_ROWS = 1 << 21  # ~2 M state rows (~60 MB of scenes) per unit: a task's memory, a part's size
 MAX_BLOCKS_PER_UNIT = 64
@@ -52,10 +59,13 @@ class BlockUnit:
 
 @dataclass(frozen=True)
 class SceneUnit:
-    """Scenes [start, stop) of the source store, each through a per-scene stage."""
+    """Scenes [start, stop) of the source store, each through a per-scene stage. `epochs`: per scene,
+    which of a local run's map objects it reads (see `local_map_epochs`); empty where no stage can keep a
+    source map whole (normalize)."""
 
     start: int
     stop: int
+    epochs: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -64,11 +74,21 @@ class NormalizeStep:
 
     precision: str = "exact"
 
-    def __call__(self, scene: Scene) -> Scene:
+    def __call__(self, scene: Scene, report: ShapeReport) -> Scene:
         from emp_data.transforms.normalize import normalize_scene
         from emp_data.transforms.quantize import quantize_scene
 
         return quantize_scene(normalize_scene(scene), self.precision)
+
+
+@dataclass(frozen=True)
+class FilterStep:
+    """`emp filter`'s rules on one scene; its counts go to the unit's report."""
+
+    config: FilterConfig
+
+    def __call__(self, scene: Scene, report: ShapeReport) -> Scene:
+        return filter_scene(scene, self.config, report.filter)
 
 
 @dataclass(frozen=True)
@@ -77,7 +97,7 @@ class Job:
 
     source: str
     config: ShapeConfig | None = None  # block jobs (window, shape)
-    step: Callable[[Scene], Scene] | None = None  # scene jobs (normalize)
+    step: Callable[[Scene, ShapeReport], Scene] | None = None  # scene jobs (filter, normalize)
 
 
 # --- worker side ----------------------------------------------------------------------------------
@@ -103,10 +123,7 @@ def run_shape_unit(task: tuple[str, int, tuple[Job, BlockUnit | SceneUnit]]) -> 
     """A unit's task: shape it and write its part into `parts` (a top-level function: it pickles by name)."""
     parts, index, (job, unit) = task
     if isinstance(unit, SceneUnit):
-        store = _open(job)
-        assert job.step is not None
-        scenes = [job.step(s) for s in store.scenes(range(unit.start, unit.stop))]
-        return write_unit_part(parts, index, scenes)
+        return _scene_unit(parts, index, job, unit)
     worker = _open(job)
     report = ShapeReport()
     scenes: list[Scene] = []
@@ -123,6 +140,35 @@ def run_shape_unit(task: tuple[str, int, tuple[Job, BlockUnit | SceneUnit]]) -> 
     for s in scenes:
         s.map = shared
     return write_unit_part(parts, index, scenes, entries=entries, shared_map=shared, map_key=unit.map_key)
+
+
+def _scene_unit(parts: str, index: int, job: Job, unit: SceneUnit) -> UnitResult:
+    """Each scene through the job's step; a scene the step left with its source map (a filter that cut
+    nothing) keeps sharing that map, as in a local run: such scenes go in runs that use the map's keyed
+    part, the others hold their own maps."""
+    store = _open(job)
+    assert job.step is not None
+    report = ShapeReport()
+    s = store.scene_table
+    runs: list[tuple[list[Scene], Any, str | None]] = []
+    written: set[str] = set()
+    for k, scene in enumerate(store.scenes(range(unit.start, unit.stop))):
+        i = unit.start + k
+        out = job.step(scene, report)
+        key = None
+        if out.map is scene.map and unit.epochs:
+            key = (f"m{int(s['lane_start'][i])}-{int(s['lane_count'][i])}-{int(s['polygon_start'][i])}-"
+                   f"{int(s['polygon_count'][i])}-e{unit.epochs[k]}")
+            if key not in written:  # (other units may write it too: the same bytes under the same name)
+                write_map_part(parts, out.map, key)
+                written.add(key)
+        if not runs or (key is not None and runs[-1][2] != key):
+            # a run uses at most one keyed map, and starts with its first scene that uses it: the commit puts
+            # the map part just before the run, where a local run writes the map (the other scenes of the
+            # run hold maps of their own)
+            runs.append(([], out.map if key is not None else None, key))
+        runs[-1][0].append(out)
+    return write_unit_runs(parts, index, runs, entries=[_report_json(report)])
 
 
 def _report_json(report: ShapeReport) -> dict[str, Any]:
@@ -201,19 +247,57 @@ def _same_map(store, i: int, j: int) -> bool:
     return _maps_equal(log_map(store, i), log_map(store, j))
 
 
-def plan_scene_units(store) -> list[SceneUnit]:
-    """Runs of consecutive scenes of about UNIT_STATE_ROWS states (at most MAX_SCENES_PER_UNIT)."""
+def plan_scene_units(store, keeps_maps: bool = False) -> list[SceneUnit]:
+    """Runs of consecutive scenes of about UNIT_STATE_ROWS states (at most MAX_SCENES_PER_UNIT);
+    `keeps_maps`: the step may leave a scene its source map (filter), so the units carry map epochs."""
     s = store.scene_table
     rows = s["agent_count"].astype(np.int64) * s["num_steps"].astype(np.int64)
+    epochs = local_map_epochs(store) if keeps_maps else None
     units, start, acc = [], 0, 0
+
+    def unit(a: int, b: int) -> SceneUnit:
+        return SceneUnit(a, b, () if epochs is None else tuple(int(e) for e in epochs[a:b]))
+
     for i, r in enumerate(rows.tolist()):
         if i > start and (acc + r > UNIT_STATE_ROWS or i - start >= MAX_SCENES_PER_UNIT):
-            units.append(SceneUnit(start, i))
+            units.append(unit(start, i))
             start, acc = i, 0
         acc += r
     if start < len(rows):
-        units.append(SceneUnit(start, len(rows)))
+        units.append(unit(start, len(rows)))
     return units
+
+
+# What `run_transform`'s local stream reads with (`iter_scenes(batch_size=64)`), and when the reader's map
+# cache starts over (more than 64 maps after a batch): see ScenarioStore.iter_scenes.
+STREAM_BATCH = 64
+STREAM_MAP_CACHE = 64
+
+
+def local_map_epochs(store) -> np.ndarray:
+    """Per scene, which generation of the reader's map cache a local run's stream reads it in.
+
+    A local run shares one map object among the scenes of one stored map while the reader's cache holds
+    it, and the writer stores a map object once: scenes of one map and one epoch share one stored map, a
+    later epoch stores it again. The units reproduce exactly that from this plan."""
+    s = store.scene_table
+    n = len(store)
+    bound = np.cumsum(s["agent_count"].astype(np.int64) * s["num_steps"].astype(np.int64))
+    keys = list(zip(s["lane_start"].tolist(), s["lane_count"].tolist(), s["polygon_start"].tolist(),
+                    s["polygon_count"].tolist(), strict=True))
+    epochs = np.zeros(n, dtype=np.int64)
+    epoch, cached = 0, set()
+    start = 0
+    while start < n:  # the batching of iter_scenes, step by step
+        before = bound[start - 1] if start else 0
+        stop = min(start + STREAM_BATCH, int(np.searchsorted(bound, before + (1 << 22), side="right")), n)
+        stop = max(stop, start + 1)
+        epochs[start:stop] = epoch
+        cached.update(keys[start:stop])
+        if len(cached) > STREAM_MAP_CACHE:
+            epoch, cached = epoch + 1, set()
+        start = stop
+    return epochs
 
 
 def run_shaping_units(
@@ -270,6 +354,26 @@ def scene_planner(precision: str = "exact") -> Callable:
         return Job(_source(store), step=NormalizeStep(precision)), plan_scene_units(store), None
 
     return plan
+
+
+def filter_planner(config: FilterConfig, report: FilterReport) -> Callable:
+    """The `units` of `run_transform` for `emp filter`; the units' counts are added to `report`."""
+    shape_report = _FilterOnly(report)
+
+    def plan(store) -> tuple[Job, list[SceneUnit], Any]:
+        return Job(_source(store), step=FilterStep(config)), plan_scene_units(store, keeps_maps=True), shape_report
+
+    return plan
+
+
+class _FilterOnly:
+    """A report sink that keeps only the filter's counts (what `emp filter` prints)."""
+
+    def __init__(self, report: FilterReport) -> None:
+        self.report = report
+
+    def add(self, other: ShapeReport) -> None:
+        self.report.add(other.filter)
 
 
 def _source(store) -> str:

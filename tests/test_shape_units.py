@@ -1,0 +1,68 @@
+"""Shaping as units with durable parts, in local worker processes (the cluster's code path without a
+cluster): `emp filter --workers 2` writes the bytes of the streaming `--workers 1` run, where the filter
+cuts some scenes' maps and leaves others their log's whole, shared map, and over more maps than the
+reader's map cache holds (so a local run stores some maps twice: the units must do the same)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+import emp_data.transforms.units as units_module
+from emp_data.lineage import make_lineage
+from emp_data.scene import MapData
+from emp_data.store import StoreWriter, open_store
+from emp_data.transforms.testing import fleet_log
+from tests.test_window import files_bytes, run_emp, write_logs
+
+LOGS = 100  # maps: more than the reader's cache of 64
+# on lanes 3.5 m apart: a focal on an inner lane keeps the whole map, one on an outer lane loses the far
+# lane (a map of its own)
+LANE_RADIUS = 8.0
+
+
+def windowed_store(tmp_path, capsys):
+    """LOGS logs of a few windows each, each log's windows sharing one stored map (`emp window`'s layout)."""
+    write_logs(tmp_path / "logs", [fleet_log("fleet", 0.25, agents_alive=10, seed=3)])
+    code, out, err = run_emp(["window", tmp_path / "logs", "--out", tmp_path / "w1", "--radius", "40"], capsys)
+    assert code == 0, out + err
+    # two windows whose focal keeps the whole map under the filter below, one whose focal does not
+    from emp_data.transforms.filter import FilterConfig, filter_scene
+
+    cfg = FilterConfig(radius=40.0, lane_radius=LANE_RADIUS)
+    every = list(open_store(tmp_path / "w1").iter_scenes())
+    whole = [w for w in every if filter_scene(w, cfg).map is w.map]
+    cut = [w for w in every if filter_scene(w, cfg).map is not w.map]
+    assert len(whole) >= 2 and cut, (len(whole), len(cut))
+    windows = [whole[0], cut[0], whole[1]]
+    scenes = []
+    for k in range(LOGS):
+        m = windows[0].map
+        own = MapData(**{t: {c: v.copy() for c, v in getattr(m, t).items()} for t in
+                         ("lanes", "lane_points", "lane_links", "polygons", "polygon_points")})
+        scenes += [dataclasses.replace(w, scene_id=f"{w.scene_id}-{k}", log_id=f"log{k}", map=own) for w in windows]
+    src = open_store(tmp_path / "w1")
+    attrs = {k: src.attrs[k] for k in ("frame", "hz", "history_steps", "future_steps", "source")}
+    attrs["lineage"] = make_lineage([], "test", {"logs": LOGS})
+    with StoreWriter(tmp_path / "w", attrs) as w:
+        w.append(scenes)
+    store = open_store(tmp_path / "w")
+    assert store.attrs["counts"]["lanes"] == LOGS * m.num_lanes  # one stored map per log
+    return tmp_path / "w"
+
+
+def test_emp_filter_in_units_writes_the_streaming_bytes(tmp_path, capsys, monkeypatch):
+    src = windowed_store(tmp_path, capsys)
+    assert units_module.local_map_epochs(open_store(src)).max() >= 1  # the reader's cache starts over
+    monkeypatch.setattr(units_module, "MAX_SCENES_PER_UNIT", 64)  # several units (the client plans them)
+    opts = ["--radius", "40", "--lane-radius", str(LANE_RADIUS)]
+    for workers in ("1", "2"):
+        code, out, err = run_emp(["filter", src, "--out", tmp_path / f"f{workers}", *opts, "--workers", workers],
+                                 capsys)
+        assert code == 0, out + err
+    one = open_store(tmp_path / "f1")
+    kept_whole = np.count_nonzero(one.scene_table["lane_count"] == 4)
+    assert 0 < kept_whole < len(one), "the data must mix whole and cut maps"
+    assert files_bytes(tmp_path / "f2") == files_bytes(tmp_path / "f1")
+    assert "removed by --lane-radius" in out  # the units' counts reach the summary table
