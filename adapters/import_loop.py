@@ -67,6 +67,7 @@ class Unit:
 
     convert: Callable[[Sequence[Any]], list[Outcome]]
     inputs: tuple
+    summary: Callable[[Scene], Any] | None = None  # run on each scene where it was made (see run_units)
 
 
 def run_unit(unit: Unit) -> list[Outcome]:
@@ -169,8 +170,8 @@ def batches(inputs: Sequence[Any], size: int = BATCH) -> list[list[Any]]:
 
 
 # --- the journal --------------------------------------------------------------------------------
-def _entry(index: int, o: Outcome) -> dict:
-    return {
+def _entry(index: int, o: Outcome, summary: Callable[[Scene], Any] | None = None) -> dict:
+    entry = {
         "index": index,
         "id": o.input_id,
         "scene": o.scene is not None,
@@ -178,6 +179,14 @@ def _entry(index: int, o: Outcome) -> dict:
         "counts": o.counts,
         "weight": o.weight,
     }
+    if summary is not None and o.scene is not None:
+        entry["summary"] = summary(o.scene)
+    return entry
+
+
+def _summarised(entry: dict, on_summary: Callable[[Any], None] | None) -> None:
+    if on_summary is not None and "summary" in entry:
+        on_summary(entry["summary"])
 
 
 def _replay(report: ImportReport, entry: dict) -> None:
@@ -240,6 +249,8 @@ def run_units(
     noun: str = "inputs",
     empty_error: str | None = None,
     sources: Sequence[str | os.PathLike] = (),
+    scene_summary: Callable[[Scene], Any] | None = None,
+    on_summary: Callable[[Any], None] | None = None,
 ) -> ScenarioStore:
     """Convert `inputs` (canonical order) into the store at `out`; problems and counters go to `report`.
 
@@ -251,7 +262,10 @@ def run_units(
     doc), as does a URL `out`; `shared_map` is then the one map every scene uses (what `on_scene` attaches
     in the local run), stored once; `on_scene` does not run.
     `sources` are the folders and files read: the output may not be one, lie inside one or contain one
-    (an `--overwrite` there would delete the very data being imported).
+    (an `--overwrite` there would delete the very data being imported). `scene_summary(scene)` (picklable,
+    plain JSON data back) runs on every scene where it was converted, also on a cluster, and
+    `on_summary` gets each result in this process, those of a resumed run's earlier scenes too (e.g. the
+    tracks' extent, for the logs importer's map check).
     """
     if workers < 1:
         raise ConfigError(f"--workers {workers}: must be at least 1")
@@ -263,7 +277,7 @@ def run_units(
             inputs, convert, out=str(out), attrs=attrs, report=report, group=group, weights=weights,
             workers=workers, start_method=start_method, scheduler=address or "", shared_map=shared_map,
             resume=resume, overwrite=overwrite, init=init, initargs=initargs, on_progress=on_progress, log=log,
-            noun=noun, empty_error=empty_error,
+            noun=noun, empty_error=empty_error, scene_summary=scene_summary, on_summary=on_summary,
         )
     out = Path(out)
     partial_existed = _partial_dir(out.absolute()).exists()
@@ -283,6 +297,7 @@ def run_units(
                 log(f"resuming: {writer.scenes_written} scenes already written, {start} of {len(inputs)} {noun} done")
     for entry in kept:
         _replay(report, entry)
+        _summarised(entry, on_summary)
     total = sum(weights) if weights is not None else len(inputs)
     done = sum(e["weight"] for e in kept)
     if on_progress is not None:
@@ -295,7 +310,7 @@ def run_units(
             journal.writelines(json.dumps(e) + "\n" for e in kept)
             for outcomes in _outcomes(units, workers, start_method, init, initargs):
                 outcomes = [checked(o, on_scene) for o in outcomes]
-                entries = [_entry(index + k, o) for k, o in enumerate(outcomes)]
+                entries = [_entry(index + k, o, scene_summary) for k, o in enumerate(outcomes)]
                 index += len(outcomes)
                 # journalled (and durable) before the append: a journalled scene may be lost, never an
                 # unjournalled one kept
@@ -305,6 +320,7 @@ def run_units(
                 scenes = []
                 for o, e in zip(outcomes, entries, strict=True):
                     _replay(report, e)  # under --strict the first problem raises here
+                    _summarised(e, on_summary)
                     if o.scene is not None:
                         scenes.append(o.scene)
                     done += o.weight
@@ -344,13 +360,14 @@ def _durable_unit(job: tuple[str, int, tuple[Unit, int]]):
     checked = _MapCheck()
     on_scene = _attach_shared_map if _shared_map is not None else None
     outcomes = [checked(o, on_scene) for o in run_unit(unit)]
-    entries = [_entry(first + k, o) for k, o in enumerate(outcomes)]
+    entries = [_entry(first + k, o, unit.summary) for k, o in enumerate(outcomes)]
     scenes = [o.scene for o in outcomes if o.scene is not None]
     return write_unit_part(parts, index, scenes, shared_map=_shared_map, entries=entries)
 
 
 def _run_durable(inputs, convert, *, out: str, attrs, report, group, weights, workers, start_method, scheduler,
-                 shared_map, resume, overwrite, init, initargs, on_progress, log, noun, empty_error):
+                 shared_map, resume, overwrite, init, initargs, on_progress, log, noun, empty_error,
+                 scene_summary=None, on_summary=None):
     from emp_data.unit_parts import UnitStoreWriter, run_unit_job, write_map_part
 
     # planned over all the inputs, so that unit k is the same unit in every run of this import
@@ -358,7 +375,7 @@ def _run_durable(inputs, convert, *, out: str, attrs, report, group, weights, wo
     firsts = [0]
     for g in groups[:-1]:
         firsts.append(firsts[-1] + len(g))
-    units = [(Unit(convert, tuple(g)), first) for g, first in zip(groups, firsts, strict=True)]
+    units = [(Unit(convert, tuple(g), scene_summary), first) for g, first in zip(groups, firsts, strict=True)]
     plan = {"inputs": len(inputs), "unit_sizes": [len(g) for g in groups]}
     writer = UnitStoreWriter(out, attrs, plan=plan, n_units=len(units), shared_map=shared_map is not None,
                              overwrite=overwrite, resume=resume)
@@ -369,6 +386,7 @@ def _run_durable(inputs, convert, *, out: str, attrs, report, group, weights, wo
         nonlocal done
         for e in result.entries:
             _replay(report, e)  # under --strict the first problem raises here
+            _summarised(e, on_summary)
             done += e["weight"]
         if on_progress is not None:
             on_progress(done, total)

@@ -81,12 +81,28 @@ def test_a_client_killed_mid_import_resumes_without_redoing_durable_units(av2_sr
 
 
 def test_fleet_logs_with_one_map_on_a_cluster_equal_the_local_import(tmp_path, dask_cluster):  # noqa: F811
+    import json
+
+    from emp_adapters.logs.importer import NO_OVERLAP
+    from tests.test_logs import MAP_SECTION
+
     mapping = write_parquet_ms_compass_kmh(fleet_log(seed=3, n_logs=4), tmp_path / "log.parquet")
-    local, _ = import_logs(str(tmp_path / "log.parquet"), mapping, tmp_path / "local.zarr", workers=1)
+    mapping.write_text(mapping.read_text() + MAP_SECTION)
+    # one lanes file, 50 km from the tracks: both runs must warn (the cluster's tasks report the extent)
+    lane = {"type": "Feature", "geometry": {"type": "LineString", "coordinates": [[5e4, 5e4], [5e4 + 100, 5e4]]},
+            "properties": {"id": "L0", "next": [], "prev": [], "kind": "road", "in_junction": False, "nb": []}}
+    lanes = tmp_path / "lanes.geojson"
+    lanes.write_text(json.dumps({"type": "FeatureCollection", "features": [lane]}))
+    notes: dict[str, list] = {"local": [], "cluster": []}
+    local, local_report = import_logs(str(tmp_path / "log.parquet"), mapping, tmp_path / "local.zarr", workers=1,
+                                      map_path=lanes, log=notes["local"].append)
     remote, report = import_logs(str(tmp_path / "log.parquet"), mapping, tmp_path / "cluster.zarr",
-                                 scheduler=dask_cluster.address)
+                                 scheduler=dask_cluster.address, map_path=lanes, log=notes["cluster"].append)
     assert len(remote) == len(local) == 4
     assert store_bytes(tmp_path / "cluster.zarr") == store_bytes(tmp_path / "local.zarr")
+    for side, rep in (("local", local_report), ("cluster", report)):
+        assert rep.counters.get(NO_OVERLAP) == 1, (side, rep.counters)
+        assert any("do not overlap" in n for n in notes[side]), (side, notes[side])
 
 
 def test_emp_import_av2_out_s3_writes_the_local_bytes_to_the_object_store(av2_src, tmp_path, s3_server):  # noqa: F811

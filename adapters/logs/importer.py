@@ -223,7 +223,8 @@ def import_logs(
             start_method="spawn",  # the parent ran polars' thread pool (planning): never fork it
             resume=resume,
             overwrite=overwrite,
-            on_scene=lambda scene: extent.add(_with_map(scene, shared_map)),
+            on_scene=lambda scene: _with_map(scene, shared_map),
+            scene_summary=scene_box, on_summary=extent.add_box,  # (computed where the scene is, on a cluster too)
             shared_map=shared_map,  # (the same map, when the units run on a cluster)
             on_progress=on_progress,
             log=log,
@@ -262,11 +263,19 @@ class Extent:
         return (float(np.min(x)), float(np.min(y)), float(np.max(x)), float(np.max(y)))
 
     def add(self, scene: Scene) -> Scene:
-        valid = np.asarray(scene.states["valid"], dtype=bool)
-        x0, y0, x1, y1 = self.of(np.asarray(scene.states["x"])[valid], np.asarray(scene.states["y"])[valid])
+        self.add_box(scene_box(scene))
+        return scene
+
+    def add_box(self, box: Sequence[float]) -> None:
+        x0, y0, x1, y1 = box
         b = self.box
         self.box = (min(b[0], x0), min(b[1], y0), max(b[2], x1), max(b[3], y1))
-        return scene
+
+
+def scene_box(scene: Scene) -> list[float]:
+    """The bounding box of a scene's valid positions (x0, y0, x1, y1), as plain floats."""
+    valid = np.asarray(scene.states["valid"], dtype=bool)
+    return [float(v) for v in Extent.of(np.asarray(scene.states["x"])[valid], np.asarray(scene.states["y"])[valid])]
 
 
 def boxes_overlap(a: tuple, b: tuple, margin: float) -> bool:
