@@ -54,21 +54,45 @@ def timed(fn) -> float:
     return time.perf_counter() - t0
 
 
+_COMMITS: list[float] = []  # seconds of each StoreWriter.commit in this process (the client's commit)
+
+
+def _time_commits() -> None:
+    import emp_data.storage.writer as writer
+
+    real = writer.StoreWriter.commit
+
+    def commit(self):
+        t0 = time.perf_counter()
+        try:
+            return real(self)
+        finally:
+            _COMMITS.append(time.perf_counter() - t0)
+
+    writer.StoreWriter.commit = commit
+
+
 def compare(name: str, units: int, unit_name: str, run, work: Path, scheduler: str, rounds: int) -> None:
-    """`run(out, workers=..., scheduler=...)` imports into `out`; both ways, alternating, `rounds` times."""
+    """`run(out, workers=..., scheduler=...)` imports into `out`; both ways, alternating, `rounds` times.
+    Also prints each side's commit time (the rest of a run is planning and the units)."""
     local_s, cluster_s = [], []
+    commits: dict[str, list[float]] = {"local": [], "cluster": []}
     for r in range(rounds):
         order = [("local", {"workers": 2, "scheduler": ""}), ("cluster", {"workers": 1, "scheduler": scheduler})]
         for side, kw in order if r % 2 == 0 else order[::-1]:
             out = work / f"{name}-{side}.zarr"
             shutil.rmtree(out, ignore_errors=True)
+            _COMMITS.clear()
             (local_s if side == "local" else cluster_s).append(timed(lambda out=out, kw=kw: run(out, **kw)))
+            commits[side].append(sum(_COMMITS))
     same = store_bytes(work / f"{name}-local.zarr") == store_bytes(work / f"{name}-cluster.zarr")
     lo, cl = min(local_s), min(cluster_s)
     print(f"{name}: {units} {unit_name}; --workers 2: {lo:.1f} s ({units / lo:.0f} {unit_name}/s), LocalCluster 2 "
           f"processes: {cl:.1f} s ({units / cl:.0f} {unit_name}/s); cluster/local throughput {lo / cl:.2f}x "
           f"(target >= 0.9); byte-identical: {same}  [best of {rounds}; all: local "
-          f"{', '.join(f'{s:.1f}' for s in local_s)}, cluster {', '.join(f'{s:.1f}' for s in cluster_s)}]")
+          f"{', '.join(f'{s:.1f}' for s in local_s)}, cluster {', '.join(f'{s:.1f}' for s in cluster_s)}; of which "
+          f"the commit: local {', '.join(f'{s:.1f}' for s in commits['local'])}, cluster "
+          f"{', '.join(f'{s:.1f}' for s in commits['cluster'])}]; load average {os.getloadavg()[0]:.1f}")
 
 
 def _keep_map(shared_map) -> None:
@@ -116,6 +140,7 @@ def main() -> None:
     args = ap.parse_args()
     from distributed import LocalCluster
 
+    _time_commits()
     print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     work = Path(args.workdir or tempfile.mkdtemp(prefix="bench-scaleout-"))
     work.mkdir(parents=True, exist_ok=True)
