@@ -157,18 +157,19 @@ def exists_store(url: str) -> bool:
 def upload_store(local: Path, url: str) -> None:
     """Upload a committed local store to `url`, root zarr.json last, so it appears to readers only whole.
 
-    An existing store at `url` is removed first (readers of it then fail cleanly: an object store has no
-    atomic replace of many objects)."""
+    An existing store at `url` is removed first, its root zarr.json before the rest, so that from then on
+    no reader opens it (an object store has no atomic replace of many objects: docs/scaling.md says what
+    a reader sees meanwhile). The objects go up concurrently (fsspec's batched put), zarr.json alone last."""
     fs, root = filesystem(url)
     fs.invalidate_cache(root)
     if fs.exists(f"{root}/zarr.json"):
+        fs.rm_file(f"{root}/zarr.json")
         fs.rm(root, recursive=True)
-    files = sorted(p for p in local.rglob("*") if p.is_file())
     last = local / "zarr.json"
+    files = sorted(p for p in local.rglob("*") if p.is_file() and p != last)
     try:
-        for p in files:
-            if p != last:
-                fs.put_file(str(p), f"{root}/{p.relative_to(local).as_posix()}")
+        if files:
+            fs.put([str(p) for p in files], [f"{root}/{p.relative_to(local).as_posix()}" for p in files])
         fs.put_file(str(last), f"{root}/zarr.json")
     except OSError as err:
         raise StoreError(f"{url}: upload failed ({err}); no store was made there (its zarr.json is written "

@@ -66,3 +66,33 @@ def test_emp_filter_in_units_writes_the_streaming_bytes(tmp_path, capsys, monkey
     assert 0 < kept_whole < len(one), "the data must mix whole and cut maps"
     assert files_bytes(tmp_path / "f2") == files_bytes(tmp_path / "f1")
     assert "removed by --lane-radius" in out  # the units' counts reach the summary table
+
+
+def test_emp_shape_shards_writes_a_dataset_of_shard_stores_that_reads_as_the_one_store(tmp_path, capsys,
+                                                                                        monkeypatch):
+    write_logs(tmp_path / "logs", [fleet_log("fleet", 0.4, agents_alive=20, seed=7)])
+    monkeypatch.setattr(units_module, "MAX_BLOCKS_PER_UNIT", 4)  # several units: several shards
+    opts = ["--radius", "40"]
+    code, out, err = run_emp(["shape", tmp_path / "logs", "--out", tmp_path / "one", *opts], capsys)
+    assert code == 0, out + err
+    code, out, err = run_emp(["shape", tmp_path / "logs", "--out", tmp_path / "many", *opts, "--shards",
+                              "--workers", "2"], capsys)
+    assert code == 0, out + err
+    one, many = open_store(tmp_path / "one"), open_store(tmp_path / "many")
+    shards = sorted((tmp_path / "many" / "shards").glob("shard-*.zarr"))
+    assert len(shards) > 1 and (tmp_path / "many" / "dataset.json").is_file()
+    assert len(many) == len(one) > 0
+    assert list(many.scene_table["scene_id"]) == list(one.scene_table["scene_id"])
+    for k in (0, len(one) // 2, len(one) - 1):
+        a, b = one[k], many[k]
+        assert a.scene_id == b.scene_id and a.agents["track_id"].tolist() == b.agents["track_id"].tolist()
+        np.testing.assert_array_equal(a.states["x"], b.states["x"])
+        np.testing.assert_array_equal(a.map.lane_points["x"], b.map.lane_points["x"])
+    # a second run without --overwrite or --resume refuses; --resume keeps the complete shards
+    code, out, err = run_emp(["shape", tmp_path / "logs", "--out", tmp_path / "many", *opts, "--shards"], capsys)
+    assert code != 0 and "already exists" in out + err
+    before = {p.name: (p / "zarr.json").stat().st_mtime_ns for p in shards}
+    code, out, err = run_emp(["shape", tmp_path / "logs", "--out", tmp_path / "many", *opts, "--shards",
+                              "--resume"], capsys)
+    assert code == 0, out + err
+    assert {p.name: (p / "zarr.json").stat().st_mtime_ns for p in shards} == before

@@ -49,6 +49,9 @@ def register(app: typer.Typer) -> None:
         precision: str = typer.Option("exact", help="'exact' or 'mm' (as emp normalize)."),
         workers: int = typer.Option(1, help=WORKERS_HELP),
         scheduler: str = typer.Option(None, "--scheduler", envvar="EMP_SCHEDULER", help=SCHEDULER_HELP),
+        shards: bool = typer.Option(False, "--shards", help="Write a dataset of many shard stores: each unit's "
+                                    "task writes a complete store under OUT/shards/, then OUT/dataset.json is "
+                                    "committed (no single commit pass over the data; reads as one dataset)."),
         resume: bool = typer.Option(False, help=RESUME_HELP),
         name: str = typer.Option(None, help=NAME_HELP),
         overwrite: bool = typer.Option(False, help="Replace an existing output store."),
@@ -66,6 +69,9 @@ def register(app: typer.Typer) -> None:
 
         Example (a Dask cluster, into object storage): emp shape s3://fleet/logs.zarr --out
         s3://fleet/train.zarr --scheduler tcp://head:8786
+
+        Example (a fleet-scale dataset of shard stores): emp shape s3://fleet/logs.zarr --out
+        s3://fleet/train --shards --scheduler tcp://head:8786
         """
         from emp_data.transforms.driver import Stage
         from emp_data.transforms.quantize import COMPRESSION, precision_grid
@@ -101,7 +107,7 @@ def register(app: typer.Typer) -> None:
             src, out, command="shape", config={}, attrs={}, name=name, overwrite=overwrite, resume=resume,
             stages=stages,
             produce=lambda store, on_block: shape_scenes(store, config, report, workers=workers, on_block=on_block),
-            scheduler=scheduler, units=block_planner(config, report), workers=workers,
+            scheduler=scheduler, units=block_planner(config, report), workers=workers, shards=shards,
         )
         console.print(summary_table("window", window_rows(report.window)))
         console.print(summary_table("filter", filter_rows(report.filter)))

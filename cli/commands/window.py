@@ -30,7 +30,7 @@ def parse_types(text: str | None, option: str) -> tuple[int, ...] | None:
 def run_shaping(
     src: str, out: str, *, command: str, config: dict[str, Any], transform=None, attrs: dict[str, Any],
     name: str | None, overwrite: bool, unit: str = "scenarios", resume: bool = False, stages=None,
-    produce=None, scheduler: str | None = None, units=None, workers: int = 1,
+    produce=None, scheduler: str | None = None, units=None, workers: int = 1, shards: bool = False,
 ):
     """Run one shaping command with a progress bar (inputs done, outputs written per second).
 
@@ -50,7 +50,7 @@ def run_shaping(
     from emp_data.execution import scheduler_address
     from emp_data.objstore import is_url
 
-    as_units = units is not None and (scheduler_address(scheduler) is not None or is_url(out)
+    as_units = units is not None and (shards or scheduler_address(scheduler) is not None or is_url(out)
                                       or (workers > 1 and produce is None))
     with progress(unit) as bar:
         task = bar.add_task(f"emp {command}", total=len(store) if produce is None and not as_units else None,
@@ -72,16 +72,24 @@ def run_shaping(
             store, out, command=command, config=config, transform=transform, attrs=attrs,
             name=name, overwrite=overwrite, on_progress=on_progress, resume=resume, stages=stages,
             produce=None if produce is None else (lambda s: produce(s, on_block)), input_validated=True,
-            scheduler=scheduler, units=units, on_units=on_block, workers=workers,
+            scheduler=scheduler, units=units, on_units=on_block, workers=workers, shards=shards,
         )
     seconds = time.perf_counter() - t0
     console.print(
         f"[green]wrote[/] {result.path}: {len(result):,} {unit} from {len(store):,} scenes in {seconds:.1f} s "
-        f"({rate_text(len(result), seconds, unit) or '-'}); content hash "
-        f"{result.attrs['lineage']['content_hash']}" + (f"; registered as [bold]{name}[/]" if name else ""),
+        f"({rate_text(len(result), seconds, unit) or '-'}); " + _identity(result)
+        + (f"; registered as [bold]{name}[/]" if name else ""),
         highlight=False,
     )
     return result
+
+
+def _identity(store) -> str:
+    """'content hash H', or for a dataset of shard stores (`--shards`) how many shards its manifest names."""
+    content_hash = store.attrs.get("lineage", {}).get("content_hash")
+    if content_hash is not None:
+        return f"content hash {content_hash}"
+    return f"{len(getattr(store, 'shards', []))} shard stores, one manifest"
 
 
 def window_config(

@@ -110,6 +110,7 @@ def run_transform(
     units: UnitPlanner | None = None,
     on_units: Callable[[int, int], None] | None = None,
     workers: int = 1,
+    shards: bool = False,
 ) -> ScenarioStore:
     """Write `transform(source scenes)` (or `produce(source)`) to `out`; returns the committed store.
 
@@ -125,7 +126,9 @@ def run_transform(
     `units(source)` plans the same work as units (`emp_data.transforms.units`): given, the units run as
     tasks that write durable parts into `out` when there is a cluster (`scheduler`, or EMP_SCHEDULER) or
     `out` is a URL (then in `workers` local processes), or for a per-scene `transform` when `workers` > 1;
-    `on_units(done, total)` then follows the units, and --resume skips durable units.
+    `on_units(done, total)` then follows the units, and --resume skips durable units. `shards`: each
+    unit's task writes a complete shard store under `out/shards/` and `out` becomes a dataset manifest
+    (`emp_data.transforms.units.run_shaping_shards`), locally in `workers` processes or on the cluster.
     """
     src = source if not isinstance(source, str | os.PathLike) else open_store(source)
     if name is not None:
@@ -139,6 +142,19 @@ def run_transform(
     store_attrs = chained_attrs(src, stages)
     address = scheduler_address(scheduler)
     # (a streaming transform has no pool of its own: with workers > 1 it runs as units in local processes)
+    if shards:
+        if units is None:
+            raise ConfigError(f"{out}: this command cannot write a dataset of shard stores")
+        from emp_data.transforms.units import run_shaping_shards
+
+        job, planned, report = units(src)
+        store = run_shaping_shards(
+            os.fspath(out), store_attrs, job=job, units=planned, report=report, scheduler=address or "",
+            workers=workers, overwrite=overwrite, resume=resume, on_done=on_units,
+            on_written=None if on_progress is None else (lambda n: on_progress(0, n)),
+        )
+        _register(name, store, overwrite)
+        return store
     if units is not None and (address is not None or is_url(out) or (workers > 1 and produce is None)):
         from emp_data.transforms.units import run_shaping_units
 

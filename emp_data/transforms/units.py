@@ -24,6 +24,7 @@ import os
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -380,3 +381,96 @@ def _source(store) -> str:
     """How a worker opens the source: its URL, or its absolute path (workers may run in another folder)."""
     path = os.fspath(store.path)
     return path if "://" in path else os.path.abspath(path)
+
+
+# --- jobs of shard stores: each unit's task writes a complete store, the client commits a manifest ----
+def run_shape_shard(task: tuple[str, int, tuple[Job, BlockUnit | SceneUnit, dict[str, Any]]]) -> tuple[dict, dict]:
+    """A unit's task in a job of shard stores: shape the unit and write it as shard `index` of the dataset
+    (`emp_data.shard_jobs.write_shard`); hands back the shard's manifest entry and the unit's counts."""
+    from emp_data.shard_jobs import write_shard
+
+    dataset, index, (job, unit, attrs) = task
+    report = ShapeReport()
+    if isinstance(unit, SceneUnit):
+        store = _open(job)
+        assert job.step is not None
+        scenes = [job.step(s, report) for s in store.scenes(range(unit.start, unit.stop))]
+    else:
+        worker = _open(job)
+        scenes = []
+        for block in unit.blocks:
+            out, rep = worker.run(block)
+            report.add(rep)
+            scenes.extend(out)
+        if unit.map_key is not None:  # window-only: the scenes come back bare, the log's map is the worker's
+            for s in scenes:
+                s.map = worker.map
+    return write_shard(dataset, index, scenes, attrs), _report_json(report)
+
+
+def run_shaping_shards(
+    out: str, attrs: dict[str, Any], *, job: Job, units: Sequence[BlockUnit | SceneUnit],
+    report: ShapeReport | None = None, scheduler: str | None = None, workers: int = 1, overwrite: bool = False,
+    resume: bool = False, on_done: Callable[[int, int], None] | None = None,
+    on_written: Callable[[int], None] | None = None,
+):
+    """Run `units` of `job`, each task writing one complete shard store under `out/shards/`, then commit
+    `out/dataset.json` (one small write: no pass over the data on any one machine); returns the dataset.
+
+    `--resume` keeps the complete shards of the same plan (their tasks do not run again)."""
+    from emp_data.errors import StoreError
+    from emp_data.execution import map_ordered
+    from emp_data.manifest import MANIFEST
+    from emp_data.objstore import filesystem, is_url, put_object
+    from emp_data.shard_jobs import commit_dataset, complete_shards, remove_dataset
+    from emp_data.store import open_store
+
+    plan = json.dumps({"units": [_describe(u) for u in units], "attrs": attrs}, sort_keys=True, default=str)
+    digest = hashlib.blake2b(plan.encode(), digest_size=16).hexdigest()
+    if is_url(out):
+        fs, root = filesystem(out)
+        fs.invalidate_cache(root)
+        exists = fs.exists(root)
+        plan_was = fs.cat_file(f"{root}/.plan").decode() if fs.exists(f"{root}/.plan") else None
+    else:
+        exists = Path(out).exists()
+        plan_was = (Path(out) / ".plan").read_text() if (Path(out) / ".plan").is_file() else None
+    complete: dict[int, dict] = {}
+    if resume and plan_was == digest:
+        complete = complete_shards(out, len(units))
+    elif exists:
+        finished = (f"{out}/{MANIFEST}" if is_url(out) else Path(out) / MANIFEST)
+        if not overwrite and (plan_was is not None or _exists(finished)):
+            raise StoreError(f"{out}: already exists (pass --overwrite to replace it, or --resume to finish it)")
+        remove_dataset(out)
+    if is_url(out):
+        put_object(f"{out.rstrip('/')}/.plan", digest.encode())
+    else:
+        Path(out).mkdir(parents=True, exist_ok=True)
+        (Path(out) / ".plan").write_text(digest)
+    todo = [(out, i, (job, u, attrs)) for i, u in enumerate(units) if i not in complete]
+    base = len(complete)
+    if on_done is not None and base:
+        on_done(base, len(units))
+    entries = dict(complete)
+    scenes = sum(int(e.get("scenes", 0)) for e in complete.values())
+    for k, (entry, counts) in enumerate(map_ordered(
+            run_shape_shard, todo, workers=workers, scheduler=scheduler,
+            on_done=None if on_done is None else (lambda d, _t: on_done(base + d, len(units))))):
+        entries[todo[k][1]] = entry
+        scenes += int(entry.get("scenes", 0))
+        if report is not None:
+            report.add(_report_from(counts))
+        if on_written is not None:
+            on_written(scenes)
+    commit_dataset(out, entries, len(units))
+    return open_store(out)
+
+
+def _exists(path) -> bool:
+    if isinstance(path, Path):
+        return path.exists()
+    from emp_data.objstore import filesystem
+
+    fs, key = filesystem(path)
+    return fs.exists(key)
