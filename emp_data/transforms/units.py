@@ -98,6 +98,7 @@ class Job:
 
     source: str
     config: ShapeConfig | None = None  # block jobs (window, shape)
+    source_hash: str = ""  # the source's content hash: a worker never reuses a store replaced since
     step: Callable[[Scene, ShapeReport], Scene] | None = None  # scene jobs (filter, normalize)
 
 
@@ -107,7 +108,7 @@ _local = threading.local()  # per worker thread: a worker's threads must not sha
 
 def _open(job: Job):
     """This thread's open source store (and block state) for `job`: opened once per worker, not per task."""
-    key = (job.source, repr(job.config))
+    key = (job.source, job.source_hash, repr(job.config))
     cache = getattr(_local, "jobs", None)
     if cache is None or cache[0] != key:
         if job.config is not None:
@@ -343,7 +344,8 @@ def block_planner(config: ShapeConfig, report: ShapeReport) -> Callable:
     window_only = config.filter is None and not config.normalize
 
     def plan(store) -> tuple[Job, list[BlockUnit], ShapeReport]:
-        return Job(_source(store), config=config), plan_block_units(store, config, report, window_only), report
+        job = Job(_source(store), config=config, source_hash=_content_hash(store))
+        return job, plan_block_units(store, config, report, window_only), report
 
     return plan
 
@@ -352,7 +354,8 @@ def scene_planner(precision: str = "exact") -> Callable:
     """The `units` of `run_transform` for `emp normalize` (its scenes, each normalized then rounded)."""
 
     def plan(store) -> tuple[Job, list[SceneUnit], None]:
-        return Job(_source(store), step=NormalizeStep(precision)), plan_scene_units(store), None
+        job = Job(_source(store), step=NormalizeStep(precision), source_hash=_content_hash(store))
+        return job, plan_scene_units(store), None
 
     return plan
 
@@ -362,7 +365,8 @@ def filter_planner(config: FilterConfig, report: FilterReport) -> Callable:
     shape_report = _FilterOnly(report)
 
     def plan(store) -> tuple[Job, list[SceneUnit], Any]:
-        return Job(_source(store), step=FilterStep(config)), plan_scene_units(store, keeps_maps=True), shape_report
+        job = Job(_source(store), step=FilterStep(config), source_hash=_content_hash(store))
+        return job, plan_scene_units(store, keeps_maps=True), shape_report
 
     return plan
 
@@ -375,6 +379,10 @@ class _FilterOnly:
 
     def add(self, other: ShapeReport) -> None:
         self.report.add(other.filter)
+
+
+def _content_hash(store) -> str:
+    return str(store.attrs.get("lineage", {}).get("content_hash") or "")
 
 
 def _source(store) -> str:
