@@ -6,7 +6,12 @@ the ratio cluster / local throughput (target >= 0.9x), and whether the two store
 The order alternates over `--rounds` so a slow phase of the shared machine does not favour either side.
 
     python benchmarks/bench_scaleout.py --copies 500 --log-rows 2000000 --rounds 2
+
+`--map-lanes N` adds the shared-map measurement: a job of `--map-units` trivial units whose initializer
+gets a map of N straight lanes (a fleet job's one lanes file), run on the cluster with the job scattered
+once to every worker (today's `map_ordered`) and sent inside every task (before), in one run.
 """
+
 
 from __future__ import annotations
 
@@ -49,21 +54,79 @@ def timed(fn) -> float:
     return time.perf_counter() - t0
 
 
+_COMMITS: list[float] = []  # seconds of each StoreWriter.commit in this process (the client's commit)
+
+
+def _time_commits() -> None:
+    import emp_data.storage.writer as writer
+
+    real = writer.StoreWriter.commit
+
+    def commit(self):
+        t0 = time.perf_counter()
+        try:
+            return real(self)
+        finally:
+            _COMMITS.append(time.perf_counter() - t0)
+
+    writer.StoreWriter.commit = commit
+
+
 def compare(name: str, units: int, unit_name: str, run, work: Path, scheduler: str, rounds: int) -> None:
-    """`run(out, workers=..., scheduler=...)` imports into `out`; both ways, alternating, `rounds` times."""
+    """`run(out, workers=..., scheduler=...)` imports into `out`; both ways, alternating, `rounds` times.
+    Also prints each side's commit time (the rest of a run is planning and the units)."""
     local_s, cluster_s = [], []
+    commits: dict[str, list[float]] = {"local": [], "cluster": []}
     for r in range(rounds):
         order = [("local", {"workers": 2, "scheduler": ""}), ("cluster", {"workers": 1, "scheduler": scheduler})]
         for side, kw in order if r % 2 == 0 else order[::-1]:
             out = work / f"{name}-{side}.zarr"
             shutil.rmtree(out, ignore_errors=True)
+            _COMMITS.clear()
             (local_s if side == "local" else cluster_s).append(timed(lambda out=out, kw=kw: run(out, **kw)))
+            commits[side].append(sum(_COMMITS))
     same = store_bytes(work / f"{name}-local.zarr") == store_bytes(work / f"{name}-cluster.zarr")
     lo, cl = min(local_s), min(cluster_s)
     print(f"{name}: {units} {unit_name}; --workers 2: {lo:.1f} s ({units / lo:.0f} {unit_name}/s), LocalCluster 2 "
           f"processes: {cl:.1f} s ({units / cl:.0f} {unit_name}/s); cluster/local throughput {lo / cl:.2f}x "
           f"(target >= 0.9); byte-identical: {same}  [best of {rounds}; all: local "
-          f"{', '.join(f'{s:.1f}' for s in local_s)}, cluster {', '.join(f'{s:.1f}' for s in cluster_s)}]")
+          f"{', '.join(f'{s:.1f}' for s in local_s)}, cluster {', '.join(f'{s:.1f}' for s in cluster_s)}; of which "
+          f"the commit: local {', '.join(f'{s:.1f}' for s in commits['local'])}, cluster "
+          f"{', '.join(f'{s:.1f}' for s in commits['cluster'])}]; load average {os.getloadavg()[0]:.1f}")
+
+
+def _keep_map(shared_map) -> None:
+    """The job's initializer: the worker keeps the map, as a fleet import's workers do. (These functions
+    are pickled by value, from __main__, so they share no module globals: the map is kept on `sys`.)"""
+    sys.emp_bench_map = shared_map
+
+
+def _lanes_of(unit: int) -> int:  # a unit that reads the shared map
+    return unit + sys.emp_bench_map.num_lanes
+
+
+def compare_scatter(scheduler: str, lanes: int, units: int, rounds: int) -> None:
+    """The same job with its map scattered once per worker vs inside every task, alternating."""
+    import pickle
+
+    import emp_data.execution as execution
+    from emp_data.transforms.testing import straight_lanes
+
+    shared_map = straight_lanes(n_lanes=lanes, points=201)
+    size = len(pickle.dumps(shared_map))
+    times: dict[bool, list[float]] = {True: [], False: []}
+    for r in range(rounds):
+        for scatter in (True, False) if r % 2 == 0 else (False, True):
+            execution._SCATTER_JOB = scatter
+            t = timed(lambda: list(execution.map_ordered(_lanes_of, range(units), scheduler=scheduler,
+                                                         initializer=_keep_map, initargs=(shared_map,))))
+            times[scatter].append(t)
+    execution._SCATTER_JOB = True
+    on, off = min(times[True]), min(times[False])
+    print(f"shared map: {lanes} lanes ({size / 1e6:.1f} MB pickled), {units} units; scattered once per worker: "
+          f"{on:.2f} s ({units / on:.0f} units/s), inside every task: {off:.2f} s ({units / off:.0f} units/s): "
+          f"{off / on:.1f}x; {size * units / 1e6:.0f} MB less sent  [best of {rounds}; all: scattered "
+          f"{', '.join(f'{t:.2f}' for t in times[True])}, per task {', '.join(f'{t:.2f}' for t in times[False])}]")
 
 
 def main() -> None:
@@ -71,16 +134,21 @@ def main() -> None:
     ap.add_argument("--copies", type=int, default=500, help="AV2 copies (0: skip AV2)")
     ap.add_argument("--log-rows", type=int, default=2_000_000, help="fleet-log rows at 20 Hz (0: skip)")
     ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--map-lanes", type=int, default=0, help="lanes of the shared-map measurement (0: skip)")
+    ap.add_argument("--map-units", type=int, default=200)
     ap.add_argument("--workdir", type=Path, default=None)
     args = ap.parse_args()
     from distributed import LocalCluster
 
-    print(f"CPU: {cpu_model()}, {os.cpu_count()} cores")
+    _time_commits()
+    print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     work = Path(args.workdir or tempfile.mkdtemp(prefix="bench-scaleout-"))
     work.mkdir(parents=True, exist_ok=True)
     try:
         with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                           dashboard_address=None) as cluster:
+            if args.map_lanes:
+                compare_scatter(cluster.scheduler_address, args.map_lanes, args.map_units, args.rounds)
             if args.copies:
                 from av2_fixtures import SAMPLE_PARQUET, make_copies
 
@@ -110,6 +178,7 @@ def main() -> None:
                     import_logs(str(parquet), mapping, out, workers=workers, scheduler=scheduler)
 
                 compare("fleet log", args.log_rows, "rows", run_logs, work, cluster.scheduler_address, args.rounds)
+        print(f"load average at the end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     finally:
         if args.workdir is None:
             shutil.rmtree(work, ignore_errors=True)

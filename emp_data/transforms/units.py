@@ -1,0 +1,484 @@
+"""Shaping as units of work whose tasks write durable parts straight into the destination.
+
+What `emp window`, `emp shape` and `emp normalize` run on a Dask cluster (`--scheduler`), and for an
+output on object storage: the client plans units and commits; each unit's task opens the source store
+itself (by its path or URL, once per worker process: `_open`), shapes its unit and writes one part
+(`emp_data.unit_parts`). No scene travels through the client.
+
+- Window and shape: a unit is a run of consecutive window blocks of one source scene (`blocks.py`),
+  as many as keep its output to about `UNIT_STATE_ROWS` state rows.
+- Normalize: a unit is a run of consecutive scenes of about `UNIT_STATE_ROWS` states.
+
+The bytes equal the local run's. The windows of `emp window` share their log's map, which a local run
+stores once per log (`MapShare`: per log id, one map object for equal maps): here each unit's scenes
+use a keyed map part (`write_map_part(..., key)`), written by the first unit of that map, and the commit
+puts it where the local run writes the map. Every other stage gives each scenario a map of its own,
+stored in the scenario's part as a local run stores it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from emp_data.scene import Scene
+from emp_data.transforms.blocks import LogMeta, WindowBlock, plan_blocks
+from emp_data.transforms.filter import FilterConfig, FilterReport, filter_scene
+from emp_data.transforms.shape import ShapeConfig, ShapeReport, _Worker, log_map
+from emp_data.transforms.window import WindowReport, _maps_equal
+from emp_data.unit_parts import (
+    UnitResult,
+    UnitStoreWriter,
+    run_unit_job,
+    write_map_part,
+    write_unit_part,
+    write_unit_runs,
+)
+
+UNIT_STATE_ROWS = 1 << 21  # ~2 M state rows (~60 MB of scenes) per unit: a task's memory, a part's size
+MAX_BLOCKS_PER_UNIT = 64
+MAX_SCENES_PER_UNIT = 512
+
+
+@dataclass(frozen=True)
+class BlockUnit:
+    """Consecutive window blocks of one source scene; `map_key`: window-only jobs, the key of the map
+    part its scenes use, which the unit writes when `writes_map` (the first unit of that map)."""
+
+    blocks: tuple[WindowBlock, ...]
+    map_key: str | None = None
+    writes_map: bool = False
+
+
+@dataclass(frozen=True)
+class SceneUnit:
+    """Scenes [start, stop) of the source store, each through a per-scene stage. `epochs`: per scene,
+    which of a local run's map objects it reads (see `local_map_epochs`); empty where no stage can keep a
+    source map whole (normalize)."""
+
+    start: int
+    stop: int
+    epochs: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class NormalizeStep:
+    """normalize (then round to `precision`) one scene: what `emp normalize` does to each."""
+
+    precision: str = "exact"
+
+    def __call__(self, scene: Scene, report: ShapeReport) -> Scene:
+        from emp_data.transforms.normalize import normalize_scene
+        from emp_data.transforms.quantize import quantize_scene
+
+        return quantize_scene(normalize_scene(scene), self.precision)
+
+
+@dataclass(frozen=True)
+class FilterStep:
+    """`emp filter`'s rules on one scene; its counts go to the unit's report."""
+
+    config: FilterConfig
+
+    def __call__(self, scene: Scene, report: ShapeReport) -> Scene:
+        return filter_scene(scene, self.config, report.filter)
+
+
+@dataclass(frozen=True)
+class Job:
+    """What every task of one shaping job needs: the source and what to do (small, sent with each task)."""
+
+    source: str
+    config: ShapeConfig | None = None  # block jobs (window, shape)
+    source_hash: str = ""  # the source's content hash: a worker never reuses a store replaced since
+    step: Callable[[Scene, ShapeReport], Scene] | None = None  # scene jobs (filter, normalize)
+
+
+# --- worker side ----------------------------------------------------------------------------------
+_local = threading.local()  # per worker thread: a worker's threads must not share a _Worker's current log
+
+
+def _open(job: Job):
+    """This thread's open source store (and block state) for `job`: opened once per worker, not per task."""
+    key = (job.source, job.source_hash, repr(job.config))
+    cache = getattr(_local, "jobs", None)
+    if cache is None or cache[0] != key:
+        if job.config is not None:
+            cache = (key, _Worker(job.source, job.config))
+        else:
+            from emp_data.store import open_store
+
+            cache = (key, open_store(job.source))
+        _local.jobs = cache
+    return cache[1]
+
+
+def run_shape_unit(task: tuple[str, int, tuple[Job, BlockUnit | SceneUnit]]) -> UnitResult:
+    """A unit's task: shape it and write its part into `parts` (a top-level function: it pickles by name)."""
+    parts, index, (job, unit) = task
+    if isinstance(unit, SceneUnit):
+        return _scene_unit(parts, index, job, unit)
+    worker = _open(job)
+    report = ShapeReport()
+    scenes: list[Scene] = []
+    for block in unit.blocks:
+        out, rep = worker.run(block)
+        report.add(rep)
+        scenes.extend(out)
+    entries = [_report_json(report)]
+    if unit.map_key is None:
+        return write_unit_part(parts, index, scenes, entries=entries)
+    shared = worker.map  # the log's map, read once per log by the worker (window-only: scenes come back bare)
+    if unit.writes_map:
+        write_map_part(parts, shared, unit.map_key)
+    for s in scenes:
+        s.map = shared
+    return write_unit_part(parts, index, scenes, entries=entries, shared_map=shared, map_key=unit.map_key)
+
+
+def _scene_unit(parts: str, index: int, job: Job, unit: SceneUnit) -> UnitResult:
+    """Each scene through the job's step; a scene the step left with its source map (a filter that cut
+    nothing) keeps sharing that map, as in a local run: such scenes go in runs that use the map's keyed
+    part, the others hold their own maps."""
+    store = _open(job)
+    assert job.step is not None
+    report = ShapeReport()
+    s = store.scene_table
+    runs: list[tuple[list[Scene], Any, str | None]] = []
+    written: set[str] = set()
+    for k, scene in enumerate(store.scenes(range(unit.start, unit.stop))):
+        i = unit.start + k
+        out = job.step(scene, report)
+        key = None
+        if out.map is scene.map and unit.epochs:
+            key = (f"m{int(s['lane_start'][i])}-{int(s['lane_count'][i])}-{int(s['polygon_start'][i])}-"
+                   f"{int(s['polygon_count'][i])}-e{unit.epochs[k]}")
+            if key not in written:  # (other units may write it too: the same bytes under the same name)
+                write_map_part(parts, out.map, key)
+                written.add(key)
+        if not runs or (key is not None and runs[-1][2] != key):
+            # a run uses at most one keyed map, and starts with its first scene that uses it: the commit puts
+            # the map part just before the run, where a local run writes the map (the other scenes of the
+            # run hold maps of their own)
+            runs.append(([], out.map if key is not None else None, key))
+        runs[-1][0].append(out)
+    return write_unit_runs(parts, index, runs, entries=[_report_json(report)])
+
+
+def _report_json(report: ShapeReport) -> dict[str, Any]:
+    return {"window": asdict(report.window), "filter": asdict(report.filter), "blocks": report.blocks}
+
+
+def _report_from(d: dict[str, Any]) -> ShapeReport:
+    return ShapeReport(WindowReport(**d["window"]), FilterReport(**d["filter"]), int(d["blocks"]))
+
+
+# --- the client's plan ----------------------------------------------------------------------------
+def _estimated_rows(meta: LogMeta, block: WindowBlock) -> int:
+    """An upper bound of a block's output state rows: every overlapping agent a focal, each scenario
+    holding every overlapping agent over the block's steps."""
+    first = meta.agents["first_step"].astype(np.int64)
+    last = first + meta.agents["step_count"].astype(np.int64)
+    n = int(np.count_nonzero((last > block.src_start) & (first < block.src_stop)))
+    return max(1, n * n * (block.src_stop - block.src_start) // max(1, block.n_windows))
+
+
+def plan_block_units(store, config: ShapeConfig, report: ShapeReport, window_only: bool) -> list[BlockUnit]:
+    """The units of a window or shape job, in output order; segment counts go to `report` (as locally)."""
+    blocks = list(plan_blocks(store, config.window, report.window))
+    keys = _map_keys(store) if window_only else {}
+    units: list[BlockUnit] = []
+    seen: set[str] = set()
+    run: list[WindowBlock] = []
+    rows = 0
+    meta: LogMeta | None = None
+
+    def close() -> None:
+        nonlocal run, rows
+        if run:
+            key = keys.get(run[0].scene) if window_only else None
+            units.append(BlockUnit(tuple(run), key, key is not None and key not in seen))
+            if key is not None:
+                seen.add(key)
+        run, rows = [], 0
+
+    for b in blocks:
+        if meta is None or meta.index != b.scene:
+            close()
+            meta = LogMeta(store, b.scene)
+        est = _estimated_rows(meta, b)
+        if run and (rows + est > UNIT_STATE_ROWS or len(run) >= MAX_BLOCKS_PER_UNIT):
+            close()
+        run.append(b)
+        rows += est
+    close()
+    return units
+
+
+def _map_keys(store) -> dict[int, str]:
+    """Per source scene, the key of the map its windows use: scenes of one log id with equal maps share
+    one, as `MapShare` makes them share one object in a local run."""
+    s = store.scene_table
+    by_log: dict[str, list[int]] = {}
+    keys: dict[int, str] = {}
+    for i in range(len(store)):
+        firsts = by_log.setdefault(str(s["log_id"][i]), [])
+        for j in firsts:  # (a log id seen before: rare, then its maps are compared)
+            if _same_map(store, i, j):
+                keys[i] = keys[j]
+                break
+        else:
+            firsts.append(i)
+            keys[i] = f"s{i:09d}"
+    return keys
+
+
+def _same_map(store, i: int, j: int) -> bool:
+    s = store.scene_table
+    cols = ("lane_start", "lane_count", "polygon_start", "polygon_count")
+    if all(s[c][i] == s[c][j] for c in cols):
+        return True
+    return _maps_equal(log_map(store, i), log_map(store, j))
+
+
+def plan_scene_units(store, keeps_maps: bool = False) -> list[SceneUnit]:
+    """Runs of consecutive scenes of about UNIT_STATE_ROWS states (at most MAX_SCENES_PER_UNIT);
+    `keeps_maps`: the step may leave a scene its source map (filter), so the units carry map epochs."""
+    s = store.scene_table
+    rows = s["agent_count"].astype(np.int64) * s["num_steps"].astype(np.int64)
+    epochs = local_map_epochs(store) if keeps_maps else None
+    units, start, acc = [], 0, 0
+
+    def unit(a: int, b: int) -> SceneUnit:
+        return SceneUnit(a, b, () if epochs is None else tuple(int(e) for e in epochs[a:b]))
+
+    for i, r in enumerate(rows.tolist()):
+        if i > start and (acc + r > UNIT_STATE_ROWS or i - start >= MAX_SCENES_PER_UNIT):
+            units.append(unit(start, i))
+            start, acc = i, 0
+        acc += r
+    if start < len(rows):
+        units.append(unit(start, len(rows)))
+    return units
+
+
+# What `run_transform`'s local stream reads with (`iter_scenes(batch_size=64)`), and when the reader's map
+# cache starts over (more than 64 maps after a batch): see ScenarioStore.iter_scenes.
+STREAM_BATCH = 64
+STREAM_MAP_CACHE = 64
+
+
+def local_map_epochs(store) -> np.ndarray:
+    """Per scene, which generation of the reader's map cache a local run's stream reads it in.
+
+    A local run shares one map object among the scenes of one stored map while the reader's cache holds
+    it, and the writer stores a map object once: scenes of one map and one epoch share one stored map, a
+    later epoch stores it again. The units reproduce exactly that from this plan."""
+    s = store.scene_table
+    n = len(store)
+    bound = np.cumsum(s["agent_count"].astype(np.int64) * s["num_steps"].astype(np.int64))
+    keys = list(zip(s["lane_start"].tolist(), s["lane_count"].tolist(), s["polygon_start"].tolist(),
+                    s["polygon_count"].tolist(), strict=True))
+    epochs = np.zeros(n, dtype=np.int64)
+    epoch, cached = 0, set()
+    start = 0
+    while start < n:  # the batching of iter_scenes, step by step
+        before = bound[start - 1] if start else 0
+        stop = min(start + STREAM_BATCH, int(np.searchsorted(bound, before + (1 << 22), side="right")), n)
+        stop = max(stop, start + 1)
+        epochs[start:stop] = epoch
+        cached.update(keys[start:stop])
+        if len(cached) > STREAM_MAP_CACHE:
+            epoch, cached = epoch + 1, set()
+        start = stop
+    return epochs
+
+
+def run_shaping_units(
+    store, out: str | os.PathLike, attrs: dict[str, Any], *, job: Job, units: Sequence[BlockUnit | SceneUnit],
+    report: ShapeReport | None = None, scheduler: str | None = None, workers: int = 1, overwrite: bool = False,
+    resume: bool = False, on_done: Callable[[int, int], None] | None = None,
+    on_written: Callable[[int], None] | None = None,
+):
+    """Run `units` of `job` (tasks write the parts), then commit `out`; returns the store."""
+    kind = "blocks" if job.config is not None else "scenes"
+    digest = hashlib.blake2b(json.dumps([_describe(u) for u in units]).encode(), digest_size=16).hexdigest()
+    plan = {"kind": kind, "units_digest": digest}
+    writer = UnitStoreWriter(out, attrs, plan=plan, n_units=len(units), overwrite=overwrite, resume=resume)
+    written = 0
+
+    def on_unit(result: UnitResult) -> None:
+        nonlocal written
+        written += result.scenes
+        if report is not None:
+            for e in result.entries:
+                report.add(_report_from(e))
+        if on_written is not None:
+            on_written(written)
+
+    try:
+        return run_unit_job([(job, u) for u in units], run_shape_unit, writer, workers=workers,
+                            scheduler=scheduler, on_unit=on_unit, on_done=on_done)
+    except BaseException as err:
+        writer.__exit__(type(err), err, err.__traceback__)  # keeps the parts for a resume, unlocks
+        raise
+
+
+def _describe(u: BlockUnit | SceneUnit) -> list:
+    """A unit as plain data for the resume fingerprint (a changed plan never resumes)."""
+    if isinstance(u, SceneUnit):
+        return [u.start, u.stop]
+    return [u.map_key, [[b.scene, b.src_start, b.src_stop, b.n_windows, b.policy] for b in u.blocks]]
+
+
+def block_planner(config: ShapeConfig, report: ShapeReport) -> Callable:
+    """The `units` of `run_transform` for a window (no filter, no normalize) or shape job."""
+    window_only = config.filter is None and not config.normalize
+
+    def plan(store) -> tuple[Job, list[BlockUnit], ShapeReport]:
+        job = Job(_source(store), config=config, source_hash=_content_hash(store))
+        return job, plan_block_units(store, config, report, window_only), report
+
+    return plan
+
+
+def scene_planner(precision: str = "exact") -> Callable:
+    """The `units` of `run_transform` for `emp normalize` (its scenes, each normalized then rounded)."""
+
+    def plan(store) -> tuple[Job, list[SceneUnit], None]:
+        job = Job(_source(store), step=NormalizeStep(precision), source_hash=_content_hash(store))
+        return job, plan_scene_units(store), None
+
+    return plan
+
+
+def filter_planner(config: FilterConfig, report: FilterReport) -> Callable:
+    """The `units` of `run_transform` for `emp filter`; the units' counts are added to `report`."""
+    shape_report = _FilterOnly(report)
+
+    def plan(store) -> tuple[Job, list[SceneUnit], Any]:
+        job = Job(_source(store), step=FilterStep(config), source_hash=_content_hash(store))
+        return job, plan_scene_units(store, keeps_maps=True), shape_report
+
+    return plan
+
+
+class _FilterOnly:
+    """A report sink that keeps only the filter's counts (what `emp filter` prints)."""
+
+    def __init__(self, report: FilterReport) -> None:
+        self.report = report
+
+    def add(self, other: ShapeReport) -> None:
+        self.report.add(other.filter)
+
+
+def _content_hash(store) -> str:
+    return str(store.attrs.get("lineage", {}).get("content_hash") or "")
+
+
+def _source(store) -> str:
+    """How a worker opens the source: its URL, or its absolute path (workers may run in another folder)."""
+    path = os.fspath(store.path)
+    return path if "://" in path else os.path.abspath(path)
+
+
+# --- jobs of shard stores: each unit's task writes a complete store, the client commits a manifest ----
+def run_shape_shard(task: tuple[str, int, tuple[Job, BlockUnit | SceneUnit, dict[str, Any]]]) -> tuple[dict, dict]:
+    """A unit's task in a job of shard stores: shape the unit and write it as shard `index` of the dataset
+    (`emp_data.shard_jobs.write_shard`); hands back the shard's manifest entry and the unit's counts."""
+    from emp_data.shard_jobs import write_shard
+
+    dataset, index, (job, unit, attrs) = task
+    report = ShapeReport()
+    if isinstance(unit, SceneUnit):
+        store = _open(job)
+        assert job.step is not None
+        scenes = [job.step(s, report) for s in store.scenes(range(unit.start, unit.stop))]
+    else:
+        worker = _open(job)
+        scenes = []
+        for block in unit.blocks:
+            out, rep = worker.run(block)
+            report.add(rep)
+            scenes.extend(out)
+        if unit.map_key is not None:  # window-only: the scenes come back bare, the log's map is the worker's
+            for s in scenes:
+                s.map = worker.map
+    return write_shard(dataset, index, scenes, attrs), _report_json(report)
+
+
+def run_shaping_shards(
+    out: str, attrs: dict[str, Any], *, job: Job, units: Sequence[BlockUnit | SceneUnit],
+    report: ShapeReport | None = None, scheduler: str | None = None, workers: int = 1, overwrite: bool = False,
+    resume: bool = False, on_done: Callable[[int, int], None] | None = None,
+    on_written: Callable[[int], None] | None = None,
+):
+    """Run `units` of `job`, each task writing one complete shard store under `out/shards/`, then commit
+    `out/dataset.json` (one small write: no pass over the data on any one machine); returns the dataset.
+
+    `--resume` keeps the complete shards of the same plan (their tasks do not run again)."""
+    from emp_data.errors import StoreError
+    from emp_data.execution import map_ordered
+    from emp_data.manifest import MANIFEST
+    from emp_data.objstore import filesystem, is_url, put_object
+    from emp_data.shard_jobs import commit_dataset, complete_shards, remove_dataset
+    from emp_data.store import open_store
+
+    plan = json.dumps({"units": [_describe(u) for u in units], "attrs": attrs}, sort_keys=True, default=str)
+    digest = hashlib.blake2b(plan.encode(), digest_size=16).hexdigest()
+    if is_url(out):
+        fs, root = filesystem(out)
+        fs.invalidate_cache(root)
+        exists = fs.exists(root)
+        plan_was = fs.cat_file(f"{root}/.plan").decode() if fs.exists(f"{root}/.plan") else None
+    else:
+        exists = Path(out).exists()
+        plan_was = (Path(out) / ".plan").read_text() if (Path(out) / ".plan").is_file() else None
+    complete: dict[int, dict] = {}
+    if resume and plan_was == digest:
+        complete = complete_shards(out, len(units))
+    elif exists:
+        finished = (f"{out}/{MANIFEST}" if is_url(out) else Path(out) / MANIFEST)
+        if not overwrite and (plan_was is not None or _exists(finished)):
+            raise StoreError(f"{out}: already exists (pass --overwrite to replace it, or --resume to finish it)")
+        remove_dataset(out)
+    if is_url(out):
+        put_object(f"{out.rstrip('/')}/.plan", digest.encode())
+    else:
+        Path(out).mkdir(parents=True, exist_ok=True)
+        (Path(out) / ".plan").write_text(digest)
+    todo = [(out, i, (job, u, attrs)) for i, u in enumerate(units) if i not in complete]
+    base = len(complete)
+    if on_done is not None and base:
+        on_done(base, len(units))
+    entries = dict(complete)
+    scenes = sum(int(e.get("scenes", 0)) for e in complete.values())
+    for k, (entry, counts) in enumerate(map_ordered(
+            run_shape_shard, todo, workers=workers, scheduler=scheduler,
+            on_done=None if on_done is None else (lambda d, _t: on_done(base + d, len(units))))):
+        entries[todo[k][1]] = entry
+        scenes += int(entry.get("scenes", 0))
+        if report is not None:
+            report.add(_report_from(counts))
+        if on_written is not None:
+            on_written(scenes)
+    commit_dataset(out, entries, len(units))
+    return open_store(out)
+
+
+def _exists(path) -> bool:
+    if isinstance(path, Path):
+        return path.exists()
+    from emp_data.objstore import filesystem
+
+    fs, key = filesystem(path)
+    return fs.exists(key)
