@@ -51,7 +51,7 @@ RESUME_CHANGEABLE = frozenset(
 # the architecture: a fine-tuning run takes these from its checkpoint
 ARCH_FIELDS = (
     "decoder", "dim", "encoder_depth", "num_heads", "mlp_ratio", "decoder_depth", "num_modes",
-    "decoder_residual_from_input", "lane_bn_real_only", "normalized_time", "autocast_bf16",
+    "decoder_residual_from_input", "lane_bn_real_only", "normalized_time", "autocast_bf16", "residual_to_cv",
 )
 MODEL_FIELDS = (*ARCH_FIELDS, "drop_path")  # what EMPConfig is built from
 # Fine-tuning starts from trained weights: a shorter, gentler schedule than training from scratch, per
@@ -84,6 +84,7 @@ class TrainConfig(BaseModel):
     lane_bn_real_only: bool = False
     normalized_time: bool = False
     autocast_bf16: bool = False
+    residual_to_cv: bool = False  # decode offsets from constant velocity (docs/model.md, deviation options)
     # --- optimisation ----------------------------------------------------------------------------------
     epochs: int = Field(60, ge=1)
     max_steps: int = Field(-1, ge=-1)  # -1 = no limit; otherwise the run stops after this many steps

@@ -98,6 +98,11 @@ def finetune_config(options: dict[str, Any], config_file: str | os.PathLike | No
     src = given.get("init_from")
     if not src:
         raise ConfigError("emp finetune needs --from CHECKPOINT")
-    cfg, _ = checkpoint_info(read_checkpoint(src), src)
+    cfg, meta = checkpoint_info(read_checkpoint(src), src)
     model_values = {k: getattr(cfg, k) for k in MODEL_FIELDS}
-    return resolve_config(options, config_file, defaults={**FINETUNE_DEFAULTS, **model_values})
+    config = resolve_config(options, config_file, defaults={**FINETUNE_DEFAULTS, **model_values})
+    configured = meta.get("train_config", {}).get("drop_path")
+    if config.scale_drop_path and "drop_path" not in given and configured is not None:
+        # the checkpoint's drop path is already scaled to its own run: scale the configured one, once
+        config = config.updated(drop_path=float(configured))
+    return config

@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass, fields
 import torch
 from torch import Tensor, nn
 
+from .baseline import constant_velocity
 from .cpu import plain_cpu_fp32
 from .layers import AttnMask, Block, LaneEncoder, MLPHead, PointwiseLinear, max_over
 
@@ -51,6 +52,9 @@ class EMPConfig:
     lane_bn_real_only: bool = False  # lane BatchNorm statistics over real lanes only, not batch padding
     normalized_time: bool = False  # time feature t/(H-1) in [0,1] instead of the raw step index
     autocast_bf16: bool = False  # run forward under CPU/CUDA bf16 autocast (outputs returned in fp32)
+    # decode offsets from the constant-velocity extrapolation (emp_model/baseline.py) instead of absolute
+    # positions: an untrained model starts at the baseline, so short CPU runs learn corrections to it
+    residual_to_cv: bool = False
 
     def __post_init__(self) -> None:
         if self.decoder not in DECODERS:
@@ -346,4 +350,8 @@ class EMP(nn.Module):
         lane_mask = self._key_mask(batch["lane_key_padding_mask"], tokens.dtype) if m else None
         agent_mask = self._key_mask(batch["x_key_padding_mask"][:, :1], tokens.dtype)
         y_hat, pi = self.decoder(x_focal, tokens[:, n:], lane_mask, agent_mask)
+        if self.cfg.residual_to_cv:
+            prior = constant_velocity(batch, num_modes=1, future_steps=f)
+            y_hat = y_hat + prior["y_hat"].to(y_hat.dtype)  # [B,1,F,2]: the same prior under every mode
+            y_hat_others = y_hat_others + prior["y_hat_others"].to(y_hat_others.dtype)
         return {"y_hat": y_hat, "pi": pi, "y_hat_others": y_hat_others}

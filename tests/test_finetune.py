@@ -179,3 +179,17 @@ def test_a_run_never_overwrites_the_checkpoint_or_data_it_reads(base, fleet, tmp
     code, out = cli("export", "--checkpoint", str(base), "--out", str(base), "--overwrite")
     assert code == 1 and "is the input" in out, out
     assert base.read_bytes() == before and fleet.is_dir()
+
+
+def test_a_scaled_drop_path_is_scaled_once_when_fine_tuning(base, tmp_path) -> None:
+    ckpt = torch.load(base, map_location="cpu", weights_only=False)
+    ckpt["emp"]["model_config"]["drop_path"] = 0.002  # what a run with scale_drop_path stores
+    ckpt["emp"]["meta"]["train_config"]["drop_path"] = 0.2  # what it was configured with
+    scaled = tmp_path / "scaled.ckpt"
+    torch.save(ckpt, scaled)
+    # scaling the fine-tune run starts from the configured rate, not from the already scaled one
+    assert finetune_config({"init_from": str(scaled), "scale_drop_path": True}).drop_path == pytest.approx(0.2)
+    # without scaling, the run keeps the checkpoint's effective rate
+    assert finetune_config({"init_from": str(scaled)}).drop_path == pytest.approx(0.002)
+    assert finetune_config({"init_from": str(scaled), "scale_drop_path": True,
+                            "drop_path": 0.1}).drop_path == pytest.approx(0.1)

@@ -568,3 +568,23 @@ def test_chunked_mlp_equals_linear_gelu_linear_forward_and_backward():
     frozen = chunked_mlp(x0, fc1.weight, fc1.bias, fc2.weight, fc2.bias, chunk=64)
     frozen.sum().backward()  # only the weights need gradients
     assert fc1.weight.grad is not None
+
+
+@pytest.mark.parametrize("decoder", ["mlp", "detr"])
+def test_residual_to_cv_decodes_offsets_from_constant_velocity(decoder):
+    from emp_model.baseline import constant_velocity
+
+    b = random_batch(4, 5, 6, 12, 9, seed=13, min_lanes=1)
+    model = EMP(small_cfg(decoder, residual_to_cv=True)).eval()
+    with torch.no_grad():
+        for head in (model.decoder.loc, model.dense_predictor):  # zero offsets: the output is the prior
+            head[-1].weight.zero_()
+            head[-1].bias.zero_()
+        out = model(b)
+    cv = constant_velocity(b, num_modes=6, future_steps=9)
+    assert torch.allclose(out["y_hat"], cv["y_hat"], atol=1e-6)
+    assert torch.allclose(out["y_hat_others"], cv["y_hat_others"], atol=1e-6)
+    published = EMP(small_cfg(decoder)).eval()
+    published.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        assert published(b)["y_hat"].abs().max() < 1e-6  # the same weights without the prior: zeros

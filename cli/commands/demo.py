@@ -38,7 +38,7 @@ SPLITS = [
     ("train", "spider", 12, 1.0, 3),
     ("train", "grid", 21, 0.5, 3),
     ("train", "spider", 22, 0.5, 3),
-    ("train", "berlin", 14, 1.0, 3),
+    ("train", "berlin", 14, 0.25, 3),
     ("val", "random", 13, 0.5, 6),
     ("test", "braunschweig", 15, 0.5, 6),
 ]
