@@ -52,6 +52,7 @@ RESUME_CHANGEABLE = frozenset(
 ARCH_FIELDS = (
     "decoder", "dim", "encoder_depth", "num_heads", "mlp_ratio", "decoder_depth", "num_modes",
     "decoder_residual_from_input", "lane_bn_real_only", "normalized_time", "autocast_bf16", "residual_to_cv",
+    "scores_see_modes",
 )
 MODEL_FIELDS = (*ARCH_FIELDS, "drop_path")  # what EMPConfig is built from
 # Fine-tuning starts from trained weights: a shorter, gentler schedule than training from scratch, per
@@ -85,6 +86,7 @@ class TrainConfig(BaseModel):
     normalized_time: bool = False
     autocast_bf16: bool = False
     residual_to_cv: bool = False  # decode offsets from constant velocity (docs/model.md, deviation options)
+    scores_see_modes: bool = False  # mode scores see each mode's trajectory (docs/model.md, deviation options)
     # --- optimisation ----------------------------------------------------------------------------------
     epochs: int = Field(60, ge=1)
     max_steps: int = Field(-1, ge=-1)  # -1 = no limit; otherwise the run stops after this many steps

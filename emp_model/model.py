@@ -55,6 +55,9 @@ class EMPConfig:
     # decode offsets from the constant-velocity extrapolation (emp_model/baseline.py) instead of absolute
     # positions: an untrained model starts at the baseline, so short CPU runs learn corrections to it
     residual_to_cv: bool = False
+    # the mode scores also see each mode's own trajectory (its midpoint and endpoint, detached), so what a
+    # score learns stays attached to the trajectory it scores while the modes move during training
+    scores_see_modes: bool = False
 
     def __post_init__(self) -> None:
         if self.decoder not in DECODERS:
@@ -105,6 +108,21 @@ def _drop_path_rates(rate: float, depth: int) -> list[float]:
     return [float(r) for r in torch.linspace(0, rate, depth)]
 
 
+class ModeShape(nn.Module):
+    """The embedding of a mode's midpoint and endpoint (scores_see_modes); gradients stop at the trajectory."""
+
+    SCALE_M = 10.0  # metres: brings positions of a few seconds' travel to about unit size
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.embed = MLPHead(4, dim, dim)
+
+    def forward(self, y_hat: Tensor) -> Tensor:  # [B,K,F,2] -> [B,K,D]
+        f = y_hat.shape[2]
+        points = y_hat.detach()[:, :, [(f - 1) // 2, f - 1]].flatten(2) / self.SCALE_M
+        return self.embed(points)
+
+
 class MLPDecoder(nn.Module):
     """EMP-M: learned mode embeddings (orthogonal init) added to the focal token, then two MLPs."""
 
@@ -114,6 +132,7 @@ class MLPDecoder(nn.Module):
         self.mode_embed = nn.Embedding(k, d)
         self.loc = MLPHead(d, 256, d, f * 2)
         self.pi = MLPHead(d, 256, d, 1)
+        self.mode_shape = ModeShape(d) if cfg.scores_see_modes else None
         self.future_steps = f
 
     def forward(
@@ -121,6 +140,8 @@ class MLPDecoder(nn.Module):
     ) -> tuple[Tensor, Tensor]:
         q = x_agent[:, None] + self.mode_embed.weight[None]  # [B,K,D]
         y_hat = self.loc(q).view(q.shape[0], q.shape[1], self.future_steps, 2)
+        if self.mode_shape is not None:
+            q = q + self.mode_shape(y_hat)
         return y_hat, self.pi(q).squeeze(-1)
 
 
@@ -142,6 +163,7 @@ class DETRDecoder(nn.Module):
         self.lane_blocks = nn.ModuleList(Block(d, drop_path=r, **blk) for r in rates)
         self.loc = MLPHead(d, 2 * d, f * 2)
         self.pi = MLPHead(d, 2 * d, 1)
+        self.mode_shape = ModeShape(d) if cfg.scores_see_modes else None
         self.future_steps = f
 
     def forward(
@@ -158,6 +180,8 @@ class DETRDecoder(nn.Module):
                 empty = torch.ones(b, dtype=torch.bool, device=q.device)
                 q = lane_blk(q, AttnMask(None, empty), kv=q.new_zeros(b, 1, q.shape[-1]))
         y_hat = self.loc(q).view(b, q.shape[1], self.future_steps, 2)
+        if self.mode_shape is not None:
+            q = q + self.mode_shape(y_hat)
         return y_hat, self.pi(q).squeeze(-1)
 
 

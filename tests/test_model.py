@@ -588,3 +588,23 @@ def test_residual_to_cv_decodes_offsets_from_constant_velocity(decoder):
     published.load_state_dict(model.state_dict())
     with torch.no_grad():
         assert published(b)["y_hat"].abs().max() < 1e-6  # the same weights without the prior: zeros
+
+
+@pytest.mark.parametrize("decoder", ["mlp", "detr"])
+def test_scores_see_modes_scores_each_trajectory_without_steering_it(decoder):
+    b = random_batch(4, 5, 6, 12, 9, seed=14, min_lanes=1)
+    model = EMP(small_cfg(decoder, scores_see_modes=True)).eval()
+    published = EMP(small_cfg(decoder)).eval()
+    published.load_state_dict({k: v for k, v in model.state_dict().items() if "mode_shape" not in k})
+    with torch.no_grad():
+        before, before_published = model(b)["pi"], published(b)["pi"]
+        for m in (model, published):  # move every mode's trajectory, nothing else
+            m.decoder.loc[-1].bias.add_(torch.linspace(-3, 3, m.decoder.loc[-1].bias.numel()))
+        after, after_published = model(b)["pi"], published(b)["pi"]
+    assert (after - before).abs().max() > 1e-4  # the scores follow the trajectories they score ...
+    assert torch.equal(after_published, before_published)  # ... which the published scores never see
+    # the score's loss trains the scores only: no gradient reaches the trajectory head through them
+    model.train()
+    model(b)["pi"].sum().backward()
+    assert all(p.grad is None or not p.grad.any() for p in model.decoder.loc.parameters())
+    assert any(p.grad is not None and p.grad.any() for p in model.decoder.mode_shape.parameters())

@@ -32,7 +32,8 @@ from emp_data.errors import EmpError
 # Training takes few focal agents from many windows of more simulated traffic: scenarios of the same
 # window share their whole scene, so more minutes and networks give more distinct data for the same
 # number of scenarios. Validation and test keep 6 focal agents per window, as the figures before them
-# (docs/demo.md).
+# (docs/demo.md). Berlin runs a quarter of --minutes: its network jams as traffic builds up, and its
+# simulation time grows much faster than its minutes (8 minutes took 20 minutes of CPU, 2 take under one).
 SPLITS = [
     ("train", "grid", 11, 1.0, 3),
     ("train", "spider", 12, 1.0, 3),
@@ -63,6 +64,11 @@ RECIPE = [
     # a moving average of the weights with a decay growing with the step: short runs at lr 1e-3 otherwise
     # end wherever the last steps land (docs/demo.md)
     "--set", "ema_decay=0.99",
+    # trajectories decoded as offsets from constant velocity: a few hundred steps go to corrections (turns,
+    # braking, the spread of the modes), not to learning that vehicles keep moving (docs/model.md)
+    "--set", "residual_to_cv=true",
+    # each mode's score also sees its own trajectory, so the scores keep up while the modes move
+    "--set", "scores_see_modes=true",
 ]
 
 
@@ -97,7 +103,7 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(Path("emp-demo"), "--out", "-o", help="Folder for everything the demo makes."),
         minutes: float = typer.Option(
             8.0, "--minutes", "-m",
-            help="Simulated minutes on the first grid and spider training networks and on Berlin (the others: half)."),
+            help="Simulated minutes on the first grid and spider training networks (the other generated ones and the test city: half, Berlin: a quarter)."),
         train_steps: int = typer.Option(400, "--train-steps", help="Optimizer steps of EMP-M (batch 32)."),
         epochs: int = typer.Option(5, "--epochs", help="Epochs the training steps are spread over."),
         seed: int = typer.Option(0, "--seed", help="Added to every simulation seed (other roads, other traffic)."),

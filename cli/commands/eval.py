@@ -22,9 +22,18 @@ COMMON_HELP = {
     "batch_size": "Scenarios per forward pass.",
     "workers": "DataLoader worker processes reading the store (0 = in this process).",
     "device": "auto (CUDA when available), cpu, cuda or cuda:N.",
+    "threads": "torch CPU threads (0 = torch's default, all cores); 1 on a machine other jobs share.",
     "bf16": "Run the model under bf16 autocast (~1.4x faster on CPUs with AMX/AVX-512 bf16; metrics "
             "within 1 % of fp32, docs/model.md).",
 }
+
+
+def set_threads(threads: int) -> None:
+    """torch's CPU threads for this process (0 leaves torch's default)."""
+    if threads > 0:
+        import torch
+
+        torch.set_num_threads(threads)
 
 
 def model_label(meta_or_config: dict[str, Any]) -> str:
@@ -151,6 +160,7 @@ def register(app: typer.Typer) -> None:
         workers: int = typer.Option(0, "--workers", help=COMMON_HELP["workers"]),
         device: str = typer.Option("auto", "--device", help=COMMON_HELP["device"]),
         bf16: bool = typer.Option(False, "--bf16", help=COMMON_HELP["bf16"]),
+        threads: int = typer.Option(0, "--threads", min=0, help=COMMON_HELP["threads"]),
     ) -> None:
         """Evaluate a checkpoint next to the constant-velocity baseline on the same scenarios.
 
@@ -163,6 +173,7 @@ def register(app: typer.Typer) -> None:
         """
         from emp_model.evaluate import evaluate
 
+        set_threads(threads)
         model, config, meta, store, ds, dev = load_for_dataset(checkpoint, dataset, device, bf16)
         if store.attrs.get("future_steps") == 0:  # before the progress bar: a refusal is one line
             raise InputError(

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from emp_cli.commands.eval import COMMON_HELP, load_for_dataset
+from emp_cli.commands.eval import COMMON_HELP, load_for_dataset, set_threads
 from emp_cli.console import console, progress, rate_text
 from emp_data.errors import ConfigError
 
@@ -26,6 +26,7 @@ def register(app: typer.Typer) -> None:
         workers: int = typer.Option(0, "--workers", help=COMMON_HELP["workers"]),
         device: str = typer.Option("auto", "--device", help=COMMON_HELP["device"]),
         bf16: bool = typer.Option(False, "--bf16", help=COMMON_HELP["bf16"]),
+        threads: int = typer.Option(0, "--threads", min=0, help=COMMON_HELP["threads"]),
     ) -> None:
         """Predict the focal agent of every scenario and write the K modes in the global frame.
 
@@ -48,6 +49,7 @@ def register(app: typer.Typer) -> None:
         check_output_paths([checkpoint, *resolve_paths(dataset)], out)
         if out.exists() and not overwrite:
             raise ConfigError(f"{out}: already exists (pass --overwrite to replace it)")
+        set_threads(threads)
         model, config, meta, store, ds, dev = load_for_dataset(checkpoint, dataset, device, bf16)
         hz = store.attrs.get("hz") or meta.get("hz")
         if fmt == "av2":
