@@ -103,7 +103,8 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(Path("emp-demo"), "--out", "-o", help="Folder for everything the demo makes."),
         minutes: float = typer.Option(
             8.0, "--minutes", "-m",
-            help="Simulated minutes on the first grid and spider training networks (the other generated ones and the test city: half, Berlin: a quarter)."),
+            help="Simulated minutes on the first grid and spider training networks "
+                 "(the other generated ones and the test city: half, Berlin: a quarter)."),
         train_steps: int = typer.Option(400, "--train-steps", help="Optimizer steps of EMP-M (batch 32)."),
         epochs: int = typer.Option(5, "--epochs", help="Epochs the training steps are spread over."),
         seed: int = typer.Option(0, "--seed", help="Added to every simulation seed (other roads, other traffic)."),
