@@ -92,14 +92,17 @@ def finetune_config(options: dict[str, Any], config_file: str | os.PathLike | No
 
     from_file = load_toml(config_file) if config_file else {}
     given = {**from_file, **{k: v for k, v in options.items() if v is not None}}
-    arch = sorted(k for k in ARCH_FIELDS if k in given)
-    if arch:
-        raise ConfigError(f"fine-tuning keeps the checkpoint's architecture: do not set {', '.join(arch)}")
     src = given.get("init_from")
     if not src:
         raise ConfigError("emp finetune needs --from CHECKPOINT")
     cfg, meta = checkpoint_info(read_checkpoint(src), src)
     model_values = {k: getattr(cfg, k) for k in MODEL_FIELDS}
+    # a training recipe may be passed on as it is: only a change of the architecture is an error
+    arch = sorted(k for k in ARCH_FIELDS if k in given and TrainConfig.from_dict({k: given[k]}, "option")
+                  .to_dict()[k] != model_values[k])
+    if arch:
+        raise ConfigError(f"fine-tuning keeps the checkpoint's architecture: do not change {', '.join(arch)} "
+                          f"(the checkpoint has {', '.join(f'{k} = {model_values[k]!r}' for k in arch)})")
     config = resolve_config(options, config_file, defaults={**FINETUNE_DEFAULTS, **model_values})
     configured = meta.get("train_config", {}).get("drop_path")
     if config.scale_drop_path and "drop_path" not in given and configured is not None:

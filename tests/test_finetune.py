@@ -117,8 +117,11 @@ def test_incompatible_rate_history_or_architecture_is_a_clear_error(base, tmp_pa
         code, out = cli("finetune", "--from", str(base), "--dataset", str(store), *cpu_args(tmp_path / "ft"))
         lines = [line for line in out.splitlines() if line.strip()]
         assert code == 1 and len(lines) == 1 and expected in lines[0] and "emp window" in lines[0], out
-    with pytest.raises(ConfigError, match="keeps the checkpoint's architecture: do not set dim"):
+    with pytest.raises(ConfigError, match="keeps the checkpoint's architecture: do not change dim"):
         finetune_config({"init_from": str(base), "dataset": str(five_hz), "dim": 64})
+    # the training recipe passed on as it is (the architecture it already has) is no error
+    same = finetune_config({"init_from": str(base), "dataset": str(five_hz), "dim": 32, "residual_to_cv": "false"})
+    assert (same.dim, same.residual_to_cv) == (32, False)
     code, out = cli("finetune", "--dataset", str(five_hz), *cpu_args(tmp_path / "ft"))
     assert code == 1 and "needs --from CHECKPOINT" in out
     code, out = cli("finetune", "--from", str(tmp_path / "nope.ckpt"), "--dataset", str(five_hz),
