@@ -16,9 +16,12 @@ import torch
 
 @torch.no_grad()
 def constant_velocity(
-    batch: dict, num_modes: int = 6, future_steps: int | None = None, hz: float = 10.0
+    batch: dict, num_modes: int = 6, future_steps: int | None = None, hz: float = 10.0, *,
+    speed_fallback: bool = True,
 ) -> dict[str, torch.Tensor]:
-    """Constant-velocity predictions for a collated batch (see the module doc)."""
+    """Constant-velocity predictions for a collated batch (see the module doc). Without `speed_fallback`
+    an agent seen at the current step only stands still, and the batch needs no x_velocity (the model's
+    prior, `EMPConfig.residual_to_cv`: the exported graph's inputs have no speed)."""
     x = batch["x"]  # [B, N, H, 2]
     pad = batch["x_padding_mask"]
     b, n, h, _ = x.shape
@@ -29,9 +32,12 @@ def constant_velocity(
     has = observed.any(-1)
     last = (h - 2) - observed.flip(-1).int().argmax(-1)  # index into steps 1..H-1
     step = torch.gather(x[..., 1:, :], 2, last[..., None, None].expand(b, n, 1, 2))[:, :, 0]
-    speed = batch["x_velocity"][..., h - 1]
-    angle = batch["x_angles"][..., h - 1]
-    fallback = torch.stack([torch.cos(angle), torch.sin(angle)], -1) * (speed / hz)[..., None]
+    if speed_fallback:
+        speed = batch["x_velocity"][..., h - 1]
+        angle = batch["x_angles"][..., h - 1]
+        fallback = torch.stack([torch.cos(angle), torch.sin(angle)], -1) * (speed / hz)[..., None]
+    else:
+        fallback = torch.zeros_like(step)
     step = torch.where(has[..., None], step, fallback)  # [B, N, 2]
     ahead = torch.arange(1, f + 1, dtype=x.dtype, device=x.device)[:, None]  # [F, 1]
     rel = step[:, :, None, :] * ahead  # [B, N, F, 2] relative to each agent's current position

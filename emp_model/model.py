@@ -375,7 +375,7 @@ class EMP(nn.Module):
         agent_mask = self._key_mask(batch["x_key_padding_mask"][:, :1], tokens.dtype)
         y_hat, pi = self.decoder(x_focal, tokens[:, n:], lane_mask, agent_mask)
         if self.cfg.residual_to_cv:
-            prior = constant_velocity(batch, num_modes=1, future_steps=f)
+            prior = constant_velocity(batch, num_modes=1, future_steps=f, speed_fallback=False)
             y_hat = y_hat + prior["y_hat"].to(y_hat.dtype)  # [B,1,F,2]: the same prior under every mode
             y_hat_others = y_hat_others + prior["y_hat_others"].to(y_hat_others.dtype)
         return {"y_hat": y_hat, "pi": pi, "y_hat_others": y_hat_others}

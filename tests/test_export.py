@@ -81,8 +81,14 @@ def smaller(scene: Scene, n_agents: int, n_lanes: int) -> Scene:
     return dataclasses.replace(sub, map=lanes)
 
 
-@pytest.mark.parametrize("decoder", ["mlp", "detr"])
-def test_onnx_matches_pytorch_on_the_real_sample_with_padded_agents(av2_sample_dir, tmp_path, decoder) -> None:
+# the demo's model options: the constant-velocity prior and the mode scores that see their trajectories
+DEMO_OPTIONS = {"residual_to_cv": True, "scores_see_modes": True}
+
+
+@pytest.mark.parametrize(("decoder", "options"), [("mlp", {}), ("detr", {}), ("mlp", DEMO_OPTIONS)],
+                         ids=["mlp", "detr", "mlp-demo-options"])
+def test_onnx_matches_pytorch_on_the_real_sample_with_padded_agents(av2_sample_dir, tmp_path, decoder,
+                                                                     options) -> None:
     scene = real_scene(av2_sample_dir)
     full = scene_features(scene)
     assert full["x"].shape[:2] == (20, 50) and full["lane_positions"].shape[0] == 71
@@ -91,7 +97,7 @@ def test_onnx_matches_pytorch_on_the_real_sample_with_padded_agents(av2_sample_d
     def batch(*sizes: tuple[int, int]) -> dict:
         return collate([scene_features(smaller(scene, a, min(m, n_lanes_total))) for a, m in sizes])
 
-    model = small_model(50, 60, decoder, dim=32, num_heads=4)
+    model = small_model(50, 60, decoder, dim=32, num_heads=4, **options)
     randomise_batchnorm(model)
     sample = batch((20, 999), (6, 30))  # the export sample: B=2, agents padded in the second scene
     path = export_onnx(model, tmp_path / "emp.onnx", sample, meta={"hz": 10.0})

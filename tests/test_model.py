@@ -581,13 +581,17 @@ def test_residual_to_cv_decodes_offsets_from_constant_velocity(decoder):
             head[-1].weight.zero_()
             head[-1].bias.zero_()
         out = model(b)
-    cv = constant_velocity(b, num_modes=6, future_steps=9)
+    cv = constant_velocity(b, num_modes=6, future_steps=9, speed_fallback=False)
     assert torch.allclose(out["y_hat"], cv["y_hat"], atol=1e-6)
     assert torch.allclose(out["y_hat_others"], cv["y_hat_others"], atol=1e-6)
     published = EMP(small_cfg(decoder)).eval()
     published.load_state_dict(model.state_dict())
     with torch.no_grad():
         assert published(b)["y_hat"].abs().max() < 1e-6  # the same weights without the prior: zeros
+    # the prior needs no speed input (the exported graph has none): agents seen once stand still
+    del b["x_velocity"]
+    with torch.no_grad():
+        assert torch.allclose(model(b)["y_hat_others"], cv["y_hat_others"], atol=1e-6)
 
 
 @pytest.mark.parametrize("decoder", ["mlp", "detr"])
