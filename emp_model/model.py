@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass, fields
 import torch
 from torch import Tensor, nn
 
+from .baseline import constant_velocity
 from .cpu import plain_cpu_fp32
 from .layers import AttnMask, Block, LaneEncoder, MLPHead, PointwiseLinear, max_over
 
@@ -51,6 +52,12 @@ class EMPConfig:
     lane_bn_real_only: bool = False  # lane BatchNorm statistics over real lanes only, not batch padding
     normalized_time: bool = False  # time feature t/(H-1) in [0,1] instead of the raw step index
     autocast_bf16: bool = False  # run forward under CPU/CUDA bf16 autocast (outputs returned in fp32)
+    # decode offsets from the constant-velocity extrapolation (emp_model/baseline.py) instead of absolute
+    # positions: an untrained model starts at the baseline, so short CPU runs learn corrections to it
+    residual_to_cv: bool = False
+    # the mode scores also see each mode's own trajectory (its midpoint and endpoint, detached), so what a
+    # score learns stays attached to the trajectory it scores while the modes move during training
+    scores_see_modes: bool = False
 
     def __post_init__(self) -> None:
         if self.decoder not in DECODERS:
@@ -101,6 +108,21 @@ def _drop_path_rates(rate: float, depth: int) -> list[float]:
     return [float(r) for r in torch.linspace(0, rate, depth)]
 
 
+class ModeShape(nn.Module):
+    """The embedding of a mode's midpoint and endpoint (scores_see_modes); gradients stop at the trajectory."""
+
+    SCALE_M = 10.0  # metres: brings positions of a few seconds' travel to about unit size
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.embed = MLPHead(4, dim, dim)
+
+    def forward(self, y_hat: Tensor) -> Tensor:  # [B,K,F,2] -> [B,K,D]
+        f = y_hat.shape[2]
+        points = y_hat.detach()[:, :, [(f - 1) // 2, f - 1]].flatten(2) / self.SCALE_M
+        return self.embed(points)
+
+
 class MLPDecoder(nn.Module):
     """EMP-M: learned mode embeddings (orthogonal init) added to the focal token, then two MLPs."""
 
@@ -110,6 +132,7 @@ class MLPDecoder(nn.Module):
         self.mode_embed = nn.Embedding(k, d)
         self.loc = MLPHead(d, 256, d, f * 2)
         self.pi = MLPHead(d, 256, d, 1)
+        self.mode_shape = ModeShape(d) if cfg.scores_see_modes else None
         self.future_steps = f
 
     def forward(
@@ -117,6 +140,8 @@ class MLPDecoder(nn.Module):
     ) -> tuple[Tensor, Tensor]:
         q = x_agent[:, None] + self.mode_embed.weight[None]  # [B,K,D]
         y_hat = self.loc(q).view(q.shape[0], q.shape[1], self.future_steps, 2)
+        if self.mode_shape is not None:
+            q = q + self.mode_shape(y_hat)
         return y_hat, self.pi(q).squeeze(-1)
 
 
@@ -138,6 +163,7 @@ class DETRDecoder(nn.Module):
         self.lane_blocks = nn.ModuleList(Block(d, drop_path=r, **blk) for r in rates)
         self.loc = MLPHead(d, 2 * d, f * 2)
         self.pi = MLPHead(d, 2 * d, 1)
+        self.mode_shape = ModeShape(d) if cfg.scores_see_modes else None
         self.future_steps = f
 
     def forward(
@@ -154,6 +180,8 @@ class DETRDecoder(nn.Module):
                 empty = torch.ones(b, dtype=torch.bool, device=q.device)
                 q = lane_blk(q, AttnMask(None, empty), kv=q.new_zeros(b, 1, q.shape[-1]))
         y_hat = self.loc(q).view(b, q.shape[1], self.future_steps, 2)
+        if self.mode_shape is not None:
+            q = q + self.mode_shape(y_hat)
         return y_hat, self.pi(q).squeeze(-1)
 
 
@@ -346,4 +374,8 @@ class EMP(nn.Module):
         lane_mask = self._key_mask(batch["lane_key_padding_mask"], tokens.dtype) if m else None
         agent_mask = self._key_mask(batch["x_key_padding_mask"][:, :1], tokens.dtype)
         y_hat, pi = self.decoder(x_focal, tokens[:, n:], lane_mask, agent_mask)
+        if self.cfg.residual_to_cv:
+            prior = constant_velocity(batch, num_modes=1, future_steps=f, speed_fallback=False)
+            y_hat = y_hat + prior["y_hat"].to(y_hat.dtype)  # [B,1,F,2]: the same prior under every mode
+            y_hat_others = y_hat_others + prior["y_hat_others"].to(y_hat_others.dtype)
         return {"y_hat": y_hat, "pi": pi, "y_hat_others": y_hat_others}

@@ -117,8 +117,11 @@ def test_incompatible_rate_history_or_architecture_is_a_clear_error(base, tmp_pa
         code, out = cli("finetune", "--from", str(base), "--dataset", str(store), *cpu_args(tmp_path / "ft"))
         lines = [line for line in out.splitlines() if line.strip()]
         assert code == 1 and len(lines) == 1 and expected in lines[0] and "emp window" in lines[0], out
-    with pytest.raises(ConfigError, match="keeps the checkpoint's architecture: do not set dim"):
+    with pytest.raises(ConfigError, match="keeps the checkpoint's architecture: do not change dim"):
         finetune_config({"init_from": str(base), "dataset": str(five_hz), "dim": 64})
+    # the training recipe passed on as it is (the architecture it already has) is no error
+    same = finetune_config({"init_from": str(base), "dataset": str(five_hz), "dim": 32, "residual_to_cv": "false"})
+    assert (same.dim, same.residual_to_cv) == (32, False)
     code, out = cli("finetune", "--dataset", str(five_hz), *cpu_args(tmp_path / "ft"))
     assert code == 1 and "needs --from CHECKPOINT" in out
     code, out = cli("finetune", "--from", str(tmp_path / "nope.ckpt"), "--dataset", str(five_hz),
@@ -179,3 +182,17 @@ def test_a_run_never_overwrites_the_checkpoint_or_data_it_reads(base, fleet, tmp
     code, out = cli("export", "--checkpoint", str(base), "--out", str(base), "--overwrite")
     assert code == 1 and "is the input" in out, out
     assert base.read_bytes() == before and fleet.is_dir()
+
+
+def test_a_scaled_drop_path_is_scaled_once_when_fine_tuning(base, tmp_path) -> None:
+    ckpt = torch.load(base, map_location="cpu", weights_only=False)
+    ckpt["emp"]["model_config"]["drop_path"] = 0.002  # what a run with scale_drop_path stores
+    ckpt["emp"]["meta"]["train_config"]["drop_path"] = 0.2  # what it was configured with
+    scaled = tmp_path / "scaled.ckpt"
+    torch.save(ckpt, scaled)
+    # scaling the fine-tune run starts from the configured rate, not from the already scaled one
+    assert finetune_config({"init_from": str(scaled), "scale_drop_path": True}).drop_path == pytest.approx(0.2)
+    # without scaling, the run keeps the checkpoint's effective rate
+    assert finetune_config({"init_from": str(scaled)}).drop_path == pytest.approx(0.002)
+    assert finetune_config({"init_from": str(scaled), "scale_drop_path": True,
+                            "drop_path": 0.1}).drop_path == pytest.approx(0.1)
