@@ -34,12 +34,14 @@ from pathlib import Path
 import numpy as np
 
 
-def city_log(cache: Path, network: str, minutes: float, seed: int) -> Path:
-    sim, store = cache / f"sim-{network}-{minutes:g}", cache / f"log-{network}-{minutes:g}"
+def city_log(cache: Path, network: str, minutes: float, seed: int, density: float = 1.0) -> Path:
+    tag = f"{network}-{minutes:g}" + ("" if density == 1.0 else f"-d{density:g}")
+    sim, store = cache / f"sim-{tag}", cache / f"log-{tag}"
     if not (store / "zarr.json").exists():
         t = time.perf_counter()
         subprocess.run(["emp", "simulate", "--out", str(sim), "--network", network, "--minutes", str(minutes),
-                        "--log-minutes", str(minutes), "--seed", str(seed), "--overwrite"], check=True)
+                        "--log-minutes", str(minutes), "--seed", str(seed), "--density", str(density),
+                        "--overwrite"], check=True)
         subprocess.run(["emp", "import", "logs", "--tracks", str(sim / "tracks.parquet"), "--mapping",
                         str(sim / "mapping.toml"), "--map", str(sim / "lanes.geojson"), "--out", str(store),
                         "--overwrite"], check=True)
@@ -103,9 +105,9 @@ def one_pass(log: Path, out: Path, workers: int, max_blocks: int) -> dict:
     t = time.perf_counter()
     partial = out.parent / f".{out.name}.partial"
     with FolderPeak(partial / "parts") as parts, FolderPeak(partial) as folder:
-        store = run_transform(log, out, command="shape", config={}, stages=stages, overwrite=True,
+        store = run_transform(log, out, command="shape", config={}, stages=stages, overwrite=True, workers=workers,
                               produce=lambda s: shape_scenes(s, config, report, workers=workers,
-                                                             max_blocks=max_blocks))
+                                                             max_blocks=max_blocks, flat=True))
     sec = time.perf_counter() - t
     return {"scenarios": len(store), "seconds": sec, "bytes": store.size_on_disk(), "parts_peak": parts.peak,
             "partial_peak": folder.peak, "arrays": array_bytes(out), "report": report}

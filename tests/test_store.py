@@ -110,6 +110,27 @@ def test_same_input_gives_byte_identical_store(tmp_path):
         assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
 
 
+def test_a_commit_in_worker_processes_writes_the_same_bytes(tmp_path, monkeypatch):
+    from emp_data.storage import writer as writer_module
+
+    monkeypatch.setattr(writer_module, "PARALLEL_COMMIT_BYTES", 0)  # this small store goes to the pool too
+    scenes = [make_scene(i) for i in range(PART_SCENES + 10)]
+    a = write(tmp_path / "a", scenes)
+    w = StoreWriter(tmp_path / "b", store_attrs())
+    w.append(scenes)
+    assert writer_module._commit_pool(2, sorted(w.parts_dir.glob("part-*.npz"))) is not None
+    b = w.commit(workers=2)
+    files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(tmp_path / "b") for p in (tmp_path / "b").rglob("*") if p.is_file())
+    for f in files:
+        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
+    assert a.attrs["lineage"]["content_hash"] == b.attrs["lineage"]["content_hash"]
+    # the hash covers every array's bytes: one changed value changes it
+    scenes[3].states["x"][0] += 1.0
+    c = write(tmp_path / "c", scenes)
+    assert c.attrs["lineage"]["content_hash"] != a.attrs["lineage"]["content_hash"]
+
+
 def test_changed_attrs_change_the_hash(tmp_path):
     scenes = [make_scene(i) for i in range(3)]
     a = write(tmp_path / "a", scenes)

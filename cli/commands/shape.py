@@ -95,9 +95,9 @@ def register(app: typer.Typer) -> None:
         config = ShapeConfig(wcfg, fcfg, normalize=True, precision=precision)
         run_shaping(
             src, out, command="shape", config={}, attrs={}, name=name, overwrite=overwrite, resume=resume,
-            stages=stages,
+            stages=stages, workers=workers,
             produce=lambda store, on_block: shape_scenes(store, config, report, workers=workers, on_block=on_block,
-                                                         scheduler=scheduler),
+                                                         scheduler=scheduler, flat=True),
         )
         console.print(summary_table("window", window_rows(report.window)))
         console.print(summary_table("filter", filter_rows(report.filter)))

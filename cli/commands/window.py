@@ -30,7 +30,7 @@ def parse_types(text: str | None, option: str) -> tuple[int, ...] | None:
 def run_shaping(
     src: str, out: str, *, command: str, config: dict[str, Any], transform=None, attrs: dict[str, Any],
     name: str | None, overwrite: bool, unit: str = "scenarios", resume: bool = False, stages=None,
-    produce=None,
+    produce=None, workers: int = 1,
 ):
     """Run one shaping command with a progress bar (inputs done, outputs written per second).
 
@@ -65,6 +65,7 @@ def run_shaping(
             store, out, command=command, config=config, transform=transform, attrs=attrs,
             name=name, overwrite=overwrite, on_progress=on_progress, resume=resume, stages=stages,
             produce=None if produce is None else (lambda s: produce(s, on_block)), input_validated=True,
+            workers=workers,
         )
     seconds = time.perf_counter() - t0
     console.print(
@@ -203,7 +204,7 @@ def register(app: typer.Typer) -> None:
         report = ShapeReport()
         run_shaping(
             src, out, command="window", config=cfg.as_dict(), attrs=window_attrs(src, cfg), name=name,
-            overwrite=overwrite, resume=resume,
+            overwrite=overwrite, resume=resume, workers=workers,
             produce=lambda store, on_block: shape_scenes(store, ShapeConfig(cfg), report, workers=workers,
                                                          on_block=on_block),
         )

@@ -20,6 +20,7 @@ import shutil
 import tempfile
 import weakref
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -121,7 +122,8 @@ class StoreWriter:
         self.partial = partial_dir(self.final)
         self.parts_dir = self.partial / "parts"
         self._config_file = self.partial / "writer.json"
-        self._pending: list[Scene] = []
+        self._pending: list[Scene | FlatBlock] = []
+        self._pending_scenes = 0
         self._pending_states = 0
         self._map_rows: dict[int, tuple[int, int, int, int]] = {}
         self.base = {name: 0 for name in TABLES}
@@ -186,11 +188,12 @@ class StoreWriter:
     @property
     def scenes_written(self) -> int:
         """Scenes durably written (whole parts) plus those buffered in this process."""
-        return self.base["scenes"] + len(self._pending)
+        return self.base["scenes"] + self._pending_scenes
 
     # --- writing ------------------------------------------------------------------------------
-    def append(self, scenes: Sequence[Scene]) -> None:
-        """Buffer scenes; a part is flushed only at an append boundary once PART_SCENES are pending.
+    def append(self, scenes: Sequence[Scene | FlatBlock]) -> None:
+        """Buffer scenes (or blocks of scenes a worker already flattened: `flat_block`); a part is flushed
+        only at an append boundary once PART_SCENES are pending.
 
         Append all scenes of one shared map in a single call: maps are deduplicated within a process,
         so splitting them across a crash would store the map twice after a resume.
@@ -198,8 +201,10 @@ class StoreWriter:
         if self._closed:
             raise StoreError(f"{self.final}: writer already closed")
         self._pending.extend(scenes)
-        self._pending_states += sum(len(s.states["valid"]) for s in scenes)
-        if len(self._pending) >= PART_SCENES or self._pending_states >= PART_STATES:
+        self._pending_scenes += sum(s.num_scenes if isinstance(s, FlatBlock) else 1 for s in scenes)
+        self._pending_states += sum(s.num_states if isinstance(s, FlatBlock) else len(s.states["valid"])
+                                    for s in scenes)
+        if self._pending_scenes >= PART_SCENES or self._pending_states >= PART_STATES:
             self._flush()
 
     def flush(self) -> None:
@@ -217,7 +222,7 @@ class StoreWriter:
         except OSError as err:
             # nothing of this part counts; whole parts already written stay for a resume
             self.base, self._map_rows = base_before, maps_before
-            self._pending = []
+            self._pending, self._pending_scenes, self._pending_states = [], 0, 0
             for tmp in self.parts_dir.glob("*.tmp*"):
                 tmp.unlink(missing_ok=True)
             self._release()
@@ -226,8 +231,13 @@ class StoreWriter:
 
     def _write_part(self) -> None:
         known = set(self._map_rows)
-        arrays = part_arrays(self._pending, self.base, self._map_rows)
+        if any(isinstance(s, FlatBlock) for s in self._pending):
+            arrays = _mixed_part_arrays(self._pending, self.base, self._map_rows)
+        else:
+            arrays = part_arrays(self._pending, self.base, self._map_rows)
         for s in self._pending:
+            if isinstance(s, FlatBlock):
+                continue
             # a map's rows are remembered only while the map object lives: its id can then not be reused
             if id(s.map) not in known:
                 known.add(id(s.map))
@@ -240,22 +250,23 @@ class StoreWriter:
             os.fsync(f.fileno())
         os.replace(tmp, target)
         self._parts += 1
-        self._pending = []
-        self._pending_states = 0
+        self._pending, self._pending_scenes, self._pending_states = [], 0, 0
 
     def _parts_to_commit(self) -> tuple[list[Path], bool]:
         """The part files in store order, and whether their row references are part-relative (parts
         written by the units of a job, `emp_data.unit_parts`)."""
         return sorted(self.parts_dir.glob("part-*.npz")), False
 
-    def commit(self) -> ScenarioStore:
+    def commit(self, workers: int = 1) -> ScenarioStore:
+        """Write the store from the parts and move it into place; `workers` processes write its arrays
+        (large stores only; the bytes are the same for any number)."""
         self._flush()
         staging = self.partial / "store.zarr"
         if staging.exists():
             shutil.rmtree(staging)
         try:
             parts, relative = self._parts_to_commit()
-            content_hash = _write_zarr(staging, parts, self.attrs, relative=relative)
+            content_hash = _write_zarr(staging, parts, self.attrs, relative=relative, workers=workers)
         except OSError as err:
             shutil.rmtree(staging, ignore_errors=True)
             self._release()
@@ -304,7 +315,7 @@ class StoreWriter:
             self.commit()
         else:
             # keep whole parts for a resume, drop what was only buffered
-            self._pending = []
+            self._pending, self._pending_scenes, self._pending_states = [], 0, 0
             self._release()
 
 
@@ -342,7 +353,9 @@ def map_part_arrays(shared_map: MapData) -> dict[str, np.ndarray]:
     return arrays
 
 
-def _encode_part(parts: dict[str, list]) -> dict[str, np.ndarray]:
+def _path_arrays(parts: dict[str, list]) -> tuple[dict[str, np.ndarray], list[int]]:
+    """Every array of a part (keyed by zarr path, string columns encoded), uncompressed, and the rows of
+    each table (in TABLES order)."""
     arrays: dict[str, np.ndarray] = {}
     rows = []
     for table, cols_list in parts.items():
@@ -350,13 +363,97 @@ def _encode_part(parts: dict[str, list]) -> dict[str, np.ndarray]:
         rows.append(len(cols[next(iter(TABLES[table]))]))
         for name, column in TABLES[table].items():
             if column.is_string:
-                data, offsets = encode_strings(cols[name])
-                arrays.update(part_entry(f"{table}/{name}/data", data))
-                arrays.update(part_entry(f"{table}/{name}/offsets", offsets))
+                arrays[f"{table}/{name}/data"], arrays[f"{table}/{name}/offsets"] = encode_strings(cols[name])
             else:
-                arrays.update(part_entry(f"{table}/{name}", cols[name].astype(column.dtype, copy=False)))
-    arrays["_rows"] = np.array(rows, dtype=np.int64)  # in TABLES order (read only for relative parts)
-    return arrays
+                arrays[f"{table}/{name}"] = cols[name].astype(column.dtype, copy=False)
+    return arrays, rows
+
+
+def _encode_part(parts: dict[str, list]) -> dict[str, np.ndarray]:
+    arrays, rows = _path_arrays(parts)
+    out: dict[str, np.ndarray] = {}
+    for path, values in arrays.items():
+        out.update(part_entry(path, values))
+    out["_rows"] = np.array(rows, dtype=np.int64)  # in TABLES order (read only for relative parts)
+    return out
+
+
+@dataclass
+class FlatBlock:
+    """Scenes flattened where they were made (a shaping worker: `flat_block`), for `StoreWriter.append`.
+
+    `arrays` are a part's arrays (keyed by zarr path, string columns encoded, uncompressed) with every
+    row reference counted from the block's first row; `rows` the rows of each table (TABLES order). It
+    pickles as a few plain buffers: a list of city scenarios pickles ~2,000 Python strings each (about
+    3 ms a scenario to send and receive), and the writer would flatten and encode them again. Its
+    scenes' maps are their own (never shared with another scene outside the block)."""
+
+    arrays: dict[str, np.ndarray]
+    rows: list[int]
+
+    @property
+    def num_scenes(self) -> int:
+        return self.rows[list(TABLES).index("scenes")]
+
+    @property
+    def num_states(self) -> int:
+        return self.rows[list(TABLES).index("states")]
+
+
+def flat_block(scenes: Sequence[Scene]) -> FlatBlock:
+    """The scenes as one FlatBlock (maps shared within `scenes` are flattened once, as the writer does)."""
+    arrays, rows = _path_arrays(flatten_scenes(scenes, {t: 0 for t in TABLES}, {}))
+    return FlatBlock({k: np.ascontiguousarray(v) for k, v in arrays.items()}, rows)
+
+
+def _shift_block(block: FlatBlock, base: dict[str, int]) -> dict[str, np.ndarray]:
+    """The block's arrays with row references placed after `base` rows of each table (`base` advances)."""
+    out = dict(block.arrays)
+    for (table, col), target in REFERENCES.items():
+        path = f"{table}/{col}"
+        if base[target]:
+            out[path] = (out[path].astype(np.int64) + base[target]).astype(out[path].dtype, copy=False)
+    for table, n in zip(TABLES, block.rows, strict=True):
+        base[table] += n
+    return out
+
+
+def _mixed_part_arrays(items: Sequence[Scene | FlatBlock], base: dict[str, int], map_rows: dict) -> dict:
+    """A part's arrays from scenes and flat blocks in order: the same bytes as `part_arrays` of the same
+    scenes (string offsets are chained, references shifted as `flatten_scenes` shifts them)."""
+    pieces: list[dict[str, np.ndarray]] = []
+    rows = np.zeros(len(TABLES), dtype=np.int64)
+    run: list[Scene] = []
+
+    def close_run() -> None:
+        if run:
+            arrays, r = _path_arrays(flatten_scenes(run, base, map_rows))
+            pieces.append(arrays)
+            rows[:] += r
+            run.clear()
+
+    for item in items:
+        if isinstance(item, FlatBlock):
+            close_run()
+            pieces.append(_shift_block(item, base))
+            rows[:] += item.rows
+        else:
+            run.append(item)
+    close_run()
+    out: dict[str, np.ndarray] = {}
+    for _table, _name, path, dtype in store_arrays():
+        values = [p[path] for p in pieces]
+        if path.endswith("/offsets"):  # chain: each piece's offsets start at 0
+            chained, end = [values[0]], int(values[0][-1])
+            for v in values[1:]:
+                chained.append(v[1:] + end)
+                end += int(v[-1])
+            joined = np.concatenate(chained)
+        else:
+            joined = np.concatenate(values).astype(dtype, copy=False)
+        out.update(part_entry(path, joined))
+    out["_rows"] = rows
+    return out
 
 
 _FINAL_WITH_SHARED_MAP = {("scenes", "lane_start"), ("scenes", "polygon_start")}
@@ -464,79 +561,127 @@ CHUNK_CHECKSUMS = True
 class _ShardWriter:
     """Writes consecutive shard-aligned blocks of one array as shard files."""
 
-    def __init__(self, shard_dir: Path, chunk: int, step: int, cname: str, clevel: int) -> None:
+    def __init__(self, shard_dir: Path, chunk: int, step: int, cname: str, clevel: int, checksums: bool) -> None:
         self.dir, self.chunk, self.step, self.cname, self.clevel = shard_dir, chunk, step, cname, clevel
+        self.checksums = checksums
         self.written = 0
         shard_dir.mkdir(parents=True, exist_ok=True)
 
     def write(self, block: np.ndarray) -> None:
         for start in range(0, len(block), self.step):
             data = encode_shard(block[start : start + self.step], self.chunk, CHUNKS_PER_SHARD, self.cname,
-                                checksum=CHUNK_CHECKSUMS, clevel=self.clevel)
+                                checksum=self.checksums, clevel=self.clevel)
             (self.dir / str((self.written + start) // self.step)).write_bytes(data)
         self.written += len(block)
 
 
-def _write_zarr(target: Path, parts: list[Path], attrs: dict[str, Any], relative: bool = False) -> str:
+def _write_array(
+    target: Path, parts: list[Path], table: str, name: str, path: str, dtype: np.dtype, cname: str,
+    relative: bool, shifts: dict[str, np.ndarray], shared: np.ndarray | None, checksums: bool,
+) -> tuple[int, bytes]:
+    """Stream one array of every part (in order) into its shard files; returns (rows written, digest).
+
+    The digest is blake2b over the array's path and its bytes in store order: `_write_zarr` hashes the
+    digests, so arrays can be written in any order, by any process, for the same content hash."""
+    is_offsets = path.endswith("/offsets")
+    points_into = REFERENCES.get((table, name)) if relative else None
+    chunk = chunk_for(table, path)
+    step = chunk * CHUNKS_PER_SHARD
+    codec, clevel = array_codec(path, cname)
+    out = _ShardWriter(target / path / "c", chunk, step, codec, clevel, checksums)
+    hasher = hashlib.blake2b(path.encode(), digest_size=16)
+    buffer: list[np.ndarray] = []
+    buffered = 0
+    shift = 0
+    for k, part in enumerate(parts):
+        # each part is opened for one array at a time: holding all of them open ran out of file
+        # descriptors on stores of more than ~1,000 parts (~500,000 scenes, or long fleet logs)
+        with np.load(part, allow_pickle=False) as z:
+            a = read_part_array(z, path, dtype, part)
+        if is_offsets:
+            # parts store 0-based offsets with n+1 entries: chain them into one
+            a = a if k == 0 else a[1:] + shift
+            if len(a):
+                shift = int(a[-1])
+        if points_into is not None and shifts[points_into][k]:
+            if not (shared[k] and (table, name) in _FINAL_WITH_SHARED_MAP):
+                a = a + shifts[points_into][k]
+        a = np.ascontiguousarray(a.astype(dtype, copy=False))
+        hasher.update(a.data)
+        buffer.append(a)
+        buffered += len(a)
+        if buffered >= step:
+            joined = np.concatenate(buffer)
+            cut = (len(joined) // step) * step
+            out.write(joined[:cut])
+            buffer, buffered = [joined[cut:]], len(joined) - cut
+    if is_offsets and out.written == 0 and buffered == 0:
+        buffer, buffered = [np.zeros(1, dtype=np.int64)], 1
+        hasher.update(buffer[0].data)
+    if buffered:
+        out.write(np.concatenate(buffer))
+    return out.written, hasher.digest()
+
+
+# Below this many bytes of parts a commit runs in this process: a pool's start costs more than it saves.
+PARALLEL_COMMIT_BYTES = 32 << 20
+
+
+def _commit_pool(workers: int, parts: list[Path]):
+    """A process pool for the commit's arrays, or None: one worker, small stores, or where this process
+    may not start children (a multiprocessing worker is daemonic)."""
+    import multiprocessing as mp
+
+    if workers <= 1 or mp.current_process().daemon or "fork" not in mp.get_all_start_methods():
+        return None
+    if sum(p.stat().st_size for p in parts) < PARALLEL_COMMIT_BYTES:
+        return None
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"))
+
+
+def _write_zarr(
+    target: Path, parts: list[Path], attrs: dict[str, Any], relative: bool = False, workers: int = 1,
+) -> str:
     """Stream `parts` (in order) into a zarr group at `target`; `relative`: the parts' row references
-    start at 0 in each part (see `part_arrays`) and are shifted here by the rows of the parts before."""
+    start at 0 in each part (see `part_arrays`) and are shifted here by the rows of the parts before.
+
+    `workers` > 1 writes the arrays in that many processes (each array's shards are independent of the
+    others'); the bytes and the content hash do not depend on it. The content hash is blake2b over
+    every array's digest (`_write_array`) in schema order, then the other attributes."""
     import zarr
 
-    hasher = hashlib.blake2b(digest_size=16)
     cname = attrs.get("compression", BLOSC["cname"])
-    root = zarr.open_group(str(target), mode="w", zarr_format=3)
-    lengths: dict[str, int] = {}
     shifts, shared = _reference_shifts(parts) if relative else ({}, None)
-    for table, name, path, dtype in store_arrays():
-        is_offsets = path.endswith("/offsets")
-        points_into = REFERENCES.get((table, name)) if relative else None
+    arrays = store_arrays()
+    jobs = [(target, parts, table, name, path, dtype, cname, relative, shifts, shared, CHUNK_CHECKSUMS)
+            for table, name, path, dtype in arrays]
+    root = zarr.open_group(str(target), mode="w", zarr_format=3)  # (mode w clears the folder: first)
+    pool = _commit_pool(workers, parts)
+    if pool is None:
+        results = [_write_array(*job) for job in jobs]
+    else:
+        with pool:
+            futures = [pool.submit(_write_array, *job) for job in jobs]
+            results = [f.result() for f in futures]
+    hasher = hashlib.blake2b(digest_size=16)
+    lengths: dict[str, int] = {}
+    for (table, _name, path, dtype), (written, digest) in zip(arrays, results, strict=True):
+        hasher.update(digest)
         chunk = chunk_for(table, path)
-        step = chunk * CHUNKS_PER_SHARD
         codec, clevel = array_codec(path, cname)
-        out = _ShardWriter(target / path / "c", chunk, step, codec, clevel)
-        hasher.update(path.encode())
-        buffer: list[np.ndarray] = []
-        buffered = 0
-        shift = 0
-        for k, part in enumerate(parts):
-            # each part is opened for one array at a time: holding all of them open ran out of file
-            # descriptors on stores of more than ~1,000 parts (~500,000 scenes, or long fleet logs)
-            with np.load(part, allow_pickle=False) as z:
-                a = read_part_array(z, path, dtype, part)
-            if is_offsets:
-                # parts store 0-based offsets with n+1 entries: chain them into one
-                a = a if k == 0 else a[1:] + shift
-                if len(a):
-                    shift = int(a[-1])
-            if points_into is not None and shifts[points_into][k]:
-                if not (shared[k] and (table, name) in _FINAL_WITH_SHARED_MAP):
-                    a = a + shifts[points_into][k]
-            a = np.ascontiguousarray(a.astype(dtype, copy=False))
-            hasher.update(a.tobytes())
-            buffer.append(a)
-            buffered += len(a)
-            if buffered >= step:
-                joined = np.concatenate(buffer)
-                cut = (len(joined) // step) * step
-                out.write(joined[:cut])
-                buffer, buffered = [joined[cut:]], len(joined) - cut
-        if is_offsets and out.written == 0 and buffered == 0:
-            buffer, buffered = [np.zeros(1, dtype=np.int64)], 1
-            hasher.update(buffer[0].tobytes())
-        if buffered:
-            out.write(np.concatenate(buffer))
-        written = out.written
         root.create_array(
             path,
             shape=(written,),
             dtype=dtype,
             chunks=(chunk,),
-            shards=(step,),
+            shards=(chunk * CHUNKS_PER_SHARD,),
             compressors=zarr_compressors(codec, checksum=CHUNK_CHECKSUMS, clevel=clevel),
             fill_value=0,
         )
         if not path.endswith("/data"):
-            lengths[table] = written - 1 if is_offsets else written
+            lengths[table] = written - 1 if path.endswith("/offsets") else written
     final_attrs = json.loads(json.dumps(attrs))
     final_attrs["counts"] = {t: lengths.get(t, 0) for t in TABLES}
     lineage = dict(final_attrs.get("lineage") or {})

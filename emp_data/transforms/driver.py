@@ -19,6 +19,7 @@ from emp_data.errors import ConfigError
 from emp_data.lineage import make_lineage
 from emp_data.paths import check_output_paths
 from emp_data.scene import Scene
+from emp_data.storage.writer import FlatBlock
 from emp_data.store import ScenarioStore, StoreWriter, open_store
 from emp_data.validate import require_valid
 
@@ -102,12 +103,13 @@ def run_transform(
     stages: Sequence[Stage] | None = None,
     produce: Callable[[ScenarioStore], Iterator[Scene]] | None = None,
     input_validated: bool = False,
+    workers: int = 1,
 ) -> ScenarioStore:
     """Write `transform(source scenes)` (or `produce(source)`) to `out`; returns the committed store.
 
     `stages` (default: this one command) are the steps the lineage records. `on_progress(inputs_done,
     scenes_written)` is called as the stream advances (with `produce`, inputs_done is 0: the producer
-    reports its own progress).
+    reports its own progress). `workers`: processes that write the store's arrays at the commit.
 
     A failure keeps the whole parts already written in the hidden partial folder beside `out`;
     `resume=True` continues from them (the stream is recomputed and the scenes already written are
@@ -137,25 +139,31 @@ def run_transform(
     stream = produce(src) if produce is not None else transform(inputs())
     written = skip
     try:
-        batch: list[Scene] = []
+        batch: list[Scene | FlatBlock] = []
+        batched = 0
         last_skipped = None
         for scene in stream:
+            n = scene.num_scenes if isinstance(scene, FlatBlock) else 1  # (a producer's flattened block)
             if skip:
-                skip -= 1
-                last_skipped = scene.map
+                if n > skip:
+                    raise ConfigError(f"{out}: cannot resume: the partial output ends inside a block of "
+                                      "scenarios (written by another version?); re-run without --resume")
+                skip -= n
+                last_skipped = None if isinstance(scene, FlatBlock) else scene.map
                 continue
             if last_skipped is not None:
-                if scene.map is last_skipped:
+                if getattr(scene, "map", None) is last_skipped:
                     raise ConfigError(
                         f"{out}: cannot resume here: the scenes before and after the resume point share one "
                         "map (e.g. the windows of one log), which would be stored twice; re-run without --resume"
                     )
                 last_skipped = None
             batch.append(scene)
-            if len(batch) >= WRITE_BATCH:
+            batched += n
+            if batched >= WRITE_BATCH:
                 writer.append(batch)
-                written += len(batch)
-                batch = []
+                written += batched
+                batch, batched = [], 0
                 if on_progress:
                     on_progress(done, written)
         if skip:
@@ -163,10 +171,10 @@ def run_transform(
                               "(a different input?); re-run without --resume")
         if batch:
             writer.append(batch)
-            written += len(batch)
+            written += batched
         if on_progress:
             on_progress(done, written)
-        store = writer.commit()
+        store = writer.commit(workers=workers)
     except BaseException as err:
         # whole parts stay for --resume (the writer's own failure messages say how many); a later run
         # without --resume removes them

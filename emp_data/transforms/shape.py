@@ -23,6 +23,7 @@ import numpy as np
 from emp_data.execution import map_ordered
 from emp_data.scene import MapData, Scene
 from emp_data.schema import TABLES
+from emp_data.storage.writer import FlatBlock, flat_block
 from emp_data.transforms.blocks import LogMeta, WindowBlock, plan_blocks, window_block
 from emp_data.transforms.filter import FilterConfig, FilterReport, filter_scene
 from emp_data.transforms.normalize import normalize_scene
@@ -124,25 +125,35 @@ def _run(block: WindowBlock) -> tuple[list[Scene], ShapeReport]:
     return _WORKER.run(block)
 
 
+def _run_flat(block: WindowBlock) -> tuple[list[FlatBlock], ShapeReport]:
+    """The block's scenarios flattened in the worker (normalized scenarios have maps of their own):
+    what the writer stores, without pickling every scene's string columns to the parent."""
+    scenes, report = _run(block)
+    return ([flat_block(scenes)] if scenes else []), report
+
+
 def shape_scenes(
     store, config: ShapeConfig, report: ShapeReport, *, workers: int = 1, on_block=None,
-    max_blocks: int | None = None, scheduler: str | None = None,
-) -> Iterator[Scene]:
+    max_blocks: int | None = None, scheduler: str | None = None, flat: bool = False,
+) -> Iterator[Scene | FlatBlock]:
     """The shaped scenarios of every scene of `store`, in order (see the module docstring).
 
     `max_blocks` keeps only the first blocks of windows (a prefix of the output: benchmarks, previews).
     `scheduler` (or EMP_SCHEDULER): the blocks run on that Dask cluster, whose workers open the store by
-    its path (a shared file system, or an s3:// URL); the output is the same."""
+    its path (a shared file system, or an s3:// URL); the output is the same. `flat`: where the scenarios
+    are normalized, each block comes as one `FlatBlock` (for `StoreWriter.append`: the same bytes,
+    without the cost of sending scenes between processes) instead of its scenes."""
     blocks = list(plan_blocks(store, config.window, report.window))  # a few ints per block
     if max_blocks is not None:
         blocks = blocks[:max_blocks]
     share = MapShare()
     current: tuple[int, MapData] | None = None
     path = os.fspath(store.path)
-    for k, (scenes, rep) in enumerate(map_ordered(_run, blocks, workers=workers, initializer=_init,
+    fn = _run_flat if flat and config.normalize else _run
+    for k, (scenes, rep) in enumerate(map_ordered(fn, blocks, workers=workers, initializer=_init,
                                                   initargs=(path, config), scheduler=scheduler)):
         report.add(rep)
-        if scenes and scenes[0].map is None:
+        if scenes and isinstance(scenes[0], Scene) and scenes[0].map is None:
             i = blocks[k].scene
             if current is None or current[0] != i:
                 current = (i, share.get(scenes[0].log_id, log_map(store, i)))
