@@ -117,7 +117,7 @@ def _check_precision(store, c: _Collector) -> None:
     c.check("precision is known", name not in PRECISIONS, lambda _i: f"precision={name!r}")
 
 
-def _grid(store) -> dict[str, dict[str, float]]:
+def _grid(store) -> dict[str, dict[str, float | str]]:
     """{table: {column: step}} of the store's declared precision ({} for exact or unknown)."""
     from emp_data.transforms.quantize import PRECISIONS
 
@@ -126,14 +126,15 @@ def _grid(store) -> dict[str, dict[str, float]]:
 
 def _check_grid(store, c: _Collector, table: str, cols: dict, first_row: int = 0) -> None:
     """The rounded columns of `table` among `cols` (rows from `first_row` on) lie on the store's grid."""
-    from emp_data.transforms.quantize import off_grid
+    from emp_data.transforms.quantize import FLOAT32, grid_text, off_grid
 
     name = store.attrs.get("precision", "exact")
     for column, step in _grid(store).get(table, {}).items():
+        rule = "a float32 value" if step == FLOAT32 else f"a multiple of {grid_text(step)}"
         c.check(
-            f"{table}.{column} on the {name} grid ({step:g})",
+            f"{table}.{column} on the {name} grid ({grid_text(step)})",
             off_grid(cols[column], step),
-            lambda i, col=column, step=step: f"{table} row {first_row + i}: {col} is not a multiple of {step:g}",
+            lambda i, col=column, rule=rule: f"{table} row {first_row + i}: {col} is not {rule}",
         )
 
 

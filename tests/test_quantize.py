@@ -22,7 +22,7 @@ MM = PRECISIONS["mm"]
 
 @pytest.fixture(scope="module")
 def real_stores(tmp_path_factory):
-    """8 copies of the real AV2 sample: imported, filtered, then normalized exact and mm."""
+    """8 copies of the real AV2 sample: imported, filtered, then normalized exact, mm and float32."""
     from emp_cli.app import app
     from emp_cli.console import run_guarded
 
@@ -37,6 +37,7 @@ def real_stores(tmp_path_factory):
         ["filter", root / "imported", "--out", root / "filtered"],
         ["normalize", root / "filtered", "--out", root / "exact"],
         ["normalize", root / "filtered", "--out", root / "mm", "--precision", "mm"],
+        ["normalize", root / "filtered", "--out", root / "f32", "--precision", "float32"],
     ):
         code = run_guarded(lambda args=args: app([str(a) for a in args], standalone_mode=False))
         assert code == 0, args
@@ -160,3 +161,61 @@ def test_datasets_info_shows_the_precision(real_stores, capsys):
         code, out, err = run_emp(["datasets", "info", real_stores / name, "--json"], capsys)
         assert code == 0, err
         assert json.loads(out)["precision"] == want
+
+
+def test_float32_positions_are_the_nearest_float32_and_the_rest_is_exact(real_stores):
+    exact, f32 = open_store(real_stores / "exact"), open_store(real_stores / "f32")
+    assert f32.attrs["precision"] == "float32" and f32.attrs["compression"] == "lz4"
+    assert f32.attrs["lineage"]["config"] == {"frame": "focal", "precision": "float32"}
+    for table, columns in PRECISIONS["float32"].items():
+        for column in columns:
+            a, b = exact.column(table, column), f32.column(table, column)
+            assert b.dtype == np.float64 and len(b) > 0  # the schema's dtype: readers change nothing
+            np.testing.assert_array_equal(b, a.astype(np.float32).astype(np.float64))
+            assert 0 < np.abs(a - b).max() <= np.abs(a).max() * 2.0**-24, (table, column)
+    for table, column in (("states", "vx"), ("states", "heading"), ("states", "valid"), ("lane_points", "z"),
+                          ("scenes", "origin_x"), ("scenes", "origin_heading"), ("agents", "track_id")):
+        np.testing.assert_array_equal(f32.column(table, column), exact.column(table, column))
+    # the round trip to the global frame goes through the exact origins: float32's error, no more
+    from emp_data.transforms import to_global
+
+    g_exact, g_f32 = to_global(exact.scenes([3])[0]), to_global(f32.scenes([3])[0])
+    d = np.abs(g_exact.states["x"] - g_f32.states["x"]) + np.abs(g_exact.states["y"] - g_f32.states["y"])
+    assert d.max() <= 1e-4
+
+
+def test_float32_store_validates_catches_a_float64_value_and_is_smaller(real_stores, tmp_path):
+    import shutil
+
+    assert validate_store(str(real_stores / "f32")).ok
+    per_scenario, xy = {}, {}
+    for name in ("exact", "f32"):
+        store = open_store(real_stores / name)
+        per_scenario[name] = store.size_on_disk() / len(store)
+        xy[name] = sum(f.stat().st_size for t in ("states", "lane_points") for c in ("x", "y")
+                       for f in (real_stores / name / t / c).rglob("*") if f.is_file())
+    # the positions' low four bytes are zero planes after the shuffle: lz4 drops them
+    assert xy["f32"] < 0.65 * xy["exact"], xy
+    assert per_scenario["f32"] < 0.9 * per_scenario["exact"], per_scenario
+    bad = tmp_path / "bad"
+    shutil.copytree(real_stores / "f32", bad)
+    group = zarr.open_group(str(bad), mode="r+")
+    y = np.asarray(group["states/y"][:])
+    y[5] += 1e-9
+    group["states/y"][:] = y
+    report = validate_store(str(bad))
+    assert any("states.y on the float32 grid" in v.check and "row 5" in v.example and "float32 value" in v.example
+               for v in report.violations), str(report)
+
+
+def test_model_features_from_the_float32_store_are_those_of_float32_positions(real_stores):
+    from emp_model.dataset import read_feature_columns
+    from emp_model.features import batch_features
+
+    fe = batch_features(read_feature_columns(open_store(real_stores / "exact"), [0, 5]))
+    ff = batch_features(read_feature_columns(open_store(real_stores / "f32"), [0, 5]))
+    for a, b in zip(fe, ff, strict=True):
+        for key in ("x_centers", "y", "lane_positions", "lane_centers"):
+            assert a[key].shape == b[key].shape and a[key].dtype == b[key].dtype
+            assert np.abs(a[key] - b[key]).max() <= 1e-4, key
+        np.testing.assert_array_equal(a["x_padding_mask"], b["x_padding_mask"])

@@ -171,6 +171,17 @@ def test_city_shapes_with_default_options_inside_the_disk_budget(city, tmp_path,
     # split at 30 m, the import default (~76 kB: 1.5x the lane tokens); docs/transforms.md.
     assert per_scenario <= 100_000, f"{per_scenario:.0f} bytes per scenario"
     assert validate_store(str(store.path)).ok
+    # --precision float32 (the published .pt's precision): the same scenarios, positions rounded, under 71 kB
+    code, _, err = run_emp(["shape", city / "log", "--out", tmp_path / "f", "--workers", "2", "--precision",
+                            "float32"], capsys)
+    assert code == 0, err
+    f32 = open_store(tmp_path / "f")
+    assert len(f32) == len(store) and f32.attrs["precision"] == "float32"
+    np.testing.assert_array_equal(f32.column("lane_points", "x"),
+                                  store.column("lane_points", "x").astype(np.float32).astype(np.float64))
+    f32_per_scenario = f32.size_on_disk() / len(f32)
+    assert f32_per_scenario <= min(71_000, 0.8 * per_scenario), (f32_per_scenario, per_scenario)
+    assert validate_store(str(f32.path)).ok
 
 
 # --- interruption -------------------------------------------------------------------------------

@@ -19,9 +19,10 @@ def register(app: typer.Typer) -> None:
         overwrite: bool = typer.Option(False, help="Replace an existing output store."),
         resume: bool = typer.Option(False, help=RESUME_HELP),
         precision: str = typer.Option(
-            "exact", help="'exact' keeps every float as computed; 'mm' rounds positions to 1/1024 m, velocities "
-            "to 1/128 m/s, headings to 1/4096 rad, z to 1/128 m and compresses with zstd: about a third of "
-            "the bytes, for training stores (docs/transforms.md).",
+            "exact", help="'exact' keeps every float as computed; 'float32' rounds positions, velocities and "
+            "headings to the nearest float32 (the published .pt's precision; ~0.7x the bytes); 'mm' rounds "
+            "positions to 1/1024 m, velocities to 1/128 m/s, headings to 1/4096 rad, z to 1/128 m and "
+            "compresses with zstd: about a third of the bytes, for training stores (docs/transforms.md).",
         ),
     ) -> None:
         """Rotate and translate every scene into the focal agent's frame at the current step.
@@ -34,6 +35,8 @@ def register(app: typer.Typer) -> None:
         Example: emp normalize fleet-filtered --out fleet-normalized --name fleet-train
 
         Example (compact training store): emp normalize fleet-filtered --out fleet-mm --precision mm
+
+        Example (the published .pt's float32 precision): emp normalize fleet-filtered --out fleet-f32 --precision float32
         """
         from emp_data.store import open_store
         from emp_data.transforms.normalize import normalize_scene

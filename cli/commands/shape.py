@@ -45,7 +45,7 @@ def register(app: typer.Typer) -> None:
         types: str = typer.Option(None, help="Keep only these object types, e.g. vehicle,bus,cyclist."),
         min_history_steps: int = typer.Option(0, help="Drop agents with fewer valid states up to the current step."),
         max_lane_distance: str = typer.Option("5", help="Drop agents farther than this from every kept lane; 'off'."),
-        precision: str = typer.Option("exact", help="'exact' or 'mm' (as emp normalize)."),
+        precision: str = typer.Option("exact", help="'exact', 'float32' or 'mm' (as emp normalize)."),
         workers: int = typer.Option(1, help=WORKERS_HELP),
         scheduler: str = typer.Option(None, "--scheduler", envvar="EMP_SCHEDULER", help="Run the blocks on this "
                                       "Dask cluster (tcp://HOST:8786; its workers read SRC by its path or URL)."),
