@@ -83,7 +83,7 @@ class FolderPeak:
         self._t.join()
 
 
-def shape_stages(log: str):
+def shape_stages(log: str, precision: str = "exact"):
     from emp_data.transforms.driver import Stage
     from emp_data.transforms.filter import FilterConfig
     from emp_data.transforms.shape import ShapeConfig
@@ -91,26 +91,42 @@ def shape_stages(log: str):
 
     w, f = WindowConfig(), FilterConfig()
     h, fut, _ = w.steps(10.0)
+    from emp_data.transforms.quantize import COMPRESSION
+
+    ncfg, nattrs = {"frame": "focal"}, {"frame": "focal"}
+    if precision != "exact":  # as emp shape / emp normalize record it
+        ncfg["precision"] = precision
+        nattrs.update(precision=precision, compression=COMPRESSION[precision])
     stages = [Stage("window", w.as_dict(), {"hz": 10.0, "history_steps": h, "future_steps": fut}),
-              Stage("filter", f.as_dict(), {}), Stage("normalize", {"frame": "focal"}, {"frame": "focal"})]
-    return ShapeConfig(w, f, normalize=True), stages
+              Stage("filter", f.as_dict(), {}), Stage("normalize", ncfg, nattrs)]
+    return ShapeConfig(w, f, normalize=True, precision=precision), stages
 
 
-def one_pass(log: Path, out: Path, workers: int, max_blocks: int) -> dict:
+def one_pass(log: Path, out: Path, workers: int, max_blocks: int, precision: str = "exact") -> dict:
     from emp_data.transforms.driver import run_transform
     from emp_data.transforms.shape import ShapeReport, shape_scenes
 
-    config, stages = shape_stages(str(log))
+    config, stages = shape_stages(str(log), precision)
     report = ShapeReport()
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), cpu_seconds()
     partial = out.parent / f".{out.name}.partial"
     with FolderPeak(partial / "parts") as parts, FolderPeak(partial) as folder:
         store = run_transform(log, out, command="shape", config={}, stages=stages, overwrite=True, workers=workers,
                               produce=lambda s: shape_scenes(s, config, report, workers=workers,
                                                              max_blocks=max_blocks, flat=True))
     sec = time.perf_counter() - t
-    return {"scenarios": len(store), "seconds": sec, "bytes": store.size_on_disk(), "parts_peak": parts.peak,
+    cpu_parent, cpu_workers = (b - a for a, b in zip(cpu, cpu_seconds(), strict=True))
+    return {"scenarios": len(store), "seconds": sec, "cpu_parent": cpu_parent, "cpu_workers": cpu_workers,
+            "bytes": store.size_on_disk(), "parts_peak": parts.peak,
             "partial_peak": folder.peak, "arrays": array_bytes(out), "report": report}
+
+
+def cpu_seconds() -> tuple[float, float]:
+    """CPU seconds of this process and of its finished children (the workers, once their pool is shut)."""
+    import resource
+
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime, kids.ru_utime + kids.ru_stime
 
 
 def array_bytes(store: Path) -> dict[str, int]:
@@ -173,6 +189,8 @@ def main() -> None:
     ap.add_argument("--window-seconds", type=float, default=60.0, help="window starts shaped by emp shape")
     ap.add_argument("--baseline-scenarios", type=int, default=500)
     ap.add_argument("--rss-logs", default="15,60", help="log lengths (minutes) for the peak-RSS comparison")
+    ap.add_argument("--density", type=float, default=1.0, help="emp simulate --density of the throughput log")
+    ap.add_argument("--rss-density", type=float, default=1.0, help="emp simulate --density of the --rss-logs")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/shaping/bench"))
     args = ap.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)
@@ -182,7 +200,7 @@ def main() -> None:
     from emp_data.transforms.blocks import BLOCK_WINDOWS
 
     print(describe())  # the CPU these figures come from
-    log = city_log(args.cache, args.network, args.minutes, args.seed)
+    log = city_log(args.cache, args.network, args.minutes, args.seed, args.density)
     st = open_store(log)
     print(f"log: {args.minutes:g} simulated minutes of {args.network} (seed {args.seed}), {len(st)} log(s), "
           f"{st.num_rows('agents'):,} tracks, {st.num_rows('states'):,} states, {st.num_rows('lanes'):,} lanes, "
@@ -194,6 +212,8 @@ def main() -> None:
     for workers in (2, 1):
         rows[workers] = one_pass(log, work / f"shape{workers}", workers, blocks)
         shutil.rmtree(work / f"shape{workers}", ignore_errors=True)
+    f32 = one_pass(log, work / "shape-f32", 2, blocks, precision="float32")
+    shutil.rmtree(work / "shape-f32", ignore_errors=True)
     base = three_commands(log, work, min(args.baseline_scenarios, rows[2]["scenarios"]))
     rep = rows[2]["report"]
     print(f"windows {rep.window.windows:,} (first {args.window_seconds:g} s of starts), scenarios "
@@ -207,11 +227,19 @@ def main() -> None:
         rate = r["scenarios"] / r["seconds"]
         print(f"{name:38s} {r['scenarios']:9,d} {r['seconds']:7.1f} {rate:7.0f} {rate / base_rate:9.1f} "
               f"{r['bytes'] / r['scenarios'] / 1000:8.1f}")
+    for workers in (2, 1):
+        r = rows[workers]
+        n, parent, kids = r["scenarios"], r["cpu_parent"], r["cpu_workers"]
+        print(f"CPU, emp shape --workers {workers}: parent {parent / n * 1e3:.2f} ms/scenario, worker processes "
+              f"{kids / n * 1e3:.2f} ms/scenario, total {(parent + kids) / n * 1e3:.2f} ms/scenario")
     n2 = rows[2]
     print(f"\ndisk, emp shape: {n2['bytes']:,} B for {n2['scenarios']:,} scenarios = "
           f"{n2['bytes'] / n2['scenarios']:,.0f} B/scenario (target <= 71,000, exact values); "
           f"peak of its part files {n2['parts_peak']:,} B = {n2['parts_peak'] / n2['bytes']:.2f}x the final store "
           f"(partial folder, parts and the store being committed: {n2['partial_peak'] / n2['bytes']:.2f}x)")
+    print(f"disk, emp shape --precision float32 (the published .pt's precision): "
+          f"{f32['bytes'] / f32['scenarios']:,.0f} B/scenario ({f32['bytes'] / n2['bytes']:.2f}x exact), "
+          f"{f32['scenarios'] / f32['seconds']:.0f} scenarios/s with 2 workers")
     per = {k: v / n2["scenarios"] for k, v in n2["arrays"].items()}
     print("bytes per scenario by array: " + ", ".join(f"{k} {v:,.0f}" for k, v in list(per.items())[:12])
           + f", the other {len(per) - 12} {sum(list(per.values())[12:]):,.0f}")
@@ -219,9 +247,12 @@ def main() -> None:
           f"({base['window_bytes'] / base['bytes']:.1f}x the final), filter store "
           f"{base['filter_bytes'] / base['bytes']:.2f}x the final")
     for minutes in [float(m) for m in args.rss_logs.split(",") if m]:
-        rlog = city_log(args.cache, args.network, minutes, args.seed)
+        rlog = city_log(args.cache, args.network, minutes, args.seed, args.rss_density)
+        rst = open_store(rlog)
         r = peak_rss(rlog, work / "rss", 2, blocks)
-        print(f"peak RSS, {minutes:g}-minute log, {r['scenarios']:,} scenarios, 2 workers: parent "
+        print(f"peak RSS, {minutes:g}-minute log (density {args.rss_density:g}: {rst.num_rows('agents'):,} tracks, "
+              f"{rst.num_rows('states'):,} states, {alive_at_once(rst):,} alive at once), {r['scenarios']:,} "
+              "scenarios, 2 workers: parent "
               f"{r['rss_parent_kb'] / 1024:,.0f} MiB, largest worker {r['rss_worker_kb'] / 1024:,.0f} MiB")
     print("shared 2-core machine: noisy; the ratios are the comparable figures", file=sys.stderr)
 
