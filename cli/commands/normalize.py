@@ -36,7 +36,7 @@ def register(app: typer.Typer) -> None:
 
         Example (compact training store): emp normalize fleet-filtered --out fleet-mm --precision mm
 
-        Example (the published .pt's float32 precision): emp normalize fleet-filtered --out fleet-f32 --precision float32
+        Example (the published .pt's precision): emp normalize fleet-filtered --out fleet-f32 --precision float32
         """
         from emp_data.store import open_store
         from emp_data.transforms.normalize import normalize_scene
