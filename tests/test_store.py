@@ -131,6 +131,25 @@ def test_a_commit_in_worker_processes_writes_the_same_bytes(tmp_path, monkeypatc
     assert c.attrs["lineage"]["content_hash"] != a.attrs["lineage"]["content_hash"]
 
 
+def test_flat_blocks_write_the_same_bytes_as_their_scenes(tmp_path):
+    """What a shaping worker hands back (`flat_block`: flattened, strings encoded, references from 0)
+    gives the store its scenes give, mixed with plain scenes in any order, across part boundaries."""
+    from emp_data.storage.writer import flat_block
+
+    scenes = [make_scene(i, n_lanes=3 + i % 5) for i in range(PART_SCENES + 40)]
+    scenes[7].map = scenes[6].map  # a map shared inside a block is flattened once, as the writer does
+    a = write(tmp_path / "a", scenes)
+    with StoreWriter(tmp_path / "b", store_attrs()) as w:
+        w.append([flat_block(scenes[:5]), *scenes[5:6], flat_block(scenes[6:300])])
+        w.append([flat_block(scenes[300:301]), flat_block(scenes[301:])])
+    b = ScenarioStore(tmp_path / "b")
+    assert a.attrs["lineage"]["content_hash"] == b.attrs["lineage"]["content_hash"]
+    assert a.num_rows("lanes") == b.num_rows("lanes") < sum(s.map.num_lanes for s in scenes)
+    files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
+    for f in files:
+        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
+
+
 def test_changed_attrs_change_the_hash(tmp_path):
     scenes = [make_scene(i) for i in range(3)]
     a = write(tmp_path / "a", scenes)
