@@ -179,3 +179,38 @@ def test_a_unit_job_resumed_reports_every_unit_once_and_runs_only_the_missing_on
     assert seen == list(range(8))
     assert progress[0] == (2, 8) and progress[-1] == (8, 8)
     assert len(store) == 40 and store_bytes(tmp_path / "s") == expected
+
+
+def test_a_unit_commit_in_worker_processes_points_each_scene_at_its_own_or_the_shared_map(tmp_path, monkeypatch):
+    """The commit's arrays written in processes (`_commit_pool`) shift the lane and polygon references
+    of the scenes that use the job's map part by that part's rows, and the others' by their own part's,
+    scene by scene: the same bytes as a commit in this process, and every scene reads back its map."""
+    import dataclasses
+
+    import numpy as np
+
+    from emp_data.storage import writer as writer_module
+    from emp_data.store import ScenarioStore
+    from emp_data.unit_parts import write_map_part
+
+    monkeypatch.setattr(writer_module, "PARALLEL_COMMIT_BYTES", 0)  # this small store goes to the pool too
+    shared = make_scene(999, n_lanes=9).map
+    units = [[dataclasses.replace(make_scene(s), map=shared) if s % 2 else make_scene(s, n_lanes=3 + s % 4)
+              for s in seeds] for seeds in UNITS]
+    w = UnitStoreWriter(tmp_path / "s", store_attrs(), plan={}, n_units=len(units), shared_map=True)
+    write_map_part(w.parts_dir, shared)
+    for i in reversed(range(len(units))):
+        write_unit_part(w.parts_dir, i, units[i], shared_map=shared)
+    parts, relative = w._parts_to_commit()
+    assert relative and writer_module._commit_pool(2, parts) is not None
+    in_pool = writer_module._write_zarr(tmp_path / "pool", parts, w.attrs, relative=True, workers=2)
+    in_process = writer_module._write_zarr(tmp_path / "one", parts, w.attrs, relative=True, workers=1)
+    assert in_pool == in_process
+    assert store_bytes(tmp_path / "pool") == store_bytes(tmp_path / "one")
+    store = ScenarioStore(tmp_path / "pool")
+    expected = [s for scenes in units for s in scenes]
+    assert len(store) == len(expected)
+    for i, scene in enumerate(expected):
+        got = store[i].map
+        np.testing.assert_array_equal(got.lanes["lane_id"], scene.map.lanes["lane_id"], err_msg=f"scene {i}")
+        np.testing.assert_array_equal(got.lane_points["x"], scene.map.lane_points["x"], err_msg=f"scene {i}")
