@@ -21,9 +21,10 @@ def register(app: typer.Typer) -> None:
         scheduler: str = typer.Option(None, "--scheduler", envvar="EMP_SCHEDULER", help=SCHEDULER_HELP),
         workers: int = typer.Option(1, help=UNIT_WORKERS_HELP),
         precision: str = typer.Option(
-            "exact", help="'exact' keeps every float as computed; 'mm' rounds positions to 1/1024 m, velocities "
-            "to 1/128 m/s, headings to 1/4096 rad, z to 1/128 m and compresses with zstd: about a third of "
-            "the bytes, for training stores (docs/transforms.md).",
+            "exact", help="'exact' keeps every float as computed; 'float32' rounds positions, velocities and "
+            "headings to the nearest float32 (the published .pt's precision; ~0.7x the bytes); 'mm' rounds "
+            "positions to 1/1024 m, velocities to 1/128 m/s, headings to 1/4096 rad, z to 1/128 m and "
+            "compresses with zstd: about a third of the bytes, for training stores (docs/transforms.md).",
         ),
     ) -> None:
         """Rotate and translate every scene into the focal agent's frame at the current step.
@@ -36,6 +37,8 @@ def register(app: typer.Typer) -> None:
         Example: emp normalize fleet-filtered --out fleet-normalized --name fleet-train
 
         Example (compact training store): emp normalize fleet-filtered --out fleet-mm --precision mm
+
+        Example (the published .pt's precision): emp normalize fleet-filtered --out fleet-f32 --precision float32
 
         Example (a Dask cluster): emp normalize s3://fleet/filtered.zarr --out s3://fleet/train.zarr
         --scheduler tcp://head:8786

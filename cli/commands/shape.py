@@ -46,7 +46,7 @@ def register(app: typer.Typer) -> None:
         types: str = typer.Option(None, help="Keep only these object types, e.g. vehicle,bus,cyclist."),
         min_history_steps: int = typer.Option(0, help="Drop agents with fewer valid states up to the current step."),
         max_lane_distance: str = typer.Option("5", help="Drop agents farther than this from every kept lane; 'off'."),
-        precision: str = typer.Option("exact", help="'exact' or 'mm' (as emp normalize)."),
+        precision: str = typer.Option("exact", help="'exact', 'float32' or 'mm' (as emp normalize)."),
         workers: int = typer.Option(1, help=WORKERS_HELP),
         scheduler: str = typer.Option(None, "--scheduler", envvar="EMP_SCHEDULER", help=SCHEDULER_HELP),
         shards: bool = typer.Option(False, "--shards", help="Write a dataset of many shard stores: each unit's "
@@ -106,7 +106,8 @@ def register(app: typer.Typer) -> None:
         run_shaping(
             src, out, command="shape", config={}, attrs={}, name=name, overwrite=overwrite, resume=resume,
             stages=stages,
-            produce=lambda store, on_block: shape_scenes(store, config, report, workers=workers, on_block=on_block),
+            produce=lambda store, on_block: shape_scenes(store, config, report, workers=workers, on_block=on_block,
+                                                         flat=True),
             scheduler=scheduler, units=block_planner(config, report), workers=workers, shards=shards,
         )
         console.print(summary_table("window", window_rows(report.window)))
