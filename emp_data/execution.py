@@ -195,7 +195,8 @@ def _map_on_cluster(fn, units, address, prefetch, initializer, initargs, on_done
     shared = None
     pending: deque = deque()  # (unit index, future) in unit order; the head is the next to yield
     finishing = as_completed([], loop=client.loop)  # futures as they finish, pushed by the client's loop
-    done = 0
+    done = 0  # units reported finished (never decreases, even when a lost result is computed again)
+    yielded = 0
     limit_at = -1.0
     limit = 1
     try:
@@ -235,10 +236,11 @@ def _map_on_cluster(fn, units, address, prefetch, initializer, initargs, on_done
                         if not f.done():
                             finishing.add(f)
                 next(finishing)  # blocks until some future finishes (the head among them, sooner or later)
-                done += 1
-                if on_done is not None:
-                    on_done(done if total is None else min(done, total), total)
+                done = _report_finished(done, yielded, pending, total, on_done)
             pending.popleft()
+            yielded += 1
+            # futures that finished while we waited on others were never waited for: count them too
+            done = _report_finished(done, yielded, pending, total, on_done)
             result = _result(head, head_index, address)
             head.release()  # let the cluster forget the result now, not when the job ends
             yield result
@@ -248,6 +250,16 @@ def _map_on_cluster(fn, units, address, prefetch, initializer, initargs, on_done
         if shared is not None:
             shared.release()
         client.close()
+
+
+def _report_finished(done: int, yielded: int, pending: deque, total: int | None, on_done: Progress | None) -> int:
+    """The finished count (units yielded plus pending futures done), reported when it grew."""
+    now = yielded + sum(1 for _, f in pending if f.done())
+    if total is not None:
+        now = min(now, total)
+    if now > done and on_done is not None:
+        on_done(now, total)
+    return max(done, now)
 
 
 _SCATTER_JOB = True  # False sends the job inside every task, as before (benchmarks/bench_scaleout.py --no-scatter)
