@@ -191,3 +191,20 @@ def test_eval_bf16_runs_under_autocast_and_stays_close_to_fp32(store_path, model
     for name in ("minADE6", "minFDE6", "brier-minFDE6"):
         assert b[name] == pytest.approx(a[name], rel=0.05), name
     assert bf16["metrics"]["constant_velocity"] == fp32["metrics"]["constant_velocity"]
+
+
+def test_eval_threads_sets_torch_threads_and_keeps_the_metrics(store_path, model, tmp_path) -> None:
+    import torch
+
+    ckpt = save_checkpoint(tmp_path / "m.ckpt", model)
+    args = ["eval", "--checkpoint", str(ckpt), "--dataset", str(store_path), "--device", "cpu", "--json"]
+    before = torch.get_num_threads()
+    try:
+        default = json.loads(runner.invoke(app, args).stdout)
+        one = runner.invoke(app, [*args, "--threads", "1"])
+        assert one.exit_code == 0, one.output
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+    assert json.loads(one.stdout)["metrics"]["model"]["overall"] == pytest.approx(
+        default["metrics"]["model"]["overall"], rel=1e-5)

@@ -33,7 +33,7 @@ from emp_data.errors import EmpError
 # window share their whole scene, so more minutes and networks give more distinct data for the same
 # number of scenarios. Validation and test keep 6 focal agents per window, as the figures before them
 # (docs/demo.md). Berlin runs a quarter of --minutes: its network jams as traffic builds up, and its
-# simulation time grows much faster than its minutes (8 minutes took 20 minutes of CPU, 2 take under one).
+# simulation time grows much faster than its minutes (8 minutes took 20 minutes on a loaded machine, 2 about one).
 SPLITS = [
     ("train", "grid", 11, 1.0, 3),
     ("train", "spider", 12, 1.0, 3),
