@@ -79,16 +79,21 @@ def test_mm_store_validates_and_zarr_reads_it(real_stores):
     np.testing.assert_array_equal(np.asarray(group["states/x"][:]), ours)
 
 
-def test_validate_catches_a_value_off_the_grid(real_stores, tmp_path):
+def nudged_copy(store, out, array: str, row: int, delta: float):
+    """A copy of `store` whose `array` value at `row` is moved by `delta` (off the store's grid)."""
     import shutil
 
-    bad = tmp_path / "bad"
-    shutil.copytree(real_stores / "mm", bad)
-    group = zarr.open_group(str(bad), mode="r+")
-    x = np.asarray(group["lane_points/y"][:])
-    x[3] += 1e-4
-    group["lane_points/y"][:] = x
-    report = validate_store(str(bad))
+    shutil.copytree(store, out)
+    group = zarr.open_group(str(out), mode="r+")
+    values = np.asarray(group[array][:])
+    values[row] += delta
+    group[array][:] = values
+    return out
+
+
+def test_validate_catches_a_value_off_the_grid(real_stores, tmp_path):
+
+    report = validate_store(str(nudged_copy(real_stores / "mm", tmp_path / "bad", "lane_points/y", 3, 1e-4)))
     assert not report.ok
     assert any("lane_points.y on the mm grid" in v.check and "row 3" in v.example for v in report.violations)
 
@@ -185,7 +190,6 @@ def test_float32_positions_are_the_nearest_float32_and_the_rest_is_exact(real_st
 
 
 def test_float32_store_validates_catches_a_float64_value_and_is_smaller(real_stores, tmp_path):
-    import shutil
 
     assert validate_store(str(real_stores / "f32")).ok
     per_scenario, xy = {}, {}
@@ -197,13 +201,7 @@ def test_float32_store_validates_catches_a_float64_value_and_is_smaller(real_sto
     # the positions' low four bytes are zero planes after the shuffle: lz4 drops them
     assert xy["f32"] < 0.65 * xy["exact"], xy
     assert per_scenario["f32"] < 0.9 * per_scenario["exact"], per_scenario
-    bad = tmp_path / "bad"
-    shutil.copytree(real_stores / "f32", bad)
-    group = zarr.open_group(str(bad), mode="r+")
-    y = np.asarray(group["states/y"][:])
-    y[5] += 1e-9
-    group["states/y"][:] = y
-    report = validate_store(str(bad))
+    report = validate_store(str(nudged_copy(real_stores / "f32", tmp_path / "bad", "states/y", 5, 1e-9)))
     assert any("states.y on the float32 grid" in v.check and "row 5" in v.example and "float32 value" in v.example
                for v in report.violations), str(report)
 
