@@ -13,14 +13,20 @@ data; on a cluster the workers must be able to import the function's module).
   to another worker (Dask reschedules the tasks of a lost worker), and a task that raises is retried
   `retries` times before its error reaches the caller.
 
-At most `prefetch` units per worker (per worker thread on a cluster) are in flight, so memory is bounded
-by a few units' results, not by the whole job. `on_done(done, total)` is called in the caller's thread
+On a cluster, consecutive units ride in one task (`units_per_task`: about TASKS_PER_THREAD tasks per
+worker thread, at most MAX_UNITS_PER_TASK units each), so a job of many small units does not pay a
+scheduler round trip per unit. Results still come back per unit and in order, progress counts units,
+and a unit that raises ends its task: the units before it keep their results, the task is retried.
+
+At most `prefetch` units per worker (tasks per worker thread on a cluster) are in flight, so memory is
+bounded by a few units' results, not by the whole job. `on_done(done, total)` is called in the caller's thread
 as units finish, in the order they finish (`total` is None for an iterable of unknown length): the CLI's
 progress bar hangs on it.
 """
 
 from __future__ import annotations
 
+import itertools
 import multiprocessing as mp
 import os
 import threading
@@ -185,6 +191,30 @@ def connect(address: str, timeout: float = _CONNECT_TIMEOUT_S):
     return client
 
 
+def units_per_task(total: int | None, threads: int) -> int:
+    """How many consecutive units one cluster task runs: enough that a job of many small units is not
+    dominated by each task's round trips (scheduler, worker, result message), few enough that every
+    worker thread gets about TASKS_PER_THREAD tasks, so an uneven last task costs little."""
+    if total is None or total <= 0:
+        return 1
+    return max(1, min(MAX_UNITS_PER_TASK, total // (max(1, threads) * TASKS_PER_THREAD)))
+
+
+TASKS_PER_THREAD = 8
+MAX_UNITS_PER_TASK = 64
+
+
+class _BatchFailed(Exception):
+    """A unit of a batch raised: carries the results of the units before it, and the unit's error."""
+
+    def __init__(self, done: list, error: BaseException) -> None:
+        super().__init__(str(error))
+        self.done, self.error = done, error
+
+    def __reduce__(self):
+        return _BatchFailed, (self.done, self.error)
+
+
 def _map_on_cluster(fn, units, address, prefetch, initializer, initargs, on_done, total, retries) -> Iterator:
     from distributed import as_completed
 
@@ -193,7 +223,7 @@ def _map_on_cluster(fn, units, address, prefetch, initializer, initargs, on_done
     task = _OnWorker(fn, initializer, initargs, token)
     name = getattr(fn, "__name__", "unit")
     shared = None
-    pending: deque = deque()  # (unit index, future) in unit order; the head is the next to yield
+    pending: deque = deque()  # (first unit index, its units' count, future) in unit order; the head is next
     finishing = as_completed([], loop=client.loop)  # futures as they finish, pushed by the client's loop
     done = 0  # units reported finished (never decreases, even when a lost result is computed again)
     yielded = 0
@@ -204,6 +234,7 @@ def _map_on_cluster(fn, units, address, prefetch, initializer, initargs, on_done
         # worker once, as scattered data every task names, instead of inside every task's message.
         if _SCATTER_JOB:
             shared = client.scatter(task, broadcast=True, hash=False)
+        per_task = units_per_task(total, sum(client.nthreads().values()))
         it = iter(units)
         exhausted = False
         index = 0
@@ -213,48 +244,52 @@ def _map_on_cluster(fn, units, address, prefetch, initializer, initargs, on_done
                 limit = max(1, prefetch) * max(1, sum(client.nthreads().values()))
                 limit_at = now
             while not exhausted and len(pending) < limit:
-                unit = next(it, _END)
-                if unit is _END:
+                batch = list(itertools.islice(it, per_task))
+                if len(batch) < per_task:
                     exhausted = True
+                if not batch:
                     break
                 key = f"emp-{name}-{token}-{index}"
                 if _SCATTER_JOB:
-                    future = client.submit(_run_job, shared, unit, key=key, pure=False, retries=retries)
+                    future = client.submit(_run_job, shared, batch, key=key, pure=False, retries=retries)
                 else:
-                    future = client.submit(task, unit, key=key, pure=False, retries=retries)
-                pending.append((index, future))
+                    future = client.submit(_run_batch, task, batch, key=key, pure=False, retries=retries)
+                pending.append((index, len(batch), future))
                 finishing.add(future)
-                index += 1
+                index += len(batch)
             if not pending:
                 return
-            head_index, head = pending[0]
+            head_index, count, head = pending[0]
             while not head.done():
                 if finishing.is_empty():
                     # a result held by a worker that died is computed again: its future, already seen
                     # finished once, runs again and must be waited for again
-                    for _, f in pending:
+                    for _, _, f in pending:
                         if not f.done():
                             finishing.add(f)
                 next(finishing)  # blocks until some future finishes (the head among them, sooner or later)
                 done = _report_finished(done, yielded, pending, total, on_done)
             pending.popleft()
-            yielded += 1
-            # futures that finished while we waited on others were never waited for: count them too
-            done = _report_finished(done, yielded, pending, total, on_done)
-            result = _result(head, head_index, address)
-            head.release()  # let the cluster forget the result now, not when the job ends
-            yield result
+            results, error = _results(head, head_index, count, address)
+            head.release()  # let the cluster forget the results now, not when the job ends
+            for result in results:
+                yielded += 1
+                # futures that finished while we waited on others were never waited for: count them too
+                done = _report_finished(done, yielded, pending, total, on_done)
+                yield result
+            if error is not None:
+                raise error
     finally:
         if pending:
-            client.cancel([f for _, f in pending])
+            client.cancel([f for _, _, f in pending])
         if shared is not None:
             shared.release()
         client.close()
 
 
 def _report_finished(done: int, yielded: int, pending: deque, total: int | None, on_done: Progress | None) -> int:
-    """The finished count (units yielded plus pending futures done), reported when it grew."""
-    now = yielded + sum(1 for _, f in pending if f.done())
+    """The finished count (units yielded plus the units of pending futures done), reported when it grew."""
+    now = yielded + sum(n for _, n, f in pending if f.done())
     if total is not None:
         now = min(now, total)
     if now > done and on_done is not None:
@@ -265,19 +300,40 @@ def _report_finished(done: int, yielded: int, pending: deque, total: int | None,
 _SCATTER_JOB = True  # False sends the job inside every task, as before (benchmarks/bench_scaleout.py --no-scatter)
 
 
-def _run_job(job: _OnWorker, unit):
-    """A cluster task: the job (scattered once to every worker) applied to one unit."""
-    return job(unit)
+def _run_job(job: _OnWorker, batch: list):
+    """A cluster task: the job (scattered once to every worker) applied to consecutive units."""
+    return _run_batch(job, batch)
 
 
-def _result(future, index: int, address: str):
+def _run_batch(job: _OnWorker, batch: list) -> list:
+    done = []
+    for unit in batch:
+        try:
+            done.append(job(unit))
+        except Exception as err:
+            # the units before it keep their results (the caller yields them before the error); the task
+            # still fails, so the scheduler retries it as it would a single unit
+            raise _BatchFailed(done, err) from err
+    return done
+
+
+def _results(future, first: int, count: int, address: str) -> tuple[list, BaseException | None]:
+    """The results of a task's units, and the error that stopped it (raised after yielding those)."""
+    try:
+        return _result(future, first, count, address), None
+    except _BatchFailed as failed:
+        return failed.done, failed.error
+
+
+def _result(future, first: int, count: int, address: str) -> list:
     from distributed import KilledWorker
 
     try:
         return future.result()
     except KilledWorker as err:
+        which = f"unit {first}" if count == 1 else f"units {first}-{first + count - 1} (one task)"
         raise ConfigError(
-            f"--scheduler {address}: unit {index} killed every worker that ran it ({err}); it is probably too "
+            f"--scheduler {address}: {which} killed every worker that ran it ({err}); it is probably too "
             "large for a worker's memory"
         ) from err
 

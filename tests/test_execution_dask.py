@@ -115,3 +115,32 @@ def test_a_worker_killed_mid_job_loses_nothing(dask_cluster, tmp_path):  # noqa:
     assert _started(marks)[lost_unit] == {victim, survivor}
     assert results[lost_unit][1] == survivor
     assert all(pid == survivor for _, pid in results[lost_unit:])
+
+
+def _cube_with_pid(x: int) -> tuple[int, int]:
+    time.sleep(0.002 * (x % 3))  # uneven units: tasks finish out of order
+    return x**3, os.getpid()
+
+
+def test_many_small_units_ride_in_few_tasks_and_come_back_per_unit_in_order(shared_dask_cluster):  # noqa: F811
+    from emp_data.execution import units_per_task
+
+    n = 400
+    per_task = units_per_task(n, 2)
+    assert per_task > 1  # the case under test: several units per cluster task
+    progress: list[int] = []
+    remote = list(map_ordered(_cube_with_pid, range(n), scheduler=shared_dask_cluster.address,
+                              on_done=lambda d, t: progress.append(d)))
+    assert [v for v, _ in remote] == [x**3 for x in range(n)]
+    # the units of one task ran in one process, one after the other
+    for first in range(0, n, per_task):
+        assert len({pid for _, pid in remote[first : first + per_task]}) == 1
+    assert progress[-1] == n and progress == sorted(progress)
+
+
+def test_a_unit_that_fails_inside_a_task_keeps_the_units_before_it(shared_dask_cluster):  # noqa: F811
+    got = []
+    with pytest.raises(InputError, match="unit 7: no scenes in this file"):
+        for r in map_ordered(_refuse_seven, range(400), scheduler=shared_dask_cluster.address):
+            got.append(r)
+    assert got == list(range(7))  # unit 7 sits inside the first task; 0..6 are not lost with it
