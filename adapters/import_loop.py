@@ -270,8 +270,7 @@ def run_units(
     if workers < 1:
         raise ConfigError(f"--workers {workers}: must be at least 1")
     address = scheduler_address(scheduler)
-    if not is_url(out):
-        check_output_paths(sources, out)
+    check_output_paths(sources, out)
     if address is not None or is_url(out):
         return _run_durable(
             inputs, convert, out=str(out), attrs=attrs, report=report, group=group, weights=weights,

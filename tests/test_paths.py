@@ -85,3 +85,26 @@ def test_an_import_never_writes_into_over_or_around_its_source(av2_sample_dir, t
     assert res.exit_code == 1, res.output
     assert where in res.output
     assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before  # nothing written or removed
+
+
+@pytest.mark.parametrize("src, out, why", [
+    ("s3://b/x", "s3://b/x", "is the input store"),
+    ("s3://b/x", "s3://b//x/", "is the input store"),
+    ("s3://b/x", "s3a://b/y/../x", "is the input store"),
+    ("s3://b/x", "s3://b/x/windows", "lies inside the input store"),
+    ("s3://b/x/logs.zarr", "s3://b/x", "contains the input store"),
+])
+def test_an_object_store_output_over_or_around_its_input_is_refused(src, out, why):
+    with pytest.raises(ConfigError, match=why):
+        check_output_paths([src], out)
+
+
+def test_object_store_outputs_beside_their_input_or_elsewhere_are_allowed(tmp_path):
+    check_output_paths(["s3://b/x"], "s3://b/x2")  # a sibling whose name starts alike
+    check_output_paths(["s3://b/x"], "s3://other/x")  # another bucket
+    check_output_paths(["s3://b/x"], "gs://b/x")  # another store
+    check_output_paths([tmp_path / "x"], "s3://b" + str(tmp_path / "x"))  # a URL is never a local folder
+    src = tmp_path / "s"
+    src.mkdir()
+    with pytest.raises(ConfigError, match="is the input store"):  # file:// is a local path
+        check_output_paths([src], f"file://{src}")

@@ -63,3 +63,22 @@ def test_a_store_writer_at_an_s3_url_stages_locally_and_uploads_the_same_bytes(s
 
     with pytest.raises(StoreError, match="out/b.zarr: already exists"):
         StoreWriter(url, store_attrs())
+
+
+def test_a_shaping_command_refuses_to_write_over_its_own_s3_input(s3_server, tmp_path, capsys):  # noqa: F811
+    from emp_data.objstore import upload_store
+    from emp_data.transforms.testing import fleet_log
+    from tests.test_window import run_emp, write_logs
+
+    write_logs(tmp_path / "logs", [fleet_log("fleet", 0.2, agents_alive=6, seed=3)])
+    src = s3_server.url("fleet/logs.zarr")
+    upload_store(tmp_path / "logs", src)
+    fs = s3_server.filesystem()
+    before = {p: fs.info(p)["ETag"] for p in fs.find(f"{s3_server.bucket}/fleet")}
+    for out in (src, src + "/", s3_server.url("fleet//logs.zarr/w")):
+        code, stdout, err = run_emp(["window", src, "--out", out, "--radius", "30", "--overwrite"], capsys)
+        assert code != 0
+        message = [line for line in (stdout + err).splitlines() if line.strip()]
+        assert len(message) == 1 and "input store" in message[0] and src in message[0], message
+    fs.invalidate_cache()
+    assert {p: fs.info(p)["ETag"] for p in fs.find(f"{s3_server.bucket}/fleet")} == before  # untouched
