@@ -6,10 +6,17 @@ a local or shared disk; for an object store staged on the task's machine and upl
 It hands back the shard's manifest entry. The client checks the shards agree and writes
 the manifest: no pass over the data on any single machine. A retried task writes the same shard again
 (same units, same bytes); on --resume the shards already complete are kept and their tasks not run.
+
+`start_dataset` is the client's first step: it records the job's plan (a digest) in the dataset's folder
+and, on --resume of the same plan, returns the complete shards; anything else there is refused, or
+replaced under --overwrite. A task may also leave a note beside its shard (`write_note`, written before
+the shard, so a complete shard always has its note): what the unit found that is not data, e.g. an
+import's problems and counters, read back on --resume (`read_note`).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from pathlib import Path
@@ -17,7 +24,7 @@ from typing import Any
 
 from emp_data.errors import StoreError
 from emp_data.manifest import check_same, shard_entry, write_manifest
-from emp_data.objstore import filesystem, is_url
+from emp_data.objstore import filesystem, is_url, put_object
 from emp_data.scene import Scene
 from emp_data.storage.reader import ScenarioStore
 from emp_data.storage.writer import StoreWriter
@@ -29,6 +36,75 @@ def shard_rel(index: int) -> str:
 
 def shard_location(dataset: str, index: int) -> str:
     return f"{dataset.rstrip('/')}/{shard_rel(index)}" if is_url(dataset) else str(Path(dataset) / shard_rel(index))
+
+
+def _at(dataset: str, rel: str) -> str:
+    return f"{dataset.rstrip('/')}/{rel}" if is_url(dataset) else str(Path(dataset) / rel)
+
+
+def _read_text(location: str) -> str | None:
+    try:
+        if is_url(location):
+            fs, key = filesystem(location)
+            fs.invalidate_cache(key)
+            return fs.cat_file(key).decode()
+        return Path(location).read_text(encoding="utf-8")
+    except (FileNotFoundError, OSError):
+        return None
+
+
+def _write_text(location: str, text: str) -> None:
+    if is_url(location):
+        put_object(location, text.encode())  # one PUT: whole or absent
+        return
+    target = Path(location)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, target)
+
+
+def start_dataset(dataset: str, digest: str, n_units: int, *, overwrite: bool, resume: bool) -> dict[int, dict]:
+    """Record the plan `digest` in `dataset`'s folder; the manifest entries of the shards kept (--resume of
+    the same plan: the complete ones), else {}. A finished dataset or another job's folder there is
+    refused without --overwrite and removed with it."""
+    plan_was = _read_text(_at(dataset, ".plan"))
+    if resume and plan_was == digest:
+        return complete_shards(dataset, n_units)
+    if _exists(dataset):
+        if not overwrite:
+            raise StoreError(f"{dataset}: already exists (pass --overwrite to replace it, or --resume to finish it)")
+        remove_dataset(dataset)
+    _write_text(_at(dataset, ".plan"), digest)
+    return {}
+
+
+def _exists(dataset: str) -> bool:
+    """Anything there (an empty local folder does not count)."""
+    if is_url(dataset):
+        fs, key = filesystem(dataset)
+        fs.invalidate_cache(key)
+        return fs.exists(key)
+    path = Path(dataset)
+    return path.exists() and (not path.is_dir() or any(path.iterdir()))
+
+
+def note_rel(index: int) -> str:
+    return f"shards/shard-{index:05d}.note.json"
+
+
+def write_note(dataset: str, index: int, note: Any) -> None:
+    """Shard `index`'s note (plain JSON data), written by its task before the shard itself."""
+    _write_text(_at(dataset, note_rel(index)), json.dumps(note, sort_keys=True))
+
+
+def read_note(dataset: str, index: int) -> Any | None:
+    """Shard `index`'s note, or None when it is missing or torn (the shard is then written again)."""
+    text = _read_text(_at(dataset, note_rel(index)))
+    try:
+        return None if text is None else json.loads(text)
+    except ValueError:
+        return None
 
 
 def write_shard(dataset: str, index: int, scenes: list[Scene], attrs: dict[str, Any]) -> dict[str, Any]:

@@ -24,7 +24,6 @@ import os
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -426,36 +425,13 @@ def run_shaping_shards(
     `out/dataset.json` (one small write: no pass over the data on any one machine); returns the dataset.
 
     `--resume` keeps the complete shards of the same plan (their tasks do not run again)."""
-    from emp_data.errors import StoreError
     from emp_data.execution import map_ordered
-    from emp_data.manifest import MANIFEST
-    from emp_data.objstore import filesystem, is_url, put_object
-    from emp_data.shard_jobs import commit_dataset, complete_shards, remove_dataset
+    from emp_data.shard_jobs import commit_dataset, start_dataset
     from emp_data.store import open_store
 
     plan = json.dumps({"units": [_describe(u) for u in units], "attrs": attrs}, sort_keys=True, default=str)
     digest = hashlib.blake2b(plan.encode(), digest_size=16).hexdigest()
-    if is_url(out):
-        fs, root = filesystem(out)
-        fs.invalidate_cache(root)
-        exists = fs.exists(root)
-        plan_was = fs.cat_file(f"{root}/.plan").decode() if fs.exists(f"{root}/.plan") else None
-    else:
-        exists = Path(out).exists()
-        plan_was = (Path(out) / ".plan").read_text() if (Path(out) / ".plan").is_file() else None
-    complete: dict[int, dict] = {}
-    if resume and plan_was == digest:
-        complete = complete_shards(out, len(units))
-    elif exists:
-        finished = (f"{out}/{MANIFEST}" if is_url(out) else Path(out) / MANIFEST)
-        if not overwrite and (plan_was is not None or _exists(finished)):
-            raise StoreError(f"{out}: already exists (pass --overwrite to replace it, or --resume to finish it)")
-        remove_dataset(out)
-    if is_url(out):
-        put_object(f"{out.rstrip('/')}/.plan", digest.encode())
-    else:
-        Path(out).mkdir(parents=True, exist_ok=True)
-        (Path(out) / ".plan").write_text(digest)
+    complete = start_dataset(out, digest, len(units), overwrite=overwrite, resume=resume)
     todo = [(out, i, (job, u, attrs)) for i, u in enumerate(units) if i not in complete]
     base = len(complete)
     if on_done is not None and base:
@@ -473,12 +449,3 @@ def run_shaping_shards(
             on_written(scenes)
     commit_dataset(out, entries, len(units))
     return open_store(out)
-
-
-def _exists(path) -> bool:
-    if isinstance(path, Path):
-        return path.exists()
-    from emp_data.objstore import filesystem
-
-    fs, key = filesystem(path)
-    return fs.exists(key)
