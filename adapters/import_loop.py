@@ -22,6 +22,12 @@ destination (`emp_data.unit_parts`), with its journal entries inside; the client
 unit order and commits. A worker that dies loses only its unit's task, which runs again elsewhere; a
 killed client re-run with --resume runs only the units without a part. The bytes equal the local run's.
 
+`shards=True` (`emp import ... --shards`) writes the dataset as many shard stores instead of one: each
+unit's task (locally in worker processes, or on the cluster) writes a complete shard store under
+`OUT/shards/`, with its journal entries in a note beside it, and the client commits `OUT/dataset.json`
+(`emp_data.shard_jobs`), the manifest `emp shape --shards` writes. The shards together hold the scenes of
+the single-store import, in the same order; --resume keeps the complete shards of the same plan.
+
 `--shard K/N` (parse_shard, select_shard) keeps the K-th of N contiguous blocks of the canonical order,
 so the N shard stores concatenated equal the full import.
 """
@@ -251,6 +257,7 @@ def run_units(
     sources: Sequence[str | os.PathLike] = (),
     scene_summary: Callable[[Scene], Any] | None = None,
     on_summary: Callable[[Any], None] | None = None,
+    shards: bool = False,
 ) -> ScenarioStore:
     """Convert `inputs` (canonical order) into the store at `out`; problems and counters go to `report`.
 
@@ -265,12 +272,20 @@ def run_units(
     (an `--overwrite` there would delete the very data being imported). `scene_summary(scene)` (picklable,
     plain JSON data back) runs on every scene where it was converted, also on a cluster, and
     `on_summary` gets each result in this process, those of a resumed run's earlier scenes too (e.g. the
-    tracks' extent, for the logs importer's map check).
+    tracks' extent, for the logs importer's map check). `shards`: one shard store per unit and a
+    dataset manifest at `out` (see the module doc); the dataset is returned.
     """
     if workers < 1:
         raise ConfigError(f"--workers {workers}: must be at least 1")
     address = scheduler_address(scheduler)
     check_output_paths(sources, out)
+    if shards:
+        return _run_shards(
+            inputs, convert, out=str(out), attrs=attrs, report=report, group=group, weights=weights,
+            workers=workers, start_method=start_method, scheduler=address or "", shared_map=shared_map,
+            resume=resume, overwrite=overwrite, init=init, initargs=initargs, on_progress=on_progress, log=log,
+            noun=noun, empty_error=empty_error, scene_summary=scene_summary, on_summary=on_summary,
+        )
     if address is not None or is_url(out):
         return _run_durable(
             inputs, convert, out=str(out), attrs=attrs, report=report, group=group, weights=weights,
@@ -370,12 +385,8 @@ def _run_durable(inputs, convert, *, out: str, attrs, report, group, weights, wo
     from emp_data.unit_parts import UnitStoreWriter, run_unit_job, write_map_part
 
     # planned over all the inputs, so that unit k is the same unit in every run of this import
-    groups = group(inputs)
-    firsts = [0]
-    for g in groups[:-1]:
-        firsts.append(firsts[-1] + len(g))
-    units = [(Unit(convert, tuple(g), scene_summary), first) for g, first in zip(groups, firsts, strict=True)]
-    plan = {"inputs": len(inputs), "unit_sizes": [len(g) for g in groups]}
+    units = _plan_units(inputs, convert, group, scene_summary)
+    plan = {"inputs": len(inputs), "unit_sizes": [len(u.inputs) for u, _ in units]}
     writer = UnitStoreWriter(out, attrs, plan=plan, n_units=len(units), shared_map=shared_map is not None,
                              overwrite=overwrite, resume=resume)
     total = sum(weights) if weights is not None else len(inputs)
@@ -410,6 +421,77 @@ def _run_durable(inputs, convert, *, out: str, attrs, report, group, weights, wo
     except BaseException as err:
         writer.__exit__(type(err), err, err.__traceback__)  # keeps the parts for a resume, unlocks
         raise
+
+
+def _plan_units(inputs, convert, group, scene_summary) -> list[tuple[Unit, int]]:
+    """(unit, index of its first input), planned over all the inputs: unit k is the same in every run."""
+    groups = group(inputs)
+    firsts = [0]
+    for g in groups[:-1]:
+        firsts.append(firsts[-1] + len(g))
+    return [(Unit(convert, tuple(g), scene_summary), first) for g, first in zip(groups, firsts, strict=True)]
+
+
+def _shard_unit(job: tuple[str, int, tuple[Unit, int, dict]]):
+    """A unit's task in a sharded import: convert, check the maps, write its note, then its shard store."""
+    from emp_data.shard_jobs import write_note, write_shard
+
+    dataset, index, (unit, first, attrs) = job
+    checked = _MapCheck()
+    on_scene = _attach_shared_map if _shared_map is not None else None  # each shard holds the map it uses
+    outcomes = [checked(o, on_scene) for o in run_unit(unit)]
+    entries = [_entry(first + k, o, unit.summary) for k, o in enumerate(outcomes)]
+    write_note(dataset, index, entries)  # before the shard: a complete shard always has its entries
+    return write_shard(dataset, index, [o.scene for o in outcomes if o.scene is not None], attrs), entries
+
+
+def _run_shards(inputs, convert, *, out: str, attrs, report, group, weights, workers, start_method, scheduler,
+                shared_map, resume, overwrite, init, initargs, on_progress, log, noun, empty_error,
+                scene_summary=None, on_summary=None):
+    from emp_data.execution import map_ordered
+    from emp_data.shard_jobs import commit_dataset, read_note, start_dataset
+    from emp_data.store import open_store
+
+    units = _plan_units(inputs, convert, group, scene_summary)
+    plan = json.dumps({"attrs": attrs, "unit_sizes": [len(u.inputs) for u, _ in units],
+                       "shared_map": shared_map is not None}, sort_keys=True, default=str)
+    digest = hashlib.blake2b(plan.encode(), digest_size=16).hexdigest()
+    complete = start_dataset(out, digest, len(units), overwrite=overwrite, resume=resume)
+    notes = {k: read_note(out, k) for k in complete}
+    complete = {k: e for k, e in complete.items() if notes[k] is not None}  # no note: write the shard again
+    if complete:
+        log(f"resuming: {len(complete)} of {len(units)} shards of {noun} already written")
+    total = sum(weights) if weights is not None else len(inputs)
+    done = 0
+    manifest: dict[int, dict] = dict(complete)
+
+    def replay(entries: list[dict]) -> None:
+        nonlocal done
+        for e in entries:
+            _replay(report, e)  # under --strict the first problem raises here
+            _summarised(e, on_summary)
+            done += e["weight"]
+        if on_progress is not None:
+            on_progress(done, total)
+
+    if on_progress is not None:
+        on_progress(0, total)
+    todo = [(out, k, (unit, first, attrs)) for k, (unit, first) in enumerate(units) if k not in complete]
+    pool = min(workers, max(1, len(todo)))
+    fresh = iter(map_ordered(_shard_unit, todo, workers=pool, scheduler=scheduler, start_method=start_method,
+                             initializer=_init_durable_worker,
+                             initargs=(init, initargs, pool > 1 or bool(scheduler), shared_map)))
+    for k in range(len(units)):  # in unit order, the kept shards' entries among the fresh ones
+        if k in complete:
+            replay(notes[k])
+        else:
+            manifest[k], entries = next(fresh)
+            replay(entries)
+    _refuse_empty(report, empty_error)()
+    commit_dataset(out, manifest, len(units))
+    dataset = open_store(out)
+    report.scenes_written = len(dataset)
+    return dataset
 
 
 def _refuse_empty(report: ImportReport, empty_error: str | None) -> Callable[[], None]:

@@ -112,9 +112,10 @@ def write_shard(dataset: str, index: int, scenes: list[Scene], attrs: dict[str, 
 
     (At a URL the writer stages the shard in this machine's staging folder and uploads it.)"""
     target = shard_location(dataset, index)
-    with StoreWriter(target, attrs, overwrite=True) as w:  # (committed on leaving; a retry replaces its own)
+    with StoreWriter(target, attrs, overwrite=True) as w:  # (a retry replaces its own attempt's shard)
         w.append(scenes)
-    return shard_entry(ScenarioStore(target), shard_rel(index))
+        store = w.commit()  # the store it opens is the entry's source: a remote shard is not opened twice
+    return shard_entry(store, shard_rel(index))
 
 
 def complete_shards(dataset: str, n_units: int) -> dict[int, dict[str, Any]]:

@@ -120,6 +120,7 @@ def import_av1(
     workers: int = 1,
     scheduler: str | None = None,
     shard: str | None = None,
+    shards: bool = False,
     strict: bool = False,
     overwrite: bool = False,
     resume: bool = True,
@@ -127,7 +128,8 @@ def import_av1(
     log=print,
     city_maps: dict[str, CityMap] | None = None,
 ) -> tuple[ScenarioStore | None, ImportReport]:
-    """Import an AV1 forecasting folder; the status table is written next to the store whatever happens."""
+    """Import an AV1 forecasting folder (`shards`: a dataset of shard stores and its manifest); the status
+    table is written next to the store whatever happens."""
     if radius <= 0:
         raise ConfigError(f"--radius {radius}: must be positive")
     report = ImportReport(strict=strict)
@@ -179,6 +181,7 @@ def import_av1(
             report=report,
             workers=workers,
             scheduler=scheduler,
+            shards=shards,
             resume=resume,
             overwrite=overwrite,
             init=_set_city_maps,

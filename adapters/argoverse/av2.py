@@ -95,13 +95,15 @@ def import_av2(
     workers: int = 1,
     scheduler: str | None = None,
     shard: str | None = None,
+    shards: bool = False,
     strict: bool = False,
     overwrite: bool = False,
     resume: bool = True,
     on_progress: ProgressCallback | None = None,
     log=print,
 ) -> tuple[ScenarioStore | None, ImportReport]:
-    """Import an AV2 folder into a store; the status table is written next to it whatever happens."""
+    """Import an AV2 folder into a store (`shards`: a dataset of shard stores and its manifest); the status
+    table is written next to it whatever happens."""
     report = ImportReport(strict=strict)
     store = None
     started = False
@@ -122,6 +124,7 @@ def import_av2(
             report=report,
             workers=workers,
             scheduler=scheduler,
+            shards=shards,
             resume=resume,
             overwrite=overwrite,
             on_progress=on_progress,

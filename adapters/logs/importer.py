@@ -182,6 +182,7 @@ def import_logs(
     plan: LogsPlan | None = None,
     log: Callable[[str], None] = lambda message: None,
     max_lane_length: float | None = None,
+    shards: bool = False,
 ) -> tuple[ScenarioStore, ImportReport]:
     """Import fleet logs into a new store at `out`; returns it and the run's report.
 
@@ -190,7 +191,8 @@ def import_logs(
     rows_total)` is called after each log; `plan` is `plan_import(...)`'s result when the caller made it
     already (to fail before drawing a progress bar); `log` gets one-line notes such as "resuming: ...".
     `max_lane_length` cuts the map's longer lanes into chained pieces (emp_data.transforms.lanes; None:
-    the map as given; `emp import logs` uses 30 m unless --max-lane-length off).
+    the map as given; `emp import logs` uses 30 m unless --max-lane-length off). `shards`: a dataset of
+    shard stores (one per unit of logs, each holding the map) and its manifest at `out`.
     """
     check_max_lane_length(max_lane_length)
     report = ImportReport(strict=strict)
@@ -220,6 +222,7 @@ def import_logs(
             weights=[t.rows for t in plan.tasks],
             workers=workers,
             scheduler=scheduler,
+            shards=shards,
             start_method="spawn",  # the parent ran polars' thread pool (planning): never fork it
             resume=resume,
             overwrite=overwrite,

@@ -29,6 +29,8 @@ def register(app: typer.Typer) -> None:
         scheduler: str = typer.Option(None, "--scheduler", envvar="EMP_SCHEDULER", help="Run on this Dask cluster "
                                        "(tcp://HOST:8786): each task writes its part into --out; same bytes."),
         shard: str = typer.Option(None, "--shard", help="Import only the K-th of N disjoint parts, e.g. 2/8."),
+        shards: bool = typer.Option(False, "--shards", help="Write one shard store per unit of work and a "
+                                    "dataset manifest at --out (read as one dataset), locally or on --scheduler."),
         strict: bool = typer.Option(False, "--strict", help="Stop at the first bad sequence."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store."),
         resume: bool = typer.Option(True, "--resume/--no-resume", help="Finish an interrupted import "
@@ -46,6 +48,7 @@ def register(app: typer.Typer) -> None:
         with import_progress() as on_progress:
             store, report = import_av1(
                 src, map_dir, out, split=split, radius=radius, workers=workers, scheduler=scheduler, shard=shard,
-                strict=strict, overwrite=overwrite, resume=resume, on_progress=on_progress, log=err_console.print,
+                shards=shards, strict=strict, overwrite=overwrite, resume=resume, on_progress=on_progress,
+                log=err_console.print,
             )
         print_import_summary(report, console, out, store.size_on_disk() if store is not None else None, as_json=as_json)

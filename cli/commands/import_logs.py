@@ -42,6 +42,8 @@ def register(import_app: typer.Typer) -> None:
         scheduler: str = typer.Option(None, "--scheduler", envvar="EMP_SCHEDULER", help="Run on this Dask cluster "
                                        "(tcp://HOST:8786): each task writes its part into --out; same bytes."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store at --out."),
+        shards: bool = typer.Option(False, "--shards", help="Write one shard store per unit of logs and a "
+                                    "dataset manifest at --out (read as one dataset), locally or on --scheduler."),
         max_lane_length: str = typer.Option(
             "30", "--max-lane-length",
             help="Cut map lanes longer than this (m) into chained pieces, AV2's lane scale (docs/transforms.md); "
@@ -63,7 +65,7 @@ def register(import_app: typer.Typer) -> None:
 
         max_length = parse_max_lane_length(max_lane_length)
         _run_import(tracks, mapping, map_path, out, strict, workers, overwrite, resume, max_length, as_json,
-                    scheduler)
+                    scheduler, shards)
 
 
 def _run_import(
@@ -78,6 +80,7 @@ def _run_import(
     max_lane_length: float | None = None,
     as_json: bool = False,
     scheduler: str | None = None,
+    shards: bool = False,
 ) -> None:
     from emp_adapters.logs.importer import import_logs, plan_import
 
@@ -97,6 +100,7 @@ def _run_import(
             strict=strict,
             workers=workers,
             scheduler=scheduler,
+            shards=shards,
             overwrite=overwrite,
             resume=resume,
             on_progress=on_progress,
