@@ -37,6 +37,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from emp_cli.commands.demo import RECIPE  # noqa: E402  (the demo's training recipe)
 
 TEST_SHARE = 0.75  # the last 75 % of the recorded time is the test part, for every size
+# SUMO's network starts empty: after `emp simulate`'s default minute of warm-up, Braunschweig still
+# fills for minutes (the first 83 s of the recording held 3.5x fewer observations per second than its
+# last 75 %), so a small set cut from the start of the recording would be sparse traffic the test part
+# does not have. Five minutes of warm-up make the recording's traffic steady from its first second.
+WARMUP_S = 300.0
 GAP_S = 10.0  # seconds left out between the training and the test part: longer than a 5 s window
 METRICS = ("minFDE6", "MR6", "minFDE1", "brier-minFDE6")
 
@@ -68,9 +73,13 @@ def split_by_time(tracks: Path, sizes: list[float], out: Path) -> dict[str, Path
         part.with_columns(pl.col("log") + f"-{name}").write_parquet(path)
         paths[name] = path
     t0 = int(t[0])
+    def span_s(part: pl.DataFrame) -> float:
+        return max((int(part["t_ms"].max()) - int(part["t_ms"].min())) / 1000, 1e-3)
+
+    # observations per second show whether each part holds the same traffic (a filling network does not)
     print("parts (seconds of the recording): " + ", ".join(
-        f"{k} {(int(v['t_ms'].min()) - t0) / 1000:.0f}-{(int(v['t_ms'].max()) - t0) / 1000:.0f} s, {v.height:,} rows"
-        for k, v in parts.items()))
+        f"{k} {(int(v['t_ms'].min()) - t0) / 1000:.0f}-{(int(v['t_ms'].max()) - t0) / 1000:.0f} s, {v.height:,} rows "
+        f"({v.height / span_s(v):,.0f}/s)" for k, v in parts.items()))
     return paths
 
 
@@ -123,6 +132,8 @@ def main() -> None:
     ap.add_argument("--network", default="braunschweig")
     ap.add_argument("--minutes", type=float, default=10.0, help="simulated minutes of the custom set")
     ap.add_argument("--seed", type=int, default=115, help="simulation seed (the demo's test split uses 15)")
+    ap.add_argument("--warmup", type=float, default=WARMUP_S,
+                    help="unrecorded seconds that fill the empty network before the recording starts")
     ap.add_argument("--sizes", default="0.05,0.2", help="small training set shares of the recorded time")
     ap.add_argument("--steps", type=int, default=150, help="optimiser steps of both trained predictors")
     ap.add_argument("--lr", type=float, default=3e-4, help="peak learning rate of the fine-tuning")
@@ -147,7 +158,8 @@ def main() -> None:
     sim = out / "sim"
     if not (sim / "tracks.parquet").is_file():
         emp("simulate", "--out", str(sim), "--network", args.network, "--minutes", f"{args.minutes:g}", "--seed",
-            str(args.seed), "--noise", "default", "--max-lane-length", "30", "--overwrite")
+            str(args.seed), "--warmup", f"{args.warmup:g}", "--noise", "default", "--max-lane-length", "30",
+            "--overwrite")
     parts = split_by_time(sim / "tracks.parquet", sizes, out / "parts")
     stores = {name: shape(sim, path, name, out / "stores") for name, path in parts.items()}
     if args.phase == "data":

@@ -26,8 +26,11 @@ def test_tiny_demo_runs_every_stage_and_reports_the_held_out_city(tmp_path: Path
     for split in ("train", "val", "test"):
         assert f"demo-{split}" in res.output
     stores = {p.name for p in (out / "stores").iterdir()}
-    for stage in ("logs", "windows", "filtered", "normalized"):
+    for stage in ("logs", "normalized"):  # emp shape: window, filter and normalize in one pass
         assert f"test-braunschweig-{stage}" in stores and f"train-berlin-{stage}" in stores
+    # every split's commands are logged and shown, with the one-pass shaping
+    assert (out / "logs" / "test-braunschweig.log").read_text().count("$ emp ") == 3
+    assert "$ emp shape" in res.output
     # simulated with the default perception noise and lanes split to AV2's scale, filtered with the
     # segment lane test
     meta = json.loads((out / "sim" / "train-grid11" / "meta.json").read_text())
@@ -35,8 +38,8 @@ def test_tiny_demo_runs_every_stage_and_reports_the_held_out_city(tmp_path: Path
     assert meta["lanes"]["split"]["max_lane_length"] == 30.0 and meta["lanes"]["split"]["lanes_split"] > 0
     from emp_data.store import open_store
 
-    filtered = open_store(out / "stores" / "test-braunschweig-filtered")
-    assert filtered.attrs["shaping"]["filter"]["lane_test"] == "segments"
+    shaped = open_store(out / "stores" / "test-braunschweig-normalized")
+    assert shaped.attrs["shaping"]["filter"]["lane_test"] == "segments"
     report = json.loads((out / "eval_test.json").read_text())
     assert report["scenarios"] > 0
     model, cv = report["metrics"]["model"]["overall"], report["metrics"]["constant_velocity"]["overall"]
@@ -51,3 +54,17 @@ def test_tiny_demo_runs_every_stage_and_reports_the_held_out_city(tmp_path: Path
     assert "bucket_by_size = true" in run_config and "ema_decay = 0.99" in run_config
     # the checkpoint holds the moving average; the trained weights ride along
     assert "current_model_state" in torch.load(ckpt, map_location="cpu", weights_only=True)
+
+
+def test_a_failing_split_stops_the_others_and_names_its_command(tmp_path: Path) -> None:
+    from emp_cli.commands.demo import Pipeline, _run_pipelines
+    from emp_data.errors import EmpError
+
+    slow = Pipeline("slow", tmp_path / "logs" / "slow.log",
+                    [["simulate", "--out", str(tmp_path / "sim"), "--network", "grid", "--minutes", "20"]])
+    broken = Pipeline("broken", tmp_path / "logs" / "broken.log", [["datasets", "info", str(tmp_path / "missing")]])
+    with pytest.raises(EmpError) as err:
+        _run_pipelines([slow, broken], parallel=2)
+    assert "emp datasets info" in str(err.value) and str(broken.log) in str(err.value)
+    assert "missing" in broken.log.read_text()  # the command's own message is kept in its log
+    assert not (tmp_path / "sim" / "tracks.parquet").exists()  # the slow split was stopped, not finished

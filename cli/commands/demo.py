@@ -3,7 +3,8 @@
 Simulated fleets (SUMO, with the default perception noise and lanes split to AV2's scale) on generated
 road networks give the training and validation data, a real city network SUMO ships gives the held-out
 test city. Each split goes through `emp simulate`, `emp import
-logs`, `emp window`, `emp filter`, `emp normalize`; EMP-M trains on the CPU for a few minutes and `emp
+logs` and `emp shape` (window, filter and normalize in one pass), the splits side by side on as many cores
+as there are; EMP-M trains on the CPU for a few minutes and `emp
 eval` compares it with constant velocity on the unseen city. Every step prints the command it runs, so
 the demo doubles as a tutorial. The registry is kept inside the demo folder, not the user's.
 """
@@ -14,6 +15,9 @@ import io
 import json
 import os
 import shlex
+import subprocess
+import sys
+import threading
 import time
 from contextlib import redirect_stdout
 from dataclasses import dataclass
@@ -79,6 +83,77 @@ class Step:
     seconds: float = 0.0
 
 
+@dataclass
+class Pipeline:
+    """The commands that make one split's store, run one after another in their own processes."""
+
+    title: str
+    log: Path
+    commands: list[list[str]]
+
+
+def _run_pipelines(pipelines: list[Pipeline], parallel: int) -> list[Step]:
+    """Run the splits' pipelines `parallel` at a time: each split's simulation is one SUMO process on one
+    core, so on 2 cores two splits at a time halve the data phase. Each command's output goes to its
+    pipeline's log; the console shows the commands of each pipeline when it is done, and a bar. The first
+    failure stops the others and names the command and its log."""
+    from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    running: set[subprocess.Popen] = set()
+    lock = threading.Lock()
+    stopping = threading.Event()
+
+    def run(pipe: Pipeline) -> list[Step]:
+        pipe.log.parent.mkdir(parents=True, exist_ok=True)
+        done = []
+        with pipe.log.open("w") as log:
+            for args in pipe.commands:
+                if stopping.is_set():
+                    return done
+                log.write(f"$ emp {shlex.join(args)}\n")
+                log.flush()
+                t0 = time.perf_counter()
+                with lock:
+                    proc = subprocess.Popen([sys.executable, "-m", "emp_cli.app", *args], stdout=log,
+                                            stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+                    running.add(proc)
+                code = proc.wait()
+                with lock:
+                    running.discard(proc)
+                if code and not stopping.is_set():
+                    raise EmpError(f"demo step failed: emp {shlex.join(args)} (exit {code}); its output: {pipe.log}")
+                done.append(Step(f"{pipe.title}: {args[0]}", args, time.perf_counter() - t0))
+        return done
+
+    console.print(Rule(f"[bold]data: {len(pipelines)} simulated fleets, {parallel} at a time (logs: "
+                       f"{pipelines[0].log.parent})"))
+    steps: list[Step] = []
+    columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    with Progress(*columns, console=console, transient=True) as bar, ThreadPoolExecutor(parallel) as pool:
+        task = bar.add_task("splits simulated, imported and shaped", total=len(pipelines))
+        futures = {pool.submit(run, pipe): pipe for pipe in pipelines}
+        pending = set(futures)
+        while pending:
+            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for future in finished:
+                if future.exception() is not None:
+                    stopping.set()
+                    with lock:
+                        for proc in running:
+                            proc.terminate()
+                    raise future.exception()
+                pipe = futures[future]
+                done = future.result()
+                steps.extend(done)
+                bar.console.print(Rule(f"{pipe.title} ({sum(s.seconds for s in done):.0f} s)"))
+                for st in done:
+                    bar.console.print(f"[dim]$ emp {shlex.join(st.args)}[/]", highlight=False)
+                bar.advance(task)
+    return steps
+
+
 def _run(app: typer.Typer, args: list[str], capture: bool = False) -> str:
     """Run one `emp` command in this process; a failing command stops the demo with its own message."""
     import typer.main
@@ -118,8 +193,9 @@ def register(app: typer.Typer) -> None:
         """Run the embedded default end to end on this machine's CPU (what it costs and gives: docs/demo.md).
 
         Simulates fleets with SUMO (training on four generated networks and Berlin, validation on a fifth
-        generated network, test on the Braunschweig city network, never seen in training), imports,
-        windows (2 s history, 3 s future at 10 Hz by default), filters and normalizes them, trains EMP-M, evaluates
+        generated network, test on the Braunschweig city network, never seen in training), imports and
+        shapes them (2 s history, 3 s future at 10 Hz by default; window, filter and normalize in one pass of
+        `emp shape`), the splits side by side on the machine's cores, trains EMP-M, evaluates
         it on the held-out city next to constant velocity, writes plots, and prints where everything is.
 
         Example: emp demo --out emp-demo
@@ -144,34 +220,31 @@ def register(app: typer.Typer) -> None:
             return text
 
         normalized: dict[str, list[str]] = {"train": [], "val": [], "test": []}
+        pipelines: list[Pipeline] = []
         for split, network, net_seed, share, focal in SPLITS:
             generated = network in {"grid", "spider", "random"}  # one network per seed: name it by its seed
             name = f"{split}-{network}{net_seed}" if generated else f"{split}-{network}"
             sim = out / "sim" / name
             stores = out / "stores"
-            step(f"{name}: simulate {minutes * share:g} min on '{network}'",
-                 # the default perception noise (calibrated on AV2's tracks) and lanes cut into pieces of at
-                 # most 30 m (AV2's lane scale): docs/simulate.md, docs/transforms.md
-                 ["simulate", "--out", str(sim), "--network", network, "--minutes", f"{minutes * share:g}",
-                  "--seed", str(net_seed + seed), "--noise", "default", "--max-lane-length", "30", *force])
-            step(f"{name}: import the fleet log",
-                 ["import", "logs", "--tracks", str(sim / "tracks.parquet"), "--mapping", str(sim / "mapping.toml"),
-                  "--map", str(sim / "lanes.geojson"), "--out", str(stores / f"{name}-logs"), *force])
-            step(f"{name}: window into {history:g} s + {future:g} s scenarios",
-                 ["window", str(stores / f"{name}-logs"), "--out", str(stores / f"{name}-windows"), "--history",
-                  f"{history:g}", "--future", f"{future:g}", "--stride", "2", "--focal", "moving", "--min-motion", "5",
-                  "--max-focal-per-window", str(focal), *force])
-            # 3 s futures cover at most ~50 m: a 60 m region keeps what matters at a third of the lanes of
-            # the published 150 m.
-            # The segment lane test (the default): with lanes split into pieces of at most 30 m, every
-            # kept lane token is centred within the region plus half a piece (docs/demo.md).
-            step(f"{name}: filter ({radius:g} m around the focal agent, 5 m off-lane as published)",
-                 ["filter", str(stores / f"{name}-windows"), "--out", str(stores / f"{name}-filtered"),
-                  "--radius", f"{radius:g}", "--lane-radius", f"{radius:g}", "--lane-test", "segments", *force])
-            step(f"{name}: normalize into the focal frame",
-                 ["normalize", str(stores / f"{name}-filtered"), "--out", str(stores / f"{name}-normalized"),
-                  *force])
+            pipelines.append(Pipeline(f"{name}: {minutes * share:g} min on '{network}'", out / "logs" / f"{name}.log", [
+                # the default perception noise (calibrated on AV2's tracks) and lanes cut into pieces of at most
+                # 30 m (AV2's lane scale): docs/simulate.md, docs/transforms.md
+                ["simulate", "--out", str(sim), "--network", network, "--minutes", f"{minutes * share:g}",
+                 "--seed", str(net_seed + seed), "--noise", "default", "--max-lane-length", "30", *force],
+                ["import", "logs", "--tracks", str(sim / "tracks.parquet"), "--mapping", str(sim / "mapping.toml"),
+                 "--map", str(sim / "lanes.geojson"), "--out", str(stores / f"{name}-logs"), *force],
+                # window, filter and normalize in one pass (the same bytes as the three commands in a row).
+                # 3 s futures cover at most ~50 m: a 60 m region keeps what matters at a third of the lanes of
+                # the published 150 m. The segment lane test (the default): with lanes split into pieces of
+                # at most 30 m, every kept lane token is centred within the region plus half a piece
+                # (docs/demo.md).
+                ["shape", str(stores / f"{name}-logs"), "--out", str(stores / f"{name}-normalized"), "--history",
+                 f"{history:g}", "--future", f"{future:g}", "--stride", "2", "--focal", "moving", "--min-motion", "5",
+                 "--max-focal-per-window", str(focal), "--radius", f"{radius:g}", "--lane-radius", f"{radius:g}",
+                 "--lane-test", "segments", *force],
+            ]))
             normalized[split].append(str(stores / f"{name}-normalized"))
+        steps.extend(_run_pipelines(pipelines, parallel=max(1, min(len(pipelines), os.cpu_count() or 1))))
 
         for split, paths in normalized.items():
             step(f"register demo-{split}", ["datasets", "add", f"demo-{split}", *paths, "--replace"])
@@ -189,7 +262,6 @@ def register(app: typer.Typer) -> None:
         report = step("evaluate on the held-out real city (braunschweig) against constant velocity",
                       ["eval", "--checkpoint", str(ckpt), "--dataset", "demo-test", "--plots", str(out / "plots"),
                        "--json"], capture=True)
-        step("the same as a table", ["eval", "--checkpoint", str(ckpt), "--dataset", "demo-test"])
         (out / "eval_test.json").write_text(report)
         _summary(out, run_dir, json.loads(report), steps, time.perf_counter() - started)
 
