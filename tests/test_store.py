@@ -426,3 +426,47 @@ def test_running_out_of_file_descriptors_is_named_with_the_limit(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "too many open files (this process may have 32, at most 32)" in proc.stdout
     assert "ulimit -n" in proc.stdout and "missing" not in proc.stdout
+
+
+def test_parts_hold_the_stores_chunks_and_the_commit_copies_them(tmp_path):
+    """Each value is compressed once: a part holds the whole chunks of the store's chunk grid, encoded as
+    the store holds them, and the commit copies those bytes into the shard files. The store is the one
+    that parts of the layout before (one blosc frame per array, decompressed and encoded again at the
+    commit) give, byte for byte, content hash included."""
+    import hashlib
+
+    from emp_data.schema import CHUNK_ELEMENTS, CHUNKS_PER_SHARD, TABLES
+    from emp_data.storage import writer as W
+
+    scenes = [make_scene(i, n_agents=20, n_steps=60) for i in range(2 * PART_SCENES + 30)]
+    w = StoreWriter(tmp_path / "a", store_attrs())
+    w.append(scenes[:PART_SCENES])
+    w.append(scenes[PART_SCENES:])
+    parts = sorted(w.parts_dir.glob("part-*.npz"))
+    with np.load(parts[1]) as z:
+        start, sizes, chunks = int(z["states/x.start"][0]), z["states/x.sizes"], z["states/x.chunks"]
+        assert start > 0 and len(sizes) > 0  # a later part's whole chunks, placed after the first's values
+    digests = {path: h.digest() for path, h in w._hashers.items()}  # taken as the parts were written
+    a = w.commit()
+    chunk = CHUNK_ELEMENTS["states"]
+    first_chunk = (start + (-start) % chunk) // chunk  # the part's first whole chunk
+    shard = (tmp_path / f"a/states/x/c/{first_chunk // CHUNKS_PER_SHARD}").read_bytes()
+    assert chunks.tobytes()[: int(sizes[0])] in shard  # copied verbatim
+    x = hashlib.blake2b(b"states/x", digest_size=16)
+    x.update(np.ascontiguousarray(a.column("states", "x")).data)
+    assert digests["states/x"] == x.digest()  # the digest of the values the store holds
+
+    before = tmp_path / "before-parts"
+    before.mkdir()
+    base, rows = {t: 0 for t in TABLES}, {}
+    for k, group in enumerate((scenes[:PART_SCENES], scenes[PART_SCENES:])):
+        with open(before / f"part-{k:06d}.npz", "wb") as f:
+            np.savez(f, **W.part_arrays(group, base, rows))
+    with np.load(before / "part-000001.npz") as z:
+        assert "states/x.blosc" in z.files  # the layout before
+    digest = W._write_zarr(tmp_path / "b", sorted(before.glob("*.npz")), w.attrs)
+    assert digest == a.attrs["lineage"]["content_hash"]
+    files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(tmp_path / "b") for p in (tmp_path / "b").rglob("*") if p.is_file())
+    for f in files:
+        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f

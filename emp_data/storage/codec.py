@@ -164,29 +164,38 @@ def check_schema_dtype(meta: ArrayMeta, path: str, where: str) -> None:
 
 
 # --- encoding -------------------------------------------------------------------------------------
+def encode_chunk(
+    values: np.ndarray, chunk: int, cname: str = BLOSC["cname"], checksum: bool = True, clevel: int = BLOSC["clevel"],
+) -> bytes:
+    """One stored chunk of `chunk` values: `bytes` -> `blosc` -> `crc32c`; a short (edge) chunk is stored at
+    full shape, padded with the fill value."""
+    if len(values) < chunk:
+        values = np.concatenate([values, np.zeros(chunk - len(values), dtype=values.dtype)])
+    raw = np.ascontiguousarray(values).astype(values.dtype.newbyteorder("<"), copy=False)
+    enc = blosc.compress(raw, cname.encode(), clevel, blosc.SHUFFLE)
+    return enc + crc32c(enc) if checksum else enc
+
+
+def shard_bytes(chunks: list[bytes], per_shard: int) -> bytes:
+    """A shard file of already encoded chunks (the first len(chunks) of the shard; the others missing):
+    the chunks, then the (offset, nbytes) index and its crc32c."""
+    index = np.full((per_shard, 2), MISSING, dtype="<u8")
+    offset = 0
+    for k, enc in enumerate(chunks):
+        index[k] = (offset, len(enc))
+        offset += len(enc)
+    index_bytes = index.tobytes()
+    return b"".join(chunks) + index_bytes + crc32c(index_bytes)
+
+
 def encode_shard(
     block: np.ndarray, chunk: int, per_shard: int, cname: str = BLOSC["cname"], checksum: bool = True,
     clevel: int = BLOSC["clevel"],
 ) -> bytes:
     """One shard: `bytes`/`blosc`/`crc32c` chunks, then the (offset, nbytes) index and its crc32c."""
-    index = np.full((per_shard, 2), MISSING, dtype="<u8")
-    pieces: list[bytes] = []
-    offset = 0
-    for k in range(per_shard):
-        part = block[k * chunk : (k + 1) * chunk]
-        if len(part) == 0:
-            break
-        if len(part) < chunk:  # edge chunks are stored at full shape, padded with the fill value
-            part = np.concatenate([part, np.zeros(chunk - len(part), dtype=block.dtype)])
-        raw = np.ascontiguousarray(part).astype(part.dtype.newbyteorder("<"), copy=False)
-        enc = blosc.compress(raw, cname.encode(), clevel, blosc.SHUFFLE)
-        if checksum:
-            enc += crc32c(enc)
-        index[k] = (offset, len(enc))
-        pieces.append(enc)
-        offset += len(enc)
-    index_bytes = index.tobytes()
-    return b"".join(pieces) + index_bytes + crc32c(index_bytes)
+    n = min(per_shard, -(-len(block) // chunk))
+    return shard_bytes([encode_chunk(block[k * chunk : (k + 1) * chunk], chunk, cname, checksum, clevel)
+                        for k in range(n)], per_shard)
 
 
 def zarr_compressors(cname: str, checksum: bool = True, clevel: int = BLOSC["clevel"]) -> list:

@@ -1,13 +1,14 @@
 """StoreWriter: the atomic, resumable writer of a scenario store.
 
 `StoreWriter` appends scenes into numbered *parts* inside a hidden partial folder next to the final
-path (``.<name>.partial/``); each array of a part is compressed as the store will be (`part_entry`). A
-part is written to a temporary file and renamed, so after a crash the folder holds only whole parts:
-re-running with ``resume=True`` keeps them and reports how many scenes are durable. `commit()` streams
-the parts into the zarr group in one pass (shard-aligned writes through `codec.encode_shard`, so the
-bytes do not depend on how the work was split or interrupted), computes the content hash and renames
-the group into place. A lock (in a lock folder under EMP_HOME, removed when the writer ends) keeps two
-writers off the same path.
+path (``.<name>.partial/``). Each array of a part is cut on the final store's chunk grid and its whole
+chunks are encoded as the store will hold them (`_chunked_entries`); the commit copies them into the shard
+files and encodes only the chunks that straddle two parts, and the content hash is taken as the parts are
+written, so every value is compressed once. A part is written to a temporary file and renamed, so after
+a crash the folder holds only whole parts: re-running with ``resume=True`` keeps them and reports how
+many scenes are durable. `commit()` streams the parts into the zarr group in one pass (the bytes do not
+depend on how the work was split or interrupted), and renames the group into place. A lock (in a lock
+folder under EMP_HOME, removed when the writer ends) keeps two writers off the same path.
 """
 
 from __future__ import annotations
@@ -37,8 +38,11 @@ from emp_data.storage.codec import (
     COMPRESSORS,
     array_codec,
     chunk_for,
-    encode_shard,
+    decode_chunk,
+    encode_chunk,
     expected_dtypes,
+    parse_meta,
+    shard_bytes,
     store_arrays,
     zarr_compressors,
 )
@@ -127,6 +131,10 @@ class StoreWriter:
         self._pending_states = 0
         self._map_rows: dict[int, tuple[int, int, int, int]] = {}
         self.base = {name: 0 for name in TABLES}
+        # per array: values in the parts so far, the last string offset, and the content digest so far
+        self._cursor = {path: 0 for _t, _n, path, _d in store_arrays()}
+        self._offset_end = dict.fromkeys(self._cursor, 0)
+        self._hashers = {path: hashlib.blake2b(path.encode(), digest_size=16) for path in self._cursor}
         self._parts = 0
         self._closed = False
         if self.partial.exists() and resume and self._resumable():
@@ -178,12 +186,34 @@ class StoreWriter:
             tmp.unlink()
         for part in sorted(self.parts_dir.glob("part-*.npz")):
             with np.load(part, allow_pickle=False) as z:
+                chunked = _LAYOUT in z.files
                 for table in TABLES:
                     first = next(iter(TABLES[table]))
                     key = f"{table}/{first}/offsets" if TABLES[table][first].is_string else f"{table}/{first}"
-                    n = part_length(z, key, part) - (1 if TABLES[table][first].is_string else 0)
+                    if chunked:
+                        n = int(z["_rows"][list(TABLES).index(table)])
+                    else:
+                        n = part_length(z, key, part) - (1 if TABLES[table][first].is_string else 0)
                     self.base[table] += n
+                # the digests and grid positions go on from the parts' values (read back: a resume only)
+                for _t, _n, path, dtype in store_arrays():
+                    values = read_part_array(z, path, dtype, part)
+                    self._advance(path, values if chunked else self._final_values(path, values))
             self._parts += 1
+
+    def _final_values(self, path: str, values: np.ndarray) -> np.ndarray:
+        """A part's values of one array as the store holds them after the parts so far: a part's string
+        offsets start at 0 with n+1 entries, the store's are one chain."""
+        if path.endswith("/offsets") and self._cursor[path]:
+            return values[1:] + self._offset_end[path]
+        return values
+
+    def _advance(self, path: str, values: np.ndarray) -> None:
+        values = np.ascontiguousarray(values)
+        self._hashers[path].update(values.data)
+        self._cursor[path] += len(values)
+        if path.endswith("/offsets") and len(values):
+            self._offset_end[path] = int(values[-1])
 
     @property
     def scenes_written(self) -> int:
@@ -231,10 +261,17 @@ class StoreWriter:
 
     def _write_part(self) -> None:
         known = set(self._map_rows)
-        if any(isinstance(s, FlatBlock) for s in self._pending):
-            arrays = _mixed_part_arrays(self._pending, self.base, self._map_rows)
-        else:
-            arrays = part_arrays(self._pending, self.base, self._map_rows)
+        raw, rows = _raw_part(self._pending, self.base, self._map_rows)
+        cname = self.attrs.get("compression", BLOSC["cname"])
+        final = {path: self._final_values(path, values.astype(dtype, copy=False))
+                 for (_t, _n, path, dtype), values in zip(store_arrays(), raw.values(), strict=True)}
+        arrays: dict[str, np.ndarray] = {}
+        for table, _n, path, _d in store_arrays():
+            codec, clevel = array_codec(path, cname)
+            arrays.update(_chunked_entries(path, final[path], self._cursor[path], chunk_for(table, path), codec,
+                                           clevel, CHUNK_CHECKSUMS))
+        arrays["_rows"] = np.array(rows, dtype=np.int64)
+        arrays[_LAYOUT] = np.array([int(CHUNK_CHECKSUMS)], dtype=np.int64)
         for s in self._pending:
             if isinstance(s, FlatBlock):
                 continue
@@ -249,6 +286,8 @@ class StoreWriter:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, target)
+        for path, values in final.items():  # only now: a part that failed to write counts for nothing
+            self._advance(path, values)
         self._parts += 1
         self._pending, self._pending_scenes, self._pending_states = [], 0, 0
 
@@ -266,7 +305,9 @@ class StoreWriter:
             shutil.rmtree(staging)
         try:
             parts, relative = self._parts_to_commit()
-            content_hash = _write_zarr(staging, parts, self.attrs, relative=relative, workers=workers)
+            digests = None if relative else {path: h.digest() for path, h in self._hashers.items()}
+            content_hash = _write_zarr(staging, parts, self.attrs, relative=relative, workers=workers,
+                                       digests=digests)
         except OSError as err:
             shutil.rmtree(staging, ignore_errors=True)
             self._release()
@@ -422,9 +463,18 @@ def _shift_block(block: FlatBlock, base: dict[str, int]) -> dict[str, np.ndarray
     return out
 
 
-def _mixed_part_arrays(items: Sequence[Scene | FlatBlock], base: dict[str, int], map_rows: dict) -> dict:
-    """A part's arrays from scenes and flat blocks in order: the same bytes as `part_arrays` of the same
-    scenes (string offsets are chained, references shifted as `flatten_scenes` shifts them)."""
+def _raw_part(items: Sequence[Scene | FlatBlock], base: dict[str, int], map_rows: dict,
+              ) -> tuple[dict[str, np.ndarray], list[int]]:
+    """A part's arrays (uncompressed, in `store_arrays` order, string offsets from 0) and its rows per
+    table, from scenes and flat blocks in order (`base` advances past them)."""
+    if not any(isinstance(s, FlatBlock) for s in items):
+        arrays, rows = _path_arrays(flatten_scenes(list(items), base, map_rows))
+        return {path: arrays[path] for _t, _n, path, _d in store_arrays()}, rows
+    return _mixed_raw(items, base, map_rows)
+
+
+def _mixed_raw(items: Sequence[Scene | FlatBlock], base: dict[str, int], map_rows: dict,
+               ) -> tuple[dict[str, np.ndarray], list[int]]:
     pieces: list[dict[str, np.ndarray]] = []
     rows = np.zeros(len(TABLES), dtype=np.int64)
     run: list[Scene] = []
@@ -455,9 +505,8 @@ def _mixed_part_arrays(items: Sequence[Scene | FlatBlock], base: dict[str, int],
             joined = np.concatenate(chained)
         else:
             joined = np.concatenate(values).astype(dtype, copy=False)
-        out.update(part_entry(path, joined))
-    out["_rows"] = rows
-    return out
+        out[path] = joined
+    return out, [int(r) for r in rows]
 
 
 _MAP_REFERENCES = {("scenes", "lane_start"), ("scenes", "polygon_start")}  # into a shared map part
@@ -517,8 +566,62 @@ def part_entry(path: str, values: np.ndarray) -> dict[str, np.ndarray]:
     return {f"{path}.blosc": np.frombuffer(frame, dtype=np.uint8)}
 
 
+# The layout the streamed writer writes (`_write_part`): entry "_layout" (1: chunks end in their crc32c, 0:
+# not) marks a part whose arrays hold their final values (string offsets chained, references absolute),
+# each cut on the store's chunk grid as "<path>.start" (its first value's position in the array),
+# "<path>.head" (values up to the next chunk boundary), "<path>.chunks" + "<path>.sizes" (whole chunks,
+# encoded as the store holds them) and "<path>.tail" (the values after the last whole chunk).
+_LAYOUT = "_layout"
+
+
+def _chunked_entries(
+    path: str, values: np.ndarray, start: int, chunk: int, cname: str, clevel: int, checksum: bool,
+) -> dict[str, np.ndarray]:
+    """One array of a part in the chunked layout; `start`: how many values of the array come before."""
+    head = min(len(values), -start % chunk)
+    body = (len(values) - head) // chunk * chunk
+    encoded = [encode_chunk(values[i : i + chunk], chunk, cname, checksum, clevel)
+               for i in range(head, head + body, chunk)]
+    out = {f"{path}.start": np.array([start], dtype=np.int64),
+           f"{path}.chunks": np.frombuffer(b"".join(encoded), dtype=np.uint8),
+           f"{path}.sizes": np.array([len(e) for e in encoded], dtype=np.int64)}
+    out.update(part_entry(f"{path}.head", values[:head]))
+    out.update(part_entry(f"{path}.tail", values[head + body :]))
+    return out
+
+
+def _chunk_meta(path: str, dtype: np.dtype, checksum: bool) -> Any:
+    """What `decode_chunk` needs to decode one of the array's encoded chunks."""
+    table = path.split("/", 1)[0]
+    chunk = chunk_for(table, path)
+    conf = {"chunk_shape": [chunk], "codecs": [{"name": "bytes"}, {"name": "blosc"}]
+            + ([{"name": "crc32c"}] if checksum else []), "index_codecs": [{"name": "bytes"}, {"name": "crc32c"}]}
+    return parse_meta({"shape": [0], "data_type": np.dtype(dtype).name, "fill_value": 0,
+                       "codecs": [{"name": "sharding_indexed", "configuration": conf}],
+                       "chunk_grid": {"configuration": {"chunk_shape": [chunk * CHUNKS_PER_SHARD]}}}, path)
+
+
+def _chunked_values(z, path: str, dtype: np.dtype, part: Path) -> np.ndarray:
+    """The values of one array of a chunked part (its chunks decoded, checksums verified)."""
+    meta = _chunk_meta(path, dtype, bool(z[_LAYOUT][0]))
+    data, sizes = z[f"{path}.chunks"], z[f"{path}.sizes"]
+    ends = np.cumsum(sizes)
+    if len(ends) and int(ends[-1]) != len(data):
+        raise StoreError(f"{part}: entry {path} holds {len(data)} bytes of chunks where its sizes give "
+                         f"{int(ends[-1])}; the part is damaged: delete the partial folder and run again "
+                         "without --resume")
+    buf = data.tobytes()
+    chunks = [decode_chunk(buf[e - n : e], meta, str(part), k)
+              for k, (e, n) in enumerate(zip(ends.tolist(), sizes.tolist(), strict=True))]
+    pieces = [read_part_array(z, f"{path}.head", dtype, part), *chunks,
+              read_part_array(z, f"{path}.tail", dtype, part)]
+    return np.concatenate(pieces).astype(np.dtype(dtype).newbyteorder("<"), copy=False)
+
+
 def read_part_array(z, path: str, dtype: np.dtype, part: Path) -> np.ndarray:
-    """One array of a part file (either layout), as `dtype` (the schema's)."""
+    """One array of a part file (any layout), as `dtype` (the schema's)."""
+    if f"{path}.sizes" in z.files:
+        return _chunked_values(z, path, dtype, part)
     if f"{path}.blosc" in z.files:
         frame = z[f"{path}.blosc"]
         try:
@@ -537,7 +640,9 @@ def read_part_array(z, path: str, dtype: np.dtype, part: Path) -> np.ndarray:
 
 
 def part_length(z, path: str, part: Path) -> int:
-    """Values in one entry of a part, without decompressing it."""
+    """Values in one entry of a part, without decompressing it (a chunked part's: decoded)."""
+    if f"{path}.sizes" in z.files:
+        return len(_chunked_values(z, path, expected_dtypes()[path], part))
     if f"{path}.blosc" in z.files:
         frame = z[f"{path}.blosc"]
         if len(frame) < 16:
@@ -627,51 +732,113 @@ CHUNK_CHECKSUMS = True
 
 
 class _ShardWriter:
-    """Writes consecutive shard-aligned blocks of one array as shard files."""
+    """Writes one array's chunks, in order, as shard files: chunks encoded here from values (`add_values`)
+    or already encoded by the part writer (`add_encoded`)."""
 
-    def __init__(self, shard_dir: Path, chunk: int, step: int, cname: str, clevel: int, checksums: bool) -> None:
-        self.dir, self.chunk, self.step, self.cname, self.clevel = shard_dir, chunk, step, cname, clevel
+    def __init__(self, shard_dir: Path, chunk: int, cname: str, clevel: int, checksums: bool) -> None:
+        self.dir, self.chunk, self.cname, self.clevel = shard_dir, chunk, cname, clevel
         self.checksums = checksums
-        self.written = 0
+        self.written = 0  # values in the chunks so far (a padded last chunk counts its real values)
+        self._chunks: list[bytes] = []  # encoded chunks of the shard being filled
+        self._shards = 0
         shard_dir.mkdir(parents=True, exist_ok=True)
 
-    def write(self, block: np.ndarray) -> None:
-        for start in range(0, len(block), self.step):
-            data = encode_shard(block[start : start + self.step], self.chunk, CHUNKS_PER_SHARD, self.cname,
-                                checksum=self.checksums, clevel=self.clevel)
-            (self.dir / str((self.written + start) // self.step)).write_bytes(data)
-        self.written += len(block)
+    def add_values(self, values: np.ndarray) -> None:
+        for i in range(0, len(values), self.chunk):
+            piece = values[i : i + self.chunk]
+            self._add(encode_chunk(piece, self.chunk, self.cname, self.checksums, self.clevel), len(piece))
+
+    def add_encoded(self, chunks: list[bytes]) -> None:
+        for enc in chunks:
+            self._add(enc, self.chunk)
+
+    def _add(self, enc: bytes, n: int) -> None:
+        self._chunks.append(enc)
+        self.written += n
+        if len(self._chunks) == CHUNKS_PER_SHARD:
+            self._write_shard()
+
+    def close(self) -> None:
+        if self._chunks:
+            self._write_shard()
+
+    def _write_shard(self) -> None:
+        (self.dir / str(self._shards)).write_bytes(shard_bytes(self._chunks, CHUNKS_PER_SHARD))
+        self._shards += 1
+        self._chunks = []
 
 
 def _write_array(
     target: Path, parts: list[Path], table: str, name: str, path: str, dtype: np.dtype, cname: str,
     relative: bool, shifts: dict[str, np.ndarray], map_shifts: dict[str, list], checksums: bool,
-    entries: _PartEntries | None = None,
+    entries: _PartEntries | None = None, digest: bytes | None = None,
 ) -> tuple[int, bytes]:
     """Stream one array of every part (in order) into its shard files; returns (rows written, digest).
 
     The digest is blake2b over the array's path and its bytes in store order: `_write_zarr` hashes the
-    digests, so arrays can be written in any order, by any process, for the same content hash.
+    digests, so arrays can be written in any order, by any process, for the same content hash. `digest`:
+    the writer already took it as it wrote the parts (their values are not read back to hash them).
+    The whole chunks of a chunked part are copied as they are; only values between them are encoded.
     `entries`: the parts' parsed zip directories, shared by the arrays written in one process (None: this
     commit worker's own, `_start_commit_worker`)."""
     entries = entries if entries is not None else _WORKER_ENTRIES
     is_offsets = path.endswith("/offsets")
     points_into = REFERENCES.get((table, name)) if relative else None
     chunk = chunk_for(table, path)
-    step = chunk * CHUNKS_PER_SHARD
     codec, clevel = array_codec(path, cname)
-    out = _ShardWriter(target / path / "c", chunk, step, codec, clevel, checksums)
-    hasher = hashlib.blake2b(path.encode(), digest_size=16)
-    buffer: list[np.ndarray] = []
-    buffered = 0
-    shift = 0
+    out = _ShardWriter(target / path / "c", chunk, codec, clevel, checksums)
+    hasher = None if digest is not None else hashlib.blake2b(path.encode(), digest_size=16)
+    pending: list[np.ndarray] = []  # values after out's last whole chunk (fewer than a chunk, but transiently)
+    pended = 0
+    shift = None  # the last string offset so far (None: no value yet)
+
+    def add(values: np.ndarray) -> None:
+        nonlocal pending, pended
+        values = np.ascontiguousarray(values.astype(dtype, copy=False))
+        if hasher is not None:
+            hasher.update(values.data)
+        pending.append(values)
+        pended += len(values)
+        if pended >= chunk:
+            joined = np.concatenate(pending)
+            cut = len(joined) // chunk * chunk
+            out.add_values(joined[:cut])
+            pending, pended = [joined[cut:]], len(joined) - cut
+
     for k, part in enumerate(parts):
         # no part stays open between arrays: holding all of them open ran out of file descriptors on
         # stores of more than ~1,000 parts (~500,000 scenes, or long fleet logs)
-        a = read_part_array(entries.of(part), path, dtype, part)
+        z = entries.of(part)
+        if f"{path}.sizes" in z.files:  # final values, cut on the chunk grid
+            head = read_part_array(z, f"{path}.head", dtype, part)
+            add(head)
+            sizes = z[f"{path}.sizes"]
+            body = None
+            if len(sizes):
+                on_grid = pended == 0 and out.written == int(z[f"{path}.start"][0]) + len(head)
+                if hasher is not None or not on_grid or bool(z[_LAYOUT][0]) != checksums:
+                    body = _chunked_values(z, path, dtype, part)[len(head) : len(head) + len(sizes) * chunk]
+                if on_grid and bool(z[_LAYOUT][0]) == checksums:
+                    if hasher is not None:
+                        hasher.update(np.ascontiguousarray(body).data)
+                    data = z[f"{path}.chunks"].tobytes()
+                    ends = np.cumsum(sizes)
+                    out.add_encoded([data[e - n : e] for e, n in zip(ends.tolist(), sizes.tolist(), strict=True)])
+                else:  # (not on this array's grid, or chunks of another format: encoded again)
+                    add(body)
+            tail = read_part_array(z, f"{path}.tail", dtype, part)
+            add(tail)
+            if is_offsets:  # (for a part of the other layout after this one)
+                if len(tail) or not len(sizes):
+                    last = tail if len(tail) else head
+                else:
+                    last = body if body is not None else _chunked_values(z, path, dtype, part)
+                shift = int(last[-1]) if len(last) else shift
+            continue
+        a = read_part_array(z, path, dtype, part)
         if is_offsets:
-            # parts store 0-based offsets with n+1 entries: chain them into one
-            a = a if k == 0 else a[1:] + shift
+            # these parts store 0-based offsets with n+1 entries: chain them into one
+            a = a if shift is None else a[1:] + shift
             if len(a):
                 shift = int(a[-1])
         if points_into is not None:
@@ -679,21 +846,15 @@ def _write_array(
             by = shifts[points_into][k] if shared_at is None else shared_at
             if np.any(by):
                 a = a + by
-        a = np.ascontiguousarray(a.astype(dtype, copy=False))
-        hasher.update(a.data)
-        buffer.append(a)
-        buffered += len(a)
-        if buffered >= step:
-            joined = np.concatenate(buffer)
-            cut = (len(joined) // step) * step
-            out.write(joined[:cut])
-            buffer, buffered = [joined[cut:]], len(joined) - cut
-    if is_offsets and out.written == 0 and buffered == 0:
-        buffer, buffered = [np.zeros(1, dtype=np.int64)], 1
-        hasher.update(buffer[0].data)
-    if buffered:
-        out.write(np.concatenate(buffer))
-    return out.written, hasher.digest()
+        add(a)
+    if is_offsets and out.written == 0 and pended == 0:
+        if hasher is None:  # (no part held a value: the writer's digest has none either)
+            hasher = hashlib.blake2b(path.encode(), digest_size=16)
+        add(np.zeros(1, dtype=np.int64))
+    if pended:
+        out.add_values(np.concatenate(pending))
+    out.close()
+    return out.written, (hasher.digest() if hasher is not None else digest)
 
 
 # Below this many bytes of parts a commit runs in this process: a pool's start costs more than it saves.
@@ -725,6 +886,7 @@ def _commit_pool(workers: int, parts: list[Path]):
 
 def _write_zarr(
     target: Path, parts: list[Path], attrs: dict[str, Any], relative: bool = False, workers: int = 1,
+    digests: dict[str, bytes] | None = None,
 ) -> str:
     """Stream `parts` (in order) into a zarr group at `target`; `relative`: the parts' row references
     start at 0 in each part (see `part_arrays`) and are shifted here by the rows of the parts before
@@ -732,7 +894,8 @@ def _write_zarr(
 
     `workers` > 1 writes the arrays in that many processes (each array's shards are independent of the
     others'); the bytes and the content hash do not depend on it. The content hash is blake2b over
-    every array's digest (`_write_array`) in schema order, then the other attributes."""
+    every array's digest (`_write_array`) in schema order, then the other attributes; `digests`: those the
+    writer took of the parts as it wrote them (by array path)."""
     import zarr
 
     cname = attrs.get("compression", BLOSC["cname"])
@@ -740,14 +903,15 @@ def _write_zarr(
     arrays = store_arrays()
     jobs = [(target, parts, table, name, path, dtype, cname, relative, shifts, map_shifts, CHUNK_CHECKSUMS)
             for table, name, path, dtype in arrays]
+    known = [None if digests is None else digests[path] for _t, _n, path, _d in arrays]
     root = zarr.open_group(str(target), mode="w", zarr_format=3)  # (mode w clears the folder: first)
     pool = _commit_pool(workers, parts)
     if pool is None:
         entries = _PartEntries()  # each part's zip directory parsed once for all arrays
-        results = [_write_array(*job, entries=entries) for job in jobs]
+        results = [_write_array(*job, entries=entries, digest=d) for job, d in zip(jobs, known, strict=True)]
     else:
         with pool:
-            futures = [pool.submit(_write_array, *job) for job in jobs]
+            futures = [pool.submit(_write_array, *job, digest=d) for job, d in zip(jobs, known, strict=True)]
             results = [f.result() for f in futures]
     hasher = hashlib.blake2b(digest_size=16)
     lengths: dict[str, int] = {}
