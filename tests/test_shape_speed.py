@@ -159,3 +159,46 @@ def test_scene_map_is_the_map_of_a_whole_scene_read(busy_logs, tmp_path):
             assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a), t
     with pytest.raises(IndexError, match="out of range"):
         store.scene_map(len(store))
+
+
+def _same_scene(a, b) -> None:
+    assert a.focal_agent == b.focal_agent
+    for table in ("agents", "states"):
+        x, y = getattr(a, table), getattr(b, table)
+        assert x.keys() == y.keys() and all(np.array_equal(x[k], y[k]) for k in x), table
+    for t in ("lanes", "lane_points", "lane_links", "polygons", "polygon_points"):
+        x, y = getattr(a.map, t), getattr(b.map, t)
+        assert x.keys() == y.keys() and all(np.array_equal(x[k], y[k]) for k in x), t
+
+
+@pytest.mark.parametrize("shape", F.LANE_SHAPES)
+def test_filter_block_gives_each_scenes_filter_on_av2_and_long_segments(av2_store, shape, monkeypatch):
+    """The block-wise region test (all windows of a block at once) keeps exactly the lanes, polygons and
+    agents that the filter keeps scene by scene: on the real AV2 sample (its map, focal poses anywhere on
+    its lanes) and on a SUMO-like map of 3 km single segments; in small batches of pairs too."""
+    from dataclasses import replace
+
+    rng = np.random.default_rng(2)
+    [scene] = list(open_store(av2_store).iter_scenes())
+    long = replace(scene, map=_long_segment_map(rng))
+    for base, radius in ((scene, 150.0), (scene, 30.0), (long, 150.0)):
+        x, y = base.map.lane_points["x"], base.map.lane_points["y"]
+        ok, rows = F.state_rows_at(base, base.current_step)
+        scenes = []
+        for i in rng.integers(0, len(x), 24):  # the focal agent moved onto a lane point, any heading
+            st = {k: v.copy() for k, v in base.states.items()}
+            r = rows[base.focal_agent]
+            st["x"][r], st["y"][r] = x[i] + rng.normal(0, 2), y[i] + rng.normal(0, 2)
+            st["heading"][r] = rng.uniform(-np.pi, np.pi)
+            scenes.append(replace(base, states=st))
+        config = F.FilterConfig(radius=radius, lane_radius=radius, lane_shape=shape)
+        one, many = F.FilterReport(), F.FilterReport()
+        alone = [F.filter_scene(s, config, one) for s in scenes]
+        kept = {s.map.num_lanes for s in alone}
+        assert len(kept) > 1 and 0 < min(kept) < base.map.num_lanes  # the test cuts maps, and differently
+        monkeypatch.setattr(F, "BLOCK_PAIRS", 64)  # many batches of pairs
+        together = F.filter_block(scenes, config, many)
+        monkeypatch.undo()
+        assert one.as_dict() == many.as_dict()
+        for a, b in zip(alone, together, strict=True):
+            _same_scene(a, b)

@@ -272,27 +272,7 @@ def _segments_in_region(
     near &= ~inner
     sel = near[owner]
     a, b, o = a[sel], b[sel], owner[sel]
-    x0, y0 = points["x"][a] - cx, points["y"][a] - cy
-    ex, ey = points["x"][b] - cx - x0, points["y"][b] - cy - y0
-    if shape == "circle":  # the segment's closest point to the centre is within the radius
-        len2 = ex * ex + ey * ey
-        with np.errstate(invalid="ignore", divide="ignore"):
-            t = np.clip(np.where(len2 > 0, -(x0 * ex + y0 * ey) / np.where(len2 > 0, len2, 1.0), 0.0), 0.0, 1.0)
-        meets = (x0 + t * ex) ** 2 + (y0 + t * ey) ** 2 <= radius * radius
-    else:  # clip the segment, in the focal frame, against the square (Liang-Barsky)
-        c, s = np.cos(heading), np.sin(heading)
-        px, py = c * x0 + s * y0, -s * x0 + c * y0
-        dx, dy = c * ex + s * ey, -s * ex + c * ey
-        lo, hi = np.zeros(len(px)), np.ones(len(px))
-        ok = np.ones(len(px), dtype=bool)
-        for p, q in ((-dx, px + radius), (dx, radius - px), (-dy, py + radius), (dy, radius - py)):
-            parallel = p == 0
-            ok &= ~(parallel & (q < 0))
-            with np.errstate(invalid="ignore", divide="ignore"):
-                r = np.where(parallel, 0.0, q / np.where(parallel, 1.0, p))
-            lo = np.where(~parallel & (p < 0), np.maximum(lo, r), lo)
-            hi = np.where(~parallel & (p > 0), np.minimum(hi, r), hi)
-        meets = ok & (lo <= hi)
+    meets = _segments_meet(points, a, b, cx, cy, np.cos(heading), np.sin(heading), radius, shape)
     return inner | (np.bincount(o[meets], minlength=n) > 0)
 
 
@@ -386,11 +366,171 @@ def _distance_within(scene: Scene, lanes: np.ndarray, px: np.ndarray, py: np.nda
     return np.sqrt(out)
 
 
+# --- the region test of many scenes at once --------------------------------------------------------
+# The windows of one block share the log's map, and each scene's region test is a few dozen numpy calls
+# on a few thousand segments: per call overhead, not arithmetic, was most of its cost. `filter_block`
+# runs the test of all of a block's scenes in one set of calls, with the same expressions element by
+# element (each scene's centre, heading and reach spread over its own rows), so every answer is the one
+# `filter_scene` computes alone.
+BLOCK_PAIRS = 1 << 20  # (scene, segment) pairs per vectorised batch: ~100 MB of temporaries
+
+
+def _reach(heading: float, radius: float, shape: str) -> float:
+    return radius if shape == "circle" else radius * (abs(np.cos(heading)) + abs(np.sin(heading)))
+
+
+def _block_segments_in_region(
+    points, segments: tuple[np.ndarray, np.ndarray, np.ndarray], box: np.ndarray, poses: list, radius: float,
+    shape: str,
+) -> np.ndarray:
+    """(scenes, owners) mask: `_segments_in_region` of every pose (cx, cy, heading) at once."""
+    n, k = len(box), len(poses)
+    out = np.zeros((k, n), dtype=bool)
+    a, b, owner = segments
+    if k == 0 or n == 0 or len(owner) == 0:
+        return out
+    cx = np.array([p[0] for p in poses])
+    cy = np.array([p[1] for p in poses])
+    reach = np.array([_reach(p[2], radius, shape) for p in poses])
+    cos = np.array([np.cos(p[2]) for p in poses])
+    sin = np.array([np.sin(p[2]) for p in poses])
+    with np.errstate(invalid="ignore"):
+        near = ((box[None, :, 0] <= (cx + reach)[:, None]) & (box[None, :, 2] >= (cx - reach)[:, None])
+                & (box[None, :, 1] <= (cy + reach)[:, None]) & (box[None, :, 3] >= (cy - reach)[:, None]))
+    si, li = np.nonzero(near)
+    r = radius - INNER_MARGIN
+    if r > 0 and len(si):  # `_box_in_disc`, pair by pair
+        with np.errstate(invalid="ignore"):
+            fx = np.maximum(np.abs(box[li, 0] - cx[si]), np.abs(box[li, 2] - cx[si]))
+            fy = np.maximum(np.abs(box[li, 1] - cy[si]), np.abs(box[li, 3] - cy[si]))
+            inner = fx * fx + fy * fy <= r * r
+        out[si[inner], li[inner]] = True
+        si, li = si[~inner], li[~inner]
+    order = np.argsort(owner, kind="stable")  # segments grouped by owner
+    counts = np.bincount(owner, minlength=n)
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    per_pair = counts[li]
+    ends = np.cumsum(per_pair)
+    lo_pair = 0
+    while lo_pair < len(si):  # batches of pairs whose segments fit BLOCK_PAIRS
+        hi_pair = max(lo_pair + 1, int(np.searchsorted(ends, (ends[lo_pair - 1] if lo_pair else 0) + BLOCK_PAIRS)))
+        ps, pl = si[lo_pair:hi_pair], li[lo_pair:hi_pair]
+        pair = np.repeat(np.arange(len(ps)), per_pair[lo_pair:hi_pair])
+        seg = order[gather_ranges(first[pl], per_pair[lo_pair:hi_pair])]
+        sc = ps[pair]
+        meets = _segments_meet(points, a[seg], b[seg], cx[sc], cy[sc], cos[sc], sin[sc], radius, shape)
+        out[sc[meets], pl[pair[meets]]] = True
+        lo_pair = hi_pair
+    return out
+
+
+def _segments_meet(points, a, b, cx, cy, c, s, radius: float, shape: str) -> np.ndarray:
+    """Per segment a -> b: it meets the region around (cx, cy) (scalars, or one value per segment)."""
+    x0, y0 = points["x"][a] - cx, points["y"][a] - cy
+    ex, ey = points["x"][b] - cx - x0, points["y"][b] - cy - y0
+    if shape == "circle":  # the segment's closest point to the centre is within the radius
+        len2 = ex * ex + ey * ey
+        with np.errstate(invalid="ignore", divide="ignore"):
+            t = np.clip(np.where(len2 > 0, -(x0 * ex + y0 * ey) / np.where(len2 > 0, len2, 1.0), 0.0), 0.0, 1.0)
+        return (x0 + t * ex) ** 2 + (y0 + t * ey) ** 2 <= radius * radius
+    # clip the segment, in the focal frame, against the square (Liang-Barsky)
+    px, py = c * x0 + s * y0, -s * x0 + c * y0
+    dx, dy = c * ex + s * ey, -s * ex + c * ey
+    lo, hi = np.zeros(len(px)), np.ones(len(px))
+    ok = np.ones(len(px), dtype=bool)
+    for p, q in ((-dx, px + radius), (dx, radius - px), (-dy, py + radius), (dy, radius - py)):
+        parallel = p == 0
+        ok &= ~(parallel & (q < 0))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            r = np.where(parallel, 0.0, q / np.where(parallel, 1.0, p))
+        lo = np.where(~parallel & (p < 0), np.maximum(lo, r), lo)
+        hi = np.where(~parallel & (p > 0), np.minimum(hi, r), hi)
+    return ok & (lo <= hi)
+
+
+def filter_block(scenes: list[Scene], config: FilterConfig, report: FilterReport | None = None) -> list[Scene]:
+    """`[filter_scene(s, config, report) for s in scenes]`, with the lane and polygon region test of all
+    scenes that share one map run at once (see above): the same scenes, the same counts."""
+    config.check()
+    report = report if report is not None else FilterReport()
+    poses = [_focal_pose(s) for s in scenes]
+    regions: list[tuple[np.ndarray, np.ndarray] | None] = [None] * len(scenes)
+    if config.lane_radius is not None and config.lane_test == "segments":
+        groups: dict[int, list[int]] = {}
+        for i, s in enumerate(scenes):
+            groups.setdefault(id(s.map), []).append(i)
+        for members in groups.values():
+            m = scenes[members[0]].map
+            idx = map_index(m)
+            at = [poses[i] for i in members]
+            lanes = _block_segments_in_region(m.lane_points, idx.lane_segments, idx.lane_box, at,
+                                              config.lane_radius, config.lane_shape)
+            polys = _block_segments_in_region(m.polygon_points, idx.poly_segments, idx.poly_box, at,
+                                              config.lane_radius, config.lane_shape)
+            dists = _block_distances([scenes[i] for i in members], lanes, config.max_lane_distance)
+            for j, i in enumerate(members):
+                regions[i] = (lanes[j], polys[j], None if dists is None else dists[j])
+    return [_filter_scene(s, config, report, pose, region) for s, pose, region in zip(scenes, poses, regions,
+                                                                                       strict=True)]
+
+
+def _block_distances(scenes: list[Scene], lanes: np.ndarray, within: float | None) -> list[np.ndarray] | None:
+    """Per scene (sharing one map), each agent's distance at the current step to the centre lines of its
+    scene's kept lanes (`lanes`: scenes x lanes), as `distance_to_centerlines(..., within)` gives it for
+    the agent alone (inf above `within`; NaN where the agent has no valid state at the current step):
+    one grid query for the agents of all scenes."""
+    if within is None or not scenes:
+        return None
+    m = scenes[0].map
+    px, py, owner_scene, sizes = [], [], [], []
+    for j, s in enumerate(scenes):
+        at, rows = state_rows_at(s, s.current_step)
+        x = np.full(s.num_agents, np.nan)
+        y = np.full(s.num_agents, np.nan)
+        x[at], y[at] = s.states["x"][rows[at]], s.states["y"][rows[at]]
+        px.append(x)
+        py.append(y)
+        owner_scene.append(np.full(s.num_agents, j))
+        sizes.append(s.num_agents)
+    px, py, who = np.concatenate(px), np.concatenate(py), np.concatenate(owner_scene)
+    out = np.full(len(px), np.inf)
+    idx = map_index(m)
+    a, b, owner = idx.centerline_segments
+    seen = np.isfinite(px)
+    if seen.any() and len(a):
+        point = np.flatnonzero(seen)
+        pts, segs = idx.centerline_grid.candidates(px[point], py[point], within)
+        pts = point[pts]
+        ok = lanes[who[pts], owner[segs]]
+        pts, segs = pts[ok], segs[ok]
+        a, b = a[segs], b[segs]
+        ax, ay = m.lane_points["x"][a], m.lane_points["y"][a]
+        ex, ey = m.lane_points["x"][b] - ax, m.lane_points["y"][b] - ay
+        len2 = ex * ex + ey * ey
+        qx = px[pts] - ax
+        qy = py[pts] - ay
+        with np.errstate(invalid="ignore", divide="ignore"):
+            t = np.where(len2 > 0, (qx * ex + qy * ey) / np.where(len2 > 0, len2, 1.0), 0.0)
+        t = np.clip(t, 0.0, 1.0)
+        d2 = (qx - t * ex) ** 2 + (qy - t * ey) ** 2
+        np.minimum.at(out, pts, d2)
+    out = np.sqrt(out)
+    out[~seen] = np.nan
+    return np.split(out, np.cumsum(sizes)[:-1])
+
+
 def filter_scene(scene: Scene, config: FilterConfig, report: FilterReport | None = None) -> Scene:
     """The scene with only the agents, lanes and polygons the rules keep (see the module docstring)."""
     config.check()
     report = report if report is not None else FilterReport()
-    cx, cy, ch = _focal_pose(scene)
+    return _filter_scene(scene, config, report, _focal_pose(scene), None)
+
+
+def _filter_scene(scene: Scene, config: FilterConfig, report: FilterReport, pose: tuple[float, float, float],
+                  region: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None) -> Scene:
+    """`filter_scene` around `pose`; `region`: the lane and polygon masks and the agents' off-lane
+    distances (`_block_distances`), already computed."""
+    cx, cy, ch = pose
     n = scene.num_agents
     focal = scene.focal_agent
     keep = np.ones(n, dtype=bool)
@@ -421,7 +561,10 @@ def filter_scene(scene: Scene, config: FilterConfig, report: FilterReport | None
     m = scene.map
     lane_keep = np.ones(m.num_lanes, dtype=bool)
     poly_keep = np.ones(len(m.polygons["polygon_id"]), dtype=bool)
-    if config.lane_radius is not None:
+    distances = None
+    if region is not None:
+        lane_keep, poly_keep, distances = region
+    elif config.lane_radius is not None:
         lane_keep = lanes_in_region(scene, cx, cy, ch, config.lane_radius, config.lane_shape, config.lane_test)
         poly_keep = polygons_in_region(scene, cx, cy, ch, config.lane_radius, config.lane_shape, config.lane_test)
     kept_lanes = np.flatnonzero(lane_keep)
@@ -430,7 +573,10 @@ def filter_scene(scene: Scene, config: FilterConfig, report: FilterReport | None
             report.off_lane_skipped_no_lanes += 1
         else:
             cand = np.flatnonzero(keep & at_current)
-            d = distance_to_centerlines(scene, kept_lanes, px[cand], py[cand], config.max_lane_distance)
+            if distances is not None:
+                d = distances[cand]
+            else:
+                d = distance_to_centerlines(scene, kept_lanes, px[cand], py[cand], config.max_lane_distance)
             ok = np.ones(n, dtype=bool)
             ok[cand] = d <= config.max_lane_distance
             apply("off_lane", ok)

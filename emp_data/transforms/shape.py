@@ -14,6 +14,7 @@ which workers do not send back; the parent attaches its own copy, so the map is 
 
 from __future__ import annotations
 
+import itertools
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -25,10 +26,11 @@ from emp_data.scene import MapData, Scene
 from emp_data.schema import TABLES
 from emp_data.storage.writer import FlatBlock, flat_block
 from emp_data.transforms.blocks import LogMeta, WindowBlock, plan_blocks, window_block
-from emp_data.transforms.filter import FilterConfig, FilterReport, filter_scene
+from emp_data.transforms.filter import FilterConfig, FilterReport, filter_block
 from emp_data.transforms.normalize import normalize_scene
 from emp_data.transforms.window import MapShare, WindowConfig, WindowReport
 
+FILTER_BATCH = 128  # windowed scenarios filtered at once (`filter_block`): few numpy calls, bounded memory
 _MAP_TABLES = ("lanes", "lane_points", "lane_links", "polygons", "polygon_points")
 
 
@@ -96,19 +98,22 @@ class _Worker:
             self.map = log_map(self.store, block.scene)
         cfg = self.config
         report = ShapeReport(blocks=1)
-        out = []
-        for s in window_block(self.store, self.meta, block, cfg.window, self.map, report.window):
-            if cfg.filter is None and not cfg.normalize:
+        windows = window_block(self.store, self.meta, block, cfg.window, self.map, report.window)
+        if cfg.filter is None and not cfg.normalize:
+            out = list(windows)
+            for s in out:
                 s.map = None  # the parent attaches its own copy of the shared map
-                out.append(s)
-                continue
-            if cfg.filter is not None:
-                s = filter_scene(conform(s), cfg.filter, report.filter)
-            if cfg.normalize:
-                from emp_data.transforms.quantize import quantize_scene
+            return out, report
+        out = []
+        while batch := list(itertools.islice(windows, FILTER_BATCH)):
+            if cfg.filter is not None:  # many scenarios at once: they share the log's map
+                batch = filter_block([conform(s) for s in batch], cfg.filter, report.filter)
+            for s in batch:
+                if cfg.normalize:
+                    from emp_data.transforms.quantize import quantize_scene
 
-                s = quantize_scene(normalize_scene(conform(s)), cfg.precision)
-            out.append(conform(s))
+                    s = quantize_scene(normalize_scene(conform(s)), cfg.precision)
+                out.append(conform(s))
         return out, report
 
 
