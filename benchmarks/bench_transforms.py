@@ -161,6 +161,104 @@ def three_commands(log: Path, work: Path, n: int) -> dict:
     return out
 
 
+def stage_profile(log: Path, work: Path, n_blocks: int) -> tuple[int, dict[str, float]]:
+    """CPU seconds of each stage of `emp shape` on the first `n_blocks` blocks, in one process
+    (`time.process_time` around each), each replaced part next to its replacement on the same data:
+    the filter one scenario at a time and `filter_block`; parts as one blosc frame per array, committed
+    by decompressing and recompressing (the layout before), and parts cut on the store's chunk grid,
+    whose chunks the commit copies. Both commits must give the same content hash."""
+    from emp_data.schema import TABLES
+    from emp_data.storage import writer as W
+    from emp_data.storage.codec import array_codec, chunk_for, store_arrays
+    from emp_data.store import open_store
+    from emp_data.transforms.blocks import LogMeta, plan_blocks, window_block
+    from emp_data.transforms.filter import FilterReport, filter_block, filter_scene
+    from emp_data.transforms.normalize import normalize_scene
+    from emp_data.transforms.shape import ShapeReport, conform, log_map
+
+    config, stages = shape_stages(str(log))
+    store = open_store(log)
+    rep = ShapeReport()
+    blocks = list(plan_blocks(store, config.window, rep.window))[:n_blocks]
+    cpu: dict[str, float] = {}
+    clock = time.process_time
+
+    def timed(name, fn, *args):
+        t = clock()
+        out = fn(*args)
+        cpu[name] = cpu.get(name, 0.0) + clock() - t
+        return out
+
+    meta = LogMeta(store, blocks[0].scene)
+    m = log_map(store, blocks[0].scene)
+    def window(block):
+        return list(window_block(store, meta, block, config.window, m, rep.window))
+
+    def each_filtered(scenes):
+        return [filter_scene(s, config.filter, FilterReport()) for s in scenes]
+
+    def normalized(scenes):
+        return [conform(normalize_scene(conform(s))) for s in scenes]
+
+    flats, n = [], 0
+    for block in blocks:
+        windows = timed("window", window, block)
+        windows = timed("dtype conform", lambda scenes: [conform(s) for s in scenes], windows)
+        one = timed("filter, one scenario at a time (before)", each_filtered, windows)
+        for start in range(0, len(windows), 128):  # as emp shape batches them
+            many = timed("filter, filter_block (now)", filter_block, windows[start : start + 128], config.filter,
+                         FilterReport())
+            assert all(np.array_equal(x.agents["track_id"], y.agents["track_id"]) and x.map.num_lanes == y.map.num_lanes
+                       for x, y in zip(one[start:], many, strict=False))
+        normed = timed("normalize", normalized, one)
+        flats.append(timed("worker flattening", W.flat_block, normed))
+        n += len(normed)
+    from emp_data.transforms.driver import chained_attrs
+
+    attrs = {**W.default_attrs(), **chained_attrs(store, stages)}
+    hashes = {}
+    for layout in ("before", "now"):
+        parts_dir = work / f"parts-{layout}"
+        shutil.rmtree(parts_dir, ignore_errors=True)
+        parts_dir.mkdir(parents=True)
+        base = {t: 0 for t in TABLES}
+        cursor = {path: 0 for _t, _n, path, _d in store_arrays()}
+        ends = dict.fromkeys(cursor, 0)
+        hashers = {path: __import__("hashlib").blake2b(path.encode(), digest_size=16) for path in cursor}
+        t = clock()
+        for k in range(0, len(flats), max(1, W.PART_SCENES // max(flats[0].num_scenes, 1))):
+            group = flats[k : k + max(1, W.PART_SCENES // max(flats[0].num_scenes, 1))]
+            raw, rows = W._raw_part(group, base, {})
+            arrays = {"_rows": np.array(rows, dtype=np.int64)}
+            for table, _n, path, dtype in store_arrays():
+                v = raw[path].astype(dtype, copy=False)
+                if layout == "before":
+                    arrays.update(W.part_entry(path, v))
+                    continue
+                if path.endswith("/offsets") and cursor[path]:
+                    v = v[1:] + ends[path]
+                codec, clevel = array_codec(path, "lz4")
+                arrays.update(W._chunked_entries(path, v, cursor[path], chunk_for(table, path), codec, clevel, True))
+                hashers[path].update(np.ascontiguousarray(v).data)
+                cursor[path] += len(v)
+                if path.endswith("/offsets") and len(v):
+                    ends[path] = int(v[-1])
+            if layout == "now":
+                arrays[W._LAYOUT] = np.array([1], dtype=np.int64)
+            with open(parts_dir / f"part-{k:06d}.npz", "wb") as f:
+                np.savez(f, **arrays)
+        cpu[f"parent parts ({layout})"] = clock() - t
+        parts = sorted(parts_dir.glob("part-*.npz"))
+        digests = None if layout == "before" else {p: h.digest() for p, h in hashers.items()}
+        target = work / f"store-{layout}"
+        shutil.rmtree(target, ignore_errors=True)
+        hashes[layout] = timed(f"commit ({layout})", W._write_zarr, target, parts, attrs, False, 1, digests)
+        shutil.rmtree(target)
+        shutil.rmtree(parts_dir)
+    assert hashes["before"] == hashes["now"], hashes
+    return n, cpu
+
+
 RSS_CHILD = """
 import json, resource, sys, time
 from pathlib import Path
@@ -192,6 +290,8 @@ def main() -> None:
     ap.add_argument("--density", type=float, default=1.0, help="emp simulate --density of the throughput log")
     ap.add_argument("--rss-density", type=float, default=1.0, help="emp simulate --density of the --rss-logs")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/shaping/bench"))
+    ap.add_argument("--stages", type=int, default=0, metavar="BLOCKS",
+                    help="only the CPU per scenario of each stage, on the first BLOCKS blocks, in one process")
     args = ap.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)
     from machine import describe  # benchmarks/machine.py
@@ -208,6 +308,18 @@ def main() -> None:
     blocks = max(1, round(args.window_seconds / BLOCK_WINDOWS))  # stride 1 s: BLOCK_WINDOWS s per block
     work = args.cache / "work"
     work.mkdir(exist_ok=True)
+    if args.stages:
+        n, cpu = stage_profile(log, work, args.stages)
+        print(f"CPU ms per scenario by stage, one process, {n:,} scenarios of the first {args.stages} blocks:")
+        for name, sec in cpu.items():
+            print(f"  {name:44s} {sec / n * 1e3:6.3f}")
+        for layout in ("before", "now"):
+            total = sum(v for k, v in cpu.items() if not k.startswith(("filter", "parent", "commit")))
+            total += cpu[f"filter, {'one scenario at a time (before)' if layout == 'before' else 'filter_block (now)'}"]
+            total += cpu[f"parent parts ({layout})"] + cpu[f"commit ({layout})"]
+            print(f"  {'total (' + layout + ')':44s} {total / n * 1e3:6.3f}")
+        print("(the same content hash from both commits)")
+        return
     rows = {}
     for workers in (2, 1):
         rows[workers] = one_pass(log, work / f"shape{workers}", workers, blocks)
