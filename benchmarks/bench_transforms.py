@@ -267,7 +267,7 @@ from bench_transforms import one_pass
 r = one_pass(Path({log!r}), Path({out!r}), {workers}, {blocks})
 me = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-print(json.dumps({{"scenarios": r["scenarios"], "rss_parent_kb": me, "rss_worker_kb": kids}}))
+print(json.dumps({{"scenarios": r["scenarios"], "seconds": r["seconds"], "rss_parent_kb": me, "rss_worker_kb": kids}}))
 """
 
 
@@ -277,6 +277,23 @@ def peak_rss(log: Path, out: Path, workers: int, blocks: int) -> dict:
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     shutil.rmtree(out, ignore_errors=True)
     return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def rss_rows(args, blocks: int) -> None:
+    """Peak RSS of `emp shape` (input check, plan, the first `blocks` blocks, commit) per --rss-logs log."""
+    from emp_data.store import open_store
+
+    work = args.cache / "work"
+    work.mkdir(exist_ok=True)
+    for minutes in [float(m) for m in args.rss_logs.split(",") if m]:
+        rlog = city_log(args.cache, args.network, minutes, args.seed, args.rss_density)
+        rst = open_store(rlog)
+        r = peak_rss(rlog, work / "rss", 2, blocks)
+        print(f"peak RSS, {minutes:g}-minute log (density {args.rss_density:g}: {rst.num_rows('agents'):,} tracks, "
+              f"{rst.num_rows('states'):,} states, {alive_at_once(rst):,} alive at once), {r['scenarios']:,} "
+              "scenarios, 2 workers: parent "
+              f"{r['rss_parent_kb'] / 1024:,.0f} MiB, largest worker {r['rss_worker_kb'] / 1024:,.0f} MiB "
+              f"({r['seconds']:.0f} s, input check and plan included)")
 
 
 def main() -> None:
@@ -292,6 +309,7 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, default=Path("/tmp/shaping/bench"))
     ap.add_argument("--stages", type=int, default=0, metavar="BLOCKS",
                     help="only the CPU per scenario of each stage, on the first BLOCKS blocks, in one process")
+    ap.add_argument("--rss-only", action="store_true", help="only the peak-RSS comparison of --rss-logs")
     args = ap.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)
     from machine import describe  # benchmarks/machine.py
@@ -300,6 +318,9 @@ def main() -> None:
     from emp_data.transforms.blocks import BLOCK_WINDOWS
 
     print(describe())  # the CPU these figures come from
+    if args.rss_only:
+        rss_rows(args, max(1, round(args.window_seconds / BLOCK_WINDOWS)))
+        return
     log = city_log(args.cache, args.network, args.minutes, args.seed, args.density)
     st = open_store(log)
     print(f"log: {args.minutes:g} simulated minutes of {args.network} (seed {args.seed}), {len(st)} log(s), "
@@ -358,14 +379,7 @@ def main() -> None:
     print(f"disk, today's path: window store {base['window_bytes'] / base['scenarios'] / 1000:,.1f} kB/scenario "
           f"({base['window_bytes'] / base['bytes']:.1f}x the final), filter store "
           f"{base['filter_bytes'] / base['bytes']:.2f}x the final")
-    for minutes in [float(m) for m in args.rss_logs.split(",") if m]:
-        rlog = city_log(args.cache, args.network, minutes, args.seed, args.rss_density)
-        rst = open_store(rlog)
-        r = peak_rss(rlog, work / "rss", 2, blocks)
-        print(f"peak RSS, {minutes:g}-minute log (density {args.rss_density:g}: {rst.num_rows('agents'):,} tracks, "
-              f"{rst.num_rows('states'):,} states, {alive_at_once(rst):,} alive at once), {r['scenarios']:,} "
-              "scenarios, 2 workers: parent "
-              f"{r['rss_parent_kb'] / 1024:,.0f} MiB, largest worker {r['rss_worker_kb'] / 1024:,.0f} MiB")
+    rss_rows(args, blocks)
     print("shared 2-core machine: noisy; the ratios are the comparable figures", file=sys.stderr)
 
 

@@ -161,14 +161,21 @@ def test_scene_map_is_the_map_of_a_whole_scene_read(busy_logs, tmp_path):
         store.scene_map(len(store))
 
 
+def _same_bits(x: np.ndarray, y: np.ndarray) -> bool:
+    """Equal values, bit for bit (NaNs included: the AV2 sample has agents of unknown length)."""
+    if x.dtype == object:
+        return x.dtype == y.dtype and x.tolist() == y.tolist()
+    return x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes()
+
+
 def _same_scene(a, b) -> None:
     assert a.focal_agent == b.focal_agent
     for table in ("agents", "states"):
         x, y = getattr(a, table), getattr(b, table)
-        assert x.keys() == y.keys() and all(np.array_equal(x[k], y[k]) for k in x), table
+        assert x.keys() == y.keys() and all(_same_bits(x[k], y[k]) for k in x), table
     for t in ("lanes", "lane_points", "lane_links", "polygons", "polygon_points"):
         x, y = getattr(a.map, t), getattr(b.map, t)
-        assert x.keys() == y.keys() and all(np.array_equal(x[k], y[k]) for k in x), t
+        assert x.keys() == y.keys() and all(_same_bits(x[k], y[k]) for k in x), t
 
 
 @pytest.mark.parametrize("shape", F.LANE_SHAPES)
