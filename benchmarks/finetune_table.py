@@ -1,14 +1,14 @@
 """Does fine-tuning on a small custom set pay off? Zero-shot, from scratch and fine-tuned, on the test city.
 
 Usage: python benchmarks/finetune_table.py --checkpoint emp-demo/runs/emp-m/checkpoints/best.ckpt
-           [--out bench-out/finetune] [--minutes 10] [--sizes 0.05,0.2] [--steps 150] [--lr 3e-4]
+           [--out bench-out/finetune] [--minutes 20] [--sizes 0.05,0.2] [--steps 150] [--lr 3e-4]
 
 The checkpoint is one trained on simulated roads only (`emp demo`'s EMP-M: generated networks and
 Berlin). The custom set is a fresh SUMO simulation of the Braunschweig city network, shaped exactly as
 the demo's test split (2 s history, 3 s future, 60 m, segment lane test). It is split by time with no
-overlap: the recording up to the time that holds the first `size` share of its observations is the small
-training set, the recording after the time that leaves the last 75 % of them is the test part (the same for
-every size; at least a window's length apart). For each size three predictors are
+overlap, in interleaved blocks of a minute (`split_by_time`): the small training sets come from every
+fourth block, the test part from the others (the same for every size, at least a window's length from
+any training block). For each size three predictors are
 evaluated on the test part next to constant velocity:
 
 - zero-shot: the checkpoint as it is;
@@ -36,12 +36,10 @@ import polars as pl
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from emp_cli.commands.demo import RECIPE  # noqa: E402  (the demo's training recipe)
 
-TEST_SHARE = 0.75  # the last 75 % of the recorded time is the test part, for every size
-# SUMO's network starts empty: after `emp simulate`'s default minute of warm-up, Braunschweig still
-# fills for minutes (the first 83 s of the recording held 3.5x fewer observations per second than its
-# last 75 %), so a small set cut from the start of the recording would be sparse traffic the test part
-# does not have. Five minutes of warm-up make the recording's traffic steady from its first second.
-WARMUP_S = 300.0
+BLOCK_S = 60.0  # the recording is cut into blocks of a minute
+TRAIN_EVERY = 4  # blocks 1, 5, 9, ... are training blocks, the others (minus GAP_S around those) the test part
+HZ = 10.0  # emp simulate's default rate: distinct timestamps / HZ = recorded seconds
+WARMUP_S = 60.0  # emp simulate's default: the time blocks, not the warm-up, make the parts alike
 GAP_S = 10.0  # seconds left out between the training and the test part: longer than a 5 s window
 METRICS = ("minFDE6", "MR6", "minFDE1", "brier-minFDE6")
 
@@ -53,33 +51,47 @@ def emp(*args: str, capture: bool = False) -> str:
 
 
 def split_by_time(tracks: Path, sizes: list[float], out: Path) -> dict[str, Path]:
-    """tracks.parquet cut by time: 'train-<size>' the recording up to the time that holds the first size
-    share of its rows (the traffic fills the network in the first minutes, so a share of the time would
-    give far fewer scenarios), 'test' the rows after the time that leaves TEST_SHARE of them. Each part
-    gets its own log ids (a suffix), so no window spans the cut; GAP_S separates the parts at least."""
+    """tracks.parquet cut into interleaved time blocks of BLOCK_S: every TRAIN_EVERY-th block (1, 5, 9, ...)
+    is a training block, the others hold the test part. 'train-<size>' is the first size x (recorded time)
+    / (training blocks) seconds of every training block, so each small set holds that share of the
+    recorded time, spread over the whole recording; 'test' is the other blocks' rows farther than GAP_S
+    from every training block. Traffic in a SUMO city is not steady (Braunschweig still fills after
+    minutes), and blocks spread over the recording give the small sets the test part's mix of traffic;
+    a cut at one time would not. Each block of each part gets its own log id (a suffix), so no window
+    spans two blocks."""
     df = pl.read_parquet(tracks)
-    t = df["t_ms"].sort()
-    test_from = int(t[int((1 - TEST_SHARE) * len(t))])
-    cuts = {size: int(t[int(size * len(t))]) for size in sizes}
-    if max(cuts.values()) + GAP_S * 1000 > test_from:
-        raise SystemExit(f"sizes {sizes} leave no {GAP_S:g} s gap before the test part (the last {TEST_SHARE:.0%})")
-    parts = {"test": df.filter(pl.col("t_ms") >= test_from)}
-    for size, cut in cuts.items():
-        parts[f"train-{size:g}"] = df.filter(pl.col("t_ms") < cut)
+    t0, t1 = int(df["t_ms"].min()), int(df["t_ms"].max())
+    block_ms, gap_ms = int(BLOCK_S * 1000), int(GAP_S * 1000)
+    rel = pl.col("t_ms") - t0
+    block = rel // block_ms
+    train_blocks = [b for b in range((t1 - t0) // block_ms + 1) if b % TRAIN_EVERY == 1]
+    if not train_blocks:
+        raise SystemExit(f"the recording is shorter than {2 * BLOCK_S:g} s: simulate more --minutes")
+    near_training = pl.lit(False)
+    for b in train_blocks:
+        near_training = near_training | rel.is_between(b * block_ms - gap_ms, (b + 1) * block_ms + gap_ms,
+                                                       closed="left")
+    parts = {"test": df.filter(~near_training)}
+    for size in sizes:
+        span_ms = size * (t1 - t0) / len(train_blocks)
+        if span_ms > block_ms:
+            raise SystemExit(f"size {size:g} needs {span_ms / 1000:.0f} s of every training block, longer than "
+                             f"its {BLOCK_S:g} s")
+        parts[f"train-{size:g}"] = df.filter(block.is_in(train_blocks) & (rel - block * block_ms < span_ms))
     paths = {}
     out.mkdir(parents=True, exist_ok=True)
     for name, part in parts.items():
         path = out / f"tracks-{name}.parquet"
-        part.with_columns(pl.col("log") + f"-{name}").write_parquet(path)
+        suffix = pl.lit(f"-{name}-b") + ((pl.col("t_ms") - t0) // block_ms).cast(pl.Utf8)
+        part.with_columns(pl.col("log") + suffix).write_parquet(path)
         paths[name] = path
-    t0 = int(t[0])
-    def span_s(part: pl.DataFrame) -> float:
-        return max((int(part["t_ms"].max()) - int(part["t_ms"].min())) / 1000, 1e-3)
 
-    # observations per second show whether each part holds the same traffic (a filling network does not)
-    print("parts (seconds of the recording): " + ", ".join(
-        f"{k} {(int(v['t_ms'].min()) - t0) / 1000:.0f}-{(int(v['t_ms'].max()) - t0) / 1000:.0f} s, {v.height:,} rows "
-        f"({v.height / span_s(v):,.0f}/s)" for k, v in parts.items()))
+    def seconds(part: pl.DataFrame) -> float:
+        return part["t_ms"].n_unique() / HZ
+
+    # observations per recorded second show whether each part holds the same traffic
+    print("parts: " + ", ".join(f"{k} {seconds(v):.0f} s of the recording, {v.height:,} rows "
+                                f"({v.height / max(seconds(v), 1e-3):,.0f}/s)" for k, v in parts.items()))
     return paths
 
 
@@ -130,7 +142,7 @@ def main() -> None:
     ap.add_argument("--checkpoint", help="EMP-M trained on simulated roads (emp demo's best.ckpt)")
     ap.add_argument("--out", default="bench-out/finetune")
     ap.add_argument("--network", default="braunschweig")
-    ap.add_argument("--minutes", type=float, default=10.0, help="simulated minutes of the custom set")
+    ap.add_argument("--minutes", type=float, default=20.0, help="simulated minutes of the custom set")
     ap.add_argument("--seed", type=int, default=115, help="simulation seed (the demo's test split uses 15)")
     ap.add_argument("--warmup", type=float, default=WARMUP_S,
                     help="unrecorded seconds that fill the empty network before the recording starts")
@@ -195,8 +207,9 @@ def main() -> None:
         for name, run in (("from scratch", runs / f"scratch-{size:g}"), ("fine-tuned", ft_dir)):
             rows.append((label, name, evaluate(run / "checkpoints" / "last.ckpt", test)["metrics"]["model"]["overall"]))
 
-    print(f"\n{args.network}: test part {counts['test']:,} scenarios (the last {TEST_SHARE:.0%} of the "
-          f"observations of {args.minutes:g} simulated minutes); {args.steps} steps of 32, fine-tuning lr {args.lr:g}"
+    print(f"\n{args.network}: test part {counts['test']:,} scenarios (the blocks of {BLOCK_S:g} s between the "
+          f"training blocks of {args.minutes:g} simulated minutes); {args.steps} steps of 32, fine-tuning lr "
+          f"{args.lr:g}"
           f"{', heads only' if args.freeze else ''}; {(time.perf_counter() - started) / 60:.1f} min; "
           f"{describe()}; load average {os.getloadavg()[0]:.1f}\n")
     print("| small training set | predictor | " + " | ".join(METRICS) + " |")
