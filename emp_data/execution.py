@@ -231,9 +231,12 @@ def _map_on_cluster(fn, units, address, prefetch, initializer, initargs, on_done
     limit = 1
     try:
         # The function and its initializer's arguments (a fleet job's shared map: megabytes) go to each
-        # worker once, as scattered data every task names, instead of inside every task's message.
+        # worker once, as the result of one task that every unit's task depends on, instead of inside every
+        # task's message: workers fetch it from a peer that holds it. Not client.scatter: scattered data has
+        # no recipe, so when the worker holding it dies the scheduler cancels every task that needs it
+        # ("already forgotten"); a task's result is computed again.
         if _SCATTER_JOB:
-            shared = client.scatter(task, broadcast=True, hash=False)
+            shared = client.submit(_hold, task, key=f"emp-job-{name}-{token}", pure=False, retries=retries)
         per_task = units_per_task(total, sum(client.nthreads().values()))
         it = iter(units)
         exhausted = False
@@ -298,6 +301,11 @@ def _report_finished(done: int, yielded: int, pending: deque, total: int | None,
 
 
 _SCATTER_JOB = True  # False sends the job inside every task, as before (benchmarks/bench_scaleout.py --no-scatter)
+
+
+def _hold(job: _OnWorker) -> _OnWorker:
+    """The task whose result is the job itself: the dependency every unit's task names."""
+    return job
 
 
 def _run_job(job: _OnWorker, batch: list):
