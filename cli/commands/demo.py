@@ -115,7 +115,9 @@ def _run_pipelines(pipelines: list[Pipeline], parallel: int) -> list[Step]:
                 log.write(f"$ emp {shlex.join(args)}\n")
                 log.flush()
                 t0 = time.perf_counter()
-                with lock:
+                with lock:  # checked again under the lock: a failure elsewhere terminates what is running
+                    if stopping.is_set():
+                        return done
                     proc = subprocess.Popen([sys.executable, "-m", "emp_cli.app", *args], stdout=log,
                                             stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
                     running.add(proc)
@@ -233,7 +235,7 @@ def register(app: typer.Typer) -> None:
                  "--seed", str(net_seed + seed), "--noise", "default", "--max-lane-length", "30", *force],
                 ["import", "logs", "--tracks", str(sim / "tracks.parquet"), "--mapping", str(sim / "mapping.toml"),
                  "--map", str(sim / "lanes.geojson"), "--out", str(stores / f"{name}-logs"), *force],
-                # window, filter and normalize in one pass (the same bytes as the three commands in a row).
+                # window, filter and normalize in one pass (the same arrays as the three commands in a row).
                 # 3 s futures cover at most ~50 m: a 60 m region keeps what matters at a third of the lanes of
                 # the published 150 m. The segment lane test (the default): with lanes split into pieces of
                 # at most 30 m, every kept lane token is centred within the region plus half a piece
