@@ -352,18 +352,23 @@ def _distance_within(scene: Scene, lanes: np.ndarray, px: np.ndarray, py: np.nda
     pts, segs = idx.centerline_grid.candidates(px, py, within)
     ok = wanted[owner[segs]]
     pts, segs = pts[ok], segs[ok]
-    a, b = a[segs], b[segs]
+    np.minimum.at(out, pts, _segment_d2(m, a[segs], b[segs], px[pts], py[pts]))
+    return np.sqrt(out)
+
+
+def _segment_d2(m, a: np.ndarray, b: np.ndarray, qx: np.ndarray, qy: np.ndarray) -> np.ndarray:
+    """Squared distance of each point (qx, qy) to its centerline segment from lane point a to lane point b
+    (a zero-length segment: the distance to its point). Shared by the one-scene and the block filter, so
+    both give the same bits."""
     ax, ay = m.lane_points["x"][a], m.lane_points["y"][a]
     ex, ey = m.lane_points["x"][b] - ax, m.lane_points["y"][b] - ay
     len2 = ex * ex + ey * ey
-    qx = px[pts] - ax
-    qy = py[pts] - ay
+    qx = qx - ax
+    qy = qy - ay
     with np.errstate(invalid="ignore", divide="ignore"):
         t = np.where(len2 > 0, (qx * ex + qy * ey) / np.where(len2 > 0, len2, 1.0), 0.0)
     t = np.clip(t, 0.0, 1.0)
-    d2 = (qx - t * ex) ** 2 + (qy - t * ey) ** 2
-    np.minimum.at(out, pts, d2)
-    return np.sqrt(out)
+    return (qx - t * ex) ** 2 + (qy - t * ey) ** 2
 
 
 # --- the region test of many scenes at once --------------------------------------------------------
@@ -503,17 +508,7 @@ def _block_distances(scenes: list[Scene], lanes: np.ndarray, within: float | Non
         pts = point[pts]
         ok = lanes[who[pts], owner[segs]]
         pts, segs = pts[ok], segs[ok]
-        a, b = a[segs], b[segs]
-        ax, ay = m.lane_points["x"][a], m.lane_points["y"][a]
-        ex, ey = m.lane_points["x"][b] - ax, m.lane_points["y"][b] - ay
-        len2 = ex * ex + ey * ey
-        qx = px[pts] - ax
-        qy = py[pts] - ay
-        with np.errstate(invalid="ignore", divide="ignore"):
-            t = np.where(len2 > 0, (qx * ex + qy * ey) / np.where(len2 > 0, len2, 1.0), 0.0)
-        t = np.clip(t, 0.0, 1.0)
-        d2 = (qx - t * ex) ** 2 + (qy - t * ey) ** 2
-        np.minimum.at(out, pts, d2)
+        np.minimum.at(out, pts, _segment_d2(m, a[segs], b[segs], px[pts], py[pts]))
     out = np.sqrt(out)
     out[~seen] = np.nan
     return np.split(out, np.cumsum(sizes)[:-1])
