@@ -309,7 +309,7 @@ def _hold(job: _OnWorker) -> _OnWorker:
 
 
 def _run_job(job: _OnWorker, batch: list):
-    """A cluster task: the job (scattered once to every worker) applied to consecutive units."""
+    """A cluster task: the job (one task's result, fetched once by every worker) applied to consecutive units."""
     return _run_batch(job, batch)
 
 
