@@ -1,16 +1,23 @@
 """Quality on an unseen real city at AV2's horizon: EMP-M and EMP-D trained on simulated roads vs CV.
 
-Usage: python benchmarks/quality.py [--out bench-out/quality] [--minutes 8] [--train-steps 1000] [--epochs 10]
+Usage: python benchmarks/quality.py [--out bench-out/quality] [--minutes 8] [--train-steps 200] [--epochs 4]
+                                    [--val-batches 8] [--seed 2333]
 
-Runs `emp demo` at AV2's horizon (5 s history, 6 s future at 10 Hz, the published 150 m filter with the
-segment lane test, lanes split into pieces of at most 30 m) and a larger scale (longer EMP-M training),
-then trains EMP-D on the same stores with the same recipe and step budget (cli/commands/demo.py RECIPE:
-per-step warm-up + cosine, drop path scaled to the run, best checkpoint by brier-minFDE6, moving average
-of the weights). Both are evaluated on the held-out real city (braunschweig), which no training scene
+Makes the demo's data at AV2's horizon (`emp demo --data-only --history 5 --future 6 --radius 150`: 5 s
+history, 6 s future at 10 Hz, the published 150 m filter with the segment lane test, lanes split into
+pieces of at most 30 m, the default perception noise), then trains EMP-M and EMP-D on it side by side,
+one torch thread each, with the demo's recipe (cli/commands/demo.py RECIPE: per-step warm-up + cosine,
+drop path scaled to the run, best checkpoint by brier-minFDE6, moving average of the weights) and the
+same step budget. Both are evaluated on the held-out real city (braunschweig), which no training scene
 comes from. Prints minFDE6, MR6, minFDE1 and brier-minFDE6 of both next to constant velocity, their
 ratios to it and the targets of issue 16 (EMP-M <= 0.70x / 0.60x / 1.0x CV in minFDE6 / MR6 / minFDE1;
-EMP-D <= EMP-M in minFDE6), the CPU and the load average. Torch uses all cores. The budget is 60
-minutes on 2 idle cores.
+EMP-D <= EMP-M in minFDE6), each phase's wall and CPU time, the CPU and the load average.
+
+Why two one-thread runs side by side: a training step here is many mid-sized matmuls and element-wise
+kernels, and two torch threads on one run kept the 2 cores about 75 % busy; two runs of one thread keep
+both busy. Why 200 steps: one step of 32 scenes at this horizon and filter costs about 12 CPU-seconds
+on this 2-core AMD EPYC (AVX2), so the 60-minute budget on 2 cores holds about 2 x 200 steps after the
+data (about 5 minutes) and evaluation.
 """
 
 from __future__ import annotations
@@ -24,63 +31,110 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from emp_cli.commands.demo import RECIPE, VAL_BATCHES  # noqa: E402  (EMP-D trains like the demo's EMP-M)
+from emp_cli.commands.demo import RECIPE  # noqa: E402  (EMP-D trains like the demo's EMP-M)
+
+TARGETS = {"minFDE6": 0.70, "MR6": 0.60, "minFDE1": 1.0}
+MODELS = {"emp-m": "mlp", "emp-d": "detr"}
 
 
-def emp(*args: str, capture: bool = False, env: dict | None = None) -> str:
-    cmd = [sys.executable, "-m", "emp_cli.app", *args]
-    print("$ emp " + " ".join(args), flush=True)
-    res = subprocess.run(cmd, check=True, text=True, capture_output=capture, env=env)
-    return res.stdout if capture else ""
+def emp_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "emp_cli.app", *args]
+
+
+def one_thread(recipe: list[str]) -> list[str]:
+    """The demo's recipe with its `--threads` (all cores) set to 1."""
+    out = list(recipe)
+    i = out.index("--threads")
+    out[i + 1] = "1"
+    return out
+
+
+def run_side_by_side(commands: dict[str, list[str]], logs: Path, env: dict) -> dict[str, float]:
+    """Start every command at once, its stdout to `<name>.log` and its stderr to `<name>.err`; wait for all;
+    stop the others at the first failure and name its logs. Returns each command's wall seconds."""
+    logs.mkdir(parents=True, exist_ok=True)
+    started, procs = time.perf_counter(), {}
+    for name, cmd in commands.items():
+        print("$ emp " + " ".join(cmd[3:]) + f"  > {logs / name}.log", flush=True)
+        with open(logs / f"{name}.log", "w") as stdout, open(logs / f"{name}.err", "w") as stderr:
+            procs[name] = subprocess.Popen(cmd, env=env, stdout=stdout, stderr=stderr)
+    seconds = {}
+    for name, proc in procs.items():
+        if proc.wait() != 0:
+            for other in procs.values():
+                other.kill()
+            raise SystemExit(f"{name} failed (exit {proc.returncode}): see {logs / name}.log and .err")
+        seconds[name] = time.perf_counter() - started
+    return seconds
+
+
+def cpu_seconds(run_dir: Path) -> float:
+    """Training CPU seconds, summed from the run's per-step log."""
+    lines = (run_dir / "steps.csv").read_text().splitlines()
+    col = lines[0].split(",").index("cpu_seconds")
+    return sum(float(line.split(",")[col]) for line in lines[1:])
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default="bench-out/quality")
-    ap.add_argument("--minutes", type=float, default=8.0, help="simulated minutes per training network")
-    ap.add_argument("--train-steps", type=int, default=1000)
-    ap.add_argument("--epochs", type=int, default=10)
+    ap.add_argument("--minutes", type=float, default=8.0, help="simulated minutes (emp demo --minutes)")
+    ap.add_argument("--train-steps", type=int, default=200, help="optimizer steps of each model (batch 32)")
+    ap.add_argument("--epochs", type=int, default=4)
+    ap.add_argument("--val-batches", type=int, default=8, help="validation batches per epoch")
+    ap.add_argument("--seed", type=int, default=2333, help="training seed of both models")
     args = ap.parse_args()
     from machine import describe  # benchmarks/machine.py
 
     print(describe())  # the CPU these figures come from
     out = Path(args.out).absolute()
     env = {**os.environ, "EMP_HOME": str(out / "emp_home")}
-    t0 = time.perf_counter()
-    load_before = os.getloadavg()
-    emp("demo", "--out", str(out), "--minutes", f"{args.minutes:g}", "--train-steps", str(args.train_steps),
-        "--epochs", str(args.epochs), "--history", "5", "--future", "6", "--radius", "150", "--overwrite", env=env)
-    demo_s = time.perf_counter() - t0
-    # EMP-D with the same data, schedule and step budget as the demo's EMP-M run
-    m_config = (out / "runs" / "emp-m" / "config.toml").read_text()
-    limit = next(line.split("=")[1].strip() for line in m_config.splitlines()
-                 if line.startswith("limit_train_batches"))
+    t0, load_before = time.perf_counter(), os.getloadavg()
+    print("$ emp demo --data-only ...", flush=True)
+    subprocess.run(emp_cmd("demo", "--out", str(out), "--minutes", f"{args.minutes:g}", "--history", "5",
+                           "--future", "6", "--radius", "150", "--data-only", "--overwrite"), check=True, env=env)
+    data_s = time.perf_counter() - t0
+    info = json.loads(subprocess.run(emp_cmd("datasets", "info", "demo-train", "--json"), check=True, text=True,
+                                     capture_output=True, env=env).stdout)
+    scenarios = int(info["counts"]["scenes"])
+    batches = max(1, min(args.train_steps // max(args.epochs, 1), scenarios // 32))
+    print(f"{scenarios:,} training scenarios; each model: {args.epochs} epochs x {batches} steps of 32", flush=True)
+    recipe = one_thread(RECIPE)
+    trains = {name: emp_cmd("train", "--dataset", "demo-train", "--val", "demo-val", "--decoder", decoder,
+                            "--out", str(out / "runs" / name), "--epochs", str(args.epochs), "--seed", str(args.seed),
+                            "--limit-train-batches", str(batches), "--limit-val-batches", str(args.val_batches),
+                            *recipe, "--overwrite", "--no-progress")
+              for name, decoder in MODELS.items()}
     t1 = time.perf_counter()
-    emp("train", "--dataset", "demo-train", "--val", "demo-val", "--decoder", "detr", "--out",
-        str(out / "runs" / "emp-d"), "--epochs", str(args.epochs), "--limit-train-batches", str(int(float(limit))),
-        "--limit-val-batches", str(VAL_BATCHES), *RECIPE, "--overwrite", "--no-progress", env=env)
-    detr_s = time.perf_counter() - t1
+    train_s = run_side_by_side(trains, out / "logs", env)
+    t2 = time.perf_counter()
+    evals = {f"eval-{name}": emp_cmd("eval", "--checkpoint", str(out / "runs" / name / "checkpoints" / "best.ckpt"),
+                                     "--dataset", "demo-test", "--threads", "1", "--json")
+             for name in MODELS}
+    run_side_by_side(evals, out / "logs", env)
+    eval_s = time.perf_counter() - t2
     reports = {}
-    for name in ("emp-m", "emp-d"):
-        text = emp("eval", "--checkpoint", str(out / "runs" / name / "checkpoints" / "best.ckpt"), "--dataset",
-                   "demo-test", "--json", capture=True, env=env)
-        reports[name] = json.loads(text)
-        (out / f"eval_test_{name}.json").write_text(text)
-    cv = reports["emp-m"]["metrics"]["constant_velocity"]["overall"]
-    print(f"\nheld-out city: {reports['emp-m']['scenarios']} scenarios; demo + EMP-M {demo_s / 60:.1f} min, "
-          f"EMP-D {detr_s / 60:.1f} min, total {(time.perf_counter() - t0) / 60:.1f} min; "
+    for name in MODELS:
+        reports[name] = json.loads((out / "logs" / f"eval-{name}.log").read_text())
+        (out / f"eval_test_{name}.json").write_text(json.dumps(reports[name], indent=1))
+    total = time.perf_counter() - t0
+    print(f"\nheld-out city: {reports['emp-m']['scenarios']} scenarios; data {data_s / 60:.1f} min, training side by "
+          f"side {(t2 - t1) / 60:.1f} min (EMP-M {train_s['emp-m'] / 60:.1f} min, "
+          f"{cpu_seconds(out / 'runs' / 'emp-m') / 60:.1f} CPU-min; EMP-D {train_s['emp-d'] / 60:.1f} min, "
+          f"{cpu_seconds(out / 'runs' / 'emp-d') / 60:.1f} CPU-min), evaluation {eval_s / 60:.1f} min; "
+          f"total {total / 60:.1f} min (budget 60: {'met' if total <= 3600 else 'NOT met'}); "
           f"load average {load_before[0]:.1f} before, {os.getloadavg()[0]:.1f} after")
-    targets = {"minFDE6": 0.70, "MR6": 0.60, "minFDE1": 1.0}
+    cv = reports["emp-m"]["metrics"]["constant_velocity"]["overall"]
     print(f"{'metric':16s} {'const. vel.':>12s} {'EMP-M':>10s} {'x CV':>6s} {'EMP-D':>10s} {'x CV':>6s} target")
     for key in ("minADE6", "minFDE6", "MR6", "brier-minFDE6", "minFDE1"):
         m = reports["emp-m"]["metrics"]["model"]["overall"][key]
         d = reports["emp-d"]["metrics"]["model"]["overall"][key]
         b = cv[key]
         target = ""
-        if key in targets:
-            target = f"EMP-M <= {targets[key]:.2f}x: {'met' if m <= targets[key] * b else 'NOT met'}"
+        if key in TARGETS:
+            target = f"EMP-M <= {TARGETS[key]:.2f}x: {'met' if m <= TARGETS[key] * b else 'NOT met'}"
         print(f"{key:16s} {b:12.3f} {m:10.3f} {m / b:6.2f} {d:10.3f} {d / b:6.2f} {target}")
-    m6, d6 = (reports[n]["metrics"]["model"]["overall"]["minFDE6"] for n in ("emp-m", "emp-d"))
+    m6, d6 = (reports[n]["metrics"]["model"]["overall"]["minFDE6"] for n in MODELS)
     print(f"EMP-D <= EMP-M in minFDE6: {'met' if d6 <= m6 else 'NOT met'} ({d6:.3f} vs {m6:.3f})")
 
 

@@ -68,3 +68,20 @@ def test_a_failing_split_stops_the_others_and_names_its_command(tmp_path: Path) 
     assert "emp datasets info" in str(err.value) and str(broken.log) in str(err.value)
     assert "missing" in broken.log.read_text()  # the command's own message is kept in its log
     assert not (tmp_path / "sim" / "tracks.parquet").exists()  # the slow split was stopped, not finished
+
+
+@pytest.mark.slow
+def test_data_only_demo_registers_the_three_splits_and_trains_nothing(tmp_path: Path, monkeypatch) -> None:
+    # benchmarks/quality.py makes its data this way, then trains EMP-M and EMP-D itself
+    out = tmp_path / "demo"
+    monkeypatch.setenv("EMP_HOME", str(out / "emp_home"))  # the demo sets it in-process; restored afterwards
+    res = CliRunner().invoke(app, ["demo", "--out", str(out), "--minutes", "0.2", "--history", "1", "--future", "1",
+                                   "--data-only"])
+    assert res.exit_code == 0, res.output
+    assert not (out / "runs").exists() and not (out / "eval_test.json").exists()
+    from emp_data.registry import list_datasets
+    from emp_data.store import open_store
+
+    assert {"demo-train", "demo-val", "demo-test"} <= set(list_datasets())
+    test_store = open_store(out / "stores" / "test-braunschweig-normalized")
+    assert len(test_store) > 0 and test_store.attrs["history_steps"] == 10

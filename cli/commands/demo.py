@@ -191,6 +191,10 @@ def register(app: typer.Typer) -> None:
         radius: float = typer.Option(
             60.0, "--radius", help="Filter region around the focal agent, metres (the published filter: 150)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an earlier demo in --out."),
+        data_only: bool = typer.Option(
+            False, "--data-only",
+            help="Stop after the stores are made and registered (demo-train, demo-val, demo-test in "
+                 "--out/emp_home): train and evaluate yourself, as benchmarks/quality.py does."),
     ) -> None:
         """Run the embedded default end to end on this machine's CPU (what it costs and gives: docs/demo.md).
 
@@ -250,6 +254,11 @@ def register(app: typer.Typer) -> None:
 
         for split, paths in normalized.items():
             step(f"register demo-{split}", ["datasets", "add", f"demo-{split}", *paths, "--replace"])
+        if data_only:
+            console.print(f"datasets demo-train, demo-val, demo-test registered in {out / 'emp_home'} "
+                          f"(EMP_HOME={out / 'emp_home'} emp datasets list); "
+                          f"{(time.perf_counter() - started) / 60:.1f} min", highlight=False)
+            return
 
         run_dir = out / "runs" / "emp-m"
         info = json.loads(_run(root, ["datasets", "info", "demo-train", "--json"], capture=True))
