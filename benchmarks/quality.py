@@ -1,23 +1,25 @@
 """Quality on an unseen real city at AV2's horizon: EMP-M and EMP-D trained on simulated roads vs CV.
 
 Usage: python benchmarks/quality.py [--out bench-out/quality] [--minutes 8] [--train-steps 200] [--epochs 4]
-                                    [--val-batches 8] [--seed 2333]
+                                    [--val-batches 8] [--seed 2333] [--side-by-side]
 
 Makes the demo's data at AV2's horizon (`emp demo --data-only --history 5 --future 6 --radius 150`: 5 s
 history, 6 s future at 10 Hz, the published 150 m filter with the segment lane test, lanes split into
-pieces of at most 30 m, the default perception noise), then trains EMP-M and EMP-D on it side by side,
-one torch thread each, with the demo's recipe (cli/commands/demo.py RECIPE: per-step warm-up + cosine,
-drop path scaled to the run, best checkpoint by brier-minFDE6, moving average of the weights) and the
-same step budget. Both are evaluated on the held-out real city (braunschweig), which no training scene
-comes from. Prints minFDE6, MR6, minFDE1 and brier-minFDE6 of both next to constant velocity, their
-ratios to it and the targets of issue 16 (EMP-M <= 0.70x / 0.60x / 1.0x CV in minFDE6 / MR6 / minFDE1;
-EMP-D <= EMP-M in minFDE6), each phase's wall and CPU time, the CPU and the load average.
+pieces of at most 30 m, the default perception noise), then trains EMP-M and EMP-D on it, one after the
+other on all cores (or with --side-by-side both at once, one torch thread each), with the demo's recipe
+(cli/commands/demo.py RECIPE: per-step warm-up + cosine, drop path scaled to the run, best checkpoint by
+brier-minFDE6, moving average of the weights) and the same step budget. Both are evaluated on the
+held-out real city (braunschweig), which no training scene comes from. Prints minFDE6, MR6, minFDE1 and
+brier-minFDE6 of both next to constant velocity, their ratios to it and the targets of issue 16
+(EMP-M <= 0.70x / 0.60x / 1.0x CV in minFDE6 / MR6 / minFDE1; EMP-D <= EMP-M in minFDE6), each phase's
+wall and CPU time, the CPU and the load average.
 
-Why two one-thread runs side by side: a training step here is many mid-sized matmuls and element-wise
-kernels, and two torch threads on one run kept the 2 cores about 75 % busy; two runs of one thread keep
-both busy. Why 200 steps: one step of 32 scenes at this horizon and filter costs about 12 CPU-seconds
-on this 2-core AMD EPYC (AVX2), so the 60-minute budget on 2 cores holds about 2 x 200 steps after the
-data (about 5 minutes) and evaluation.
+Why one after the other by default: one training run at this horizon and filter holds about 10 GB at
+its peak (batches of 32 scenes with up to ~500 lane tokens each), so two side by side need about 20 GB:
+more than a 24 GB machine has to spare when anything else runs. --side-by-side keeps both cores busy with
+one thread each where memory allows. Why 200 steps: one step of 32 scenes costs about 12-17 CPU-seconds
+on this 2-core AMD EPYC (AVX2), so 2 x 200 steps are about 80-110 CPU-minutes, i.e. 40-55 minutes of the
+60-minute budget on 2 cores, after the data (about 5 minutes) and before evaluation.
 """
 
 from __future__ import annotations
@@ -49,9 +51,16 @@ def one_thread(recipe: list[str]) -> list[str]:
     return out
 
 
-def run_side_by_side(commands: dict[str, list[str]], logs: Path, env: dict) -> dict[str, float]:
-    """Start every command at once, its stdout to `<name>.log` and its stderr to `<name>.err`; wait for all;
-    stop the others at the first failure and name its logs. Returns each command's wall seconds."""
+def run_logged(commands: dict[str, list[str]], logs: Path, env: dict, side_by_side: bool) -> dict[str, float]:
+    """Run the commands one after another, or all at once with `side_by_side`, each one's stdout to
+    `<name>.log` and its stderr to `<name>.err`; stop the others at the first failure and name its logs.
+    Returns the wall seconds from the start to each command's end."""
+    if not side_by_side:
+        seconds, started = {}, time.perf_counter()
+        for name, cmd in commands.items():
+            run_logged({name: cmd}, logs, env, side_by_side=True)
+            seconds[name] = time.perf_counter() - started
+        return seconds
     logs.mkdir(parents=True, exist_ok=True)
     started, procs = time.perf_counter(), {}
     for name, cmd in commands.items():
@@ -83,6 +92,8 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=4)
     ap.add_argument("--val-batches", type=int, default=8, help="validation batches per epoch")
     ap.add_argument("--seed", type=int, default=2333, help="training seed of both models")
+    ap.add_argument("--side-by-side", action="store_true",
+                    help="train (and evaluate) both models at once, one torch thread each: about 2 x 10 GB")
     args = ap.parse_args()
     from machine import describe  # benchmarks/machine.py
 
@@ -99,28 +110,30 @@ def main() -> None:
     scenarios = int(info["counts"]["scenes"])
     batches = max(1, min(args.train_steps // max(args.epochs, 1), scenarios // 32))
     print(f"{scenarios:,} training scenarios; each model: {args.epochs} epochs x {batches} steps of 32", flush=True)
-    recipe = one_thread(RECIPE)
+    recipe = one_thread(RECIPE) if args.side_by_side else RECIPE
+    threads = "1" if args.side_by_side else str(os.cpu_count() or 1)
     trains = {name: emp_cmd("train", "--dataset", "demo-train", "--val", "demo-val", "--decoder", decoder,
                             "--out", str(out / "runs" / name), "--epochs", str(args.epochs), "--seed", str(args.seed),
                             "--limit-train-batches", str(batches), "--limit-val-batches", str(args.val_batches),
                             *recipe, "--overwrite", "--no-progress")
               for name, decoder in MODELS.items()}
     t1 = time.perf_counter()
-    train_s = run_side_by_side(trains, out / "logs", env)
+    train_s = run_logged(trains, out / "logs", env, args.side_by_side)
     t2 = time.perf_counter()
     evals = {f"eval-{name}": emp_cmd("eval", "--checkpoint", str(out / "runs" / name / "checkpoints" / "best.ckpt"),
-                                     "--dataset", "demo-test", "--threads", "1", "--json")
+                                     "--dataset", "demo-test", "--threads", threads, "--json")
              for name in MODELS}
-    run_side_by_side(evals, out / "logs", env)
+    run_logged(evals, out / "logs", env, args.side_by_side)
     eval_s = time.perf_counter() - t2
     reports = {}
     for name in MODELS:
         reports[name] = json.loads((out / "logs" / f"eval-{name}.log").read_text())
         (out / f"eval_test_{name}.json").write_text(json.dumps(reports[name], indent=1))
     total = time.perf_counter() - t0
-    print(f"\nheld-out city: {reports['emp-m']['scenarios']} scenarios; data {data_s / 60:.1f} min, training side by "
-          f"side {(t2 - t1) / 60:.1f} min (EMP-M {train_s['emp-m'] / 60:.1f} min, "
-          f"{cpu_seconds(out / 'runs' / 'emp-m') / 60:.1f} CPU-min; EMP-D {train_s['emp-d'] / 60:.1f} min, "
+    print(f"\nheld-out city: {reports['emp-m']['scenarios']} scenarios; data {data_s / 60:.1f} min, training "
+          f"{'side by side ' if args.side_by_side else ''}{(t2 - t1) / 60:.1f} min (EMP-M ends at "
+          f"{train_s['emp-m'] / 60:.1f} min, "
+          f"{cpu_seconds(out / 'runs' / 'emp-m') / 60:.1f} CPU-min; EMP-D at {train_s['emp-d'] / 60:.1f} min, "
           f"{cpu_seconds(out / 'runs' / 'emp-d') / 60:.1f} CPU-min), evaluation {eval_s / 60:.1f} min; "
           f"total {total / 60:.1f} min (budget 60: {'met' if total <= 3600 else 'NOT met'}); "
           f"load average {load_before[0]:.1f} before, {os.getloadavg()[0]:.1f} after")
