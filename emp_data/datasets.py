@@ -25,7 +25,7 @@ from emp_data.columnar import REFERENCES
 from emp_data.errors import StoreError
 from emp_data.manifest import has_manifest, read_manifest, total_counts
 from emp_data.objstore import is_url
-from emp_data.scene import Scene
+from emp_data.scene import MapData, Scene
 from emp_data.storage.reader import ScenarioStore
 
 if TYPE_CHECKING:
@@ -67,6 +67,16 @@ def _open_one(path: str):
         if has_manifest(path):
             return ManifestStore(path)
     return ScenarioStore(path)
+
+
+def scene_home(store: ScenarioStore | MultiStore, i: int) -> tuple[ScenarioStore, int]:
+    """The store that holds scene i of `store` (itself, or a dataset's shard) and the scene's index there.
+
+    Code that reads a scene's rows by their ranges in `scene_table` (window blocks) reads them from here:
+    a dataset's row ranges count rows of each scene's own shard."""
+    if isinstance(store, MultiStore):
+        return store.locate(i)
+    return store, i
 
 
 def register_dataset(name: str, paths: list[str], *, replace: bool = False) -> dict[str, Any]:
@@ -135,7 +145,9 @@ class MultiStore:
     def __len__(self) -> int:
         return int(self._offsets[-1])
 
-    def _locate(self, i: int) -> tuple[ScenarioStore, int]:
+    def locate(self, i: int) -> tuple[ScenarioStore, int]:
+        """The shard that holds scene i of the dataset, and the scene's index in that shard: its row
+        ranges (agent_start, lane_start, ...) in `scene_table` count rows of that shard, not of the dataset."""
         n = len(self)
         if i < 0:
             i += n
@@ -145,11 +157,32 @@ class MultiStore:
         return self.shards[k], i - int(self._offsets[k])
 
     def __getitem__(self, i: int) -> Scene:
-        store, j = self._locate(int(i))
+        store, j = self.locate(int(i))
         return store[j]
 
+    def scene_map(self, i: int, maps: dict | None = None) -> MapData:
+        """Scene i's map alone (`ScenarioStore.scene_map`, read from its shard). `maps` is keyed by the
+        shard's row ranges: pass one dict per shard, or none."""
+        store, j = self.locate(int(i))
+        return store.scene_map(j, maps)
+
     def scenes(self, indices: Sequence[int]) -> list[Scene]:
-        return [self[int(i)] for i in indices]
+        """Several scenes, each run of consecutive indices in one shard read in one pass (`ScenarioStore.
+        scenes`): as there, scenes of one stored map share one MapData object (a map is stored in one
+        shard only, so scenes of different shards never share one)."""
+        out: list[Scene] = []
+        run: list[int] = []
+        home: ScenarioStore | None = None
+        for i in indices:
+            store, j = self.locate(int(i))
+            if home is not None and store is not home:
+                out.extend(home.scenes(run))
+                run = []
+            home = store
+            run.append(j)
+        if home is not None:
+            out.extend(home.scenes(run))
+        return out
 
     def iter_scenes(self, batch_size: int = 256) -> Iterator[Scene]:
         for s in self.shards:

@@ -19,6 +19,7 @@ from s3_fixtures import s3_server  # noqa: F401 - the fixture
 
 import emp_data.transforms.units as units_module
 from emp_data.transforms.testing import fleet_log
+from tests.test_manifest_shaping import log_dataset, window_dataset  # noqa: F401 - the fixtures
 from tests.test_window import files_bytes, run_emp, write_logs
 
 REPO = Path(__file__).resolve().parents[1]
@@ -163,30 +164,18 @@ def test_emp_window_on_a_cluster_reads_and_writes_s3(tmp_path, capsys, s3_server
     assert len(open_store(out)) == len(open_store(tmp_path / "local")) > 0
 
 
-@pytest.mark.parametrize("command, opts", [
-    ("normalize", []),
-    pytest.param("filter", ["--radius", "25"], marks=pytest.mark.xfail(strict=True, reason=(
-        "known bug: on a manifest input the cluster's units store a copy of the map per scene where the "
-        "local run shares it (local_map_epochs does not follow MultiStore.iter_scenes' per-shard caches)"))),
-    pytest.param("window", ["--radius", "40"], marks=pytest.mark.xfail(strict=True, reason=(
-        "known bug: window blocks read store.read_columns, which a ManifestStore does not have, so "
-        "emp window (and emp shape) on a manifest dataset fail, locally too"))),
+@pytest.mark.parametrize("command, opts, given", [
+    ("normalize", [], "window_dataset"),
+    ("filter", ["--radius", "25"], "window_dataset"),  # (the units share each shard's map as the local stream does)
+    ("window", ["--radius", "40"], "log_dataset"),  # (each scene's rows are read from its own shard)
+    ("shape", ["--radius", "40"], "log_dataset"),
 ])
-def test_shaping_a_manifest_dataset_on_a_cluster_writes_the_local_bytes(command, opts, tmp_path, capsys,
-                                                                         shared_dask_cluster):  # noqa: F811
-    # the input is a dataset of two shard stores (the windows of one log each) committed as a manifest
-    from emp_data.manifest import shard_entry, write_manifest
+def test_shaping_a_manifest_dataset_on_a_cluster_writes_the_local_bytes(command, opts, given, request, tmp_path,
+                                                                         capsys, shared_dask_cluster):  # noqa: F811
+    # the input is a dataset of two shard stores committed as a manifest: one log each, or its windows
     from emp_data.store import open_store
 
-    data = tmp_path / "fleet"
-    for k, (name, seed) in enumerate((("fleet", 7), ("quiet", 8))):
-        write_logs(tmp_path / f"log-{k}", [fleet_log(name, 0.3, agents_alive=10, seed=seed)])
-        emp_ok(["window", tmp_path / f"log-{k}", "--out", data / "shards" / f"shard-{k:05d}.zarr", "--radius", "40"],
-               capsys)
-    shards = [open_store(data / "shards" / f"shard-{k:05d}.zarr") for k in range(2)]
-    write_manifest(data, [shard_entry(s, f"shards/shard-{k:05d}.zarr") for k, s in enumerate(shards)],
-                   shards[0].attrs)
-    assert len(open_store(data).shards) == 2
+    data, _ = request.getfixturevalue(given)
     emp_ok([command, data, "--out", tmp_path / "local", *opts], capsys)
     emp_ok([command, data, "--out", tmp_path / "cluster", *opts, "--scheduler", shared_dask_cluster.address], capsys)
     local = files_bytes(tmp_path / "local")

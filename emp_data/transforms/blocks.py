@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from emp_data.datasets import scene_home
 from emp_data.scene import MapData, Scene, ranges_to_offsets
 from emp_data.schema import TABLES
 from emp_data.transforms.resample import rate_fraction, resample_runs, scene_runs, segment_bounds
@@ -41,11 +42,17 @@ class WindowBlock:
 
 class LogMeta:
     """What a worker keeps of one source scene: its row in the scenes table, its agents (small:
-    one row per track) and its timestamps; its states stay on disk until a block needs them."""
+    one row per track) and its timestamps; its states stay on disk until a block needs them.
+
+    `index` numbers the scene in `store` (a dataset of shards too); `home` is the store that holds its
+    rows (the scene's shard, where the row ranges of its scenes-table row point), `home_index` its
+    index there."""
 
     def __init__(self, store, i: int) -> None:
-        s = store.scene_table
         self.index = i
+        home, i = scene_home(store, i)
+        self.home, self.home_index = home, i
+        s = home.scene_table
         self.scene_id = str(s["scene_id"][i])
         self.log_id = str(s["log_id"][i])
         self.city, self.split = str(s["city"][i]), str(s["split"][i])
@@ -54,9 +61,9 @@ class LogMeta:
         self.current_step = int(s["current_step"][i])
         self.origin = (float(s["origin_x"][i]), float(s["origin_y"][i]), float(s["origin_heading"][i]))
         a0, na = int(s["agent_start"][i]), int(s["agent_count"][i])
-        self.agents = store.read_columns("agents", list(AGENT_COLUMNS), np.array([a0]), np.array([na]))
+        self.agents = home.read_columns("agents", list(AGENT_COLUMNS), np.array([a0]), np.array([na]))
         t0, nt = int(s["step_start"][i]), int(s["num_steps"][i])
-        self.timestamps = store.column("timestamps", "timestamp_ns", t0, t0 + nt)
+        self.timestamps = home.column("timestamps", "timestamp_ns", t0, t0 + nt)
 
     def stub(self) -> Scene:
         """A scene with this log's identity and agents but no states (for the focal policy)."""
@@ -104,7 +111,8 @@ def plan_scene(meta: LogMeta, config: WindowConfig, report: WindowReport) -> Ite
 
 def read_block(store, meta: LogMeta, block: WindowBlock) -> Scene:
     """The source scene clipped to the block's steps: the overlapping agents (source order) with the
-    state rows of those steps, read as ranges."""
+    state rows of those steps, read as ranges from the scene's own store (`meta.home`: for a dataset
+    of shards, the shard; `store` is the dataset)."""
     ag = meta.agents
     first = ag["first_step"].astype(np.int64)
     count = ag["step_count"].astype(np.int64)
@@ -113,7 +121,7 @@ def read_block(store, meta: LogMeta, block: WindowBlock) -> Scene:
     idx = np.flatnonzero(hi > lo)
     n = hi[idx] - lo[idx]
     starts = ag["state_start"].astype(np.int64)[idx] + lo[idx] - first[idx]
-    states = store.read_columns("states", list(STATE_COLUMNS), starts, n)
+    states = meta.home.read_columns("states", list(STATE_COLUMNS), starts, n)
     agents = {name: ag[name][idx] for name in AGENT_COLUMNS}
     agents["first_step"] = (lo[idx] - block.src_start).astype(np.int32)
     agents["step_count"] = n.astype(np.int32)

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from emp_data.datasets import MultiStore, scene_home
 from emp_data.scene import Scene
 from emp_data.transforms.blocks import LogMeta, WindowBlock, plan_blocks
 from emp_data.transforms.filter import FilterConfig, FilterReport, filter_scene
@@ -241,9 +242,10 @@ def _map_keys(store) -> dict[int, str]:
 
 
 def _same_map(store, i: int, j: int) -> bool:
-    s = store.scene_table
+    (a, ia), (b, jb) = scene_home(store, i), scene_home(store, j)
     cols = ("lane_start", "lane_count", "polygon_start", "polygon_count")
-    if all(s[c][i] == s[c][j] for c in cols):
+    # equal row ranges are one stored map only within one store (a dataset's shards count rows apart)
+    if a.path == b.path and all(a.scene_table[c][ia] == b.scene_table[c][jb] for c in cols):
         return True
     return _maps_equal(log_map(store, i), log_map(store, j))
 
@@ -280,9 +282,23 @@ def local_map_epochs(store) -> np.ndarray:
 
     A local run shares one map object among the scenes of one stored map while the reader's cache holds
     it, and the writer stores a map object once: scenes of one map and one epoch share one stored map, a
-    later epoch stores it again. The units reproduce exactly that from this plan."""
-    s = store.scene_table
-    n = len(store)
+    later epoch stores it again. The units reproduce exactly that from this plan.
+
+    A dataset of shards streams each shard with a cache of its own (`MultiStore.iter_scenes`): every
+    shard starts a new epoch, so no two shards share an epoch (their row ranges, which name a map
+    within one epoch, count rows of different stores)."""
+    if not isinstance(store, MultiStore):
+        return _store_map_epochs(store.scene_table, len(store))
+    parts, base = [], 0
+    for shard in store.shards:
+        epochs = _store_map_epochs(shard.scene_table, len(shard)) + base
+        base = int(epochs[-1]) + 1 if len(epochs) else base
+        parts.append(epochs)
+    return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+
+
+def _store_map_epochs(s: dict[str, np.ndarray], n: int) -> np.ndarray:
+    """`local_map_epochs` of one store, from its scenes table (`n` scenes), starting at epoch 0."""
     bound = np.cumsum(s["agent_count"].astype(np.int64) * s["num_steps"].astype(np.int64))
     keys = list(zip(s["lane_start"].tolist(), s["lane_count"].tolist(), s["polygon_start"].tolist(),
                     s["polygon_count"].tolist(), strict=True))
