@@ -6,17 +6,33 @@ what they do have: a single PUT appears whole or not at all. A store is uploaded
 root `zarr.json` last; a reader opens a store through that file, so until the last PUT there is no store
 at that URL, only objects a reader never looks at. A unit's part is one object, written in one PUT.
 
+Replacing a store (`--overwrite`) is one PUT too: the new store is uploaded whole under a fresh
+generation prefix (`URL/generations/<token>/`), then the pointer `URL/emp-store.json` naming it is
+written, and every reader (`RemoteDir`) follows the pointer. A reader sees the old store or the new one,
+never a mix and never none; the generation just replaced stays until the next overwrite, so a reader
+that opened it before the switch reads it whole. A first write has no pointer: the store sits at the URL
+itself, where any zarr tool opens it.
+
 Credentials and endpoints come from the usual places (for S3: the AWS environment variables, e.g.
 `AWS_ENDPOINT_URL` for a MinIO or Ceph server, or ~/.aws); nothing here knows a provider.
 """
 
 from __future__ import annotations
 
+import json
 import os
+import re
+import time
+import uuid
 from pathlib import Path
 from typing import Any
 
 from emp_data.errors import StoreError
+
+POINTER = "emp-store.json"  # beside a replaced store's generations: which one is the store now
+GENERATIONS = "generations"  # (no table of the schema has this name: a store's own arrays never clash)
+POINTER_FORMAT = "emp-store-pointer"
+_GENERATION = re.compile(rf"^{GENERATIONS}/[0-9a-f]+-[0-9a-f]+$")
 
 
 def is_url(path: str | os.PathLike) -> bool:
@@ -41,11 +57,12 @@ class RemoteDir:
     filesystems run an event loop thread that a fork does not copy.
     """
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, generation: str | None = None) -> None:
         self.path = url.rstrip("/")
         self._pid = -1
         self._fs: Any = None
         self._root = ""
+        self.generation = generation  # the replaced store's generation read (pinned once resolved), or None
         self._sizes: dict[str, int] = {}
         self._listed: dict[str, dict[str, int]] = {}  # folder -> {name: size}, from the opening listing
         self._small: dict[str, bytes] = {}  # the metadata files, read at once on opening
@@ -53,12 +70,16 @@ class RemoteDir:
 
     def _warm(self) -> None:
         """One recursive listing (every object's size) and one concurrent read of every zarr.json: opening
-        a store then costs two round trips instead of two per array."""
+        a store then costs two round trips instead of two per array (three after an overwrite: the
+        pointer to the current generation is read first, and the listing keeps that generation only)."""
         fs = self.fs
         try:
             found = fs.find(self._root, detail=True)
         except OSError as err:
             raise StoreError(f"{self.path}: cannot list the store ({err})") from err
+        if self.generation is None and f"{self._root.rstrip('/')}/{POINTER}" in found:
+            self.generation = read_pointer(fs, self._root, self.path)  # (a pinned one is in _root already)
+            self._root = f"{self._root.rstrip('/')}/{self.generation}"
         prefix = self._root.rstrip("/") + "/"
         metas = []
         for key, info in found.items():
@@ -80,6 +101,8 @@ class RemoteDir:
     def fs(self):
         if self._pid != os.getpid():
             self._fs, self._root = filesystem(self.path)
+            if self.generation is not None:
+                self._root = f"{self._root.rstrip('/')}/{self.generation}"
             self._pid = os.getpid()
         return self._fs
 
@@ -142,29 +165,64 @@ class RemoteDir:
         return False  # object stores have no links
 
     def __getstate__(self):
-        return {"path": self.path}
+        # the generation travels: a copy in another process reads the store this one opened, even if it
+        # has been replaced since
+        return {"path": self.path, "generation": self.generation}
 
     def __setstate__(self, state) -> None:
-        self.__init__(state["path"])
+        self.__init__(state["path"], state.get("generation"))
+
+
+def read_pointer(fs, root: str, url: str) -> str:
+    """The generation a replaced store's pointer names (checked: a path inside `URL/generations/`)."""
+    where = f"{url.rstrip('/')}/{POINTER}"
+    try:
+        doc = json.loads(fs.cat_file(f"{root.rstrip('/')}/{POINTER}"))
+    except (OSError, ValueError) as err:
+        raise StoreError(f"{where}: the store's pointer cannot be read ({err})") from err
+    generation = doc.get("generation") if isinstance(doc, dict) and doc.get("format") == POINTER_FORMAT else None
+    if not isinstance(generation, str) or not _GENERATION.match(generation):
+        raise StoreError(f"{where}: not an EMP store pointer (needs format {POINTER_FORMAT!r} and a generation "
+                         f"under {GENERATIONS}/)")
+    return generation
 
 
 def exists_store(url: str) -> bool:
     fs, root = filesystem(url)
     fs.invalidate_cache(root)
-    return fs.exists(f"{root}/zarr.json")
+    return fs.exists(f"{root}/zarr.json") or fs.exists(f"{root}/{POINTER}")
 
 
 def upload_store(local: Path, url: str) -> None:
-    """Upload a committed local store to `url`, root zarr.json last, so it appears to readers only whole.
+    """Upload a committed local store to `url`, so that readers see it only whole.
 
-    An existing store at `url` is removed first, its root zarr.json before the rest, so that from then on
-    no reader opens it (an object store has no atomic replace of many objects: docs/scaling.md says what
-    a reader sees meanwhile). The objects go up concurrently (fsspec's batched put), zarr.json alone last."""
+    Nothing at `url`: the store goes to `url` itself, root zarr.json last. A store already there (an
+    overwrite): the store goes whole under a fresh generation, `url/generations/<token>/`, then the
+    pointer `url/emp-store.json` is written in one PUT (the switch: readers see the old store until
+    then, the new one after), then what neither the new generation nor the one it replaced holds is
+    removed. A replaced store at the URL itself loses its root zarr.json at once (a tool that knows no
+    pointer then finds no store rather than the old one); its other objects stay for readers that opened
+    it before the switch, until the next overwrite. The objects go up concurrently (fsspec's batched
+    put)."""
     fs, root = filesystem(url)
     fs.invalidate_cache(root)
-    if fs.exists(f"{root}/zarr.json"):
-        fs.rm_file(f"{root}/zarr.json")
-        fs.rm(root, recursive=True)
+    previous: str | None = None  # the generation replaced ("" for a store at the URL itself), or None
+    if fs.exists(f"{root}/{POINTER}"):
+        previous = read_pointer(fs, root, url)
+    elif fs.exists(f"{root}/zarr.json"):
+        previous = ""
+    if previous is None:
+        _put_store(fs, local, root, url, "no store was made there (its zarr.json is written last)")
+        return
+    generation = f"{GENERATIONS}/{time.time_ns():x}-{uuid.uuid4().hex[:8]}"
+    _put_store(fs, local, f"{root}/{generation}", url,
+               "the store there is unchanged (the new one was not switched to: re-run to replace it)")
+    pointer = {"format": POINTER_FORMAT, "version": 1, "generation": generation}
+    put_object(f"{url.rstrip('/')}/{POINTER}", json.dumps(pointer, sort_keys=True).encode())
+    _remove_replaced(fs, root, keep=(generation, previous))
+
+
+def _put_store(fs, local: Path, root: str, url: str, on_failure: str) -> None:
     last = local / "zarr.json"
     files = sorted(p for p in local.rglob("*") if p.is_file() and p != last)
     try:
@@ -172,8 +230,31 @@ def upload_store(local: Path, url: str) -> None:
             fs.put([str(p) for p in files], [f"{root}/{p.relative_to(local).as_posix()}" for p in files])
         fs.put_file(str(last), f"{root}/zarr.json")
     except OSError as err:
-        raise StoreError(f"{url}: upload failed ({err}); no store was made there (its zarr.json is written "
-                         "last)") from err
+        raise StoreError(f"{url}: upload failed ({err}); {on_failure}") from err
+
+
+def _remove_replaced(fs, root: str, keep: tuple[str, str]) -> None:
+    """After a switch: remove every object under `root` but the pointer, the new generation and the one
+    it replaced (`""`: the store that sat at the URL itself, whose root zarr.json goes now)."""
+    current, previous = keep
+    base = root.rstrip("/") + "/"
+    fs.invalidate_cache(root)
+    doomed = []
+    for key in fs.find(root):
+        rel = key[len(base):] if key.startswith(base) else key
+        if rel == POINTER or rel.startswith(current + "/"):
+            continue
+        in_generation = rel.startswith(GENERATIONS + "/")
+        if previous and rel.startswith(previous + "/"):
+            continue
+        if previous == "" and not in_generation and rel != "zarr.json":
+            continue
+        doomed.append(key)
+    if previous == "" and f"{base}zarr.json" in doomed:  # first: from now on no tool opens the old store
+        fs.rm_file(f"{base}zarr.json")
+        doomed.remove(f"{base}zarr.json")
+    if doomed:
+        fs.rm(doomed)
 
 
 def put_object(url: str, data: bytes) -> None:

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from emp_data.datasets import MultiStore, scene_home
+from emp_data.errors import StoreError
 from emp_data.scene import Scene
 from emp_data.transforms.blocks import LogMeta, WindowBlock, plan_blocks
 from emp_data.transforms.filter import FilterConfig, FilterReport, filter_scene
@@ -117,6 +118,11 @@ def _open(job: Job):
             from emp_data.store import open_store
 
             cache = (key, open_store(job.source))
+        store = cache[1].store if job.config is not None else cache[1]
+        if job.source_hash and _content_hash(store) != job.source_hash:
+            # (e.g. an --overwrite of the source switched its generation after the client planned the job)
+            raise StoreError(f"{job.source}: the source store was replaced while this job ran (content hash "
+                             f"{_content_hash(store)}, planned on {job.source_hash}); run the command again")
         _local.jobs = cache
     return cache[1]
 
