@@ -26,7 +26,7 @@ is the measurement used on both sides.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 import polars as pl
@@ -114,104 +114,203 @@ class NoiseSummary:
         return asdict(self)
 
 
-def _ar1(innovation: np.ndarray, starts: np.ndarray, a: float) -> np.ndarray:
+@dataclass
+class _Ar1State:
+    """Where one AR(1) stage stopped: lfilter's state and its last raw output (what leaks into the next
+    run). Carrying it makes a run split into pieces give the bits of one call over the whole."""
+
+    zi: np.ndarray = field(default_factory=lambda: np.zeros(1))
+    last: float = 0.0
+    started: bool = False
+
+
+def _ar1(innovation: np.ndarray, starts: np.ndarray, a: float, state: _Ar1State | None = None) -> np.ndarray:
     """e[n] = a e[n-1] + sqrt(1-a^2) x[n] per run (runs begin at `starts`, e starts at x): one lfilter
-    over all rows, minus what leaks across each run's start."""
+    over all rows, minus what leaks across each run's start. `state` continues an earlier call."""
+    state = state or _Ar1State()
     u = innovation * np.sqrt(1.0 - a * a)
     u[starts] = innovation[starts]
-    e = lfilter([1.0], [1.0, -a], u)
+    e, state_zi = lfilter([1.0], [1.0, -a], u, zi=state.zi)
     run = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(u)]))
     offset = np.arange(len(u)) - starts[run]
-    prev = np.where(starts[run] > 0, e[np.maximum(starts[run] - 1, 0)], 0.0)
+    carried = state.last if state.started else 0.0  # the previous piece's last raw output
+    prev = np.where(starts[run] > 0, e[np.maximum(starts[run] - 1, 0)], carried)
+    if len(e):
+        state.zi, state.last, state.started = state_zi, float(e[-1]), True
     return e - prev * a ** (offset + 1.0)
 
 
-def smooth_noise(starts: np.ndarray, n: int, tau_steps: float, rng: np.random.Generator) -> np.ndarray:
+@dataclass
+class _SmoothState:
+    first: _Ar1State = field(default_factory=_Ar1State)
+    second: _Ar1State = field(default_factory=_Ar1State)
+
+
+def _burn_steps(tau_steps: float) -> int:
+    return int(np.ceil(5 * tau_steps))
+
+
+def smooth_noise(
+    starts: np.ndarray, n: int, tau_steps: float, rng: np.random.Generator, state: _SmoothState | None = None
+) -> np.ndarray:
     """Unit-variance smooth noise per run: white noise through two AR(1) stages of time constant
     `tau_steps`. One stage (white noise smoothed once) moves too much from step to step for its size:
     AV2's parked vehicles wander 0.15 m but only 0.023 m per step, a ratio that the second stage gives
-    (docs/simulate.md). Each run gets a burn-in of 5 time constants, so it starts stationary."""
+    (docs/simulate.md). Each run gets a burn-in of 5 time constants, so it starts stationary.
+    `state` continues an earlier call on the runs before these (NoiseStream)."""
+    state = state or _SmoothState()
     a = float(np.exp(-1.0 / tau_steps))
-    burn = int(np.ceil(5 * tau_steps))
+    burn = _burn_steps(tau_steps)
     lengths = np.diff(np.r_[starts, n])
     ext_starts = np.r_[0, np.cumsum(lengths + burn)[:-1]]
     total = int((lengths + burn).sum())
-    e = _ar1(_ar1(rng.standard_normal(total), ext_starts, a), ext_starts, a)
+    e = _ar1(_ar1(rng.standard_normal(total), ext_starts, a, state.first), ext_starts, a, state.second)
     e /= np.sqrt((1.0 + a * a) / (1.0 - a * a))  # the two stages' stationary standard deviation
     run = np.repeat(np.arange(len(starts)), lengths)
     return e[ext_starts[run] + burn + (np.arange(n) - starts[run])]
 
 
+# The noise's random draws, in the order add_noise has always made them over the whole recording:
+# (name, distribution, size) with size "tracks", "rows" or "burned" (rows plus a burn-in per track).
+_DRAWS = (
+    ("late", "uniform", "tracks"),
+    ("late_steps", "uniform", "tracks"),
+    ("occl_start", "uniform", "rows"),
+    ("occl_len", "uniform", "rows"),
+    ("switch", "uniform", "rows"),
+    ("dropped", "uniform", "rows"),
+    ("smooth_x", "normal", "burned"),
+    ("white_x", "normal", "rows"),
+    ("smooth_y", "normal", "burned"),
+    ("white_y", "normal", "rows"),
+    ("smooth_h", "normal", "burned"),
+    ("speed", "normal", "rows"),
+)
+_SKIP_CHUNK = 1 << 20  # normals drawn (and discarded) at a time to move a stream past earlier draws
+
+
+def _copy(rng: np.random.Generator) -> np.random.Generator:
+    twin = np.random.Generator(type(rng.bit_generator)())
+    twin.bit_generator.state = rng.bit_generator.state
+    return twin
+
+
+class NoiseStream:
+    """add_noise over a recording given as consecutive pieces (logs, in order): each piece gets exactly
+    the rows that one add_noise call over the whole recording gives it, while only one piece is in memory.
+
+    add_noise draws each random vector (_DRAWS) for all tracks or rows at once, one after the other, from
+    one stream. A piece's part of a vector lies after the earlier pieces' parts, so this keeps one
+    generator per vector, moved at the start to where that vector begins (PCG64.advance for uniforms,
+    which take one 64-bit draw each; normals, whose draws vary, are drawn and discarded in chunks), and
+    carries the smooth noise's filter state from piece to piece. It needs the recording's totals of
+    tracks (log, object) and rows up front."""
+
+    def __init__(self, cfg: NoiseConfig, seed: int, hz: float, tracks: int, rows: int) -> None:
+        cfg.check()
+        self.cfg, self.hz = cfg, hz
+        self.tau = cfg.position_tau_s * hz
+        sizes = {"tracks": tracks, "rows": rows, "burned": rows + _burn_steps(self.tau) * tracks}
+        walker = np.random.default_rng([seed, 0x6E6F697365])  # the noise's own stream ("noise")
+        self.rngs: dict[str, np.random.Generator] = {}
+        for name, dist, size in _DRAWS:
+            self.rngs[name] = _copy(walker)
+            count = sizes[size]
+            if dist == "uniform":
+                walker.bit_generator.advance(count)
+            else:
+                while count > 0:
+                    walker.standard_normal(min(count, _SKIP_CHUNK))
+                    count -= _SKIP_CHUNK
+        self.smooth = {axis: _SmoothState() for axis in ("x", "y", "h")}
+
+    def apply(self, tracks: pl.DataFrame) -> tuple[pl.DataFrame, NoiseSummary]:
+        """The next piece (whole tracks: every row of a (log, object) pair, e.g. one or more whole logs)
+        with perception errors, sorted (log, t_ms, object_id), and what was done to it."""
+        cfg, hz, r = self.cfg, self.hz, self.rngs
+        t = tracks.sort("log", "object_id", "t_ms")
+        n = t.height
+        summary = NoiseSummary(rows_in=n)
+        if n == 0:
+            return tracks, summary
+        key = (t.get_column("log") + "\x00" + t.get_column("object_id")).to_numpy()
+        new_track = np.r_[True, key[1:] != key[:-1]]
+        starts = np.flatnonzero(new_track)
+        run = np.cumsum(new_track) - 1
+        offset = np.arange(n) - starts[run]
+        dt = 1.0 / hz
+        summary.tracks_in = len(starts)
+        keep = np.ones(n, dtype=bool)
+
+        # 1. late appearance: drop each chosen track's first frames
+        late = r["late"].random(len(starts)) < cfg.late_share
+        late_steps = np.floor(r["late_steps"].random(len(starts)) * cfg.late_max_s * hz).astype(np.int64) * late
+        keep &= offset >= late_steps[run]
+        summary.late_tracks = int((late_steps > 0).sum())
+
+        # 2. occlusions and 3. id switches: events drawn per frame at the given rate per minute
+        per_frame = dt / 60.0
+        occl_start = r["occl_start"].random(n) < cfg.occlusions_per_min * per_frame
+        lo, hi = cfg.occlusion_s
+        occl_len = np.round((lo + r["occl_len"].random(n) * (hi - lo)) * hz).astype(np.int64) * occl_start
+        summary.occlusions = int(occl_start.sum())
+        # a frame is occluded from its occlusion's first row for occl_len rows, never into the next track
+        track_end = np.r_[starts[1:], n][run]
+        cover = np.zeros(n + 1, dtype=np.int64)
+        begin = np.flatnonzero(occl_start)
+        np.add.at(cover, begin, 1)
+        np.add.at(cover, np.minimum(begin + occl_len[begin], track_end[begin]), -1)
+        keep &= np.cumsum(cover)[:n] == 0
+        switch = (r["switch"].random(n) < cfg.id_switches_per_min * per_frame) & ~new_track
+        summary.id_switches = int(switch.sum())
+        switches = np.cumsum(switch)
+        fragment = switches - switches[starts][run]
+
+        # 4. dropped frames
+        dropped = r["dropped"].random(n) < cfg.drop_share
+        summary.dropped_frames = int((dropped & keep).sum())
+        keep &= ~dropped
+
+        # 5.-7. position, heading and speed noise (drawn for every row, so the stream does not depend on keep)
+        ex = (smooth_noise(starts, n, self.tau, r["smooth_x"], self.smooth["x"]) * cfg.position_m
+              + r["white_x"].standard_normal(n) * cfg.position_white_m)
+        ey = (smooth_noise(starts, n, self.tau, r["smooth_y"], self.smooth["y"]) * cfg.position_m
+              + r["white_y"].standard_normal(n) * cfg.position_white_m)
+        eh = smooth_noise(starts, n, self.tau, r["smooth_h"], self.smooth["h"]) * cfg.heading_deg
+        ev = r["speed"].standard_normal(n) * cfg.speed_mps
+        speed = t.get_column("speed").to_numpy().astype(np.float64)
+        noisy_speed = np.where(speed > MOVING_MPS, np.maximum(speed + ev, 0.0), speed)
+        ids = t.get_column("object_id").to_numpy().astype(str)
+        suffix = np.char.add("~", fragment.astype(str))
+        ids = np.where(fragment > 0, np.char.add(ids, suffix), ids)
+        out = t.with_columns(
+            object_id=pl.Series(ids, dtype=pl.String),
+            x=pl.Series((t.get_column("x").to_numpy() + ex).round(3)),
+            y=pl.Series((t.get_column("y").to_numpy() + ey).round(3)),
+            angle=pl.Series(np.mod(t.get_column("angle").to_numpy() + eh, 360.0).round(2), dtype=pl.Float32),
+            speed=pl.Series(noisy_speed.round(3), dtype=pl.Float32),
+        ).filter(pl.Series(keep)).sort("log", "t_ms", "object_id")
+        summary.rows_out = out.height
+        summary.tracks_out = out.select("log", "object_id").unique().height
+        return out, summary
+
+
+def count_tracks(tracks: pl.DataFrame) -> int:
+    """Tracks as the noise sees them: distinct (log, object) pairs."""
+    return tracks.select("log", "object_id").unique().height
+
+
 def add_noise(tracks: pl.DataFrame, cfg: NoiseConfig, seed: int, hz: float) -> tuple[pl.DataFrame, NoiseSummary]:
     """`tracks` (emp simulate's columns: log, t_ms, object_id, x, y, angle in compass degrees, speed, ...)
     with perception errors; the same seed gives the same rows. Returns rows sorted as the input's
-    (log, t_ms, object_id) and what was done."""
-    cfg.check()
-    rng = np.random.default_rng([seed, 0x6E6F697365])  # the noise's own stream ("noise")
-    t = tracks.sort("log", "object_id", "t_ms")
-    n = t.height
-    summary = NoiseSummary(rows_in=n)
-    if n == 0:
-        return tracks, summary
-    key = (t.get_column("log") + "\x00" + t.get_column("object_id")).to_numpy()
-    new_track = np.r_[True, key[1:] != key[:-1]]
-    starts = np.flatnonzero(new_track)
-    run = np.cumsum(new_track) - 1
-    offset = np.arange(n) - starts[run]
-    dt = 1.0 / hz
-    summary.tracks_in = len(starts)
-    keep = np.ones(n, dtype=bool)
+    (log, t_ms, object_id) and what was done. The whole recording as one piece of a NoiseStream."""
+    return NoiseStream(cfg, seed, hz, count_tracks(tracks), tracks.height).apply(tracks)
 
-    # 1. late appearance: drop each chosen track's first frames
-    late = rng.random(len(starts)) < cfg.late_share
-    late_steps = np.floor(rng.random(len(starts)) * cfg.late_max_s * hz).astype(np.int64) * late
-    keep &= offset >= late_steps[run]
-    summary.late_tracks = int((late_steps > 0).sum())
 
-    # 2. occlusions and 3. id switches: events drawn per frame at the given rate per minute
-    per_frame = dt / 60.0
-    occl_start = rng.random(n) < cfg.occlusions_per_min * per_frame
-    lo, hi = cfg.occlusion_s
-    occl_len = np.round((lo + rng.random(n) * (hi - lo)) * hz).astype(np.int64) * occl_start
-    summary.occlusions = int(occl_start.sum())
-    # a frame is occluded from its occlusion's first row for occl_len rows, never into the next track
-    track_end = np.r_[starts[1:], n][run]
-    cover = np.zeros(n + 1, dtype=np.int64)
-    begin = np.flatnonzero(occl_start)
-    np.add.at(cover, begin, 1)
-    np.add.at(cover, np.minimum(begin + occl_len[begin], track_end[begin]), -1)
-    keep &= np.cumsum(cover)[:n] == 0
-    switch = (rng.random(n) < cfg.id_switches_per_min * per_frame) & ~new_track
-    summary.id_switches = int(switch.sum())
-    switches = np.cumsum(switch)
-    fragment = switches - switches[starts][run]
-
-    # 4. dropped frames
-    dropped = rng.random(n) < cfg.drop_share
-    summary.dropped_frames = int((dropped & keep).sum())
-    keep &= ~dropped
-
-    # 5.-7. position, heading and speed noise (drawn for every row, so the stream does not depend on keep)
-    tau = cfg.position_tau_s * hz
-    ex = smooth_noise(starts, n, tau, rng) * cfg.position_m + rng.standard_normal(n) * cfg.position_white_m
-    ey = smooth_noise(starts, n, tau, rng) * cfg.position_m + rng.standard_normal(n) * cfg.position_white_m
-    eh = smooth_noise(starts, n, tau, rng) * cfg.heading_deg
-    ev = rng.standard_normal(n) * cfg.speed_mps
-    speed = t.get_column("speed").to_numpy().astype(np.float64)
-    noisy_speed = np.where(speed > MOVING_MPS, np.maximum(speed + ev, 0.0), speed)
-    ids = t.get_column("object_id").to_numpy().astype(str)
-    suffix = np.char.add("~", fragment.astype(str))
-    ids = np.where(fragment > 0, np.char.add(ids, suffix), ids)
-    out = t.with_columns(
-        object_id=pl.Series(ids, dtype=pl.String),
-        x=pl.Series((t.get_column("x").to_numpy() + ex).round(3)),
-        y=pl.Series((t.get_column("y").to_numpy() + ey).round(3)),
-        angle=pl.Series(np.mod(t.get_column("angle").to_numpy() + eh, 360.0).round(2), dtype=pl.Float32),
-        speed=pl.Series(noisy_speed.round(3), dtype=pl.Float32),
-    ).filter(pl.Series(keep)).sort("log", "t_ms", "object_id")
-    summary.rows_out = out.height
-    summary.tracks_out = out.select("log", "object_id").unique().height
-    return out, summary
+def add_summaries(total: NoiseSummary, part: NoiseSummary) -> None:
+    """Add a piece's counts to the recording's."""
+    for f in fields(NoiseSummary):
+        setattr(total, f.name, getattr(total, f.name) + getattr(part, f.name))
 
 
 # --- the measurement the defaults are calibrated against ------------------------------------------

@@ -13,15 +13,28 @@ single np.interp finds every rear point. Pedestrians keep SUMO's pose (their "le
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import polars as pl
 
 _OBJECT_SPACING_M = 1.0e7  # more than any path in a simulation; keeps objects apart on the interp axis
 
 
-def body_pose(fcd: pl.DataFrame, rigid: pl.Expr) -> pl.DataFrame:
+@dataclass
+class PoseCarry:
+    """Where body_pose stopped, so that objects given in consecutive pieces (in id order, each object
+    whole in one piece) get the bits of one call over all of them: the objects before this piece and
+    the running path sum that the object axis is built on."""
+
+    objects: int = 0
+    travelled_m: float = 0.0
+
+
+def body_pose(fcd: pl.DataFrame, rigid: pl.Expr, carry: PoseCarry | None = None) -> pl.DataFrame:
     """fcd with columns id, time, x, y, angle (compass deg), length; x, y, angle replaced by the body's
-    centre and heading where `rigid` holds. Rows come back sorted by id, time."""
+    centre and heading where `rigid` holds. Rows come back sorted by id, time. `carry` (updated) continues
+    an earlier call on the objects before these (emp_sim/fcd_pieces.py)."""
     f = fcd.sort("id", "time")
     x = f.get_column("x").to_numpy().astype(np.float64)
     y = f.get_column("y").to_numpy().astype(np.float64)
@@ -30,11 +43,18 @@ def body_pose(fcd: pl.DataFrame, rigid: pl.Expr) -> pl.DataFrame:
     obj = f.get_column("id").rle_id().to_numpy().astype(np.float64)
     if len(f) == 0:
         return f
+    if carry is not None:
+        obj += carry.objects
     first = np.r_[True, obj[1:] != obj[:-1]]
     start = np.flatnonzero(first)[np.cumsum(first) - 1]  # row of each row's object's first row
     step = np.hypot(np.diff(x, prepend=x[0]), np.diff(y, prepend=y[0]))
     step[first] = 0.0
-    travelled = np.cumsum(step)
+    if carry is None:
+        travelled = np.cumsum(step)
+    else:  # the sum goes on from the earlier pieces' (cumsum adds in order: the same bits as one call)
+        travelled = np.cumsum(np.r_[carry.travelled_m, step])[1:]
+        carry.objects = int(obj[-1]) + 1
+        carry.travelled_m = float(travelled[-1])
     travelled -= travelled[start]  # path length since the object appeared
     axis = travelled + obj * _OBJECT_SPACING_M
     behind = travelled - length  # where the rear is on the path

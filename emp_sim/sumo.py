@@ -26,7 +26,7 @@ import subprocess
 import time
 import xml.etree.ElementTree as ET
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
@@ -37,6 +37,15 @@ from emp_data.errors import ConfigError, InputError
 from emp_data.transforms.lanes import check_max_lane_length
 from emp_sim.demand import AGENT_TYPES, CLASS_VALUES, draw_trips, write_routes
 from emp_sim.env import SumoInstall, find_sumo, import_sumolib
+from emp_sim.fcd_pieces import (  # noqa: F401  (EPOCH_MS: part of this module's interface)
+    DEFAULT_PIECE_ROWS,
+    EPOCH_MS,
+    Recording,
+    convert_fcd,
+    pose_piece,
+    read_fcd,
+    type_table,
+)
 from emp_sim.lanes_geojson import LANE_TYPE_VALUES, write_lanes_geojson
 from emp_sim.mapping import write_mapping
 from emp_sim.networks import (
@@ -46,11 +55,9 @@ from emp_sim.networks import (
     needs_walking_areas,
     resolve_network,
 )
-from emp_sim.noise import NoiseConfig, add_noise
-from emp_sim.pose import body_pose, smooth_walker_jumps
+from emp_sim.noise import NoiseConfig
 
-# Timestamps are logger-style epoch milliseconds; the recording starts on a Monday morning (UTC).
-EPOCH_MS = 1_717_401_600_000  # 2024-06-03T08:00:00Z
+# Timestamps are logger-style epoch milliseconds (EPOCH_MS: the recording starts on a Monday morning, UTC).
 
 TRACK_COLUMNS = ("log", "t_ms", "object_id", "x", "y", "angle", "speed", "class", "length", "width")
 OUTPUT_FILES = ("tracks.parquet", "lanes.geojson", "mapping.toml", "meta.json")
@@ -144,6 +151,7 @@ def simulate(
     fcd_format: str = "parquet",
     noise: NoiseConfig | None = None,
     max_lane_length: float | None = None,
+    fcd_piece_rows: int = DEFAULT_PIECE_ROWS,
 ) -> SimulationResult:
     """Simulate `minutes` of traffic on `network` and write the fleet log into `out_dir`.
 
@@ -154,12 +162,16 @@ def simulate(
     builds without Parquet support). `noise` adds perception errors to the tracks (emp_sim/noise.py;
     None: SUMO's exact tracks; `emp simulate` uses NoiseConfig() unless --noise off) and
     `max_lane_length` cuts longer lanes into pieces (None: SUMO's lanes; `emp simulate`: 30 m).
+    The FCD is converted in pieces of about `fcd_piece_rows` rows and one log at a time
+    (emp_sim/fcd_pieces.py): memory grows with those, not with `minutes`; the tracks do not depend on it.
     """
     check_options(minutes, seed, hz, log_minutes, warmup_s, density)
     check_network_name(network)
     check_max_lane_length(max_lane_length)
     if noise is not None:
         noise.check()
+    if fcd_piece_rows < 1:
+        raise ConfigError(f"--fcd-piece-rows must be at least 1, got {fcd_piece_rows}")
     if fcd_format not in ("parquet", "xml"):
         raise ConfigError(f"fcd_format must be 'parquet' or 'xml', got {fcd_format!r}")
     report = progress or (lambda stage, done, total: None)
@@ -206,20 +218,21 @@ def simulate(
     sumo_cpu_s = _children_cpu_s() - cpu_before
 
     report("write", 0, 1)
-    fcd = _read_fcd(fcd_path)
     base = net_info.name if net_info.kind == "generated" else f"{net_info.name}-s{seed}"
-    tracks, walker_jumps = fcd_to_tracks(fcd, base, warmup_s, minutes * 60.0, log_minutes * 60.0, hz)
-    if tracks.height == 0:
+    recording = Recording(base, warmup_s, minutes * 60.0, log_minutes * 60.0, hz)
+    try:
+        conv = convert_fcd(fcd_path, _tmp(out_dir / "tracks.parquet"), work / "pieces", _type_table(), recording,
+                           noise, seed, fcd_piece_rows)
+    except InputError as err:
+        if "no road user" not in str(err):
+            raise
         raise InputError(f"network {net_info.path}: no road user was on the network during the recording "
-                         f"({minutes:g} min after {warmup_s:g} s of warm-up); record longer or raise --density")
-    noise_summary = None
-    if noise is not None:
-        tracks, noise_summary = add_noise(tracks, noise, seed, hz)
+                         f"({minutes:g} min after {warmup_s:g} s of warm-up); record longer or raise "
+                         "--density") from None
     lanes_summary = write_lanes_geojson(net, _tmp(out_dir / "lanes.geojson"), net_info.name, max_lane_length)
-    tracks.write_parquet(_tmp(out_dir / "tracks.parquet"), compression="zstd", statistics=True)
     write_mapping(_tmp(out_dir / "mapping.toml"), hz=hz, class_values=CLASS_VALUES, lane_type_values=LANE_TYPE_VALUES)
-    objects = _objects_per_class(tracks)
-    logs = tracks.get_column("log").unique(maintain_order=True).to_list()
+    objects = conv.objects
+    logs = [log["log"] for log in conv.logs]
     meta = {
         "tool": "emp simulate",
         "network": {
@@ -237,16 +250,18 @@ def simulate(
         "log_minutes": log_minutes,
         "density": density,
         "sumo_version": install.version,
-        "rows": tracks.height,
+        "rows": conv.rows,
         "objects": objects,
-        "logs": _log_table(tracks),
+        "logs": conv.logs,
         "trips": demand.trips,
         "usable_km": demand.usable_km,
         "groups_without_room": demand.skipped_groups,
         "trips_without_destination": demand.unplaced,
         "sumo_statistics": _sumo_statistics(work / "stats.xml"),
-        "walker_jumps_smoothed": walker_jumps,
-        "noise": None if noise is None else {"config": noise.as_dict(), **noise_summary.as_dict()},
+        "walker_jumps_smoothed": conv.walker_jumps,
+        # every FCD row is counted: recorded, or outside the recording (warm-up, after its end)
+        "fcd_rows": asdict(conv.counts),
+        "noise": None if noise is None else {"config": noise.as_dict(), **conv.noise.as_dict()},
         "lanes": {
             "features": lanes_summary.lanes,
             "by_type": lanes_summary.by_type,
@@ -282,7 +297,7 @@ def simulate(
         meta=out_dir / "meta.json",
         network=net_info.name,
         logs=logs,
-        rows=tracks.height,
+        rows=conv.rows,
         objects=objects,
         lane_count=lanes_summary.lanes,
         simulated_s=minutes * 60.0,
@@ -386,106 +401,22 @@ def _run_sumo(install: SumoInstall, config: Path, log: Path, total_s: float, on_
 
 
 def _read_fcd(path: Path) -> pl.DataFrame:
-    """SUMO's FCD as columns time, id, x, y, angle, speed, type (vehicles and persons together)."""
-    if path.suffix == ".parquet":
-        raw = pl.read_parquet(path)
-        # SUMO names columns element_attribute (vehicle_x, person_x ...): coalesce per attribute.
-        time_col = next(c for c in raw.columns if c.endswith("_time"))
-        cols = {"time": pl.col(time_col).cast(pl.Float64)}
-        for attr in ("id", "x", "y", "angle", "speed", "type"):
-            names = [c for c in raw.columns if c.endswith(f"_{attr}") and c != time_col]
-            if not names:
-                raise InputError(f"{path}: SUMO's FCD has no '{attr}' column (columns: {raw.columns})")
-            cols[attr] = pl.coalesce([pl.col(n) for n in names])
-        return raw.select(**cols).drop_nulls("id")
-    rows: dict[str, list] = {k: [] for k in ("time", "id", "x", "y", "angle", "speed", "type")}
-    now = 0.0
-    for _, elem in ET.iterparse(path, events=("start",)):
-        if elem.tag == "timestep":
-            now = float(elem.get("time", "0"))
-        elif elem.tag in ("vehicle", "person"):
-            rows["time"].append(now)
-            rows["id"].append(elem.get("id"))
-            for attr in ("x", "y", "angle", "speed"):
-                rows[attr].append(float(elem.get(attr, "nan")))
-            rows["type"].append(elem.get("type"))
-    return pl.DataFrame(
-        rows,
-        schema={
-            "time": pl.Float64,
-            "id": pl.String,
-            "x": pl.Float64,
-            "y": pl.Float64,
-            "angle": pl.Float64,
-            "speed": pl.Float64,
-            "type": pl.String,
-        },
-    )
+    """SUMO's FCD as columns time, id, x, y, angle, speed, type (vehicles and persons together), whole."""
+    return read_fcd(path)
 
 
 def _type_table() -> pl.DataFrame:
-    types = list(AGENT_TYPES.values())
-    return pl.DataFrame(
-        {
-            "type": [t.type_id for t in types],
-            "class": [t.label for t in types],
-            "length": [t.length for t in types],
-            "width": [t.width for t in types],
-        },
-        schema={"type": pl.String, "class": pl.String, "length": pl.Float32, "width": pl.Float32},
-    )
+    return type_table(list(AGENT_TYPES.values()))
 
 
 def fcd_to_tracks(
     fcd: pl.DataFrame, log_base: str, warmup_s: float, record_s: float, log_s: float, hz: float
 ) -> tuple[pl.DataFrame, dict]:
     """Body pose, walker jumps smoothed, the recorded window cut out and split into logs, in the
-    logger's conventions. Also returns the count of smoothed walker jumps."""
-    step_ms = round(1000.0 / hz)
-    # Integer steps since the start of the recording: exact, whatever float noise the times carry.
-    step = ((pl.col("time") - warmup_s) * hz).round().cast(pl.Int64)
-    log_steps = max(1, round(log_s * hz))
-    record_steps = round(record_s * hz)
-    typed = fcd.join(_type_table(), on="type", how="left")
-    unknown = typed.filter(pl.col("class").is_null()).get_column("type").unique().to_list()
-    if unknown:  # only our own vTypes are ever loaded, so this is a bug, not bad input
-        raise InputError(f"SUMO's FCD names vehicle types this simulation did not define: {unknown[:5]}")
-    # The pose over each object's whole life (warm-up included), then the recorded window.
-    posed = body_pose(typed, pl.col("class") != "pedestrian")
-    posed, walker_jumps = smooth_walker_jumps(posed, pl.col("class") == "pedestrian", hz)
-    framed = posed.with_columns(step=step).filter((pl.col("step") >= 0) & (pl.col("step") < record_steps))
-    tracks = framed.select(
-        log=pl.format("{}-{}", pl.lit(log_base), (pl.col("step") // log_steps).cast(pl.String).str.zfill(3)),
-        t_ms=pl.lit(EPOCH_MS, pl.Int64) + pl.col("step") * step_ms,
-        object_id=pl.col("id"),
-        x=pl.col("x").round(3),
-        y=pl.col("y").round(3),
-        angle=pl.col("angle").round(2).cast(pl.Float32),
-        speed=pl.col("speed").round(3).cast(pl.Float32),
-        **{"class": pl.col("class")},
-        length=pl.col("length"),
-        width=pl.col("width"),
-    ).sort("log", "t_ms", "object_id")
-    return tracks, walker_jumps
-
-
-def _objects_per_class(tracks: pl.DataFrame) -> dict[str, int]:
-    counts = tracks.group_by("class").agg(pl.col("object_id").n_unique()).sort("class")
-    return dict(zip(counts.get_column("class").to_list(), counts.get_column("object_id").to_list(), strict=True))
-
-
-def _log_table(tracks: pl.DataFrame) -> list[dict]:
-    table = (
-        tracks.group_by("log", maintain_order=True)
-        .agg(
-            start_ms=pl.col("t_ms").min(),
-            end_ms=pl.col("t_ms").max(),
-            rows=pl.len(),
-            objects=pl.col("object_id").n_unique(),
-        )
-        .sort("log")
-    )
-    return table.to_dicts()
+    logger's conventions, over a whole FCD frame at once (simulate converts in pieces, with the same
+    result: emp_sim/fcd_pieces.py). Also returns the count of smoothed walker jumps."""
+    tracks, walker_jumps, _ = pose_piece(fcd, _type_table(), Recording(log_base, warmup_s, record_s, log_s, hz))
+    return tracks.sort("log", "t_ms", "object_id"), walker_jumps
 
 
 def _sumo_statistics(path: Path) -> dict[str, dict[str, str]]:

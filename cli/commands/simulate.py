@@ -67,6 +67,12 @@ def register(app: typer.Typer) -> None:
             help="Cut lanes longer than this (m) into chained pieces in lanes.geojson (AV2's lane scale, "
             "docs/transforms.md); 'off' keeps SUMO's lanes.",
         ),
+        fcd_piece_rows: int = typer.Option(
+            2_000_000, "--fcd-piece-rows",
+            help="SUMO's output is turned into tracks this many rows at a time (whole objects), then one "
+            "--log-minutes log at a time: memory grows with these, not with --minutes. The tracks do not "
+            "depend on it.",
+        ),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace a simulation already in --out."),
         list_networks: bool = typer.Option(False, "--list-networks", help="List the networks and exit."),
     ) -> None:
@@ -112,7 +118,7 @@ def register(app: typer.Typer) -> None:
 
             result = simulate(out, network, minutes, seed, hz, report, log_minutes=log_minutes,
                               warmup_s=warmup, density=density, overwrite=overwrite, noise=noise_config,
-                              max_lane_length=max_length)
+                              max_lane_length=max_length, fcd_piece_rows=fcd_piece_rows)
         console.print(result.summary(), highlight=False, soft_wrap=True)
         _print_noise_and_split(result.meta)
 
@@ -121,6 +127,11 @@ def _print_noise_and_split(meta_path: Path) -> None:
     import json
 
     meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    fcd = meta.get("fcd_rows")
+    if fcd:
+        console.print(f"SUMO output: {fcd['fcd_rows']:,} rows -> {fcd['kept_rows']:,} recorded, "
+                      f"{fcd['before_recording']:,} in the warm-up and {fcd['after_recording']:,} after the end "
+                      "left out", highlight=False)
     split = meta["lanes"].get("split")
     if split:
         console.print(f"lane splitting at {split['max_lane_length']:g} m: {split['lanes_in']:,} lanes -> "
