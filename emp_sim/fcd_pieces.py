@@ -19,6 +19,7 @@ size. Rows outside the recording (warm-up, after the end) are counted, not silen
 
 from __future__ import annotations
 
+import itertools
 import shutil
 import xml.etree.ElementTree as ET
 from collections.abc import Iterator
@@ -209,10 +210,11 @@ class Conversion:
 
 
 class _Spool:
-    """Parquet files appended to batch by batch (one per piece or log), in a scratch folder."""
+    """Parquet files appended to frame by frame (one file per piece or log) in a scratch folder; each
+    append is one row group, so it can be read back alone."""
 
-    def __init__(self, folder: Path, prefix: str) -> None:
-        self.folder, self.prefix = folder, prefix
+    def __init__(self, folder: Path, prefix: str, row_group: int | None = None) -> None:
+        self.folder, self.prefix, self.row_group = folder, prefix, row_group
         self.writers: dict[int, pq.ParquetWriter] = {}
         self.rows: dict[int, int] = {}
 
@@ -224,18 +226,26 @@ class _Spool:
         if key not in self.writers:
             self.writers[key] = pq.ParquetWriter(self.path(key), table.schema, compression="lz4")
             self.rows[key] = 0
-        self.writers[key].write_table(table)
+        self.writers[key].write_table(table, row_group_size=self.row_group or max(1, frame.height))
         self.rows[key] += frame.height
 
     def close(self) -> None:
         for writer in self.writers.values():
             writer.close()
+        self.writers = {}
 
     def take(self, key: int) -> pl.DataFrame:
         """The spooled rows of `key`, in the order appended; the file is removed."""
         frame = pl.read_parquet(self.path(key))
         self.path(key).unlink()
         return frame
+
+    def appends(self, key: int) -> Iterator[pl.DataFrame]:
+        """The frames appended to `key`, one at a time, in order; the file is removed after."""
+        file = pq.ParquetFile(self.path(key))
+        for group in range(file.num_row_groups):
+            yield pl.from_arrow(file.read_row_group(group))
+        self.path(key).unlink()
 
 
 def _object_pieces(fcd_path: Path, piece_rows: int) -> pl.DataFrame:
@@ -248,18 +258,76 @@ def _object_pieces(fcd_path: Path, piece_rows: int) -> pl.DataFrame:
     return per_id.select("id", piece=(before // piece_rows).cast(pl.Int64))
 
 
-def _log_table(tracks: pl.DataFrame) -> list[dict]:
-    table = (
-        tracks.group_by("log", maintain_order=True)
-        .agg(
-            start_ms=pl.col("t_ms").min(),
-            end_ms=pl.col("t_ms").max(),
-            rows=pl.len(),
-            objects=pl.col("object_id").n_unique(),
-        )
-        .sort("log")
-    )
-    return table.to_dicts()
+TIME_BLOCK_S = 60.0  # a log is written in blocks of this many recorded seconds
+
+
+def _noisy(parts: Iterator[pl.DataFrame], stream: NoiseStream, total: NoiseSummary) -> Iterator[pl.DataFrame]:
+    for part in parts:
+        noisy, summary = stream.apply(part)
+        add_summaries(total, summary)
+        yield noisy
+
+
+def _time_blocks(parts: Iterator[pl.DataFrame], scratch: Path, rec: Recording) -> Iterator[pl.DataFrame]:
+    """One log's rows, given as object pieces, in the file's order (t_ms, object_id) and in blocks of
+    TIME_BLOCK_S: the pieces are spooled in row groups sorted by t_ms, and each block reads only the row
+    groups whose t_ms range meets it. A log that arrives as one piece is sorted in memory."""
+    first = next(parts, None)
+    if first is None:
+        return
+    second = next(parts, None)
+    if second is None:
+        yield first.sort("log", "t_ms", "object_id")
+        return
+    spool = _Spool(scratch, "sorted", row_group=1 << 16)
+    for part in itertools.chain((first, second), parts):
+        spool.append(0, part.sort("t_ms", "object_id"))
+    spool.close()
+    path = spool.path(0)
+    block_ms = round(TIME_BLOCK_S * 1000)
+    lo, hi = pl.scan_parquet(path).select(lo=pl.col("t_ms").min(), hi=pl.col("t_ms").max()).collect().row(0)
+    for start in range(lo, hi + 1, block_ms):
+        block = pl.scan_parquet(path).filter(pl.col("t_ms").is_between(start, start + block_ms, closed="left"))
+        yield block.collect().sort("log", "t_ms", "object_id")
+    path.unlink()
+
+
+class _TracksWriter:
+    """tracks.parquet, appended block by block, and the per-log table of meta.json."""
+
+    def __init__(self, path: Path) -> None:
+        self.path, self.rows = path, 0
+        self.writer: pq.ParquetWriter | None = None
+        self._log: dict | None = None
+        self._ids: set[str] = set()
+
+    def write(self, block: pl.DataFrame) -> None:
+        if block.height == 0:
+            return
+        table = block.to_arrow(compat_level=pl.CompatLevel.oldest())
+        if self.writer is None:
+            self.writer = pq.ParquetWriter(self.path, table.schema, compression="zstd", write_statistics=True)
+        self.writer.write_table(table, row_group_size=1 << 18)
+        self.rows += block.height
+        t = block.get_column("t_ms")
+        if self._log is None:
+            self._log = {"log": block.item(0, "log"), "start_ms": t.min(), "end_ms": t.max(), "rows": 0}
+        self._log["start_ms"] = min(self._log["start_ms"], t.min())
+        self._log["end_ms"] = max(self._log["end_ms"], t.max())
+        self._log["rows"] += block.height
+        self._ids.update(block.get_column("object_id").unique().to_list())
+
+    def end_log(self) -> list[dict]:
+        """The log just written as meta.json's row (none if all its rows were dropped)."""
+        if self._log is None:
+            return []
+        row = {**self._log, "objects": len(self._ids)}
+        self._log, self._ids = None, set()
+        return [row]
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
 
 
 def convert_fcd(
@@ -315,29 +383,22 @@ def convert_fcd(
             stream = NoiseStream(noise, seed, rec.hz, sum(tracks_per_log.values()), result.counts.kept_rows)
             result.noise = NoiseSummary()
         per_class: dict[str, set[str]] = {}
-        writer: pq.ParquetWriter | None = None
+        out = _TracksWriter(tracks_path)
         try:
             for log in sorted(log_keys):
-                frame = logs.take(log_keys[log])
-                result.largest_log_rows = max(result.largest_log_rows, frame.height)
+                result.largest_log_rows = max(result.largest_log_rows, logs.rows[log_keys[log]])
                 if stream is None:
-                    frame = frame.sort("log", "t_ms", "object_id")
-                else:
-                    frame, summary = stream.apply(frame)
-                    add_summaries(result.noise, summary)
-                if frame.height == 0:
-                    continue
-                table = frame.to_arrow(compat_level=pl.CompatLevel.oldest())
-                if writer is None:
-                    writer = pq.ParquetWriter(tracks_path, table.schema, compression="zstd", write_statistics=True)
-                writer.write_table(table, row_group_size=1 << 18)
-                result.rows += frame.height
-                result.logs.extend(_log_table(frame))
-                for cls, ids in frame.group_by("class").agg(pl.col("object_id").unique()).iter_rows():
-                    per_class.setdefault(cls, set()).update(ids)
+                    sorted_parts = logs.appends(log_keys[log])
+                else:  # the noise stream takes the log's object pieces in id order, as one call would
+                    sorted_parts = _noisy(logs.appends(log_keys[log]), stream, result.noise)
+                for block in _time_blocks(sorted_parts, scratch, rec):
+                    out.write(block)
+                    for cls, ids in block.group_by("class").agg(pl.col("object_id").unique()).iter_rows():
+                        per_class.setdefault(cls, set()).update(ids)
+                result.logs.extend(out.end_log())
         finally:
-            if writer is not None:
-                writer.close()
+            out.close()
+        result.rows = out.rows
         result.objects = {cls: len(ids) for cls, ids in sorted(per_class.items())}
         return result
     finally:
