@@ -3,7 +3,7 @@ block-wise, --workers) against today's three-command path (uncropped `emp window
 `emp normalize`, each through a store), measured in the same run.
 
     python benchmarks/bench_transforms.py [--network berlin] [--minutes 60] [--window-seconds 60]
-        [--baseline-scenarios 500] [--rss-logs 15,60]
+        [--baseline-scenarios 500] [--rss-logs 15,60] [--log STORE] [--rss-stores 15min=STORE,60min=STORE]
 
 The log: `emp simulate --network NETWORK --minutes M --log-minutes M` (one long log) imported with
 `emp import logs`, cached under --cache (re-used across runs; delete it to re-simulate). Shaping: 5 s +
@@ -16,6 +16,8 @@ and the first --baseline-scenarios scenarios of the same stream for the three co
 uncropped window store is ~1 MB a scenario). Rates are scenarios per wall second, the log's reading
 and planning included. Peak RSS is measured in a fresh process per log of --rss-logs minutes (the
 same number of windows each), so its growth with the log's length shows.
+--log shapes an already imported log instead; --rss-stores measures the peak RSS of shaping each whole
+given log with one focal agent per window (every window traversed, the output small).
 The machine is shared (2 cores, several jobs): compare the ratios, not the seconds.
 """
 
@@ -83,13 +85,13 @@ class FolderPeak:
         self._t.join()
 
 
-def shape_stages(log: str, precision: str = "exact"):
+def shape_stages(log: str, precision: str = "exact", max_focal: int | None = None):
     from emp_data.transforms.driver import Stage
     from emp_data.transforms.filter import FilterConfig
     from emp_data.transforms.shape import ShapeConfig
     from emp_data.transforms.window import WindowConfig
 
-    w, f = WindowConfig(), FilterConfig()
+    w, f = WindowConfig(max_focal_per_window=max_focal), FilterConfig()
     h, fut, _ = w.steps(10.0)
     from emp_data.transforms.quantize import COMPRESSION
 
@@ -102,11 +104,12 @@ def shape_stages(log: str, precision: str = "exact"):
     return ShapeConfig(w, f, normalize=True, precision=precision), stages
 
 
-def one_pass(log: Path, out: Path, workers: int, max_blocks: int, precision: str = "exact") -> dict:
+def one_pass(log: Path, out: Path, workers: int, max_blocks: int | None, precision: str = "exact",
+             max_focal: int | None = None) -> dict:
     from emp_data.transforms.driver import run_transform
     from emp_data.transforms.shape import ShapeReport, shape_scenes
 
-    config, stages = shape_stages(str(log), precision)
+    config, stages = shape_stages(str(log), precision, max_focal)
     report = ShapeReport()
     t, cpu = time.perf_counter(), cpu_seconds()
     partial = out.parent / f".{out.name}.partial"
@@ -264,16 +267,16 @@ import json, resource, sys, time
 from pathlib import Path
 sys.path.insert(0, {bench!r})
 from bench_transforms import one_pass
-r = one_pass(Path({log!r}), Path({out!r}), {workers}, {blocks})
+r = one_pass(Path({log!r}), Path({out!r}), {workers}, {blocks}, max_focal={max_focal})
 me = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
 print(json.dumps({{"scenarios": r["scenarios"], "seconds": r["seconds"], "rss_parent_kb": me, "rss_worker_kb": kids}}))
 """
 
 
-def peak_rss(log: Path, out: Path, workers: int, blocks: int) -> dict:
+def peak_rss(log: Path, out: Path, workers: int, blocks: int | None, max_focal: int | None = None) -> dict:
     code = RSS_CHILD.format(bench=str(Path(__file__).parent), log=str(log), out=str(out), workers=workers,
-                            blocks=blocks)
+                            blocks=blocks, max_focal=max_focal)
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     shutil.rmtree(out, ignore_errors=True)
     return json.loads(res.stdout.strip().splitlines()[-1])
@@ -296,6 +299,24 @@ def rss_rows(args, blocks: int) -> None:
               f"({r['seconds']:.0f} s, input check and plan included)")
 
 
+def rss_traverse_rows(args) -> None:
+    """Peak RSS of `emp shape --workers 2 --max-focal-per-window 1` over the WHOLE of each --rss-stores
+    log: every window of the log is planned, cropped, filtered and normalized, while the output stays
+    small (one focal agent per window), so the peak shows what memory grows with."""
+    from emp_data.store import open_store
+
+    work = args.cache / "work"
+    work.mkdir(exist_ok=True)
+    for item in [x for x in args.rss_stores.split(",") if x]:
+        name, _, path = item.rpartition("=")
+        rst = open_store(Path(path))
+        r = peak_rss(Path(path), work / "rss-traverse", 2, None, max_focal=1)
+        print(f"peak RSS, whole {name or path} log ({rst.num_rows('agents'):,} tracks, {rst.num_rows('states'):,} "
+              f"states, {alive_at_once(rst):,} alive at once), --max-focal-per-window 1: {r['scenarios']:,} "
+              f"scenarios in {r['seconds']:.0f} s, 2 workers: parent {r['rss_parent_kb'] / 1024:,.0f} MiB, "
+              f"largest worker {r['rss_worker_kb'] / 1024:,.0f} MiB")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--network", default="berlin")
@@ -310,6 +331,11 @@ def main() -> None:
     ap.add_argument("--stages", type=int, default=0, metavar="BLOCKS",
                     help="only the CPU per scenario of each stage, on the first BLOCKS blocks, in one process")
     ap.add_argument("--rss-only", action="store_true", help="only the peak-RSS comparison of --rss-logs")
+    ap.add_argument("--log", type=Path, default=None,
+                    help="an imported log store to shape (instead of simulating --network --minutes)")
+    ap.add_argument("--rss-stores", default="",
+                    help="NAME=STORE,...: peak RSS of shaping each whole store with one focal agent per window "
+                    "(with --rss-only: instead of --rss-logs)")
     args = ap.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)
     from machine import describe  # benchmarks/machine.py
@@ -319,11 +345,15 @@ def main() -> None:
 
     print(describe())  # the CPU these figures come from
     if args.rss_only:
-        rss_rows(args, max(1, round(args.window_seconds / BLOCK_WINDOWS)))
+        if args.rss_stores:
+            rss_traverse_rows(args)
+        else:
+            rss_rows(args, max(1, round(args.window_seconds / BLOCK_WINDOWS)))
         return
-    log = city_log(args.cache, args.network, args.minutes, args.seed, args.density)
+    log = args.log or city_log(args.cache, args.network, args.minutes, args.seed, args.density)
     st = open_store(log)
-    print(f"log: {args.minutes:g} simulated minutes of {args.network} (seed {args.seed}), {len(st)} log(s), "
+    what = str(args.log) if args.log else f"{args.minutes:g} simulated minutes of {args.network} (seed {args.seed})"
+    print(f"log: {what}, {len(st)} log(s), "
           f"{st.num_rows('agents'):,} tracks, {st.num_rows('states'):,} states, {st.num_rows('lanes'):,} lanes, "
           f"{alive_at_once(st):,} objects alive at once at most")
     blocks = max(1, round(args.window_seconds / BLOCK_WINDOWS))  # stride 1 s: BLOCK_WINDOWS s per block
@@ -379,7 +409,10 @@ def main() -> None:
     print(f"disk, today's path: window store {base['window_bytes'] / base['scenarios'] / 1000:,.1f} kB/scenario "
           f"({base['window_bytes'] / base['bytes']:.1f}x the final), filter store "
           f"{base['filter_bytes'] / base['bytes']:.2f}x the final")
-    rss_rows(args, blocks)
+    if args.rss_stores:
+        rss_traverse_rows(args)
+    else:
+        rss_rows(args, blocks)
     print("shared 2-core machine: noisy; the ratios are the comparable figures", file=sys.stderr)
 
 

@@ -86,6 +86,23 @@ def test_the_piece_size_does_not_change_the_tracks(run, tmp_path, piece_rows):
         assert not (tmp_path / "scratch").exists()  # the spool is removed
 
 
+def test_a_log_written_in_time_blocks_equals_the_whole(run, tmp_path, monkeypatch):
+    """One log of the whole recording, in pieces, written in 1.5 s blocks: the rows of one sort."""
+    _, fcd_path = run
+    monkeypatch.setattr(fcd_pieces, "TIME_BLOCK_S", 1.5)
+    rec = Recording("grid-s5", WARMUP_S, MINUTES * 60, MINUTES * 60, HZ)
+    out = tmp_path / "tracks.parquet"
+    conv = convert_fcd(fcd_path, out, tmp_path / "scratch", _type_table(), rec, NoiseConfig(), SEED, 2_000)
+    reference, _ = fcd_to_tracks(read_fcd(fcd_path), "grid-s5", WARMUP_S, MINUTES * 60, MINUTES * 60, HZ)
+    reference, _ = add_noise(reference, NoiseConfig(), SEED, HZ)
+    written = pl.read_parquet(out)
+    assert written.equals(reference)
+    assert conv.object_pieces > 5 and len(conv.logs) == 1
+    assert conv.logs[0]["rows"] == written.height
+    assert conv.logs[0]["objects"] == written.get_column("object_id").n_unique()
+    assert (conv.logs[0]["start_ms"], conv.logs[0]["end_ms"]) == (written["t_ms"].min(), written["t_ms"].max())
+
+
 def test_body_pose_in_pieces_gives_the_bits_of_one_call(run):
     _, fcd_path = run
     fcd = read_fcd(fcd_path).join(_type_table(), on="type").sort("id", "time")

@@ -448,6 +448,7 @@ def test_cli_lists_the_shipped_networks(capsys, sumo_installed):
         (["--minutes", "-2"], "--minutes must be a positive number"),
         (["--hz", "3"], "--hz must give a whole number of milliseconds"),
         (["--network", "missing/city.net.xml"], "network file missing/city.net.xml: no such file"),
+        (["--fcd-piece-rows", "0"], "--fcd-piece-rows must be at least 1, got 0"),
     ],
 )
 def test_cli_bad_options_are_one_line_errors(tmp_path, capsys, args, message):
@@ -461,9 +462,13 @@ def test_cli_bad_options_are_one_line_errors(tmp_path, capsys, args, message):
 def test_cli_simulates_prints_a_summary_and_refuses_to_overwrite(tmp_path, capsys, sumo_installed):
     target = tmp_path / "cli"
     code, out, err = emp_in_process(capsys, "simulate", "--out", str(target), "--network", "spider",
-                                    "--minutes", "0.2", "--seed", "2", "--warmup", "10")
+                                    "--minutes", "0.2", "--seed", "2", "--warmup", "10", "--fcd-piece-rows", "500")
     assert code == 0, err
     assert "simulated 0.2 min on spider-s2" in out and "rows" in out
+    fcd = json.loads((target / "meta.json").read_text())["fcd_rows"]
+    # where SUMO's rows went, in the summary: recorded, and the warm-up's left out
+    assert f"SUMO output: {fcd['fcd_rows']:,} rows -> {fcd['kept_rows']:,} recorded" in out
+    assert fcd["before_recording"] > 0 and f"{fcd['before_recording']:,} in the warm-up" in out
     assert all((target / name).exists() for name in OUTPUT_FILES)
     code, _, err = emp_in_process(capsys, "simulate", "--out", str(target), "--network", "spider",
                                   "--minutes", "0.2")

@@ -97,6 +97,8 @@ def register(app: typer.Typer) -> None:
             raise ConfigError("--out DIR is required (the folder the simulated fleet log goes to)")
         # Bad options fail here, in one line, before any progress bar is drawn.
         check_options(minutes, seed, hz, log_minutes, warmup, density)
+        if fcd_piece_rows < 1:
+            raise ConfigError(f"--fcd-piece-rows must be at least 1, got {fcd_piece_rows}")
         noise_config = parse_noise(noise)
         max_length = parse_max_lane_length(max_lane_length)
         check_network_name(network)
