@@ -14,8 +14,8 @@ brier-minFDE6 of both next to constant velocity, their ratios to it and the targ
 (EMP-M <= 0.70x / 0.60x / 1.0x CV in minFDE6 / MR6 / minFDE1; EMP-D <= EMP-M in minFDE6), each phase's
 wall and CPU time, the CPU and the load average.
 
-Why one after the other by default: one training run at this horizon and filter holds about 10 GB at
-its peak (batches of 32 scenes with up to ~500 lane tokens each), so two side by side need about 20 GB:
+Why one after the other by default: one training run at this horizon and filter holds about 11 GB at
+its peak (batches of 32 scenes with up to ~500 lane tokens each), so two side by side need about 22 GB:
 more than a 24 GB machine has to spare when anything else runs. --side-by-side keeps both cores busy with
 one thread each where memory allows. Why 200 steps: one step of 32 scenes costs about 12-17 CPU-seconds
 on this 2-core AMD EPYC (AVX2), so 2 x 200 steps are about 80-110 CPU-minutes, i.e. 40-55 minutes of the
@@ -93,7 +93,7 @@ def main() -> None:
     ap.add_argument("--val-batches", type=int, default=8, help="validation batches per epoch")
     ap.add_argument("--seed", type=int, default=2333, help="training seed of both models")
     ap.add_argument("--side-by-side", action="store_true",
-                    help="train (and evaluate) both models at once, one torch thread each: about 2 x 10 GB")
+                    help="train and evaluate both models at once, one torch thread each (about 2 x 11 GB)")
     args = ap.parse_args()
     from machine import describe  # benchmarks/machine.py
 
