@@ -43,7 +43,6 @@ from emp_sim.fcd_pieces import (  # noqa: F401  (EPOCH_MS: part of this module's
     Recording,
     convert_fcd,
     pose_piece,
-    read_fcd,
     type_table,
 )
 from emp_sim.lanes_geojson import LANE_TYPE_VALUES, write_lanes_geojson
@@ -398,11 +397,6 @@ def _run_sumo(install: SumoInstall, config: Path, log: Path, total_s: float, on_
         last = errors[-1] if errors else tail.decode(errors="replace").strip().splitlines()[-1:] or ["?"]
         raise InputError(f"sumo failed (exit {code}, see {log}): {last if isinstance(last, str) else last[0]}")
     on_step(total_s)
-
-
-def _read_fcd(path: Path) -> pl.DataFrame:
-    """SUMO's FCD as columns time, id, x, y, angle, speed, type (vehicles and persons together), whole."""
-    return read_fcd(path)
 
 
 def _type_table() -> pl.DataFrame:
