@@ -275,9 +275,9 @@ class ManifestStore(MultiStore):
     `scene_table` is assembled on first use from the shards' scene tables (opened one at a time); the
     number of scenes, their offsets, the settings and the row counts come from the manifest alone."""
 
-    def __init__(self, folder: str | os.PathLike, open_shards: int = 64) -> None:
+    def __init__(self, folder: str | os.PathLike, open_shards: int = 64, manifest: dict | None = None) -> None:
         self.folder = str(folder) if is_url(folder) else str(Path(folder).absolute())
-        doc = read_manifest(self.folder)
+        doc = read_manifest(self.folder) if manifest is None else manifest
         self.manifest = doc
         self.shards = LazyShards(self.folder, doc["shards"], open_shards)
         self.path = self.folder
@@ -288,7 +288,9 @@ class ManifestStore(MultiStore):
         self._scene_table: dict[str, np.ndarray] | None = None
 
     def __reduce__(self):
-        return (ManifestStore, (self.folder, self.shards.limit))
+        # with the manifest read: a copy in another process (a loader worker, a cluster task) reads the
+        # shards this one opened, even after the dataset was replaced (an overwrite keeps them a while)
+        return (ManifestStore, (self.folder, self.shards.limit, self.manifest))
 
     @property
     def scene_table(self) -> dict[str, np.ndarray]:

@@ -12,6 +12,7 @@ when one of its scenes or tables is read.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections.abc import Sequence
@@ -47,9 +48,12 @@ def write_manifest(folder: str | os.PathLike, shards: Sequence[dict[str, Any]], 
     """Commit a dataset: `shards` (entries of `shard_entry`, in dataset order) under `folder`, one file.
 
     `attrs`: the root attributes every shard shares (those of the first shard; the caller has checked the
-    others agree, see `check_same_settings`). Returns the manifest's path."""
+    others agree, see `check_same_settings`); their lineage's content hash becomes the dataset's
+    (`dataset_hash`). Returns the manifest's path."""
     if not shards:
         raise StoreError(f"{folder}: a dataset needs at least one shard")
+    attrs = dict(attrs)
+    attrs["lineage"] = {**(attrs.get("lineage") or {}), "content_hash": dataset_hash(shards)}
     doc = {
         "format": FORMAT,
         "version": VERSION,
@@ -70,6 +74,15 @@ def write_manifest(folder: str | os.PathLike, shards: Sequence[dict[str, Any]], 
         os.fsync(f.fileno())
     os.replace(tmp, target)
     return str(target)
+
+
+def dataset_hash(shards: Sequence[dict[str, Any]]) -> str:
+    """The dataset's content hash: of its shards' content hashes and scene counts, in order (not of their
+    paths: the same shards rewritten in another generation are the same data). A shaping job records its
+    source's hash when it plans and its tasks compare it, so a dataset replaced while the job runs stops
+    the job instead of mixing two datasets."""
+    ids = [[s.get("content_hash"), int(s["scenes"])] for s in shards]
+    return hashlib.blake2b(json.dumps(ids).encode(), digest_size=16).hexdigest()
 
 
 def check_same_settings(first: dict[str, Any], other: dict[str, Any], where: str) -> None:

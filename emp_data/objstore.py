@@ -187,6 +187,11 @@ def read_pointer(fs, root: str, url: str) -> str:
     return generation
 
 
+def new_generation() -> str:
+    """A fresh generation prefix, `generations/<time>-<random>` (time first: they list in write order)."""
+    return f"{GENERATIONS}/{time.time_ns():x}-{uuid.uuid4().hex[:8]}"
+
+
 def exists_store(url: str) -> bool:
     fs, root = filesystem(url)
     fs.invalidate_cache(root)
@@ -214,7 +219,7 @@ def upload_store(local: Path, url: str) -> None:
     if previous is None:
         _put_store(fs, local, root, url, "no store was made there (its zarr.json is written last)")
         return
-    generation = f"{GENERATIONS}/{time.time_ns():x}-{uuid.uuid4().hex[:8]}"
+    generation = new_generation()
     _put_store(fs, local, f"{root}/{generation}", url,
                "the store there is unchanged (the new one was not switched to: re-run to replace it)")
     pointer = {"format": POINTER_FORMAT, "version": 1, "generation": generation}

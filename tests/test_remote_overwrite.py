@@ -82,3 +82,43 @@ def test_an_s3_overwrite_switches_atomically_and_old_readers_read_the_old_store(
     again = pickle.loads(pickle.dumps(directory))
     assert again.generation == directory.generation != RemoteDir(url).generation
     assert json.loads(again.read_bytes("zarr.json"))["attributes"]["lineage"]["content_hash"] == second
+
+
+def _store_bytes(path) -> int:
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+
+
+def test_an_overwrite_killed_mid_upload_leaves_the_old_store_readable_and_unchanged(s3_server, tmp_path):  # noqa: F811
+    from s3_cutoff import run_killed_at_cutoff
+
+    url = s3_server.url("fleet/scenes.zarr")
+    root = f"{s3_server.bucket}/fleet/scenes.zarr"
+    fs = s3_server.filesystem()
+    first = _write(url, range(0, 20))
+    before = {k: fs.cat_file(f"{root}/{k}") for k in _keys(fs, root)}
+    # the new store's size, to cut the child's link about halfway through its upload
+    w = StoreWriter(tmp_path / "new.zarr", store_attrs())
+    w.append([make_scene(s) for s in range(100, 160)])
+    w.commit()
+    size = _store_bytes(tmp_path / "new.zarr")
+    child = ("from conftest import make_scene, store_attrs\n"
+             "from emp_data.store import StoreWriter\n"
+             f"w = StoreWriter({url!r}, store_attrs(), overwrite=True)\n"
+             "w.append([make_scene(s) for s in range(100, 160)])\n"
+             "w.commit()\n")
+    proxy = run_killed_at_cutoff(child, s3_server.endpoint, allow=size // 2)
+    assert proxy.sent == size // 2  # it was killed with half its bytes sent: mid-upload
+
+    # the old store: every object as it was (no pointer written), and it opens and reads whole
+    keys = _keys(fs, root)
+    assert POINTER not in keys
+    assert {k: fs.cat_file(f"{root}/{k}") for k in keys if not k.startswith("generations/")} == before
+    store = open_store(url)
+    assert store.attrs["lineage"]["content_hash"] == first and len(store) == 20
+    np.testing.assert_array_equal(store[19].states["x"], make_scene(19).states["x"])
+    # the half generation the child left is no store: the next overwrite switches and removes it
+    half = {k.split("/")[1] for k in keys if k.startswith("generations/")}
+    second = _write(url, range(100, 160), overwrite=True)
+    assert open_store(url).attrs["lineage"]["content_hash"] == second != first
+    now = {k.split("/")[1] for k in _keys(fs, root) if k.startswith("generations/")}
+    assert len(now) == 1 and not (now & half), (now, half)

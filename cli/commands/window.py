@@ -85,11 +85,12 @@ def run_shaping(
 
 
 def _identity(store) -> str:
-    """'content hash H', or for a dataset of shard stores (`--shards`) how many shards its manifest names."""
+    """'content hash H', and for a dataset of shard stores (`--shards`) how many shards its manifest names."""
     content_hash = store.attrs.get("lineage", {}).get("content_hash")
-    if content_hash is not None:
-        return f"content hash {content_hash}"
-    return f"{len(getattr(store, 'shards', []))} shard stores, one manifest"
+    shards = f"{len(store.shards)} shard stores, one manifest" if hasattr(store, "shards") else ""
+    if content_hash is None:
+        return shards
+    return f"{shards}, content hash {content_hash}" if shards else f"content hash {content_hash}"
 
 
 def window_config(
