@@ -8,7 +8,7 @@ import pytest
 from s3_fixtures import s3_server  # noqa: F401 - the fixture
 from train_fixtures import normalized_store, tiny_options
 
-from emp_data.manifest import shard_entry, write_manifest
+from emp_data.manifest import dataset_hash, shard_entry, write_manifest
 from emp_data.multistore import MultiStore
 from emp_data.objstore import upload_store
 from emp_data.stats import store_stats
@@ -27,7 +27,10 @@ def four_shards(tmp_path, s3_server):  # noqa: F811
 
 
 def _without_paths(stats: dict) -> dict:
-    return {k: v for k, v in stats.items() if k not in ("store", "path", "label", "size_bytes", "bytes")}
+    # (and the content hash: a dataset's is its manifest's, of its shards' hashes; a MultiStore of the
+    # same shards shows its first shard's)
+    return {k: v for k, v in stats.items()
+            if k not in ("store", "path", "label", "size_bytes", "bytes", "content_hash")}
 
 
 def test_four_shards_on_s3_read_as_one_with_the_stats_of_the_same_data_on_disk(four_shards):
@@ -35,6 +38,8 @@ def test_four_shards_on_s3_read_as_one_with_the_stats_of_the_same_data_on_disk(f
     remote = open_store(url)
     assert len(remote) == 20 and remote.shards.opened == 0
     assert _without_paths(store_stats(remote)) == _without_paths(store_stats(MultiStore(local)))
+    assert store_stats(remote)["content_hash"] == dataset_hash(
+        [shard_entry(s, f"shards/shard-{k:05d}.zarr") for k, s in enumerate(local)])
     for i in (0, 7, 19):
         np.testing.assert_array_equal(remote[i].states["x"], MultiStore(local)[i].states["x"])
 
