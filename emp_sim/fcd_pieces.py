@@ -103,6 +103,26 @@ def fcd_batches(path: Path) -> Iterator[pl.DataFrame]:
         yield _coalesce(pl.from_arrow(batch), path)
 
 
+def fcd_ids(path: Path) -> Iterator[pl.Series]:
+    """Only the object id of each FCD row, in batches: the counting pass reads one column of a Parquet FCD
+    instead of all of them (an XML FCD has to be parsed whole anyway)."""
+    path = Path(path)
+    if path.suffix != ".parquet":
+        for batch in _xml_batches(path):
+            yield batch.get_column("id")
+        return
+    try:
+        file = pq.ParquetFile(path)
+    except Exception as err:  # pyarrow raises ArrowInvalid / OSError on a truncated file
+        raise InputError(f"{path}: not a readable Parquet FCD ({err})") from err
+    names = [c for c in file.schema_arrow.names if c.endswith("_id")]
+    if not names:
+        raise InputError(f"{path}: SUMO's FCD has no 'id' column (columns: {file.schema_arrow.names})")
+    for batch in file.iter_batches(batch_size=BATCH_ROWS, columns=names):
+        ids = pl.from_arrow(batch).select(id=pl.coalesce([pl.col(n) for n in names]).cast(pl.String))
+        yield ids.get_column("id").drop_nulls()
+
+
 def read_fcd(path: Path) -> pl.DataFrame:
     """The whole FCD in one frame (for short runs and as the reference of the piecewise conversion)."""
     frames = list(fcd_batches(path))
@@ -250,7 +270,7 @@ class _Spool:
 
 def _object_pieces(fcd_path: Path, piece_rows: int) -> pl.DataFrame:
     """id -> piece: consecutive ids in sorted order, about piece_rows FCD rows per piece."""
-    counts = [b.group_by("id").len() for b in fcd_batches(fcd_path)]
+    counts = [ids.to_frame().group_by("id").len() for ids in fcd_ids(fcd_path)]
     if not counts:
         return pl.DataFrame(schema={"id": pl.String, "piece": pl.Int64})
     per_id = pl.concat(counts).group_by("id").agg(pl.col("len").sum()).sort("id")
