@@ -268,7 +268,9 @@ from pathlib import Path
 sys.path.insert(0, {bench!r})
 from bench_transforms import one_pass
 r = one_pass(Path({log!r}), Path({out!r}), {workers}, {blocks}, max_focal={max_focal})
-me = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+# VmHWM, not RUSAGE_SELF: Linux carries the forking process's peak across exec into ru_maxrss, so a child
+# of a benchmark that already holds a big log would report the benchmark's peak, not its own
+me = int(next(l.split()[1] for l in open("/proc/self/status") if l.startswith("VmHWM:")))
 kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
 print(json.dumps({{"scenarios": r["scenarios"], "seconds": r["seconds"], "rss_parent_kb": me, "rss_worker_kb": kids}}))
 """
