@@ -14,12 +14,11 @@ brier-minFDE6 of both next to constant velocity, their ratios to it and the targ
 (EMP-M <= 0.70x / 0.60x / 1.0x CV in minFDE6 / MR6 / minFDE1; EMP-D <= EMP-M in minFDE6), each phase's
 wall and CPU time, the CPU and the load average.
 
-Why one after the other by default: one training run at this horizon and filter holds about 11 GB at
-its peak (batches of 32 scenes with up to ~500 lane tokens each), so two side by side need about 22 GB:
-more than a 24 GB machine has to spare when anything else runs. --side-by-side keeps both cores busy with
-one thread each where memory allows. Why 200 steps: one step of 32 scenes costs about 12-17 CPU-seconds
-on this 2-core AMD EPYC (AVX2), so 2 x 200 steps are about 80-110 CPU-minutes, i.e. 40-55 minutes of the
-60-minute budget on 2 cores, after the data (about 5 minutes) and before evaluation.
+Why one after the other by default: a training run at this horizon and filter holds 10.9 GB (EMP-M) and
+16.7 GB (EMP-D) at its peak (batches of 32 scenes with up to ~500 lane tokens each), more than a 24 GB
+machine has for both. --side-by-side keeps both cores busy with one thread each where memory allows.
+Why 200 steps: measured on this 2-core AMD EPYC (AVX2), EMP-M's 200 steps cost 52.6 CPU-minutes and
+EMP-D's 74.5, so the two alone are about 64 minutes on 2 cores, over the 60-minute budget (docs/training.md).
 """
 
 from __future__ import annotations
@@ -93,7 +92,7 @@ def main() -> None:
     ap.add_argument("--val-batches", type=int, default=8, help="validation batches per epoch")
     ap.add_argument("--seed", type=int, default=2333, help="training seed of both models")
     ap.add_argument("--side-by-side", action="store_true",
-                    help="train and evaluate both models at once, one torch thread each (about 2 x 11 GB)")
+                    help="train and evaluate both models at once, one torch thread each (about 11 + 17 GB)")
     args = ap.parse_args()
     from machine import describe  # benchmarks/machine.py
 
