@@ -183,9 +183,9 @@ def register(app: typer.Typer) -> None:
             help="Simulated minutes on the first grid and spider training networks "
                  "(the other generated ones and the test city: half, Berlin: a quarter)."),
         train_steps: int = typer.Option(
-            200, "--train-steps",
-            help="Optimizer steps of EMP-M (batch 32). 200 fit the 10-minute budget on 2 cores; more steps still "
-                 "help (355: 0.65x constant velocity in minFDE6 instead of 0.76x, docs/demo.md)."),
+            250, "--train-steps",
+            help="Optimizer steps of EMP-M (batch 32). 250 fit the 10-minute budget on 2 cores; more steps still "
+                 "help (355: 0.65x constant velocity in minFDE6 instead of 0.69x, docs/demo.md)."),
         epochs: int = typer.Option(5, "--epochs", help="Epochs the training steps are spread over."),
         seed: int = typer.Option(0, "--seed", help="Added to every simulation seed (other roads, other traffic)."),
         train_seed: int = typer.Option(2333, "--train-seed", help="Seed of EMP-M's training (same data)."),
