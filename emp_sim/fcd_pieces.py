@@ -88,6 +88,13 @@ def _xml_batches(path: Path) -> Iterator[pl.DataFrame]:
         yield pl.DataFrame(rows, schema=FCD_SCHEMA)
 
 
+def _parquet_fcd(path: Path) -> pq.ParquetFile:
+    try:
+        return pq.ParquetFile(path)
+    except Exception as err:  # pyarrow raises ArrowInvalid / OSError on a truncated file
+        raise InputError(f"{path}: not a readable Parquet FCD ({err})") from err
+
+
 def fcd_batches(path: Path) -> Iterator[pl.DataFrame]:
     """SUMO's FCD (Parquet or XML) in batches of columns time, id, x, y, angle, speed, type (vehicles
     and persons together), in the file's order."""
@@ -95,11 +102,7 @@ def fcd_batches(path: Path) -> Iterator[pl.DataFrame]:
     if path.suffix != ".parquet":
         yield from _xml_batches(path)
         return
-    try:
-        file = pq.ParquetFile(path)
-    except Exception as err:  # pyarrow raises ArrowInvalid / OSError on a truncated file
-        raise InputError(f"{path}: not a readable Parquet FCD ({err})") from err
-    for batch in file.iter_batches(batch_size=BATCH_ROWS):
+    for batch in _parquet_fcd(path).iter_batches(batch_size=BATCH_ROWS):
         yield _coalesce(pl.from_arrow(batch), path)
 
 
@@ -111,10 +114,7 @@ def fcd_ids(path: Path) -> Iterator[pl.Series]:
         for batch in _xml_batches(path):
             yield batch.get_column("id")
         return
-    try:
-        file = pq.ParquetFile(path)
-    except Exception as err:  # pyarrow raises ArrowInvalid / OSError on a truncated file
-        raise InputError(f"{path}: not a readable Parquet FCD ({err})") from err
+    file = _parquet_fcd(path)
     names = [c for c in file.schema_arrow.names if c.endswith("_id")]
     if not names:
         raise InputError(f"{path}: SUMO's FCD has no 'id' column (columns: {file.schema_arrow.names})")
