@@ -42,7 +42,7 @@ PLAN = ".plan"
 
 def shard_rel(index: int, root: str = "") -> str:
     """Shard `index`'s path inside the dataset's folder (under `root`, a generation, when one is given)."""
-    return f"{root}/shards/shard-{index:05d}.zarr" if root else f"shards/shard-{index:05d}.zarr"
+    return _rooted(f"shards/shard-{index:05d}.zarr", root)
 
 
 def shard_location(dataset: str, index: int) -> str:
@@ -182,9 +182,9 @@ def complete_shards(dataset: str, n_units: int) -> dict[int, dict[str, Any]]:
     for k in range(n_units):
         target = _at(dataset, shard_rel(k, root))
         if is_url(target):
-            fs, root = filesystem(target)
-            fs.invalidate_cache(root)
-            if not fs.exists(f"{root}/zarr.json"):
+            fs, key = filesystem(target)  # (not `root`: that is the generation the shards lie in)
+            fs.invalidate_cache(key)
+            if not fs.exists(f"{key}/zarr.json"):
                 continue
         elif not (Path(target) / "zarr.json").is_file():
             continue

@@ -111,3 +111,24 @@ def test_an_s3_overwrite_of_a_sharded_dataset_is_atomic_killed_or_not_and_old_re
     generations = {k.split("/")[1] for k in keys if k.startswith("generations/")}
     assert len(generations) == 2 and not any(k.startswith("shards/") for k in keys), keys
     assert MANIFEST in keys
+
+
+def test_resume_on_s3_finds_the_written_shards_where_they_are_first_write_and_overwrite(s3_server):  # noqa: F811
+    """`--resume` of a `--shards` job at a URL hands back the shards already written with the paths their
+    tasks recorded, in the dataset's own `shards/` and in an overwrite's generation alike, and the job
+    then commits whole."""
+    from emp_data.shard_jobs import commit_dataset, start_dataset, write_shard
+
+    url = s3_server.url("datasets/resumed")
+    for first_seed, overwrite in ((0, False), (100, True)):
+        groups = [range(first_seed + 4 * k, first_seed + 4 * k + 4) for k in range(3)]
+        digest = f"plan-{first_seed}"
+        start_dataset(url, digest, 3, overwrite=overwrite, resume=False)
+        written = {k: write_shard(url, k, [make_scene(s) for s in groups[k]], store_attrs()) for k in (0, 1)}
+        kept = start_dataset(url, digest, 3, overwrite=overwrite, resume=True)  # the client died, re-run
+        assert {k: e["path"] for k, e in kept.items()} == {k: e["path"] for k, e in written.items()}
+        kept[2] = write_shard(url, 2, [make_scene(s) for s in groups[2]], store_attrs())
+        commit_dataset(url, kept, 3)
+        store = open_store(url)
+        assert len(store) == 12
+        assert _scene_ids(store) == [str(make_scene(s).scene_id) for g in groups for s in g]
