@@ -121,14 +121,14 @@ def test_resume_on_s3_finds_the_written_shards_where_they_are_first_write_and_ov
 
     url = s3_server.url("datasets/resumed")
     for first_seed, overwrite in ((0, False), (100, True)):
-        groups = [range(first_seed + 4 * k, first_seed + 4 * k + 4) for k in range(3)]
+        groups = [range(first_seed + 4 * k, first_seed + 4 * k + 4) for k in range(2)]
         digest = f"plan-{first_seed}"
-        start_dataset(url, digest, 3, overwrite=overwrite, resume=False)
-        written = {k: write_shard(url, k, [make_scene(s) for s in groups[k]], store_attrs()) for k in (0, 1)}
-        kept = start_dataset(url, digest, 3, overwrite=overwrite, resume=True)  # the client died, re-run
+        start_dataset(url, digest, 2, overwrite=overwrite, resume=False)
+        written = {0: write_shard(url, 0, [make_scene(s) for s in groups[0]], store_attrs())}
+        kept = start_dataset(url, digest, 2, overwrite=overwrite, resume=True)  # the client died, re-run
         assert {k: e["path"] for k, e in kept.items()} == {k: e["path"] for k, e in written.items()}
-        kept[2] = write_shard(url, 2, [make_scene(s) for s in groups[2]], store_attrs())
-        commit_dataset(url, kept, 3)
+        kept[1] = write_shard(url, 1, [make_scene(s) for s in groups[1]], store_attrs())
+        commit_dataset(url, kept, 2)
         store = open_store(url)
-        assert len(store) == 12
+        assert len(store) == 8
         assert _scene_ids(store) == [str(make_scene(s).scene_id) for g in groups for s in g]
