@@ -37,21 +37,23 @@ def run_shaping(
     `produce(store, on_block)` replaces `transform` for the block-wise commands (window, shape): the
     bar then counts blocks of windows. `units(store)` plans the same work as units for a cluster
     (`scheduler`) or an object-store output: the bar then counts the units as their futures finish."""
+    from emp_data.execution import scheduler_address
+    from emp_data.objstore import is_url
     from emp_data.paths import check_output_paths
     from emp_data.store import open_store
     from emp_data.transforms.driver import run_transform
+    from emp_data.transforms.units import source_paths, tasks_validate
     from emp_data.validate import require_valid
 
     store = open_store(src)
-    # refused before the progress bar starts (the driver checks again, for Python callers)
-    check_output_paths([str(p.path) for p in getattr(store, "shards", [store])], out)
-    require_valid(store, command)
-    t0 = time.perf_counter()
-    from emp_data.execution import scheduler_address
-    from emp_data.objstore import is_url
-
     as_units = units is not None and (shards or scheduler_address(scheduler) is not None or is_url(out)
                                       or (workers > 1 and produce is None))
+    # refused before the progress bar starts (the driver checks again, for Python callers); the tasks of a
+    # manifest dataset's units validate the shards they read, so the client opens none
+    check_output_paths(source_paths(store), out)
+    if not tasks_validate(store, as_units):
+        require_valid(store, command)
+    t0 = time.perf_counter()
     with progress(unit) as bar:
         task = bar.add_task(f"emp {command}", total=len(store) if produce is None and not as_units else None,
                             rate="")

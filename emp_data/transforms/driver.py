@@ -137,12 +137,18 @@ def run_transform(
         from emp_data.registry import check_name
 
         check_name(name)
-    check_output_paths([str(p.path) for p in getattr(src, "shards", [src])], out)
-    if not input_validated:  # a caller that already ran require_valid (the CLI, before its bar) skips a 2nd pass
+    from emp_data.transforms.units import source_paths, tasks_validate
+
+    check_output_paths(source_paths(src), out)
+    address = scheduler_address(scheduler)
+    as_units = shards or (units is not None and (address is not None or is_url(out)
+                                                 or (workers > 1 and produce is None)))
+    # a caller that already ran require_valid (the CLI, before its bar) skips a 2nd pass; the units of a
+    # manifest dataset validate the shards they read (the client reads none)
+    if not input_validated and not tasks_validate(src, as_units):
         require_valid(src, command)
     stages = list(stages) if stages is not None else [Stage(command, config, attrs or {})]
     store_attrs = chained_attrs(src, stages)
-    address = scheduler_address(scheduler)
     # (a streaming transform has no pool of its own: with workers > 1 it runs as units in local processes)
     if shards:
         if units is None:
@@ -157,7 +163,7 @@ def run_transform(
         )
         _register(name, store, overwrite)
         return store
-    if units is not None and (address is not None or is_url(out) or (workers > 1 and produce is None)):
+    if as_units and units is not None:
         from emp_data.transforms.units import run_shaping_units
 
         job, planned, report = units(src)

@@ -28,8 +28,9 @@ from typing import Any
 
 import numpy as np
 
-from emp_data.datasets import MultiStore, scene_home
-from emp_data.errors import StoreError
+from emp_data.datasets import ManifestStore, MultiStore, scene_home
+from emp_data.errors import EmpError, StoreError
+from emp_data.objstore import is_url
 from emp_data.scene import Scene
 from emp_data.transforms.blocks import LogMeta, WindowBlock, plan_blocks
 from emp_data.transforms.filter import FilterConfig, FilterReport, filter_scene
@@ -63,11 +64,13 @@ class BlockUnit:
 class SceneUnit:
     """Scenes [start, stop) of the source store, each through a per-scene stage. `epochs`: per scene,
     which of a local run's map objects it reads (see `local_map_epochs`); empty where no stage can keep a
-    source map whole (normalize)."""
+    source map whole (normalize). `shard_epochs`: the task works the epochs out itself, from the scenes
+    table of each shard it opens (a unit planned from a dataset's manifest: the client opened no shard)."""
 
     start: int
     stop: int
     epochs: tuple[int, ...] = ()
+    shard_epochs: bool = False
 
 
 @dataclass(frozen=True)
@@ -101,6 +104,7 @@ class Job:
     config: ShapeConfig | None = None  # block jobs (window, shape)
     source_hash: str = ""  # the source's content hash: a worker never reuses a store replaced since
     step: Callable[[Scene, ShapeReport], Scene] | None = None  # scene jobs (filter, normalize)
+    command: str = ""  # for the message of a shard that fails validation (see `tasks_validate`)
 
 
 # --- worker side ----------------------------------------------------------------------------------
@@ -127,12 +131,49 @@ def _open(job: Job):
     return cache[1]
 
 
+def _check_shards(job: Job, store, unit: BlockUnit | SceneUnit) -> None:
+    """Validate the shards of a manifest dataset this unit reads, each once per worker thread.
+
+    The client of a job on a manifest dataset does not validate it (`tasks_validate`: that would read
+    every shard on one machine), so each task checks what it reads, with `require_valid`'s message."""
+    if not isinstance(store, ManifestStore):
+        return
+    from emp_data.validate import validate_store
+
+    done = getattr(_local, "validated", None)
+    if done is None or done[0] != job.source_hash:
+        done = _local.validated = (job.source_hash, set())
+    scenes = range(unit.start, unit.stop) if isinstance(unit, SceneUnit) else sorted({b.scene for b in unit.blocks})
+    for k in _shard_indices(store, scenes):
+        path = store.shards.path(k)
+        if path in done[1]:
+            continue
+        report = validate_store(path)
+        if not report.ok:
+            more = len(report.violations) - 1
+            extra = f" (and {more} more problem(s): run emp validate {report.path})" if more else ""
+            raise EmpError(f"{report.path}: not a valid store, emp {job.command or 'shaping'} refuses it: "
+                           f"{report.violations[0]}{extra}")
+        done[1].add(path)
+
+
+def _shard_indices(store: ManifestStore, scenes) -> list[int]:
+    """The shards (indices in the manifest) that hold `scenes` (ascending scene indices)."""
+    offsets = _manifest_offsets(store)
+    return sorted({int(np.searchsorted(offsets, i, side="right")) - 1 for i in scenes})
+
+
+def _manifest_offsets(store: ManifestStore) -> np.ndarray:
+    return np.cumsum([0] + [int(e["scenes"]) for e in store.manifest["shards"]])
+
+
 def run_shape_unit(task: tuple[str, int, tuple[Job, BlockUnit | SceneUnit]]) -> UnitResult:
     """A unit's task: shape it and write its part into `parts` (a top-level function: it pickles by name)."""
     parts, index, (job, unit) = task
     if isinstance(unit, SceneUnit):
         return _scene_unit(parts, index, job, unit)
     worker = _open(job)
+    _check_shards(job, worker.store, unit)
     report = ShapeReport()
     scenes: list[Scene] = []
     for block in unit.blocks:
@@ -155,18 +196,17 @@ def _scene_unit(parts: str, index: int, job: Job, unit: SceneUnit) -> UnitResult
     nothing) keeps sharing that map, as in a local run: such scenes go in runs that use the map's keyed
     part, the others hold their own maps."""
     store = _open(job)
+    _check_shards(job, store, unit)
     assert job.step is not None
     report = ShapeReport()
-    s = store.scene_table
     runs: list[tuple[list[Scene], Any, str | None]] = []
     written: set[str] = set()
+    keys = _MapKeys(store, unit)
     for k, scene in enumerate(store.scenes(range(unit.start, unit.stop))):
-        i = unit.start + k
         out = job.step(scene, report)
         key = None
-        if out.map is scene.map and unit.epochs:
-            key = (f"m{int(s['lane_start'][i])}-{int(s['lane_count'][i])}-{int(s['polygon_start'][i])}-"
-                   f"{int(s['polygon_count'][i])}-e{unit.epochs[k]}")
+        if out.map is scene.map and (unit.epochs or unit.shard_epochs):
+            key = keys(unit.start + k, k)
             if key not in written:  # (other units may write it too: the same bytes under the same name)
                 write_map_part(parts, out.map, key)
                 written.add(key)
@@ -177,6 +217,32 @@ def _scene_unit(parts: str, index: int, job: Job, unit: SceneUnit) -> UnitResult
             runs.append(([], out.map if key is not None else None, key))
         runs[-1][0].append(out)
     return write_unit_runs(parts, index, runs, entries=[_report_json(report)])
+
+
+class _MapKeys:
+    """The key of the stored map (and map epoch) a scene of a unit reads: equal keys, one shared map.
+
+    From the client's epochs (`unit.epochs`) and the store's scenes table; for a unit planned from a
+    manifest (`unit.shard_epochs`), from the scenes table of the scene's own shard, whose epochs this
+    task works out (`_store_map_epochs`: a local run's stream starts every shard with an epoch of its
+    own, so the shard's index and its own epoch name the same epochs as the client's global count)."""
+
+    def __init__(self, store, unit: SceneUnit) -> None:
+        self.store, self.unit = store, unit
+        self.epochs: dict[int, np.ndarray] = {}
+
+    def __call__(self, i: int, k: int) -> str:
+        if not self.unit.shard_epochs:
+            s, j, prefix, epoch = self.store.scene_table, i, "", self.unit.epochs[k]
+        else:
+            shard = _shard_indices(self.store, [i])[0]
+            home, j = scene_home(self.store, i)
+            s = home.scene_table
+            if shard not in self.epochs:
+                self.epochs[shard] = _store_map_epochs(s, len(home))
+            prefix, epoch = f"q{shard}-", int(self.epochs[shard][j])
+        return (f"{prefix}m{int(s['lane_start'][j])}-{int(s['lane_count'][j])}-{int(s['polygon_start'][j])}-"
+                f"{int(s['polygon_count'][j])}-e{epoch}")
 
 
 def _report_json(report: ShapeReport) -> dict[str, Any]:
@@ -258,7 +324,10 @@ def _same_map(store, i: int, j: int) -> bool:
 
 def plan_scene_units(store, keeps_maps: bool = False) -> list[SceneUnit]:
     """Runs of consecutive scenes of about UNIT_STATE_ROWS states (at most MAX_SCENES_PER_UNIT);
-    `keeps_maps`: the step may leave a scene its source map (filter), so the units carry map epochs."""
+    `keeps_maps`: the step may leave a scene its source map (filter), so the units carry map epochs.
+    A dataset of shards committed as a manifest is planned from the manifest alone (`plan_manifest_units`)."""
+    if isinstance(store, ManifestStore):
+        return plan_manifest_units(store, keeps_maps)
     s = store.scene_table
     rows = s["agent_count"].astype(np.int64) * s["num_steps"].astype(np.int64)
     epochs = local_map_epochs(store) if keeps_maps else None
@@ -275,6 +344,70 @@ def plan_scene_units(store, keeps_maps: bool = False) -> list[SceneUnit]:
     if start < len(rows):
         units.append(unit(start, len(rows)))
     return units
+
+
+def plan_manifest_units(store: ManifestStore, keeps_maps: bool = False) -> list[SceneUnit]:
+    """The units of a scene job on a manifest dataset, from the manifest's entries only: no shard is
+    opened on the client (each task opens the shards of its unit).
+
+    A unit never splits a shard it could hold whole: consecutive whole shards join one unit while it stays
+    within UNIT_STATE_ROWS stored states (the entry's `counts["states"]`) and MAX_SCENES_PER_UNIT scenes;
+    a larger shard is cut into as few near-equal runs of scenes as keep both bounds on average. With
+    `keeps_maps` each task works out its scenes' map epochs from their shard (`SceneUnit.shard_epochs`)."""
+    units: list[SceneUnit] = []
+    start = acc_rows = acc_scenes = 0
+    offset = 0
+
+    def close() -> None:
+        nonlocal start, acc_rows, acc_scenes
+        if acc_scenes:
+            units.append(SceneUnit(start, start + acc_scenes, shard_epochs=keeps_maps))
+        start, acc_rows, acc_scenes = offset, 0, 0
+
+    for entry in store.manifest["shards"]:
+        n, rows = int(entry["scenes"]), int(entry.get("counts", {}).get("states", 0))
+        pieces = max(1, -(-n // MAX_SCENES_PER_UNIT), -(-rows // UNIT_STATE_ROWS))
+        if pieces == 1 and acc_scenes and (acc_rows + rows > UNIT_STATE_ROWS or acc_scenes + n > MAX_SCENES_PER_UNIT):
+            close()
+        if pieces == 1:
+            acc_rows, acc_scenes = acc_rows + rows, acc_scenes + n
+        elif n:
+            close()
+            cuts = [offset + n * p // pieces for p in range(pieces + 1)]
+            units.extend(SceneUnit(a, b, shard_epochs=keeps_maps) for a, b in zip(cuts, cuts[1:], strict=False)
+                         if b > a)
+        offset += n
+        if pieces > 1:
+            start = offset
+    close()
+    return units
+
+
+def tasks_validate(store, as_units: bool) -> bool:
+    """Whether the tasks, not the client, validate `store`: a manifest dataset worked as units, whose
+    client must not read every shard (`_check_shards`). Otherwise the client runs `require_valid`."""
+    return as_units and isinstance(store, ManifestStore)
+
+
+def source_paths(store) -> list[str]:
+    """What `store` reads, for `check_output_paths`: its path, or its shards' paths (none opened).
+
+    A manifest dataset's shards lie inside its folder (the manifest allows no other path): the folder
+    stands for them, with, on a local disk, the folders they lie in and the targets of those that are
+    symbolic links (which may lead elsewhere), each once: a few paths to check, not 10,000."""
+    if isinstance(store, ManifestStore):
+        if is_url(store.folder):
+            return [store.folder]
+        paths = {store.folder}
+        for k in range(len(store.shards)):
+            shard = store.shards.path(k)
+            paths.add(os.path.dirname(shard))
+            if os.path.islink(shard):
+                paths.add(os.path.realpath(shard))
+        return sorted(paths)
+    if isinstance(store, MultiStore):
+        return [str(s.path) for s in store.shards]
+    return [str(store.path)]
 
 
 # What `run_transform`'s local stream reads with (`iter_scenes(batch_size=64)`), and when the reader's map
@@ -356,7 +489,7 @@ def run_shaping_units(
 def _describe(u: BlockUnit | SceneUnit) -> list:
     """A unit as plain data for the resume fingerprint (a changed plan never resumes)."""
     if isinstance(u, SceneUnit):
-        return [u.start, u.stop]
+        return [u.start, u.stop, "shard-epochs"] if u.shard_epochs else [u.start, u.stop]
     return [u.map_key, [[b.scene, b.src_start, b.src_stop, b.n_windows, b.policy] for b in u.blocks]]
 
 
@@ -365,7 +498,8 @@ def block_planner(config: ShapeConfig, report: ShapeReport) -> Callable:
     window_only = config.filter is None and not config.normalize
 
     def plan(store) -> tuple[Job, list[BlockUnit], ShapeReport]:
-        job = Job(_source(store), config=config, source_hash=_content_hash(store))
+        job = Job(_source(store), config=config, source_hash=_content_hash(store),
+                  command="window" if window_only else "shape")
         return job, plan_block_units(store, config, report, window_only), report
 
     return plan
@@ -375,7 +509,8 @@ def scene_planner(precision: str = "exact") -> Callable:
     """The `units` of `run_transform` for `emp normalize` (its scenes, each normalized then rounded)."""
 
     def plan(store) -> tuple[Job, list[SceneUnit], None]:
-        job = Job(_source(store), step=NormalizeStep(precision), source_hash=_content_hash(store))
+        job = Job(_source(store), step=NormalizeStep(precision), source_hash=_content_hash(store),
+                  command="normalize")
         return job, plan_scene_units(store), None
 
     return plan
@@ -386,7 +521,7 @@ def filter_planner(config: FilterConfig, report: FilterReport) -> Callable:
     shape_report = _FilterOnly(report)
 
     def plan(store) -> tuple[Job, list[SceneUnit], Any]:
-        job = Job(_source(store), step=FilterStep(config), source_hash=_content_hash(store))
+        job = Job(_source(store), step=FilterStep(config), source_hash=_content_hash(store), command="filter")
         return job, plan_scene_units(store, keeps_maps=True), shape_report
 
     return plan
@@ -422,10 +557,12 @@ def run_shape_shard(task: tuple[str, int, tuple[Job, BlockUnit | SceneUnit, dict
     report = ShapeReport()
     if isinstance(unit, SceneUnit):
         store = _open(job)
+        _check_shards(job, store, unit)
         assert job.step is not None
         scenes = [job.step(s, report) for s in store.scenes(range(unit.start, unit.stop))]
     else:
         worker = _open(job)
+        _check_shards(job, worker.store, unit)
         scenes = []
         for block in unit.blocks:
             out, rep = worker.run(block)
