@@ -13,11 +13,13 @@ replaced under --overwrite. A task may also leave a note beside its shard (`writ
 the shard, so a complete shard always has its note): what the unit found that is not data, e.g. an
 import's problems and counters, read back on --resume (`read_note`).
 
-`--overwrite` of a dataset on an object store is atomic, as a single store's is (`emp_data.objstore`):
-the new shards (and notes) go under a fresh generation, `URL/generations/<token>/shards/`, the old
-dataset untouched; the commit's one PUT of `URL/dataset.json`, which names the new shards, is the
-switch. A reader that opened the old manifest goes on reading the old shards: the generation just
-replaced stays until the next overwrite, which removes it. Which folder a job writes its shards in (the
+`--overwrite` of a dataset is atomic, on a local disk as on an object store (there as a single store's
+is, `emp_data.objstore`): the new shards (and notes) go under a fresh generation,
+`DATASET/generations/<token>/shards/`, the old dataset untouched; the commit's write of
+`DATASET/dataset.json` (one PUT; locally a rename, `os.replace`), which names the new shards, is the
+switch. A job killed before it leaves the old dataset as it was. A reader that opened the old manifest
+goes on reading the old shards: the generation just replaced stays until the next overwrite, which
+removes it (and any generation a killed job left). Which folder a job writes its shards in (the
 dataset's own, or a generation) is recorded in the plan file, so the tasks, on whatever machine, find it
 there.
 """
@@ -78,8 +80,6 @@ def _write_root(dataset: str) -> str:
     Read from the plan file by every task, so a task on another machine writes where the client planned;
     a plan that cannot be read (other than: there is none) stops the task rather than let it write into
     the live dataset."""
-    if not is_url(dataset):
-        return ""  # (a local --overwrite replaces the folder: no generations)
     plan = _read_plan(dataset)
     return "" if plan is None else plan[1]
 
@@ -114,8 +114,9 @@ def _write_text(location: str, text: str) -> None:
 def start_dataset(dataset: str, digest: str, n_units: int, *, overwrite: bool, resume: bool) -> dict[int, dict]:
     """Record the plan `digest` in `dataset`'s folder; the manifest entries of the shards kept (--resume of
     the same plan: the complete ones), else {}. A finished dataset or another job's folder there is
-    refused without --overwrite. With it, a local folder is removed; a committed dataset on an object
-    store stays whole and readable while the new shards go to a fresh generation (the commit switches)."""
+    refused without --overwrite. With it, a committed dataset (on a local disk or an object store) stays
+    whole and readable while the new shards go to a fresh generation (the commit switches); anything else
+    there (another job's leftovers, a store) is removed first."""
     plan_was = _read_plan(dataset)
     if resume and plan_was is not None and plan_was[0] == digest:
         return complete_shards(dataset, n_units)
@@ -123,7 +124,7 @@ def start_dataset(dataset: str, digest: str, n_units: int, *, overwrite: bool, r
     if _exists(dataset):
         if not overwrite:
             raise StoreError(f"{dataset}: already exists (pass --overwrite to replace it, or --resume to finish it)")
-        if is_url(dataset) and has_manifest(dataset):
+        if has_manifest(dataset):
             root = new_generation()  # the live dataset is not touched until the commit's switch
         else:
             remove_dataset(dataset)  # no dataset there (another job's leftovers, a store): nothing to keep
@@ -210,8 +211,7 @@ def commit_dataset(dataset: str, entries: dict[int, dict[str, Any]], n_units: in
     if not is_url(dataset):
         os.makedirs(dataset, exist_ok=True)
     root = _root_of(entries[0]["path"])
-    previous = _root_of(read_manifest(dataset)["shards"][0]["path"]) if is_url(dataset) and has_manifest(
-        dataset) else None
+    previous = _root_of(read_manifest(dataset)["shards"][0]["path"]) if has_manifest(dataset) else None
     target = write_manifest(dataset, [entries[k] for k in range(n_units)], _shared_attrs(first))
     if previous is not None and previous != root:
         _remove_replaced_shards(dataset, keep=(root, previous))
@@ -227,20 +227,37 @@ def _root_of(rel: str) -> str:
 def _remove_replaced_shards(dataset: str, keep: tuple[str, str]) -> None:
     """After a switch: remove the shards and notes of every generation (and of the dataset's own `shards/`
     folder) but the new one and the one it replaced, which readers that opened it before still read.
-    Nothing else in the folder is touched (the manifest, the plan)."""
-    fs, base = filesystem(dataset)
-    base = base.rstrip("/")
-    fs.invalidate_cache(base)
-    doomed = []
-    for key in fs.find(base):
-        rel = key[len(base) + 1:] if key.startswith(base + "/") else key
-        if rel.startswith(GENERATIONS + "/"):
-            if _root_of(rel) not in keep:
-                doomed.append(key)
-        elif rel.startswith("shards/") and "" not in keep:
-            doomed.append(key)
-    if doomed:
-        fs.rm(doomed)
+    Nothing else in the folder is touched (the manifest, the plan).
+
+    Only the generation level is listed (the dataset's folder and `generations/`, one delimited listing
+    each on an object store), never the live or kept shards: the objects listed are those removed."""
+    doomed = [] if "" in keep else ["shards"]
+    names = _children(dataset, GENERATIONS)
+    doomed += [f"{GENERATIONS}/{g}" for g in names if f"{GENERATIONS}/{g}" not in keep]
+    for rel in doomed:
+        target = _at(dataset, rel)
+        if is_url(dataset):
+            fs, key = filesystem(target)
+            try:
+                fs.rm(key, recursive=True)  # (lists and deletes that generation's objects only)
+            except FileNotFoundError:
+                pass
+        else:
+            shutil.rmtree(target, ignore_errors=True)
+
+
+def _children(dataset: str, rel: str) -> list[str]:
+    """The names directly under `dataset/rel` (one delimited listing on an object store); [] if none."""
+    target = _at(dataset, rel)
+    if not is_url(dataset):
+        path = Path(target)
+        return sorted(p.name for p in path.iterdir()) if path.is_dir() else []
+    fs, key = filesystem(target)
+    fs.invalidate_cache(key)
+    try:
+        return sorted(k.rstrip("/").rsplit("/", 1)[-1] for k in fs.ls(key, detail=False))
+    except FileNotFoundError:
+        return []
 
 
 def _shared_attrs(attrs: dict[str, Any]) -> dict[str, Any]:

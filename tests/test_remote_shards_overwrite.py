@@ -132,3 +132,47 @@ def test_resume_on_s3_finds_the_written_shards_where_they_are_first_write_and_ov
         store = open_store(url)
         assert len(store) == 8
         assert _scene_ids(store) == [str(make_scene(s).scene_id) for g in groups for s in g]
+
+
+def test_the_cleanup_after_a_switch_lists_only_the_generations_it_removes(s3_server, monkeypatch):  # noqa: F811
+    """The commit of an overwrite lists the generation level (one delimited listing of `generations/`)
+    and the objects of the generations it removes, never those of the new dataset or the one replaced:
+    its requests do not grow with the size of the live data."""
+    import s3fs
+
+    from emp_data.shard_jobs import commit_dataset, start_dataset, write_shard
+
+    url = s3_server.url("datasets/listed")
+    base = "datasets/listed"
+    fs = s3_server.filesystem()
+    write_dataset(url, 0)  # shards/
+    write_dataset(url, 100, overwrite=True)  # generations/<a>/
+
+    start_dataset(url, "plan-200", 2, overwrite=True, resume=False)
+    entries = {k: write_shard(url, k, [make_scene(s) for s in range(200 + 4 * k, 204 + 4 * k)], store_attrs())
+               for k in range(2)}
+    calls: list[tuple[str, dict]] = []
+    real = s3fs.S3FileSystem._call_s3
+
+    async def counted(self, method, *args, **kwargs):  # the real request, recorded
+        calls.append((method, {k: v for k, v in kwargs.items() if k in ("Prefix", "Delimiter", "Key")}))
+        return await real(self, method, *args, **kwargs)
+
+    monkeypatch.setattr(s3fs.S3FileSystem, "_call_s3", counted)
+    commit_dataset(url, entries, 2)
+    monkeypatch.undo()
+
+    live = open_store(url).manifest["shards"][0]["path"].split("/shards/")[0]
+    lists = [kw for m, kw in calls if m.startswith("list_objects")]
+    assert any(kw.get("Delimiter") == "/" and kw["Prefix"] == f"{base}/generations/" for kw in lists), lists
+    for kw in lists:  # a listing without a delimiter covers only what is removed: the first dataset's shards
+        assert kw.get("Delimiter") == "/" or kw["Prefix"].startswith(f"{base}/shards"), kw
+    assert not any(kw.get("Prefix", "").startswith(f"{base}/{live}") for kw in lists)
+    keys = _keys(fs, f"{s3_server.bucket}/{base}")
+    assert not any(k.startswith("shards/") for k in keys)
+    assert len({k.split("/")[1] for k in keys if k.startswith("generations/")}) == 2
+    assert _scene_ids(open_store(url)) == [make_scene(s).scene_id for s in range(200, 208)]
+    by_method: dict[str, int] = {}
+    for m, _ in calls:
+        by_method[m] = by_method.get(m, 0) + 1
+    print("commit requests:", dict(sorted(by_method.items())))  # (docs/scaling.md, the commit's cost)
