@@ -7,6 +7,13 @@ The order alternates over `--rounds` so a slow phase of the shared machine does 
 
     python benchmarks/bench_scaleout.py --copies 500 --log-rows 2000000 --rounds 2
 
+Before timing, the cluster's workers are warmed (`--no-warm`: not): each imports the importers' modules
+(`Client.run`) and runs one trivial task. A long-lived cluster pays that once, not per job; `--workers 2`
+forks its pool per job from a parent that has the modules imported, so without the warm-up the first
+cluster round also pays the workers' imports. The script prints what the warm-up cost (imports, the
+first task's round trip) and a warm task's round trip and a client's connection, the per-job costs a
+job on a long-lived cluster still pays.
+
 `--map-lanes N` adds the shared-map measurement: a job of `--map-units` trivial units whose initializer
 gets a map of N straight lanes (a fleet job's one lanes file), run on the cluster with the job scattered
 once to every worker (today's `map_ordered`) and sent inside every task (before), in one run.
@@ -129,6 +136,46 @@ def compare_scatter(scheduler: str, lanes: int, units: int, rounds: int) -> None
           f"{', '.join(f'{t:.2f}' for t in times[True])}, per task {', '.join(f'{t:.2f}' for t in times[False])}]")
 
 
+WARM_MODULES = ("emp_adapters.argoverse.av2", "emp_adapters.logs.importer", "emp_data.unit_parts", "emp_data.store",
+                "pyarrow.parquet", "numpy")
+
+
+def _import_all(names: tuple[str, ...]) -> None:
+    import importlib
+
+    for n in names:
+        importlib.import_module(n)
+
+
+def _nothing(x: int) -> int:
+    return x
+
+
+def warm_workers(address: str) -> None:
+    """Import the importers' modules in every worker and run a trivial task; print what each step cost."""
+    from emp_data.execution import connect
+
+    t0 = time.perf_counter()
+    client = connect(address)
+    t_connect = time.perf_counter() - t0
+    try:
+        t0 = time.perf_counter()
+        client.submit(_nothing, 0, pure=False).result()
+        t_first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        client.run(_import_all, WARM_MODULES)
+        t_imports = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for k in range(20):
+            client.submit(_nothing, k, pure=False).result()
+        t_task = (time.perf_counter() - t0) / 20
+    finally:
+        client.close()
+    print(f"warm-up: a client's connection {t_connect * 1e3:.0f} ms, the first trivial task {t_first * 1e3:.0f} ms, "
+          f"the workers' imports {t_imports:.1f} s, then a task's round trip {t_task * 1e3:.1f} ms "
+          f"(one at a time); load average {os.getloadavg()[0]:.1f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--copies", type=int, default=500, help="AV2 copies (0: skip AV2)")
@@ -137,6 +184,7 @@ def main() -> None:
     ap.add_argument("--map-lanes", type=int, default=0, help="lanes of the shared-map measurement (0: skip)")
     ap.add_argument("--map-units", type=int, default=200)
     ap.add_argument("--workdir", type=Path, default=None)
+    ap.add_argument("--no-warm", action="store_true", help="time the cluster's first job with fresh workers")
     args = ap.parse_args()
     from distributed import LocalCluster
 
@@ -147,6 +195,8 @@ def main() -> None:
     try:
         with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                           dashboard_address=None) as cluster:
+            if not args.no_warm:
+                warm_workers(cluster.scheduler_address)
             if args.map_lanes:
                 compare_scatter(cluster.scheduler_address, args.map_lanes, args.map_units, args.rounds)
             if args.copies:

@@ -202,6 +202,7 @@ def units_per_task(total: int | None, threads: int) -> int:
 
 TASKS_PER_THREAD = 8
 MAX_UNITS_PER_TASK = 64
+HELD_FACTOR = 4  # finished tasks whose results wait for the head of the order, as a multiple of the in-flight limit
 
 
 class _BatchFailed(Exception):
@@ -241,12 +242,18 @@ def _map_on_cluster(fn, units, address, prefetch, initializer, initargs, on_done
         it = iter(units)
         exhausted = False
         index = 0
-        while True:
+
+        def fill() -> None:
+            """Keep `limit` tasks running or queued: a task that finished before the head of the order
+            (whose result waits to be yielded) no longer counts, so no worker idles behind a slow head.
+            At most HELD_FACTOR x `limit` results wait in all (they are small: tasks write their parts)."""
+            nonlocal exhausted, index, limit, limit_at
             now = time.monotonic()
             if now - limit_at > _RESIZE_S:  # the cluster may grow or shrink while the job runs
                 limit = max(1, prefetch) * max(1, sum(client.nthreads().values()))
                 limit_at = now
-            while not exhausted and len(pending) < limit:
+            running = sum(1 for _, _, f in pending if not f.done())
+            while not exhausted and running < limit and len(pending) < HELD_FACTOR * limit:
                 batch = list(itertools.islice(it, per_task))
                 if len(batch) < per_task:
                     exhausted = True
@@ -260,6 +267,10 @@ def _map_on_cluster(fn, units, address, prefetch, initializer, initargs, on_done
                 pending.append((index, len(batch), future))
                 finishing.add(future)
                 index += len(batch)
+                running += 1
+
+        while True:
+            fill()
             if not pending:
                 return
             head_index, count, head = pending[0]
@@ -272,6 +283,7 @@ def _map_on_cluster(fn, units, address, prefetch, initializer, initargs, on_done
                             finishing.add(f)
                 next(finishing)  # blocks until some future finishes (the head among them, sooner or later)
                 done = _report_finished(done, yielded, pending, total, on_done)
+                fill()
             pending.popleft()
             results, error = _results(head, head_index, count, address)
             head.release()  # let the cluster forget the results now, not when the job ends
