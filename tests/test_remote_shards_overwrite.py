@@ -162,12 +162,13 @@ def test_the_cleanup_after_a_switch_lists_only_the_generations_it_removes(s3_ser
     commit_dataset(url, entries, 2)
     monkeypatch.undo()
 
-    live = open_store(url).manifest["shards"][0]["path"].split("/shards/")[0]
+    first_shard = f"{base}/{open_store(url).manifest['shards'][0]['path']}"
     lists = [kw for m, kw in calls if m.startswith("list_objects")]
     assert any(kw.get("Delimiter") == "/" and kw["Prefix"] == f"{base}/generations/" for kw in lists), lists
-    for kw in lists:  # a listing without a delimiter covers only what is removed: the first dataset's shards
-        assert kw.get("Delimiter") == "/" or kw["Prefix"].startswith(f"{base}/shards"), kw
-    assert not any(kw.get("Prefix", "").startswith(f"{base}/{live}") for kw in lists)
+    for kw in lists:
+        # a listing without a delimiter covers only what is removed (the first dataset's shards), or the new
+        # first shard, whose root attributes the commit reads: never the rest of the live or replaced data
+        assert kw.get("Delimiter") == "/" or kw["Prefix"].startswith((f"{base}/shards", first_shard)), kw
     keys = _keys(fs, f"{s3_server.bucket}/{base}")
     assert not any(k.startswith("shards/") for k in keys)
     assert len({k.split("/")[1] for k in keys if k.startswith("generations/")}) == 2

@@ -230,12 +230,13 @@ class _MapKeys:
     def __init__(self, store, unit: SceneUnit) -> None:
         self.store, self.unit = store, unit
         self.epochs: dict[int, np.ndarray] = {}
+        self.offsets = _manifest_offsets(store) if unit.shard_epochs else None
 
     def __call__(self, i: int, k: int) -> str:
         if not self.unit.shard_epochs:
             s, j, prefix, epoch = self.store.scene_table, i, "", self.unit.epochs[k]
         else:
-            shard = _shard_indices(self.store, [i])[0]
+            shard = int(np.searchsorted(self.offsets, i, side="right")) - 1
             home, j = scene_home(self.store, i)
             s = home.scene_table
             if shard not in self.epochs:
