@@ -160,7 +160,7 @@ def test_the_cleanup_after_a_switch_lists_only_the_generations_it_removes(s3_ser
 
     monkeypatch.setattr(s3fs.S3FileSystem, "_call_s3", counted)
     commit_dataset(url, entries, 2)
-    monkeypatch.undo()
+    monkeypatch.setattr(s3fs.S3FileSystem, "_call_s3", real)  # (not undo: that would drop the server's settings)
 
     first_shard = f"{base}/{open_store(url).manifest['shards'][0]['path']}"
     lists = [kw for m, kw in calls if m.startswith("list_objects")]
