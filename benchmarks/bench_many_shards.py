@@ -156,7 +156,8 @@ def main() -> None:
             old = probe("plan-eager", folder, args.eager)
             per = old["total_s"] / args.eager
             print(f"the same, every shard opened ({args.eager} shards): {old['total_s']:.1f} s (opening the shards "
-                  f"and the path check {old['check_s']:.1f} s, validation {old['validate_s']:.1f} s, units {old['units_s']:.1f} s): "
+                  f"and the path check {old['check_s']:.1f} s, validation {old['validate_s']:.1f} s, "
+                  f"units {old['units_s']:.1f} s): "
                   f"{per * 1e3:.1f} ms per shard, ~{per * args.shards / 60:.1f} min for {args.shards}")
         if args.skip_open:
             return
