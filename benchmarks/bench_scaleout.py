@@ -14,6 +14,11 @@ cluster round also pays the workers' imports. The script prints what the warm-up
 first task's round trip) and a warm task's round trip and a client's connection, the per-job costs a
 job on a long-lived cluster still pays.
 
+`--profiler both` (the default) runs the comparisons on two clusters, one after the other: workers with
+Dask's statistical profiler on (Dask's default: it samples the task thread's stack every 10 ms, taking
+the GIL from it) and off (`distributed.worker.profile.enabled: false`, what docs/scaling.md recommends
+for an import cluster); each against its own `--workers 2` rounds.
+
 `--map-lanes N` adds the shared-map measurement: a job of `--map-units` trivial units whose initializer
 gets a map of N straight lanes (a fleet job's one lanes file), run on the cluster with the job scattered
 once to every worker (today's `map_ordered`) and sent inside every task (before), in one run.
@@ -69,10 +74,10 @@ def _time_commits() -> None:
 
     real = writer.StoreWriter.commit
 
-    def commit(self):
+    def commit(self, *args, **kwargs):
         t0 = time.perf_counter()
         try:
-            return real(self)
+            return real(self, *args, **kwargs)
         finally:
             _COMMITS.append(time.perf_counter() - t0)
 
@@ -176,6 +181,60 @@ def warm_workers(address: str) -> None:
           f"(one at a time); load average {os.getloadavg()[0]:.1f}")
 
 
+PROFILER_CHOICES = {"on": [True], "off": [False], "both": [True, False]}
+
+
+def _profiling(address: str) -> bool:
+    """Whether the cluster's workers run Dask's statistical profiler (what they were started with)."""
+    import dask
+
+    from emp_data.execution import connect
+
+    client = connect(address)
+    try:
+        seen = set(client.run(lambda: bool(dask.config.get("distributed.worker.profile.enabled"))).values())
+    finally:
+        client.close()
+    return seen == {True}
+
+
+def run_cluster(args, work: Path, profiler: bool) -> None:
+    """One LocalCluster (2 processes, 1 thread each, 127.0.0.1), its workers started with Dask's profiler
+    on (Dask's default) or off; the comparisons against `--workers 2` on it."""
+    import dask
+    from distributed import LocalCluster
+
+    with dask.config.set({"distributed.worker.profile.enabled": profiler}), \
+            LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                         dashboard_address=None) as cluster:
+        label = "Dask's profiler on (default)" if _profiling(cluster.scheduler_address) else "Dask's profiler off"
+        print(f"--- LocalCluster, workers with {label}")
+        if not args.no_warm:
+            warm_workers(cluster.scheduler_address)
+        if args.map_lanes:
+            compare_scatter(cluster.scheduler_address, args.map_lanes, args.map_units, args.rounds)
+        if args.copies:
+            from emp_adapters.argoverse.av2 import import_av2
+
+            src = work / "av2" / "val"
+
+            def run_av2(out, workers, scheduler):
+                store, report = import_av2(src.parent, out, workers=workers, scheduler=scheduler,
+                                           log=lambda m: None)
+                assert len(store) == args.copies and report.skipped == 0, report.problems[:3]
+
+            compare("av2", args.copies, "scenes", run_av2, work, cluster.scheduler_address, args.rounds)
+        if args.log_rows:
+            from emp_adapters.logs.importer import import_logs
+
+            parquet, mapping = work / "fleet.parquet", work / "mapping.toml"
+
+            def run_logs(out, workers, scheduler):
+                import_logs(str(parquet), mapping, out, workers=workers, scheduler=scheduler)
+
+            compare("fleet log", args.log_rows, "rows", run_logs, work, cluster.scheduler_address, args.rounds)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--copies", type=int, default=500, help="AV2 copies (0: skip AV2)")
@@ -185,49 +244,29 @@ def main() -> None:
     ap.add_argument("--map-units", type=int, default=200)
     ap.add_argument("--workdir", type=Path, default=None)
     ap.add_argument("--no-warm", action="store_true", help="time the cluster's first job with fresh workers")
+    ap.add_argument("--profiler", choices=sorted(PROFILER_CHOICES), default="both",
+                    help="the cluster's workers with Dask's statistical profiler on (Dask's default), off, or "
+                         "both, one cluster after the other, each against its own --workers 2 rounds")
     args = ap.parse_args()
-    from distributed import LocalCluster
 
     _time_commits()
     print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     work = Path(args.workdir or tempfile.mkdtemp(prefix="bench-scaleout-"))
     work.mkdir(parents=True, exist_ok=True)
     try:
-        with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                          dashboard_address=None) as cluster:
-            if not args.no_warm:
-                warm_workers(cluster.scheduler_address)
-            if args.map_lanes:
-                compare_scatter(cluster.scheduler_address, args.map_lanes, args.map_units, args.rounds)
-            if args.copies:
-                from av2_fixtures import SAMPLE_PARQUET, make_copies
+        if args.copies:
+            from av2_fixtures import SAMPLE_PARQUET, make_copies
 
-                from emp_adapters.argoverse.av2 import import_av2
+            if not SAMPLE_PARQUET.exists():
+                sys.exit(f"real AV2 sample not found at {SAMPLE_PARQUET.parent}")
+            make_copies(work / "av2" / "val", args.copies)
+        if args.log_rows:
+            from bench_import_logs import MAPPING, generate
 
-                if not SAMPLE_PARQUET.exists():
-                    sys.exit(f"real AV2 sample not found at {SAMPLE_PARQUET.parent}")
-                src = work / "av2" / "val"
-                make_copies(src, args.copies)
-
-                def run_av2(out, workers, scheduler):
-                    store, report = import_av2(src.parent, out, workers=workers, scheduler=scheduler,
-                                               log=lambda m: None)
-                    assert len(store) == args.copies and report.skipped == 0, report.problems[:3]
-
-                compare("av2", args.copies, "scenes", run_av2, work, cluster.scheduler_address, args.rounds)
-            if args.log_rows:
-                from bench_import_logs import MAPPING, generate
-
-                from emp_adapters.logs.importer import import_logs
-
-                parquet, mapping = work / "fleet.parquet", work / "mapping.toml"
-                generate(parquet, args.log_rows)
-                mapping.write_text(MAPPING)
-
-                def run_logs(out, workers, scheduler):
-                    import_logs(str(parquet), mapping, out, workers=workers, scheduler=scheduler)
-
-                compare("fleet log", args.log_rows, "rows", run_logs, work, cluster.scheduler_address, args.rounds)
+            generate(work / "fleet.parquet", args.log_rows)
+            (work / "mapping.toml").write_text(MAPPING)
+        for profiler in PROFILER_CHOICES[args.profiler]:
+            run_cluster(args, work, profiler)
         print(f"load average at the end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     finally:
         if args.workdir is None:

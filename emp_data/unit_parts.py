@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from emp_data.errors import StoreError
-from emp_data.execution import map_ordered
+from emp_data.execution import map_ordered, scheduler_address
 from emp_data.objstore import filesystem, is_url, put_object, remove_tree
 from emp_data.scene import MapData, Scene
 from emp_data.storage.reader import ScenarioStore
@@ -286,8 +286,8 @@ class UnitStoreWriter(StoreWriter):
         parts = [self._fetch(n) for n in names] if self.url else [self.parts_dir / n for n in names]
         return parts, True
 
-    def commit(self) -> ScenarioStore:
-        store = super().commit()
+    def commit(self, workers: int = 1) -> ScenarioStore:
+        store = super().commit(workers=workers)
         if self.url is not None:
             remove_tree(self.unit_parts.rpartition("/")[0])  # the parts on the object store
         return store
@@ -306,10 +306,12 @@ def run_unit_job(
     on_done: Callable[[int, int], None] | None = None,
     start_method: str | None = None,
     before_commit: Callable[[], None] | None = None,
+    commit_workers: int | None = None,
 ) -> ScenarioStore:
     """Run the units without a durable part (`task((writer.unit_parts, index, unit))` writes it), then
     commit. `on_unit` sees every unit's result in unit order, those found durable on --resume included,
-    so a report counts each problem once whichever run found it."""
+    so a report counts each problem once whichever run found it. `commit_workers`: the processes that
+    encode the store at the commit (default `commit_processes(workers, scheduler)`)."""
     if len(units) != writer.n_units:
         raise StoreError(f"{writer.where}: {len(units)} units planned for a writer of {writer.n_units}")
     durable = writer.durable()
@@ -331,4 +333,20 @@ def run_unit_job(
             on_unit(result)
     if before_commit is not None:
         before_commit()
-    return writer.commit()
+    return writer.commit(workers=commit_workers or commit_processes(workers, scheduler))
+
+
+MAX_COMMIT_PROCESSES = 4
+
+
+def commit_processes(workers: int, scheduler: str | None) -> int:
+    """How many processes of this (the client's) machine encode a job's store at its commit.
+
+    The units' parts are raw arrays (their rows' place in the store's chunks is only known at the
+    commit), so the commit compresses and hashes every array. Locally it gets the job's `workers`. After
+    a cluster job this machine's cores are otherwise idle while the commit runs, so it uses them, up to
+    MAX_COMMIT_PROCESSES: on 2 cores a one-process commit left one core idle for ~2 s per 2,000 AV2
+    scenes (docs/scaling.md). The bytes do not depend on the count."""
+    if scheduler_address(scheduler) is None:
+        return max(1, workers)
+    return max(1, min(MAX_COMMIT_PROCESSES, os.cpu_count() or 1))

@@ -214,3 +214,36 @@ def test_a_unit_commit_in_worker_processes_points_each_scene_at_its_own_or_the_s
         got = store[i].map
         np.testing.assert_array_equal(got.lanes["lane_id"], scene.map.lanes["lane_id"], err_msg=f"scene {i}")
         np.testing.assert_array_equal(got.lane_points["x"], scene.map.lane_points["x"], err_msg=f"scene {i}")
+
+
+def test_a_job_of_many_small_unit_parts_commits_in_processes_into_the_same_bytes(tmp_path):
+    """Parts below the commit's byte threshold still go to the pool when there are many of them (the
+    commit reads every array of every part: a cluster job's 125 small AV2 parts spent 2.4 s on that in
+    one process), and a cluster job's commit uses this machine's cores: the bytes stay the same."""
+    from emp_data.storage import writer as writer_module
+    from emp_data.unit_parts import commit_processes, run_unit_job
+
+    units = [[k] for k in range(writer_module.PARALLEL_COMMIT_PARTS)]  # one small scene each
+
+    def job(path: Path) -> UnitStoreWriter:
+        return UnitStoreWriter(path, store_attrs(), plan={"test": 2}, n_units=len(units))
+
+    w = job(tmp_path / "one")
+    for i, seeds in enumerate(units):
+        write_unit_part(w.parts_dir, i, [make_scene(s) for s in seeds])
+    parts, _ = w._parts_to_commit()
+    assert sum(p.stat().st_size for p in parts) < writer_module.PARALLEL_COMMIT_BYTES
+    assert writer_module._commit_pool(2, parts) is not None
+    assert writer_module._commit_pool(2, parts[:-1]) is None  # one part fewer: in this process
+    one = w.commit(workers=1)
+    assert commit_processes(1, "tcp://127.0.0.1:1") == min(4, os.cpu_count() or 1)  # (not contacted)
+    assert commit_processes(3, "") == 3
+    pooled = run_unit_job([(None, u) for u in units], _write_scenes, job(tmp_path / "pool"), workers=2,
+                          commit_workers=2)
+    assert len(one) == len(pooled) == len(units)
+    assert store_bytes(tmp_path / "one") == store_bytes(tmp_path / "pool")
+
+
+def _write_scenes(job: tuple[str, int, tuple[None, list[int]]]):
+    parts_dir, index, (_, seeds) = job
+    return write_unit_part(parts_dir, index, [make_scene(s) for s in seeds])

@@ -17,6 +17,7 @@ import fcntl
 import hashlib
 import json
 import os
+import re
 import shutil
 import tempfile
 import weakref
@@ -700,7 +701,30 @@ class _PartView:
         with open(self.part, "rb") as f:
             f.seek(offset)
             raw = f.read(size)
+        return _plain_npy(raw) if raw[:8] == _NPY_V1 else np.lib.format.read_array(io.BytesIO(raw), allow_pickle=False)
+
+
+_NPY_V1 = b"\x93NUMPY\x01\x00"
+# The header np.save writes for a 1-D C-order array: {'descr': '<f4', 'fortran_order': False, 'shape': (12,), }
+_NPY_1D = re.compile(rb"\{'descr': '([<|][a-z]\d+)', 'fortran_order': False, 'shape': \((\d+),\), \} *\n")
+
+
+def _plain_npy(raw: bytes) -> np.ndarray:
+    """A version-1 .npy entry of a 1-D array (what the writers store), without numpy's general header
+    parser: the commit reads every array of every part, and that parser (a literal_eval per entry) was a
+    quarter of a many-part commit's time. Any other header goes to numpy's reader."""
+    import io
+
+    header_len = int.from_bytes(raw[8:10], "little")
+    m = _NPY_1D.fullmatch(raw[10 : 10 + header_len])
+    if m is None:
         return np.lib.format.read_array(io.BytesIO(raw), allow_pickle=False)
+    dtype, n = np.dtype(m.group(1).decode()), int(m.group(2))
+    start = 10 + header_len
+    if len(raw) - start != n * dtype.itemsize:
+        raise StoreError(f"a part's entry holds {len(raw) - start} bytes where its header gives {n} x {dtype}; "
+                         "the part is damaged: delete the partial folder and run again without --resume")
+    return np.frombuffer(raw, dtype=dtype, count=n, offset=start)
 
 
 def _replace_dir(new: Path, final: Path) -> None:
@@ -857,8 +881,11 @@ def _write_array(
     return out.written, (hasher.digest() if hasher is not None else digest)
 
 
-# Below this many bytes of parts a commit runs in this process: a pool's start costs more than it saves.
+# Below this many bytes of parts, and this many parts, a commit runs in this process: a pool's start costs
+# more than it saves. The part count matters on its own: the commit reads every array of every part, and
+# a job's many small unit parts (2,000 AV2 scenes: 125 parts, 18 MB) spent 2.4 s on 9,250 such reads.
 PARALLEL_COMMIT_BYTES = 32 << 20
+PARALLEL_COMMIT_PARTS = 32
 
 # A commit worker's parsed part directories (each worker parses a part's zip directory once, not once
 # per array it writes); set in each worker by `_start_commit_worker`.
@@ -877,7 +904,7 @@ def _commit_pool(workers: int, parts: list[Path]):
 
     if workers <= 1 or mp.current_process().daemon or "fork" not in mp.get_all_start_methods():
         return None
-    if sum(p.stat().st_size for p in parts) < PARALLEL_COMMIT_BYTES:
+    if len(parts) < PARALLEL_COMMIT_PARTS and sum(p.stat().st_size for p in parts) < PARALLEL_COMMIT_BYTES:
         return None
     from concurrent.futures import ProcessPoolExecutor
 
