@@ -37,17 +37,15 @@ def run_shaping(
     `produce(store, on_block)` replaces `transform` for the block-wise commands (window, shape): the
     bar then counts blocks of windows. `units(store)` plans the same work as units for a cluster
     (`scheduler`) or an object-store output: the bar then counts the units as their futures finish."""
-    from emp_data.execution import scheduler_address
-    from emp_data.objstore import is_url
     from emp_data.paths import check_output_paths
     from emp_data.store import open_store
     from emp_data.transforms.driver import run_transform
-    from emp_data.transforms.units import source_paths, tasks_validate
+    from emp_data.transforms.units import runs_as_units, source_paths, tasks_validate
     from emp_data.validate import require_valid
 
     store = open_store(src)
-    as_units = units is not None and (shards or scheduler_address(scheduler) is not None or is_url(out)
-                                      or (workers > 1 and produce is None))
+    as_units = runs_as_units(planned=units is not None, shards=shards, scheduler=scheduler, out=out, workers=workers,
+                             streaming=produce is None)
     # refused before the progress bar starts (the driver checks again, for Python callers); the tasks of a
     # manifest dataset's units validate the shards they read, so the client opens none
     check_output_paths(source_paths(store), out)

@@ -18,7 +18,6 @@ from typing import Any
 from emp_data.errors import ConfigError
 from emp_data.execution import scheduler_address
 from emp_data.lineage import make_lineage
-from emp_data.objstore import is_url
 from emp_data.paths import check_output_paths
 from emp_data.scene import Scene
 from emp_data.storage.writer import FlatBlock
@@ -137,12 +136,12 @@ def run_transform(
         from emp_data.registry import check_name
 
         check_name(name)
-    from emp_data.transforms.units import source_paths, tasks_validate
+    from emp_data.transforms.units import runs_as_units, source_paths, tasks_validate
 
     check_output_paths(source_paths(src), out)
     address = scheduler_address(scheduler)
-    as_units = shards or (units is not None and (address is not None or is_url(out)
-                                                 or (workers > 1 and produce is None)))
+    as_units = runs_as_units(planned=units is not None, shards=shards, scheduler=address or "", out=out,
+                             workers=workers, streaming=produce is None)
     # a caller that already ran require_valid (the CLI, before its bar) skips a 2nd pass; the units of a
     # manifest dataset validate the shards they read (the client reads none)
     if not input_validated and not tasks_validate(src, as_units):

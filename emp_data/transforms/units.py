@@ -30,6 +30,7 @@ import numpy as np
 
 from emp_data.datasets import ManifestStore, MultiStore, scene_home
 from emp_data.errors import EmpError, StoreError
+from emp_data.execution import scheduler_address
 from emp_data.objstore import is_url
 from emp_data.scene import Scene
 from emp_data.transforms.blocks import LogMeta, WindowBlock, plan_blocks
@@ -382,6 +383,14 @@ def plan_manifest_units(store: ManifestStore, keeps_maps: bool = False) -> list[
             start = offset
     close()
     return units
+
+
+def runs_as_units(*, planned: bool, shards: bool, scheduler: str | None, out, workers: int, streaming: bool) -> bool:
+    """Whether a shaping job runs as planned units (`planned`: the command can plan them) with durable
+    parts: a dataset of shards, a cluster (`scheduler`, or $EMP_SCHEDULER), an object-store output, or
+    a streaming transform (no pool of its own) with `workers` > 1. Otherwise it streams in this process."""
+    return shards or (planned and (scheduler_address(scheduler) is not None or is_url(out)
+                                   or (workers > 1 and streaming)))
 
 
 def tasks_validate(store, as_units: bool) -> bool:
