@@ -2,6 +2,7 @@
 
 Usage: python benchmarks/quality.py [--out bench-out/quality] [--minutes 8] [--train-steps 200] [--epochs 4]
                                     [--val-batches 8] [--seed 2333] [--side-by-side]
+                                    [--lane-types vehicle,bike,bus] [--models emp-m,emp-d]
 
 Makes the demo's data at AV2's horizon (`emp demo --data-only --history 5 --future 6 --radius 150`: 5 s
 history, 6 s future at 10 Hz, the published 150 m filter with the segment lane test, lanes split into
@@ -91,9 +92,16 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=4)
     ap.add_argument("--val-batches", type=int, default=8, help="validation batches per epoch")
     ap.add_argument("--seed", type=int, default=2333, help="training seed of both models")
+    ap.add_argument("--lane-types", default=None,
+                    help="keep only these lane types (emp demo --lane-types), e.g. vehicle,bike,bus: AV2's maps "
+                         "hold no sidewalks; default: every type")
+    ap.add_argument("--models", default=",".join(MODELS), help="which of emp-m,emp-d to train and evaluate")
     ap.add_argument("--side-by-side", action="store_true",
                     help="train and evaluate both models at once, one torch thread each (about 11 + 17 GB)")
     args = ap.parse_args()
+    models = {m: MODELS[m] for m in args.models.split(",") if m}
+    if not models or set(models) - set(MODELS):
+        ap.error(f"--models: choose from {', '.join(MODELS)}")
     from machine import describe  # benchmarks/machine.py
 
     print(describe())  # the CPU these figures come from
@@ -102,7 +110,8 @@ def main() -> None:
     t0, load_before = time.perf_counter(), os.getloadavg()
     print("$ emp demo --data-only ...", flush=True)
     subprocess.run(emp_cmd("demo", "--out", str(out), "--minutes", f"{args.minutes:g}", "--history", "5",
-                           "--future", "6", "--radius", "150", "--data-only", "--overwrite"), check=True, env=env)
+                           "--future", "6", "--radius", "150", "--data-only", "--overwrite",
+                           *(["--lane-types", args.lane_types] if args.lane_types else [])), check=True, env=env)
     data_s = time.perf_counter() - t0
     info = json.loads(subprocess.run(emp_cmd("datasets", "info", "demo-train", "--json"), check=True, text=True,
                                      capture_output=True, env=env).stdout)
@@ -115,40 +124,42 @@ def main() -> None:
                             "--out", str(out / "runs" / name), "--epochs", str(args.epochs), "--seed", str(args.seed),
                             "--limit-train-batches", str(batches), "--limit-val-batches", str(args.val_batches),
                             *recipe, "--overwrite", "--no-progress")
-              for name, decoder in MODELS.items()}
+              for name, decoder in models.items()}
     t1 = time.perf_counter()
     train_s = run_logged(trains, out / "logs", env, args.side_by_side)
     t2 = time.perf_counter()
     evals = {f"eval-{name}": emp_cmd("eval", "--checkpoint", str(out / "runs" / name / "checkpoints" / "best.ckpt"),
                                      "--dataset", "demo-test", "--threads", threads, "--json")
-             for name in MODELS}
+             for name in models}
     run_logged(evals, out / "logs", env, args.side_by_side)
     eval_s = time.perf_counter() - t2
     reports = {}
-    for name in MODELS:
+    for name in models:
         reports[name] = json.loads((out / "logs" / f"eval-{name}.log").read_text())
         (out / f"eval_test_{name}.json").write_text(json.dumps(reports[name], indent=1))
     total = time.perf_counter() - t0
-    print(f"\nheld-out city: {reports['emp-m']['scenarios']} scenarios; data {data_s / 60:.1f} min, training "
-          f"{'side by side ' if args.side_by_side else ''}{(t2 - t1) / 60:.1f} min (EMP-M ends at "
-          f"{train_s['emp-m'] / 60:.1f} min, "
-          f"{cpu_seconds(out / 'runs' / 'emp-m') / 60:.1f} CPU-min; EMP-D at {train_s['emp-d'] / 60:.1f} min, "
-          f"{cpu_seconds(out / 'runs' / 'emp-d') / 60:.1f} CPU-min), evaluation {eval_s / 60:.1f} min; "
-          f"total {total / 60:.1f} min (budget 60: {'met' if total <= 3600 else 'NOT met'}); "
-          f"load average {load_before[0]:.1f} before, {os.getloadavg()[0]:.1f} after")
-    cv = reports["emp-m"]["metrics"]["constant_velocity"]["overall"]
-    print(f"{'metric':16s} {'const. vel.':>12s} {'EMP-M':>10s} {'x CV':>6s} {'EMP-D':>10s} {'x CV':>6s} target")
+    first = next(iter(models))
+    each = "; ".join(f"{n.upper()} ends at {train_s[n] / 60:.1f} min, {cpu_seconds(out / 'runs' / n) / 60:.1f} CPU-min"
+                     for n in models)
+    print(f"\nheld-out city: {reports[first]['scenarios']} scenarios; data {data_s / 60:.1f} min, training "
+          f"{'side by side ' if args.side_by_side else ''}{(t2 - t1) / 60:.1f} min ({each}), evaluation "
+          f"{eval_s / 60:.1f} min; total {total / 60:.1f} min (budget 60: {'met' if total <= 3600 else 'NOT met'}"
+          f"{'' if len(models) == len(MODELS) else ', for ' + ' and '.join(n.upper() for n in models) + ' only'}); "
+          f"lane types: {args.lane_types or 'all'}; load average {load_before[0]:.1f} before, "
+          f"{os.getloadavg()[0]:.1f} after")
+    cv = reports[first]["metrics"]["constant_velocity"]["overall"]
+    print(f"{'metric':16s} {'const. vel.':>12s}" + "".join(f" {n.upper():>10s} {'x CV':>6s}" for n in models)
+          + " target")
     for key in ("minADE6", "minFDE6", "MR6", "brier-minFDE6", "minFDE1"):
-        m = reports["emp-m"]["metrics"]["model"]["overall"][key]
-        d = reports["emp-d"]["metrics"]["model"]["overall"][key]
         b = cv[key]
+        got = {n: reports[n]["metrics"]["model"]["overall"][key] for n in models}
         target = ""
-        if key in TARGETS:
-            target = f"EMP-M <= {TARGETS[key]:.2f}x: {'met' if m <= TARGETS[key] * b else 'NOT met'}"
-        print(f"{key:16s} {b:12.3f} {m:10.3f} {m / b:6.2f} {d:10.3f} {d / b:6.2f} {target}")
-    m6, d6 = (reports[n]["metrics"]["model"]["overall"]["minFDE6"] for n in MODELS)
-    print(f"EMP-D <= EMP-M in minFDE6: {'met' if d6 <= m6 else 'NOT met'} ({d6:.3f} vs {m6:.3f})")
-
+        if key in TARGETS and "emp-m" in got:
+            target = f"EMP-M <= {TARGETS[key]:.2f}x: {'met' if got['emp-m'] <= TARGETS[key] * b else 'NOT met'}"
+        print(f"{key:16s} {b:12.3f}" + "".join(f" {v:10.3f} {v / b:6.2f}" for v in got.values()) + f" {target}")
+    if set(models) == set(MODELS):
+        m6, d6 = (reports[n]["metrics"]["model"]["overall"]["minFDE6"] for n in MODELS)
+        print(f"EMP-D <= EMP-M in minFDE6: {'met' if d6 <= m6 else 'NOT met'} ({d6:.3f} vs {m6:.3f})")
 
 if __name__ == "__main__":
     main()

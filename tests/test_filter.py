@@ -257,3 +257,60 @@ def test_segment_region_test_agrees_with_dense_sampling(shape):
     clear = inside | (level.min(axis=1) > radius + 0.2)
     assert clear.mean() > 0.99 and 0.1 < inside.mean() < 0.9
     np.testing.assert_array_equal(got[clear], inside[clear])
+
+
+def _with_sidewalk(scene: Scene) -> Scene:
+    """The hand-built scene with L3 (the lane beside "edge") a sidewalk, as SUMO's networks have them."""
+    m = scene.map
+    lanes = dict(m.lanes)
+    lanes["lane_type"] = lanes["lane_type"].copy()
+    lanes["lane_type"][list(m.lanes["lane_id"]).index("L3")] = int(LaneType.PEDESTRIAN)
+    return Scene(**{**scene.__dict__, "map": MapData(**{**m.__dict__, "lanes": lanes})})
+
+
+def test_lane_types_keep_only_those_lanes_of_the_region_and_measure_off_lane_agents_to_them():
+    """A sidewalk in the region goes with --lane-types vehicle, counted apart from the region's removals;
+    the agent that was on lanes only through it ("edge", 2 m from it) is then off every kept lane; the
+    links that pointed at it dangle; and the block path (every scene of a map at once) agrees."""
+    from emp_data.transforms.filter import filter_block
+
+    scene = _with_sidewalk(_scene())
+    cfg = FilterConfig(lane_types=(int(LaneType.VEHICLE),))
+    report = FilterReport()
+    out = filter_scene(scene, cfg, report)
+    assert list(out.map.lanes["lane_id"]) == ["L0", "L2", "L4"]
+    assert report.lanes_removed == 1 and report.lanes_removed_by_type == 1 and report.lanes_out == 3
+    without = FilterReport()
+    assert "edge" in _kept(filter_scene(scene, FilterConfig(), without))  # without the rule: kept, through L3
+    assert "edge" not in _kept(out)
+    assert report.agents_removed["off_lane"] == without.agents_removed["off_lane"] + 1
+    links = out.map.lane_links
+    to_l3 = links["target_id"] == "L3"
+    assert to_l3.any() and (links["target"][to_l3] == -1).all()
+    block_report = FilterReport()
+    block = filter_block([scene, scene], cfg, block_report)
+    for b in block:
+        assert _kept(b) == _kept(out) and list(b.map.lanes["lane_id"]) == list(out.map.lanes["lane_id"])
+    assert block_report.lanes_removed_by_type == 2 and block_report.agents_removed == {
+        k: 2 * v for k, v in report.agents_removed.items()}
+    assert cfg.as_dict()["lane_types"] == ["vehicle"] and "lane_types" not in FilterConfig().as_dict()
+
+
+def test_filter_cli_lane_types_drops_the_sidewalks_and_names_a_wrong_type(tmp_path, capsys):
+    from conftest import store_attrs
+    from test_window import run_emp
+
+    from emp_data.store import StoreWriter, open_store
+
+    with StoreWriter(tmp_path / "src", store_attrs()) as w:
+        w.append([_with_sidewalk(_scene())])
+    code, out, err = run_emp(["filter", tmp_path / "src", "--out", tmp_path / "f", "--lane-types", "vehicle,bike,bus"],
+                             capsys)
+    assert code == 0, err
+    got = open_store(tmp_path / "f")
+    assert list(got[0].map.lanes["lane_id"]) == ["L0", "L2", "L4"]
+    assert got.attrs["shaping"]["filter"]["lane_types"] == ["vehicle", "bike", "bus"]
+    line = next(ln for ln in out.splitlines() if "removed by --lane-types" in ln)
+    assert line.split("│")[2].strip() == "1"
+    code, _, err = run_emp(["filter", tmp_path / "src", "--out", tmp_path / "g", "--lane-types", "sidewalk"], capsys)
+    assert code == 1 and "--lane-types:" in err and "vehicle" in err and not (tmp_path / "g").exists()

@@ -193,6 +193,10 @@ def register(app: typer.Typer) -> None:
         future: float = typer.Option(3.0, "--future", help="Future seconds (AV2: 6)."),
         radius: float = typer.Option(
             60.0, "--radius", help="Filter region around the focal agent, metres (the published filter: 150)."),
+        lane_types: str = typer.Option(
+            None, "--lane-types",
+            help="Keep only these lane types in the filter, e.g. vehicle,bike,bus (AV2's: no sidewalks); "
+                 "default: every type, sidewalks included (what the demo's figures were measured with)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an earlier demo in --out."),
         data_only: bool = typer.Option(
             False, "--data-only",
@@ -250,7 +254,7 @@ def register(app: typer.Typer) -> None:
                 ["shape", str(stores / f"{name}-logs"), "--out", str(stores / f"{name}-normalized"), "--history",
                  f"{history:g}", "--future", f"{future:g}", "--stride", "2", "--focal", "moving", "--min-motion", "5",
                  "--max-focal-per-window", str(focal), "--radius", f"{radius:g}", "--lane-radius", f"{radius:g}",
-                 "--lane-test", "segments", *force],
+                 "--lane-test", "segments", *(["--lane-types", lane_types] if lane_types else []), *force],
             ]))
             normalized[split].append(str(stores / f"{name}-normalized"))
         steps.extend(_run_pipelines(pipelines, parallel=max(1, min(len(pipelines), os.cpu_count() or 1))))

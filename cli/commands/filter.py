@@ -30,6 +30,22 @@ def parse_distance(text: str, option: str) -> float | None:
     return value
 
 
+LANE_TYPES_HELP = ("Of the lanes in the region, keep only these lane types, e.g. vehicle,bike,bus (what AV2's maps "
+                   "hold: no sidewalks); default: every type.")
+
+
+def parse_lane_types(text: str | None) -> tuple[int, ...] | None:
+    """'vehicle,bike,bus' -> LaneType codes (a clear error names the option and the known types)."""
+    from emp_data.schema import LaneType
+
+    if text is None or not text.strip():
+        return None
+    try:
+        return tuple(int(LaneType.parse(t)) for t in text.split(",") if t.strip())
+    except ValueError as err:
+        raise ConfigError(f"--lane-types: {err}") from err
+
+
 def register(app: typer.Typer) -> None:
     @app.command("filter")
     def filter_(
@@ -49,6 +65,7 @@ def register(app: typer.Typer) -> None:
             "the published waypoint test; drops long straight lanes whose ends are outside)."
         ),
         types: str = typer.Option(None, help="Keep only these object types, e.g. vehicle,bus,cyclist."),
+        lane_types: str = typer.Option(None, help=LANE_TYPES_HELP),
         min_history_steps: int = typer.Option(
             0, help="Drop agents with fewer valid states than this up to the current step."
         ),
@@ -67,10 +84,13 @@ def register(app: typer.Typer) -> None:
         """Filter agents, lanes and polygons around the focal agent at the current step.
 
         Rules, in order: --types, observed at the current step, --radius, --min-history-steps, the
-        lane region, --max-lane-distance. The focal agent is always kept. Prints how many agents and
+        lane region, --lane-types, --max-lane-distance. The focal agent is always kept. Prints how many agents and
         lanes each rule removed. Defaults are the published EMP preprocessing.
 
         Example: emp filter fleet-scenarios --out fleet-filtered --radius 150 --max-lane-distance 5
+
+        Example (lanes as AV2's maps hold them, no sidewalks): emp filter sim-scenarios --out sim-filtered
+        --lane-types vehicle,bike,bus
 
         Example (a Dask cluster): emp filter s3://fleet/scenarios.zarr --out s3://fleet/filtered.zarr
         --scheduler tcp://head:8786
@@ -80,7 +100,7 @@ def register(app: typer.Typer) -> None:
 
         cfg = filter_config(radius=radius, lane_radius=lane_radius, lane_shape=lane_shape, lane_test=lane_test,
                             types=types, min_history_steps=min_history_steps, max_lane_distance=max_lane_distance,
-                            keep_unobserved=keep_unobserved)
+                            keep_unobserved=keep_unobserved, lane_types=lane_types)
         report = FilterReport()
 
         def transform(scenes):
@@ -97,7 +117,7 @@ def register(app: typer.Typer) -> None:
 
 def filter_config(
     *, radius: str, lane_radius: str, lane_shape: str, lane_test: str, types: str | None, min_history_steps: int,
-    max_lane_distance: str, keep_unobserved: bool,
+    max_lane_distance: str, keep_unobserved: bool, lane_types: str | None = None,
 ):
     """FilterConfig from the command-line values ('off' turns a distance rule off)."""
     from emp_data.transforms.filter import FilterConfig
@@ -111,6 +131,7 @@ def filter_config(
         min_history_steps=min_history_steps,
         max_lane_distance=parse_distance(max_lane_distance, "--max-lane-distance"),
         require_current=not keep_unobserved,
+        lane_types=parse_lane_types(lane_types),
     )
     cfg.check()
     return cfg
@@ -128,7 +149,8 @@ def filter_rows(report) -> list:
     rows = [("scenes", report.scenes), ("agents in", report.agents_in)]
     rows += [(f"  removed by {label}", report.agents_removed[k]) for k, label in rules.items()]
     rows += [("agents kept", report.agents_out), ("lanes in", report.lanes_in),
-             ("  removed by --lane-radius", report.lanes_removed), ("lanes kept", report.lanes_out),
+             ("  removed by --lane-radius", report.lanes_removed),
+             ("  removed by --lane-types", report.lanes_removed_by_type), ("lanes kept", report.lanes_out),
              ("polygons removed by --lane-radius", report.polygons_removed)]
     if report.off_lane_skipped_no_lanes:
         rows.append(("scenes without lanes (off-lane rule skipped)", report.off_lane_skipped_no_lanes))

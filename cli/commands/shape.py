@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from emp_cli.commands.filter import filter_config, filter_rows
+from emp_cli.commands.filter import LANE_TYPES_HELP, filter_config, filter_rows
 from emp_cli.commands.window import (
     NAME_HELP,
     RESUME_HELP,
@@ -44,6 +44,7 @@ def register(app: typer.Typer) -> None:
         lane_shape: str = typer.Option("box", help="Lane region: box (published) or circle."),
         lane_test: str = typer.Option("segments", help="Lane region test: segments or points (as emp filter)."),
         types: str = typer.Option(None, help="Keep only these object types, e.g. vehicle,bus,cyclist."),
+        lane_types: str = typer.Option(None, help=LANE_TYPES_HELP),
         min_history_steps: int = typer.Option(0, help="Drop agents with fewer valid states up to the current step."),
         max_lane_distance: str = typer.Option("5", help="Drop agents farther than this from every kept lane; 'off'."),
         precision: str = typer.Option("exact", help="'exact', 'float32' or 'mm' (as emp normalize)."),
@@ -85,7 +86,7 @@ def register(app: typer.Typer) -> None:
         fcfg = filter_config(
             radius=str(radius) if radius else "off", lane_radius=lane_radius, lane_shape=lane_shape,
             lane_test=lane_test, types=types, min_history_steps=min_history_steps,
-            max_lane_distance=max_lane_distance, keep_unobserved=False,
+            max_lane_distance=max_lane_distance, keep_unobserved=False, lane_types=lane_types,
         )
         try:
             precision_grid(precision)

@@ -19,6 +19,10 @@ removed by any rule, since a scenario without its focal agent is meaningless):
    vertices outside it; on maps with long straight segments (SUMO's and OpenStreetMap's networks, many
    fleet maps) the vertex test dropped the very lane the focal agent drives on: in the demo's generated
    grid and spider networks 37-46 % of the scenes were left with no lane at all.
+5b. `lane_types`: of the lanes in the region, keep only those of these lane types. AV2's and AV1's
+   maps hold vehicle, bike and bus lanes only; SUMO's and OpenStreetMap's networks (and many fleet
+   maps) also hold sidewalks (`pedestrian`, 20-35 % of the lanes of the demo's networks), which the
+   model sees as lanes like any other. Counted apart (`lanes_removed_by_type`). Off (None) by default.
 6. `max_lane_distance`: agents whose position at the current step is farther than this from every
    kept lane's centre line (distance to the polyline's segments; the published code measures to 20
    resampled centre-line points, so it can only be larger by half a sample spacing). Skipped, and
@@ -38,7 +42,7 @@ import numpy as np
 
 from emp_data.errors import ConfigError, InputError
 from emp_data.scene import MapData, Scene, gather_ranges
-from emp_data.schema import ObjectType
+from emp_data.schema import LaneType, ObjectType
 from emp_data.transforms.segment_grid import SegmentGrid
 from emp_data.transforms.select import (
     lane_point_parts,
@@ -63,6 +67,7 @@ class FilterConfig:
     min_history_steps: int = 0
     max_lane_distance: float | None = 5.0
     require_current: bool = True
+    lane_types: tuple[int, ...] | None = None  # LaneType codes kept (None: every type)
 
     def check(self) -> None:
         for name in ("radius", "lane_radius", "max_lane_distance"):
@@ -80,6 +85,10 @@ class FilterConfig:
         d = asdict(self)
         if self.types is not None:
             d["types"] = [ObjectType(t).name.lower() for t in self.types]
+        if self.lane_types is None:
+            d.pop("lane_types")  # (the lineage of a filter without the rule reads as before the rule existed)
+        else:
+            d["lane_types"] = [LaneType(t).name.lower() for t in self.lane_types]
         return d
 
 
@@ -91,13 +100,14 @@ class FilterReport:
     agents_removed: dict[str, int] = field(default_factory=lambda: dict.fromkeys(AGENT_RULES, 0))
     lanes_in: int = 0
     lanes_out: int = 0
-    lanes_removed: int = 0
+    lanes_removed: int = 0  # outside the lane region
+    lanes_removed_by_type: int = 0  # in the region, of a type not in `lane_types`
     polygons_removed: int = 0
     off_lane_skipped_no_lanes: int = 0  # scenes where rule 6 could not apply
 
     def add(self, other: FilterReport) -> None:
         for k in ("scenes", "agents_in", "agents_out", "lanes_in", "lanes_out", "lanes_removed",
-                  "polygons_removed", "off_lane_skipped_no_lanes"):
+                  "lanes_removed_by_type", "polygons_removed", "off_lane_skipped_no_lanes"):
             setattr(self, k, getattr(self, k) + getattr(other, k))
         for k, v in other.agents_removed.items():
             self.agents_removed[k] = self.agents_removed.get(k, 0) + v
@@ -472,7 +482,8 @@ def filter_block(scenes: list[Scene], config: FilterConfig, report: FilterReport
                                               config.lane_radius, config.lane_shape)
             polys = _block_segments_in_region(m.polygon_points, idx.poly_segments, idx.poly_box, at,
                                               config.lane_radius, config.lane_shape)
-            dists = _block_distances([scenes[i] for i in members], lanes, config.max_lane_distance)
+            typed = lanes & _type_ok(m, config)[None, :]
+            dists = _block_distances([scenes[i] for i in members], typed, config.max_lane_distance)
             for j, i in enumerate(members):
                 regions[i] = (lanes[j], polys[j], None if dists is None else dists[j])
     return [_filter_scene(s, config, report, pose, region) for s, pose, region in zip(scenes, poses, regions,
@@ -562,6 +573,9 @@ def _filter_scene(scene: Scene, config: FilterConfig, report: FilterReport, pose
     elif config.lane_radius is not None:
         lane_keep = lanes_in_region(scene, cx, cy, ch, config.lane_radius, config.lane_shape, config.lane_test)
         poly_keep = polygons_in_region(scene, cx, cy, ch, config.lane_radius, config.lane_shape, config.lane_test)
+    in_region = int(lane_keep.sum())
+    if config.lane_types is not None:
+        lane_keep = lane_keep & _type_ok(m, config)
     kept_lanes = np.flatnonzero(lane_keep)
     if config.max_lane_distance is not None:
         if len(kept_lanes) == 0:
@@ -588,9 +602,17 @@ def _filter_scene(scene: Scene, config: FilterConfig, report: FilterReport, pose
         report.agents_removed[k] += v
     report.lanes_in += m.num_lanes
     report.lanes_out += len(kept_lanes)
-    report.lanes_removed += m.num_lanes - len(kept_lanes)
+    report.lanes_removed += m.num_lanes - in_region
+    report.lanes_removed_by_type += in_region - len(kept_lanes)
     report.polygons_removed += int((~poly_keep).sum())
     return out
+
+
+def _type_ok(m: MapData, config: FilterConfig) -> np.ndarray:
+    """Which of the map's lanes have a type the config keeps (all, without `lane_types`)."""
+    if config.lane_types is None:
+        return np.ones(m.num_lanes, dtype=bool)
+    return np.isin(m.lanes["lane_type"], np.asarray(config.lane_types, dtype=np.int8))
 
 
 def _history_valid_steps(scene: Scene) -> np.ndarray:
