@@ -9,6 +9,7 @@ from emp_cli.commands.window import (
     RESUME_HELP,
     SCHEDULER_HELP,
     UNIT_WORKERS_HELP,
+    parse_codes,
     parse_types,
     run_shaping,
     summary_table,
@@ -35,15 +36,10 @@ LANE_TYPES_HELP = ("Of the lanes in the region, keep only these lane types, e.g.
 
 
 def parse_lane_types(text: str | None) -> tuple[int, ...] | None:
-    """'vehicle,bike,bus' -> LaneType codes (a clear error names the option and the known types)."""
+    """'vehicle,bike,bus' -> LaneType codes."""
     from emp_data.schema import LaneType
 
-    if text is None or not text.strip():
-        return None
-    try:
-        return tuple(int(LaneType.parse(t)) for t in text.split(",") if t.strip())
-    except ValueError as err:
-        raise ConfigError(f"--lane-types: {err}") from err
+    return parse_codes(text, "--lane-types", LaneType)
 
 
 def register(app: typer.Typer) -> None:

@@ -15,16 +15,22 @@ from emp_cli.console import console, err_console, progress, rate_text
 from emp_data.errors import ConfigError
 
 
-def parse_types(text: str | None, option: str) -> tuple[int, ...] | None:
-    """'vehicle,bus' -> ObjectType codes (a clear error names the option and the known types)."""
-    from emp_data.schema import ObjectType
-
+def parse_codes(text: str | None, option: str, enum) -> tuple[int, ...] | None:
+    """'a,b' -> the codes of `enum`'s members of those names (its `parse`); None for no text. A clear
+    error names the option and the known names."""
     if text is None or not text.strip():
         return None
     try:
-        return tuple(int(ObjectType.parse(t)) for t in text.split(",") if t.strip())
+        return tuple(int(enum.parse(t)) for t in text.split(",") if t.strip())
     except ValueError as err:
         raise ConfigError(f"{option}: {err}") from err
+
+
+def parse_types(text: str | None, option: str) -> tuple[int, ...] | None:
+    """'vehicle,bus' -> ObjectType codes."""
+    from emp_data.schema import ObjectType
+
+    return parse_codes(text, option, ObjectType)
 
 
 def run_shaping(
