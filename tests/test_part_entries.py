@@ -37,5 +37,6 @@ def test_any_other_entry_goes_to_numpy(a):
 
 def test_a_truncated_entry_is_named_as_damage():
     raw = npy(np.arange(100, dtype="<i8"))
-    with pytest.raises(StoreError, match="holds 792 bytes where its header gives 100 x int64; the part is damaged"):
-        _plain_npy(raw[:-8])
+    with pytest.raises(StoreError, match="part-000001.npz: entry states/x holds 792 bytes where its header gives "
+                                         "100 x int64; the part is damaged"):
+        _plain_npy(raw[:-8], "part-000001.npz: entry states/x")

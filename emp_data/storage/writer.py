@@ -701,7 +701,9 @@ class _PartView:
         with open(self.part, "rb") as f:
             f.seek(offset)
             raw = f.read(size)
-        return _plain_npy(raw) if raw[:8] == _NPY_V1 else np.lib.format.read_array(io.BytesIO(raw), allow_pickle=False)
+        if raw[:8] == _NPY_V1:
+            return _plain_npy(raw, f"{self.part}: entry {name}")
+        return np.lib.format.read_array(io.BytesIO(raw), allow_pickle=False)
 
 
 _NPY_V1 = b"\x93NUMPY\x01\x00"
@@ -709,10 +711,11 @@ _NPY_V1 = b"\x93NUMPY\x01\x00"
 _NPY_1D = re.compile(rb"\{'descr': '([<|][a-z]\d+)', 'fortran_order': False, 'shape': \((\d+),\), \} *\n")
 
 
-def _plain_npy(raw: bytes) -> np.ndarray:
+def _plain_npy(raw: bytes, where: str = "a part's entry") -> np.ndarray:
     """A version-1 .npy entry of a 1-D array (what the writers store), without numpy's general header
     parser: the commit reads every array of every part, and that parser (a literal_eval per entry) was a
-    quarter of a many-part commit's time. Any other header goes to numpy's reader."""
+    quarter of a many-part commit's time. Any other header goes to numpy's reader. `where` names the
+    entry in the error for a truncated one."""
     import io
 
     header_len = int.from_bytes(raw[8:10], "little")
@@ -722,7 +725,7 @@ def _plain_npy(raw: bytes) -> np.ndarray:
     dtype, n = np.dtype(m.group(1).decode()), int(m.group(2))
     start = 10 + header_len
     if len(raw) - start != n * dtype.itemsize:
-        raise StoreError(f"a part's entry holds {len(raw) - start} bytes where its header gives {n} x {dtype}; "
+        raise StoreError(f"{where} holds {len(raw) - start} bytes where its header gives {n} x {dtype}; "
                          "the part is damaged: delete the partial folder and run again without --resume")
     return np.frombuffer(raw, dtype=dtype, count=n, offset=start)
 
