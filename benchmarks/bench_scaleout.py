@@ -198,9 +198,10 @@ def _profiling(address: str) -> bool:
     return seen == {True}
 
 
-def run_cluster(args, work: Path, profiler: bool) -> None:
+def run_cluster(args, work: Path, profiler: bool, first: bool) -> None:
     """One LocalCluster (2 processes, 1 thread each, 127.0.0.1), its workers started with Dask's profiler
-    on (Dask's default) or off; the comparisons against `--workers 2` on it."""
+    on (Dask's default) or off; the comparisons against `--workers 2` on it (the shared-map one, which
+    does not compare against --workers 2, on the `first` cluster only)."""
     import dask
     from distributed import LocalCluster
 
@@ -211,7 +212,7 @@ def run_cluster(args, work: Path, profiler: bool) -> None:
         print(f"--- LocalCluster, workers with {label}")
         if not args.no_warm:
             warm_workers(cluster.scheduler_address)
-        if args.map_lanes:
+        if args.map_lanes and first:
             compare_scatter(cluster.scheduler_address, args.map_lanes, args.map_units, args.rounds)
         if args.copies:
             from emp_adapters.argoverse.av2 import import_av2
@@ -265,8 +266,8 @@ def main() -> None:
 
             generate(work / "fleet.parquet", args.log_rows)
             (work / "mapping.toml").write_text(MAPPING)
-        for profiler in PROFILER_CHOICES[args.profiler]:
-            run_cluster(args, work, profiler)
+        for k, profiler in enumerate(PROFILER_CHOICES[args.profiler]):
+            run_cluster(args, work, profiler, first=k == 0)
         print(f"load average at the end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     finally:
         if args.workdir is None:

@@ -306,12 +306,11 @@ def run_unit_job(
     on_done: Callable[[int, int], None] | None = None,
     start_method: str | None = None,
     before_commit: Callable[[], None] | None = None,
-    commit_workers: int | None = None,
 ) -> ScenarioStore:
     """Run the units without a durable part (`task((writer.unit_parts, index, unit))` writes it), then
     commit. `on_unit` sees every unit's result in unit order, those found durable on --resume included,
-    so a report counts each problem once whichever run found it. `commit_workers`: the processes that
-    encode the store at the commit (default `commit_processes(workers, scheduler)`)."""
+    so a report counts each problem once whichever run found it. The commit runs in
+    `commit_processes(workers, scheduler)` processes."""
     if len(units) != writer.n_units:
         raise StoreError(f"{writer.where}: {len(units)} units planned for a writer of {writer.n_units}")
     durable = writer.durable()
@@ -333,7 +332,7 @@ def run_unit_job(
             on_unit(result)
     if before_commit is not None:
         before_commit()
-    return writer.commit(workers=commit_workers or commit_processes(workers, scheduler))
+    return writer.commit(workers=commit_processes(workers, scheduler))
 
 
 MAX_COMMIT_PROCESSES = 4

@@ -238,8 +238,7 @@ def test_a_job_of_many_small_unit_parts_commits_in_processes_into_the_same_bytes
     one = w.commit(workers=1)
     assert commit_processes(1, "tcp://127.0.0.1:1") == min(4, os.cpu_count() or 1)  # (not contacted)
     assert commit_processes(3, "") == 3
-    pooled = run_unit_job([(None, u) for u in units], _write_scenes, job(tmp_path / "pool"), workers=2,
-                          commit_workers=2)
+    pooled = run_unit_job([(None, u) for u in units], _write_scenes, job(tmp_path / "pool"), workers=2)
     assert len(one) == len(pooled) == len(units)
     assert store_bytes(tmp_path / "one") == store_bytes(tmp_path / "pool")
 

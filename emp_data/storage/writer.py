@@ -695,15 +695,11 @@ class _PartView:
         self.part, self.index, self.files = part, index, list(index)
 
     def __getitem__(self, name: str) -> np.ndarray:
-        import io
-
         offset, size = self.index[name]
         with open(self.part, "rb") as f:
             f.seek(offset)
             raw = f.read(size)
-        if raw[:8] == _NPY_V1:
-            return _plain_npy(raw, f"{self.part}: entry {name}")
-        return np.lib.format.read_array(io.BytesIO(raw), allow_pickle=False)
+        return _plain_npy(raw, f"{self.part}: entry {name}")
 
 
 _NPY_V1 = b"\x93NUMPY\x01\x00"
@@ -712,14 +708,14 @@ _NPY_1D = re.compile(rb"\{'descr': '([<|][a-z]\d+)', 'fortran_order': False, 'sh
 
 
 def _plain_npy(raw: bytes, where: str = "a part's entry") -> np.ndarray:
-    """A version-1 .npy entry of a 1-D array (what the writers store), without numpy's general header
+    """A .npy entry: one of version 1 and a 1-D array (what the writers store) without numpy's general header
     parser: the commit reads every array of every part, and that parser (a literal_eval per entry) was a
     quarter of a many-part commit's time. Any other header goes to numpy's reader. `where` names the
     entry in the error for a truncated one."""
     import io
 
     header_len = int.from_bytes(raw[8:10], "little")
-    m = _NPY_1D.fullmatch(raw[10 : 10 + header_len])
+    m = _NPY_1D.fullmatch(raw[10 : 10 + header_len]) if raw[:8] == _NPY_V1 else None
     if m is None:
         return np.lib.format.read_array(io.BytesIO(raw), allow_pickle=False)
     dtype, n = np.dtype(m.group(1).decode()), int(m.group(2))

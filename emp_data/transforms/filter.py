@@ -469,7 +469,7 @@ def filter_block(scenes: list[Scene], config: FilterConfig, report: FilterReport
     config.check()
     report = report if report is not None else FilterReport()
     poses = [_focal_pose(s) for s in scenes]
-    regions: list[tuple[np.ndarray, np.ndarray] | None] = [None] * len(scenes)
+    regions: list[tuple | None] = [None] * len(scenes)
     if config.lane_radius is not None and config.lane_test == "segments":
         groups: dict[int, list[int]] = {}
         for i, s in enumerate(scenes):
@@ -482,10 +482,11 @@ def filter_block(scenes: list[Scene], config: FilterConfig, report: FilterReport
                                               config.lane_radius, config.lane_shape)
             polys = _block_segments_in_region(m.polygon_points, idx.poly_segments, idx.poly_box, at,
                                               config.lane_radius, config.lane_shape)
-            typed = lanes & _type_ok(m, config)[None, :]
+            type_ok = None if config.lane_types is None else _type_ok(m, config)  # once per map
+            typed = lanes if type_ok is None else lanes & type_ok[None, :]
             dists = _block_distances([scenes[i] for i in members], typed, config.max_lane_distance)
             for j, i in enumerate(members):
-                regions[i] = (lanes[j], polys[j], None if dists is None else dists[j])
+                regions[i] = (lanes[j], polys[j], None if dists is None else dists[j], type_ok)
     return [_filter_scene(s, config, report, pose, region) for s, pose, region in zip(scenes, poses, regions,
                                                                                        strict=True)]
 
@@ -534,8 +535,9 @@ def filter_scene(scene: Scene, config: FilterConfig, report: FilterReport | None
 
 def _filter_scene(scene: Scene, config: FilterConfig, report: FilterReport, pose: tuple[float, float, float],
                   region: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None) -> Scene:
-    """`filter_scene` around `pose`; `region`: the lane and polygon masks and the agents' off-lane
-    distances (`_block_distances`), already computed."""
+    """`filter_scene` around `pose`; `region`: the lane and polygon masks, the agents' off-lane
+    distances (`_block_distances`) and the map's lane-type mask (None without `lane_types`), already
+    computed."""
     cx, cy, ch = pose
     n = scene.num_agents
     focal = scene.focal_agent
@@ -567,15 +569,17 @@ def _filter_scene(scene: Scene, config: FilterConfig, report: FilterReport, pose
     m = scene.map
     lane_keep = np.ones(m.num_lanes, dtype=bool)
     poly_keep = np.ones(len(m.polygons["polygon_id"]), dtype=bool)
-    distances = None
+    distances = type_ok = None
     if region is not None:
-        lane_keep, poly_keep, distances = region
+        lane_keep, poly_keep, distances, type_ok = region
     elif config.lane_radius is not None:
         lane_keep = lanes_in_region(scene, cx, cy, ch, config.lane_radius, config.lane_shape, config.lane_test)
         poly_keep = polygons_in_region(scene, cx, cy, ch, config.lane_radius, config.lane_shape, config.lane_test)
-    in_region = int(lane_keep.sum())
+    removed_by_type = 0
     if config.lane_types is not None:
-        lane_keep = lane_keep & _type_ok(m, config)
+        typed = lane_keep & (type_ok if type_ok is not None else _type_ok(m, config))
+        removed_by_type = int(lane_keep.sum()) - int(typed.sum())
+        lane_keep = typed
     kept_lanes = np.flatnonzero(lane_keep)
     if config.max_lane_distance is not None:
         if len(kept_lanes) == 0:
@@ -602,16 +606,14 @@ def _filter_scene(scene: Scene, config: FilterConfig, report: FilterReport, pose
         report.agents_removed[k] += v
     report.lanes_in += m.num_lanes
     report.lanes_out += len(kept_lanes)
-    report.lanes_removed += m.num_lanes - in_region
-    report.lanes_removed_by_type += in_region - len(kept_lanes)
+    report.lanes_removed += m.num_lanes - len(kept_lanes) - removed_by_type
+    report.lanes_removed_by_type += removed_by_type
     report.polygons_removed += int((~poly_keep).sum())
     return out
 
 
 def _type_ok(m: MapData, config: FilterConfig) -> np.ndarray:
-    """Which of the map's lanes have a type the config keeps (all, without `lane_types`)."""
-    if config.lane_types is None:
-        return np.ones(m.num_lanes, dtype=bool)
+    """Which of the map's lanes have a type in the config's `lane_types`."""
     return np.isin(m.lanes["lane_type"], np.asarray(config.lane_types, dtype=np.int8))
 
 
