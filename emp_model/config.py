@@ -52,7 +52,7 @@ RESUME_CHANGEABLE = frozenset(
 ARCH_FIELDS = (
     "decoder", "dim", "encoder_depth", "num_heads", "mlp_ratio", "decoder_depth", "num_modes",
     "decoder_residual_from_input", "lane_bn_real_only", "normalized_time", "autocast_bf16", "residual_to_cv",
-    "scores_see_modes",
+    "scores_see_modes", "cv_anchor_scales",
 )
 MODEL_FIELDS = (*ARCH_FIELDS, "drop_path")  # what EMPConfig is built from
 # Fine-tuning starts from trained weights: a shorter, gentler schedule than training from scratch, per
@@ -87,6 +87,10 @@ class TrainConfig(BaseModel):
     autocast_bf16: bool = False
     residual_to_cv: bool = False  # decode offsets from constant velocity (docs/model.md, deviation options)
     scores_see_modes: bool = False  # mode scores see each mode's trajectory (docs/model.md, deviation options)
+    # mode k decodes from constant velocity scaled by cv_anchor_scales[k] (needs residual_to_cv); () = none
+    cv_anchor_scales: tuple[float, ...] = ()
+    # fill cv_anchor_scales from the training set's speed quantiles at the start of the run (emp_model/anchors.py)
+    fit_cv_anchors: bool = False
     # --- optimisation ----------------------------------------------------------------------------------
     epochs: int = Field(60, ge=1)
     max_steps: int = Field(-1, ge=-1)  # -1 = no limit; otherwise the run stops after this many steps
@@ -171,6 +175,16 @@ class TrainConfig(BaseModel):
     def _freeze(cls, v: str) -> str:
         return _choice(v, ("", "encoders"), "the only part that can be frozen is 'encoders'")
 
+    @field_validator("cv_anchor_scales", mode="before")
+    @classmethod
+    def _scales(cls, v: Any) -> Any:
+        if isinstance(v, str):  # --set cv_anchor_scales=0.7,0.9,1,1,1.1,1.3
+            try:
+                return tuple(float(t) for t in v.split(",") if t.strip())
+            except ValueError as err:
+                raise ValueError("give one number per mode, separated by commas, e.g. 0.7,0.9,1,1,1.1,1.3") from err
+        return v
+
     @field_validator("devices", mode="before")
     @classmethod
     def _devices(cls, v: Any) -> Any:
@@ -201,6 +215,9 @@ class TrainConfig(BaseModel):
             EMPConfig(**self.model_kwargs())
         except ValueError as err:
             raise ValueError(str(err).replace("EMPConfig.", "")) from None
+        if self.fit_cv_anchors and not self.residual_to_cv:
+            raise ValueError("fit_cv_anchors = True: speed anchors scale the constant-velocity prior; set "
+                             "residual_to_cv = true too")
         if self.freeze and not self.init_from:
             raise ValueError(f"freeze = {self.freeze!r}: freezing needs trained weights: use emp finetune --from "
                              "CHECKPOINT")
@@ -296,7 +313,7 @@ def load_toml(path: str | os.PathLike) -> dict[str, Any]:
 
 SECTIONS = {
     "data": ("dataset", "val", "out"),
-    "model": MODEL_FIELDS + ("scale_drop_path",),
+    "model": MODEL_FIELDS + ("scale_drop_path", "fit_cv_anchors"),
     "optimisation": ("epochs", "max_steps", "batch_size", "val_batch_size", "bucket_by_size", "lr", "min_lr",
                      "weight_decay", "schedule", "warmup_epochs", "warmup_fraction", "grad_clip",
                      "grad_clip_algorithm", "seed", "mask_missing_focal", "ema_decay", "cls_target",

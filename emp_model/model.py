@@ -58,8 +58,21 @@ class EMPConfig:
     # the mode scores also see each mode's own trajectory (its midpoint and endpoint, detached), so what a
     # score learns stays attached to the trajectory it scores while the modes move during training
     scores_see_modes: bool = False
+    # with residual_to_cv: mode k decodes from the extrapolation scaled by cv_anchor_scales[k] (one scale per
+    # mode, e.g. the training set's speed quantiles, emp_model/anchors.py), so the modes start spread along
+    # the road instead of all on one line; () = every mode on the plain extrapolation
+    cv_anchor_scales: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
+        self.cv_anchor_scales = tuple(float(s) for s in self.cv_anchor_scales)  # a list after a JSON round trip
+        if self.cv_anchor_scales:
+            if not self.residual_to_cv:
+                raise ValueError("EMPConfig.cv_anchor_scales needs residual_to_cv (the anchors scale its prior)")
+            if len(self.cv_anchor_scales) != self.num_modes:
+                raise ValueError(f"EMPConfig.cv_anchor_scales has {len(self.cv_anchor_scales)} scales for "
+                                 f"{self.num_modes} modes: give one per mode")
+            if not all(0.0 <= s <= 10.0 for s in self.cv_anchor_scales):
+                raise ValueError(f"EMPConfig.cv_anchor_scales {self.cv_anchor_scales} must lie in [0, 10]")
         if self.decoder not in DECODERS:
             raise ValueError(f"EMPConfig.decoder must be one of {DECODERS}, got {self.decoder!r}")
         for name, (low, high) in SIZE_BOUNDS.items():
@@ -376,6 +389,11 @@ class EMP(nn.Module):
         y_hat, pi = self.decoder(x_focal, tokens[:, n:], lane_mask, agent_mask)
         if self.cfg.residual_to_cv:
             prior = constant_velocity(batch, num_modes=1, future_steps=f, speed_fallback=False)
-            y_hat = y_hat + prior["y_hat"].to(y_hat.dtype)  # [B,1,F,2]: the same prior under every mode
+            focal_prior = prior["y_hat"]  # [B,1,F,2]: the same prior under every mode
+            if self.cfg.cv_anchor_scales:  # [B,K,F,2]: mode k travels cv_anchor_scales[k] times as far
+                center = batch["x_centers"][:, :1, None]
+                scales = focal_prior.new_tensor(self.cfg.cv_anchor_scales).view(1, -1, 1, 1)
+                focal_prior = center + scales * (focal_prior - center)
+            y_hat = y_hat + focal_prior.to(y_hat.dtype)
             y_hat_others = y_hat_others + prior["y_hat_others"].to(y_hat_others.dtype)
         return {"y_hat": y_hat, "pi": pi, "y_hat_others": y_hat_others}

@@ -242,10 +242,15 @@ def fit(config: TrainConfig, *, resume: bool = False, overwrite: bool = False,
     pl.seed_everything(config.seed, workers=True, verbose=False)
 
     future = train_info.future_steps
+    notes: list[str] = []
+    if config.fit_cv_anchors and not config.cv_anchor_scales and not config.init_from:
+        # fitted once, then part of the architecture: config.toml and the checkpoint hold the numbers,
+        # so a resume or a fine-tune keeps them
+        config, note = _fit_anchors(config, train_info)
+        notes.append(note)
     steps = planned_steps(config, train_info.scenes, world)
     drop_path = effective_drop_path(config, steps)
     model = None
-    notes: list[str] = []
     if config.init_from and ckpt_path is None:  # fine-tuning: start from the base weights
         model, base, notes = initial_weights(config.updated(drop_path=drop_path), train_info)
         lineage["init_from"] = base
@@ -324,6 +329,17 @@ def fit(config: TrainConfig, *, resume: bool = False, overwrite: bool = False,
         if best is not None and score is not None:
             say(f"best {monitor} {float(score):.4f}: {best}; last: {last}", highlight=False)
     return RunResult(run, last, best, int(trainer.current_epoch), dict(module.train_epoch), dict(module.val_epoch))
+
+
+def _fit_anchors(config: TrainConfig, train_info: Any) -> tuple[TrainConfig, str]:
+    """The config with cv_anchor_scales fitted on the training store, and a line saying so."""
+    from emp_model.anchors import fit_cv_anchor_scales
+
+    fit = fit_cv_anchor_scales(train_info.store, config.num_modes, seed=config.seed)
+    note = (f"speed anchors (fit_cv_anchors): constant velocity x {', '.join(f'{s:g}' for s in fit.scales)}, "
+            f"the quantiles of {fit.used:,} focal agents of {fit.read:,} scenes ({fit.skipped_slow:,} moved less "
+            f"than 1 m, {fit.skipped_unobserved:,} without an observed end, left out)")
+    return config.updated(cv_anchor_scales=fit.scales), note
 
 
 def _checkpoint_epoch(path: Path) -> int:

@@ -85,8 +85,13 @@ def smaller(scene: Scene, n_agents: int, n_lanes: int) -> Scene:
 DEMO_OPTIONS = {"residual_to_cv": True, "scores_see_modes": True}
 
 
-@pytest.mark.parametrize(("decoder", "options"), [("mlp", {}), ("detr", {}), ("mlp", DEMO_OPTIONS)],
-                         ids=["mlp", "detr", "mlp-demo-options"])
+# speed anchors: a constant per mode in the graph
+ANCHORED = {**DEMO_OPTIONS, "cv_anchor_scales": (0.7, 0.9, 1.0, 1.0, 1.1, 1.3)}
+
+
+@pytest.mark.parametrize(("decoder", "options"),
+                         [("mlp", {}), ("detr", {}), ("mlp", DEMO_OPTIONS), ("detr", ANCHORED)],
+                         ids=["mlp", "detr", "mlp-demo-options", "detr-anchors"])
 def test_onnx_matches_pytorch_on_the_real_sample_with_padded_agents(av2_sample_dir, tmp_path, decoder,
                                                                      options) -> None:
     scene = real_scene(av2_sample_dir)
