@@ -2,16 +2,19 @@
 
 Usage: python benchmarks/quality.py [--out bench-out/quality] [--minutes 8] [--train-steps 200] [--epochs 4]
                                     [--val-batches 8] [--seed 2333] [--side-by-side]
-                                    [--lane-types vehicle,bike,bus] [--models emp-m,emp-d]
+                                    [--lane-types vehicle,bike,bus] [--models emp-m,emp-d] [--anchors fit|off]
 
 Makes the demo's data at AV2's horizon (`emp demo --data-only --history 5 --future 6 --radius 150`: 5 s
 history, 6 s future at 10 Hz, the published 150 m filter with the segment lane test, lanes split into
 pieces of at most 30 m, the default perception noise), then trains EMP-M and EMP-D on it, one after the
 other on all cores (or with --side-by-side both at once, one torch thread each), with the demo's recipe
 (cli/commands/demo.py RECIPE: per-step warm-up + cosine, drop path scaled to the run, best checkpoint by
-brier-minFDE6, moving average of the weights) and the same step budget. Both are evaluated on the
-held-out real city (braunschweig), which no training scene comes from. Prints minFDE6, MR6, minFDE1 and
-brier-minFDE6 of both next to constant velocity, their ratios to it and the targets of issue 16
+brier-minFDE6, moving average of the weights, decoding from constant velocity) plus speed anchors fitted
+on the training set (`--set fit_cv_anchors=true`, docs/model.md; `--anchors off` leaves them out), and the
+same step budget. Both are evaluated on the held-out real city (braunschweig), which no training scene
+comes from. Prints minFDE6, MR6, minFDE1 and brier-minFDE6 of both next to constant velocity and next to
+the anchors alone (benchmarks/anchors_alone.py: what the six anchors give with nothing learned), their
+ratios to constant velocity and the targets of issue 16
 (EMP-M <= 0.70x / 0.60x / 1.0x CV in minFDE6 / MR6 / minFDE1; EMP-D <= EMP-M in minFDE6), each phase's
 wall and CPU time, the CPU and the load average.
 
@@ -36,6 +39,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from emp_cli.commands.demo import RECIPE  # noqa: E402  (EMP-D trains like the demo's EMP-M)
 
 TARGETS = {"minFDE6": 0.70, "MR6": 0.60, "minFDE1": 1.0}
+# the modes decode from constant velocity scaled by the training set's speed-change quantiles (docs/model.md)
+ANCHORS = ["--set", "fit_cv_anchors=true"]
 MODELS = {"emp-m": "mlp", "emp-d": "detr"}
 
 
@@ -96,6 +101,9 @@ def main() -> None:
                     help="keep only these lane types (emp demo --lane-types), e.g. vehicle,bike,bus: AV2's maps "
                          "hold no sidewalks; default: every type")
     ap.add_argument("--models", default=",".join(MODELS), help="which of emp-m,emp-d to train and evaluate")
+    ap.add_argument("--anchors", choices=("fit", "off"), default="fit",
+                    help="fit: speed anchors fitted on the training set (--set fit_cv_anchors=true, docs/model.md), "
+                         "and a row for the anchors alone; off: every mode decodes from the same extrapolation")
     ap.add_argument("--side-by-side", action="store_true",
                     help="train and evaluate both models at once, one torch thread each (about 11 + 17 GB)")
     args = ap.parse_args()
@@ -118,7 +126,9 @@ def main() -> None:
     scenarios = int(info["counts"]["scenes"])
     batches = max(1, min(args.train_steps // max(args.epochs, 1), scenarios // 32))
     print(f"{scenarios:,} training scenarios; each model: {args.epochs} epochs x {batches} steps of 32", flush=True)
-    recipe = one_thread(RECIPE) if args.side_by_side else RECIPE
+    recipe = one_thread(RECIPE) if args.side_by_side else list(RECIPE)
+    if args.anchors == "fit":
+        recipe += ANCHORS
     threads = "1" if args.side_by_side else str(os.cpu_count() or 1)
     trains = {name: emp_cmd("train", "--dataset", "demo-train", "--val", "demo-val", "--decoder", decoder,
                             "--out", str(out / "runs" / name), "--epochs", str(args.epochs), "--seed", str(args.seed),
@@ -137,6 +147,15 @@ def main() -> None:
     for name in models:
         reports[name] = json.loads((out / "logs" / f"eval-{name}.log").read_text())
         (out / f"eval_test_{name}.json").write_text(json.dumps(reports[name], indent=1))
+    alone = None  # what the anchors give without training: one training set, so the same scales for both models
+    if args.anchors == "fit":
+        first_run = out / "runs" / next(iter(models)) / "checkpoints" / "best.ckpt"
+        alone = json.loads(subprocess.run(
+            [sys.executable, str(Path(__file__).with_name("anchors_alone.py")), "--checkpoint", str(first_run),
+             "--dataset", "demo-test", "--threads", threads], check=True, text=True, capture_output=True,
+            env=env).stdout)
+        (out / "anchors_alone.json").write_text(json.dumps(alone, indent=1))
+        eval_s = time.perf_counter() - t2
     total = time.perf_counter() - t0
     first = next(iter(models))
     each = "; ".join(f"{n.upper()} ends at {train_s[n] / 60:.1f} min, {cpu_seconds(out / 'runs' / n) / 60:.1f} CPU-min"
@@ -148,14 +167,18 @@ def main() -> None:
           f"lane types: {args.lane_types or 'all'}; load average {load_before[0]:.1f} before, "
           f"{os.getloadavg()[0]:.1f} after")
     cv = reports[first]["metrics"]["constant_velocity"]["overall"]
-    print(f"{'metric':16s} {'const. vel.':>12s}" + "".join(f" {n.upper():>10s} {'x CV':>6s}" for n in models)
-          + " target")
+    columns = {n.upper(): reports[n]["metrics"]["model"]["overall"] for n in models}
+    if alone:
+        print(f"speed anchors: constant velocity x {', '.join(f'{s:g}' for s in alone['scales'])} (fitted on the "
+              "training set); 'anchors' = these six with equal scores, nothing learned")
+        columns["anchors"] = alone["anchors_alone"]
+    print(f"{'metric':16s} {'const. vel.':>12s}" + "".join(f" {c:>10s} {'x CV':>6s}" for c in columns) + " target")
     for key in ("minADE6", "minFDE6", "MR6", "brier-minFDE6", "minFDE1"):
         b = cv[key]
-        got = {n: reports[n]["metrics"]["model"]["overall"][key] for n in models}
+        got = {c: m[key] for c, m in columns.items()}
         target = ""
-        if key in TARGETS and "emp-m" in got:
-            target = f"EMP-M <= {TARGETS[key]:.2f}x: {'met' if got['emp-m'] <= TARGETS[key] * b else 'NOT met'}"
+        if key in TARGETS and "EMP-M" in got:
+            target = f"EMP-M <= {TARGETS[key]:.2f}x: {'met' if got['EMP-M'] <= TARGETS[key] * b else 'NOT met'}"
         print(f"{key:16s} {b:12.3f}" + "".join(f" {v:10.3f} {v / b:6.2f}" for v in got.values()) + f" {target}")
     if set(models) == set(MODELS):
         m6, d6 = (reports[n]["metrics"]["model"]["overall"]["minFDE6"] for n in MODELS)

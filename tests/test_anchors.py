@@ -63,13 +63,13 @@ def test_fitted_scales_are_the_mid_quantiles_of_each_focal_agents_speed_change(t
     assert list(fit.scales) == sorted(fit.scales)
     assert (fit.used, fit.read, fit.skipped_slow, fit.skipped_unobserved) == (12, 12, 0, 0)
     # an agent that constant velocity does not move has no ratio: counted, left out
-    slow = speed_change_store(tmp_path / "slow", RATIOS[:5])
-    with StoreWriter(tmp_path / "slow2", store_attrs(frame="focal", history_steps=H, future_steps=F)) as w:
+    few = speed_change_store(tmp_path / "few", RATIOS[:5])
+    with StoreWriter(tmp_path / "slow", store_attrs(frame="focal", history_steps=H, future_steps=F)) as w:
         w.append([normalize_scene(speed_change_scene(i, r, speed=10.0 if i else 0.0)) for i, r in enumerate(RATIOS)])
-    fit2 = fit_cv_anchor_scales(tmp_path / "slow2", 6)
+    fit2 = fit_cv_anchor_scales(tmp_path / "slow", 6)
     assert (fit2.used, fit2.skipped_slow) == (11, 1)
     with pytest.raises(ConfigError, match=r"5 focal agents.*at least 6"):
-        fit_cv_anchor_scales(slow, 6)
+        fit_cv_anchor_scales(few, 6)
 
 
 @pytest.mark.parametrize("decoder", ["mlp", "detr"])
