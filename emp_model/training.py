@@ -333,12 +333,12 @@ def fit(config: TrainConfig, *, resume: bool = False, overwrite: bool = False,
 
 def _fit_anchors(config: TrainConfig, train_info: Any) -> tuple[TrainConfig, str]:
     """The config with cv_anchor_scales fitted on the training store, and a line saying so."""
-    from emp_model.anchors import fit_cv_anchor_scales
+    from emp_model.anchors import MIN_TRAVEL_M, fit_cv_anchor_scales
 
     fit = fit_cv_anchor_scales(train_info.store, config.num_modes, seed=config.seed)
     note = (f"speed anchors (fit_cv_anchors): constant velocity x {', '.join(f'{s:g}' for s in fit.scales)}, "
             f"the quantiles of {fit.used:,} focal agents of {fit.read:,} scenes ({fit.skipped_slow:,} moved less "
-            f"than 1 m, {fit.skipped_unobserved:,} without an observed end, left out)")
+            f"than {MIN_TRAVEL_M:g} m, {fit.skipped_unobserved:,} without an observed end, left out)")
     return config.updated(cv_anchor_scales=fit.scales), note
 
 

@@ -97,12 +97,14 @@ def test_each_mode_decodes_from_its_own_scaled_extrapolation(decoder) -> None:
         anchors_alone(EMP(EMPConfig(dim=32, encoder_depth=1, num_heads=2, history_steps=12, future_steps=9)))
 
 
-def test_a_run_fits_its_anchors_once_and_keeps_them_in_config_and_checkpoint(tmp_path) -> None:
+def test_a_run_fits_its_anchors_once_and_keeps_them_in_config_and_checkpoint(tmp_path, capsys) -> None:
     train_store = speed_change_store(tmp_path / "train", RATIOS)
     val_store = normalized_store(tmp_path / "val", 4, steps=H + F, current=H - 1)
     options = {**tiny_options(epochs=1), "dataset": str(train_store), "val": str(val_store),
                "out": str(tmp_path / "run"), "residual_to_cv": "true", "fit_cv_anchors": "true"}
     result = train(TrainConfig.from_dict(options))
+    printed = " ".join(capsys.readouterr().out.split())
+    assert "speed anchors (fit_cv_anchors)" in printed and "12 focal agents of 12 scenes" in printed
     expected = tuple(fit_cv_anchor_scales(train_store, 6).scales)
     saved = load_toml(result.run_dir / "config.toml")
     assert tuple(saved["cv_anchor_scales"]) == expected  # the numbers, so a resume does not refit
