@@ -112,8 +112,17 @@ class RemoteDir:
     def read_bytes(self, rel: str) -> bytes:
         if rel in self._small:
             return self._small[rel]
+        key = self._key(rel)
         try:
-            return self.fs.cat_file(self._key(rel))
+            try:
+                return self.fs.cat_file(key)
+            except FileNotFoundError:
+                # s3fs checks a whole-object GET against its cached listing of the parent folder, and the
+                # filesystem object is shared by every store of the process: a listing that another thread
+                # cached while this generation was still uploading lacks objects that exist now. Look
+                # again without it, once; a missing object is still missing then.
+                self.fs.invalidate_cache(key)
+                return self.fs.cat_file(key)
         except FileNotFoundError:
             raise
         except OSError as err:

@@ -122,3 +122,22 @@ def test_an_overwrite_killed_mid_upload_leaves_the_old_store_readable_and_unchan
     assert open_store(url).attrs["lineage"]["content_hash"] == second != first
     now = {k.split("/")[1] for k in _keys(fs, root) if k.startswith("generations/")}
     assert len(now) == 1 and not (now & half), (now, half)
+
+
+def test_a_listing_cached_mid_upload_does_not_hide_an_object_of_the_new_generation(s3_server, tmp_path):  # noqa: F811
+    # s3fs checks a whole-object GET against its cached listing of the parent folder, shared by every store
+    # of the process. A reader that listed the new generation while it was still uploading (its zarr.json
+    # goes up last) leaves such a listing behind; the writer's own open of the committed store then read
+    # "no scenario store here" (seen once in CI, with a reader thread beside an overwrite).
+    url = s3_server.url("fleet/cached.zarr")
+    _write(url, range(0, 5))
+    expected = _write(url, range(10, 16), overwrite=True)
+    opened = RemoteDir(url)
+    generation_root = opened._key("")
+    fs = opened.fs
+    listing = fs.ls(generation_root, detail=True)
+    assert any(e["name"].endswith("/zarr.json") for e in listing)
+    fs.dircache[generation_root] = [e for e in listing if not e["name"].endswith("/zarr.json")]  # as mid-upload
+    opened._small.pop("zarr.json")  # as if the opening prefetch had met the stale listing too
+    meta = json.loads(opened.read_bytes("zarr.json"))
+    assert meta["attributes"]["lineage"]["content_hash"] == expected
