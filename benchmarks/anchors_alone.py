@@ -6,7 +6,7 @@ The checkpoint must have speed anchors (`EMPConfig.cv_anchor_scales`, e.g. from 
 Mode k predicts constant velocity x s_k with equal scores (emp_model/anchors.anchors_alone), evaluated like
 `emp eval` on every scenario with a complete focal future. Prints one JSON object: the scales, the
 scenario count, and the overall metrics of the anchors alone and of constant velocity. Called by
-benchmarks/quality.py for every model trained with anchors.
+benchmarks/quality.py on its first model (both models' anchors come from the same training set).
 """
 
 from __future__ import annotations

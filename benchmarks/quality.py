@@ -142,7 +142,6 @@ def main() -> None:
                                      "--dataset", "demo-test", "--threads", threads, "--json")
              for name in models}
     run_logged(evals, out / "logs", env, args.side_by_side)
-    eval_s = time.perf_counter() - t2
     reports = {}
     for name in models:
         reports[name] = json.loads((out / "logs" / f"eval-{name}.log").read_text())
@@ -155,7 +154,7 @@ def main() -> None:
              "--dataset", "demo-test", "--threads", threads], check=True, text=True, capture_output=True,
             env=env).stdout)
         (out / "anchors_alone.json").write_text(json.dumps(alone, indent=1))
-        eval_s = time.perf_counter() - t2
+    eval_s = time.perf_counter() - t2  # the evaluations, and the anchors alone
     total = time.perf_counter() - t0
     first = next(iter(models))
     each = "; ".join(f"{n.upper()} ends at {train_s[n] / 60:.1f} min, {cpu_seconds(out / 'runs' / n) / 60:.1f} CPU-min"

@@ -46,6 +46,7 @@ def fit_cv_anchor_scales(store: Any, num_modes: int, *, max_scenes: int = MAX_SC
 
     from emp_model.baseline import constant_velocity
     from emp_model.dataset import EMPDataset, collate
+    from emp_model.model import MAX_ANCHOR_SCALE
 
     ds = EMPDataset(store)
     n = len(ds)
@@ -75,7 +76,7 @@ def fit_cv_anchor_scales(store: Any, num_modes: int, *, max_scenes: int = MAX_SC
                           f"moves at least {MIN_TRAVEL_M:g} m; speed anchors for {num_modes} modes need at least "
                           f"{num_modes}")
     quantiles = (np.arange(num_modes) + 0.5) / num_modes
-    scales = np.clip(np.quantile(values, quantiles), 0.0, 10.0)
+    scales = np.clip(np.quantile(values, quantiles), 0.0, MAX_ANCHOR_SCALE)  # what EMPConfig accepts
     return AnchorFit(tuple(round(float(s), 3) for s in scales), len(values), len(rows), slow, unobserved)
 
 

@@ -30,6 +30,7 @@ SIZE_BOUNDS = {
     "num_modes": (1, 64), "history_steps": (1, 10_000), "future_steps": (1, 10_000),
 }
 RATE_BOUNDS = {"mlp_ratio": (1e-3, 64.0), "drop_path": (0.0, 1.0)}
+MAX_ANCHOR_SCALE = 10.0  # cv_anchor_scales lie in [0, this]: a mode ten times as fast as the extrapolation
 MAX_PARAMETERS = 1_000_000_000  # 4 GB of fp32 weights
 
 
@@ -71,8 +72,9 @@ class EMPConfig:
             if len(self.cv_anchor_scales) != self.num_modes:
                 raise ValueError(f"EMPConfig.cv_anchor_scales has {len(self.cv_anchor_scales)} scales for "
                                  f"{self.num_modes} modes: give one per mode")
-            if not all(0.0 <= s <= 10.0 for s in self.cv_anchor_scales):
-                raise ValueError(f"EMPConfig.cv_anchor_scales {self.cv_anchor_scales} must lie in [0, 10]")
+            if not all(0.0 <= s <= MAX_ANCHOR_SCALE for s in self.cv_anchor_scales):
+                raise ValueError(f"EMPConfig.cv_anchor_scales {self.cv_anchor_scales} must lie in "
+                                 f"[0, {MAX_ANCHOR_SCALE:g}]")
         if self.decoder not in DECODERS:
             raise ValueError(f"EMPConfig.decoder must be one of {DECODERS}, got {self.decoder!r}")
         for name, (low, high) in SIZE_BOUNDS.items():

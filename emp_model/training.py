@@ -252,7 +252,8 @@ def fit(config: TrainConfig, *, resume: bool = False, overwrite: bool = False,
     drop_path = effective_drop_path(config, steps)
     model = None
     if config.init_from and ckpt_path is None:  # fine-tuning: start from the base weights
-        model, base, notes = initial_weights(config.updated(drop_path=drop_path), train_info)
+        model, base, init_notes = initial_weights(config.updated(drop_path=drop_path), train_info)
+        notes += init_notes
         lineage["init_from"] = base
     elif config.init_from and "init_from" not in lineage:
         lineage["init_from"] = {"checkpoint": config.init_from}
