@@ -1,12 +1,13 @@
-"""What a checkpoint's speed anchors give without anything learned: the figure its gain is measured against.
+"""What a checkpoint's anchors give without anything learned: the figure its gain is measured against.
 
 Usage: python benchmarks/anchors_alone.py --checkpoint RUN/checkpoints/best.ckpt --dataset demo-test [--threads 2]
 
-The checkpoint must have speed anchors (`EMPConfig.cv_anchor_scales`, e.g. from `--set fit_cv_anchors=true`).
-Mode k predicts constant velocity x s_k with equal scores (emp_model/anchors.anchors_alone), evaluated like
-`emp eval` on every scenario with a complete focal future. Prints one JSON object: the scales, the
-scenario count, and the overall metrics of the anchors alone and of constant velocity. Called by
-benchmarks/quality.py on its first model (both models' anchors come from the same training set).
+The checkpoint must have anchors (`EMPConfig.cv_anchor_scales` and `cv_anchor_lateral`, e.g. from
+`--set fit_cv_anchors=true`). Mode k predicts its anchor, constant velocity x (s_k + i l_k), with equal
+scores (emp_model/anchors.anchors_alone), evaluated like `emp eval` on every scenario with a complete focal
+future. Prints one JSON object: the scales and lateral factors, the scenario count, and the overall metrics
+of the anchors alone and of constant velocity. Called by benchmarks/quality.py on its first model (both
+models' anchors come from the same training set).
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     model, config, meta, store, dataset, device = load_for_dataset(Path(args.checkpoint), args.dataset, "cpu")
     result = evaluate(anchors_alone(model), dataset, hz=float(meta["hz"]), device=device)
-    print(json.dumps({"scales": list(config.cv_anchor_scales), "scenarios": result.scenarios,
+    print(json.dumps({"scales": list(config.cv_anchor_scales), "lateral": list(config.cv_anchor_lateral),
+                      "scenarios": result.scenarios,
                       "anchors_alone": result.model["overall"], "constant_velocity": result.baseline["overall"]},
                      indent=1))
 

@@ -9,12 +9,12 @@ history, 6 s future at 10 Hz, the published 150 m filter with the segment lane t
 pieces of at most 30 m, the default perception noise), then trains EMP-M and EMP-D on it, one after the
 other on all cores (or with --side-by-side both at once, one torch thread each), with the demo's recipe
 (cli/commands/demo.py RECIPE: per-step warm-up + cosine, drop path scaled to the run, best checkpoint by
-brier-minFDE6, moving average of the weights, decoding from constant velocity) plus speed anchors fitted
-on the training set (`--set fit_cv_anchors=true`, docs/model.md; `--anchors off` leaves them out), and the
-same step budget. Both are evaluated on the held-out real city (braunschweig), which no training scene
-comes from. Prints minFDE6, MR6, minFDE1 and brier-minFDE6 of both next to constant velocity and next to
-the anchors alone (benchmarks/anchors_alone.py: what the six anchors give with nothing learned), their
-ratios to constant velocity and the targets of issue 16
+brier-minFDE6, moving average of the weights, decoding from constant velocity) plus anchors fitted on
+the training set (`--set fit_cv_anchors=true`, by coverage, docs/training.md *Anchors*; `--anchors off`
+leaves them out), and the same step budget. Both are evaluated on the held-out real city (braunschweig),
+which no training scene comes from. Prints minFDE6, MR6, minFDE1 and brier-minFDE6 of both next to
+constant velocity and next to the anchors alone (benchmarks/anchors_alone.py: what the six anchors give
+with nothing learned), their ratios to constant velocity and the targets of issue 16
 (EMP-M <= 0.70x / 0.60x / 1.0x CV in minFDE6 / MR6 / minFDE1; EMP-D <= EMP-M in minFDE6), each phase's
 wall and CPU time, the CPU and the load average.
 
@@ -102,7 +102,7 @@ def main() -> None:
                          "hold no sidewalks; default: every type")
     ap.add_argument("--models", default=",".join(MODELS), help="which of emp-m,emp-d to train and evaluate")
     ap.add_argument("--anchors", choices=("fit", "off"), default="fit",
-                    help="fit: speed anchors fitted on the training set (--set fit_cv_anchors=true, docs/model.md), "
+                    help="fit: anchors fitted on the training set (--set fit_cv_anchors=true, docs/model.md), "
                          "and a row for the anchors alone; off: every mode decodes from the same extrapolation")
     ap.add_argument("--side-by-side", action="store_true",
                     help="train and evaluate both models at once, one torch thread each (about 11 + 17 GB)")
@@ -168,8 +168,10 @@ def main() -> None:
     cv = reports[first]["metrics"]["constant_velocity"]["overall"]
     columns = {n.upper(): reports[n]["metrics"]["model"]["overall"] for n in models}
     if alone:
-        print(f"speed anchors: constant velocity x {', '.join(f'{s:g}' for s in alone['scales'])} (fitted on the "
-              "training set); 'anchors' = these six with equal scores, nothing learned")
+        lateral = alone["lateral"] or [0.0] * len(alone["scales"])
+        factors = ", ".join(f"{s:g}{c:+g}i" if c else f"{s:g}" for s, c in zip(alone["scales"], lateral, strict=True))
+        print(f"anchors: constant velocity x {factors} (speed + i turn, fitted on the training set); 'anchors' = "
+              "these six with equal scores, nothing learned")
         columns["anchors"] = alone["anchors_alone"]
     print(f"{'metric':16s} {'const. vel.':>12s}" + "".join(f" {c:>10s} {'x CV':>6s}" for c in columns) + " target")
     for key in ("minADE6", "minFDE6", "MR6", "brier-minFDE6", "minFDE1"):

@@ -52,7 +52,7 @@ RESUME_CHANGEABLE = frozenset(
 ARCH_FIELDS = (
     "decoder", "dim", "encoder_depth", "num_heads", "mlp_ratio", "decoder_depth", "num_modes",
     "decoder_residual_from_input", "lane_bn_real_only", "normalized_time", "autocast_bf16", "residual_to_cv",
-    "scores_see_modes", "cv_anchor_scales",
+    "scores_see_modes", "cv_anchor_scales", "cv_anchor_lateral",
 )
 MODEL_FIELDS = (*ARCH_FIELDS, "drop_path")  # what EMPConfig is built from
 # Fine-tuning starts from trained weights: a shorter, gentler schedule than training from scratch, per
@@ -89,8 +89,14 @@ class TrainConfig(BaseModel):
     scores_see_modes: bool = False  # mode scores see each mode's trajectory (docs/model.md, deviation options)
     # mode k decodes from constant velocity scaled by cv_anchor_scales[k] (needs residual_to_cv); () = none
     cv_anchor_scales: tuple[float, ...] = ()
-    # fill cv_anchor_scales from the training set's speed quantiles at the start of the run (emp_model/anchors.py)
+    # mode k's anchor also turns by cv_anchor_lateral[k] x the extrapolation turned left (needs the scales)
+    cv_anchor_lateral: tuple[float, ...] = ()
+    # fill cv_anchor_scales (and cv_anchor_lateral) from the training set at the start of the run, by
+    # cv_anchor_fit (emp_model/anchors.py)
     fit_cv_anchors: bool = False
+    # coverage: the six anchors (speed and turn) that bring the most training ends within reach (the
+    # default); quantiles: six speeds at the mid-quantiles of the training set's speed change, no turn
+    cv_anchor_fit: str = "coverage"
     # --- optimisation ----------------------------------------------------------------------------------
     epochs: int = Field(60, ge=1)
     max_steps: int = Field(-1, ge=-1)  # -1 = no limit; otherwise the run stops after this many steps
@@ -175,7 +181,14 @@ class TrainConfig(BaseModel):
     def _freeze(cls, v: str) -> str:
         return _choice(v, ("", "encoders"), "the only part that can be frozen is 'encoders'")
 
-    @field_validator("cv_anchor_scales", mode="before")
+    @field_validator("cv_anchor_fit")
+    @classmethod
+    def _anchor_fit(cls, v: str) -> str:
+        from emp_model.anchors import ANCHOR_FITS
+
+        return _choice(v, ANCHOR_FITS, f"choose one of {', '.join(ANCHOR_FITS)}")
+
+    @field_validator("cv_anchor_scales", "cv_anchor_lateral", mode="before")
     @classmethod
     def _scales(cls, v: Any) -> Any:
         if isinstance(v, str):  # --set cv_anchor_scales=0.7,0.9,1,1,1.1,1.3
@@ -313,7 +326,7 @@ def load_toml(path: str | os.PathLike) -> dict[str, Any]:
 
 SECTIONS = {
     "data": ("dataset", "val", "out"),
-    "model": MODEL_FIELDS + ("scale_drop_path", "fit_cv_anchors"),
+    "model": MODEL_FIELDS + ("scale_drop_path", "fit_cv_anchors", "cv_anchor_fit"),
     "optimisation": ("epochs", "max_steps", "batch_size", "val_batch_size", "bucket_by_size", "lr", "min_lr",
                      "weight_decay", "schedule", "warmup_epochs", "warmup_fraction", "grad_clip",
                      "grad_clip_algorithm", "seed", "mask_missing_focal", "ema_decay", "cls_target",

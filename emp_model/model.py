@@ -63,9 +63,21 @@ class EMPConfig:
     # mode, e.g. the training set's speed quantiles, emp_model/anchors.py), so the modes start spread along
     # the road instead of all on one line; () = every mode on the plain extrapolation
     cv_anchor_scales: tuple[float, ...] = ()
+    # with cv_anchor_scales: mode k's anchor also turns, by cv_anchor_lateral[k] x the extrapolation's
+    # displacement rotated 90 degrees left (so scale + i lateral is one complex factor on the displacement:
+    # a faster or slower extrapolation in a slightly rotated direction); () = no turn for any mode
+    cv_anchor_lateral: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         self.cv_anchor_scales = tuple(float(s) for s in self.cv_anchor_scales)  # a list after a JSON round trip
+        self.cv_anchor_lateral = tuple(float(s) for s in self.cv_anchor_lateral)
+        if self.cv_anchor_lateral:
+            if len(self.cv_anchor_lateral) != len(self.cv_anchor_scales):
+                raise ValueError(f"EMPConfig.cv_anchor_lateral has {len(self.cv_anchor_lateral)} values for "
+                                 f"{len(self.cv_anchor_scales)} cv_anchor_scales: give one per scale")
+            if not all(abs(s) <= MAX_ANCHOR_SCALE for s in self.cv_anchor_lateral):
+                raise ValueError(f"EMPConfig.cv_anchor_lateral {self.cv_anchor_lateral} must lie in "
+                                 f"[-{MAX_ANCHOR_SCALE:g}, {MAX_ANCHOR_SCALE:g}]")
         if self.cv_anchor_scales:
             if not self.residual_to_cv:
                 raise ValueError("EMPConfig.cv_anchor_scales needs residual_to_cv (the anchors scale its prior)")
@@ -394,8 +406,13 @@ class EMP(nn.Module):
             focal_prior = prior["y_hat"]  # [B,1,F,2]: the same prior under every mode
             if self.cfg.cv_anchor_scales:  # [B,K,F,2]: mode k travels cv_anchor_scales[k] times as far
                 center = batch["x_centers"][:, :1, None]
+                rel = focal_prior - center
                 scales = focal_prior.new_tensor(self.cfg.cv_anchor_scales).view(1, -1, 1, 1)
-                focal_prior = center + scales * (focal_prior - center)
+                focal_prior = center + scales * rel
+                if self.cfg.cv_anchor_lateral:  # plus lateral[k] x the displacement turned 90 degrees left
+                    left = torch.cat([-rel[..., 1:2], rel[..., 0:1]], -1)
+                    lateral = focal_prior.new_tensor(self.cfg.cv_anchor_lateral).view(1, -1, 1, 1)
+                    focal_prior = focal_prior + lateral * left
             y_hat = y_hat + focal_prior.to(y_hat.dtype)
             y_hat_others = y_hat_others + prior["y_hat_others"].to(y_hat_others.dtype)
         return {"y_hat": y_hat, "pi": pi, "y_hat_others": y_hat_others}

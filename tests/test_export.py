@@ -85,8 +85,9 @@ def smaller(scene: Scene, n_agents: int, n_lanes: int) -> Scene:
 DEMO_OPTIONS = {"residual_to_cv": True, "scores_see_modes": True}
 
 
-# speed anchors: a constant per mode in the graph
-ANCHORED = {**DEMO_OPTIONS, "cv_anchor_scales": (0.7, 0.9, 1.0, 1.0, 1.1, 1.3)}
+# anchors: a speed and a turn per mode, constants in the graph
+ANCHORED = {**DEMO_OPTIONS, "cv_anchor_scales": (0.7, 0.9, 1.0, 1.0, 1.1, 1.3),
+            "cv_anchor_lateral": (0.0, 0.0, -0.05, 0.05, 0.0, 0.1)}
 
 
 @pytest.mark.parametrize(("decoder", "options"),
