@@ -248,6 +248,10 @@ def fit(config: TrainConfig, *, resume: bool = False, overwrite: bool = False,
         # so a resume or a fine-tune keeps them
         config, note = _fit_anchors(config, train_info)
         notes.append(note)
+    elif config.fit_cv_anchors and not config.cv_anchor_scales:
+        # a fine-tune's offsets are relative to its checkpoint's prior: new anchors would move every mode
+        notes.append("fit_cv_anchors: not fitted: a fine-tune keeps its checkpoint's architecture, which has no "
+                     "anchors (train from scratch with it to get them)")
     steps = planned_steps(config, train_info.scenes, world)
     drop_path = effective_drop_path(config, steps)
     model = None

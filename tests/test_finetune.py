@@ -196,3 +196,17 @@ def test_a_scaled_drop_path_is_scaled_once_when_fine_tuning(base, tmp_path) -> N
     assert finetune_config({"init_from": str(scaled)}).drop_path == pytest.approx(0.002)
     assert finetune_config({"init_from": str(scaled), "scale_drop_path": True,
                             "drop_path": 0.1}).drop_path == pytest.approx(0.1)
+
+
+def test_a_fine_tune_keeps_its_checkpoints_anchors_and_says_so_when_asked_to_fit_them(tmp_path) -> None:
+    """Anchors are architecture: a fine-tune from a checkpoint without them does not fit new ones (the
+    trained offsets are relative to the old prior), and says so instead of ignoring the option."""
+    store = normalized_store(tmp_path / "pretrain", 8)
+    opts = {**tiny_options(epochs=1), "residual_to_cv": "true"}
+    plain = train(TrainConfig.from_dict({**opts, "dataset": str(store), "out": str(tmp_path / "base")})).last
+    code, out = cli("finetune", "--from", str(plain), "--dataset", str(store), "--epochs", "1",
+                    "--set", "fit_cv_anchors=true", *cpu_args(tmp_path / "ft"))
+    assert code == 0, out
+    assert "fit_cv_anchors: not fitted" in " ".join(out.split())
+    model, cfg, _ = load_model(tmp_path / "ft" / "checkpoints" / "last.ckpt")
+    assert cfg.cv_anchor_scales == () and cfg.residual_to_cv

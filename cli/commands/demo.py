@@ -73,6 +73,9 @@ RECIPE = [
     "--set", "residual_to_cv=true",
     # each mode's score also sees its own trajectory, so the scores keep up while the modes move
     "--set", "scores_see_modes=true",
+    # each mode decodes from its own anchor (a speed and a slight turn of constant velocity) fitted on the
+    # training set by coverage: the modes start spread instead of all on one line (docs/training.md, *Anchors*)
+    "--set", "fit_cv_anchors=true",
 ]
 
 
