@@ -1,6 +1,6 @@
 """Quality on an unseen real city at AV2's horizon: EMP-M and EMP-D trained on simulated roads vs CV.
 
-Usage: python benchmarks/quality.py [--out bench-out/quality] [--minutes 8] [--train-steps 200] [--epochs 4]
+Usage: python benchmarks/quality.py [--out bench-out/quality] [--minutes 8] [--train-steps 160] [--epochs 4]
                                     [--val-batches 8] [--seed 2333] [--side-by-side]
                                     [--lane-types vehicle,bike,bus] [--models emp-m,emp-d] [--anchors fit|off]
 
@@ -9,9 +9,9 @@ history, 6 s future at 10 Hz, the published 150 m filter with the segment lane t
 pieces of at most 30 m, the default perception noise), then trains EMP-M and EMP-D on it, one after the
 other on all cores (or with --side-by-side both at once, one torch thread each), with the demo's recipe
 (cli/commands/demo.py RECIPE: per-step warm-up + cosine, drop path scaled to the run, best checkpoint by
-brier-minFDE6, moving average of the weights, decoding from constant velocity) plus anchors fitted on
-the training set (`--set fit_cv_anchors=true`, by coverage, docs/training.md *Anchors*; `--anchors off`
-leaves them out), and the same step budget. Both are evaluated on the held-out real city (braunschweig),
+brier-minFDE6, moving average of the weights, decoding from constant velocity, anchors fitted on the
+training set by coverage: `--set fit_cv_anchors=true`, docs/training.md *Anchors*; `--anchors off` takes
+them out), and the same step budget. Both are evaluated on the held-out real city (braunschweig),
 which no training scene comes from. Prints minFDE6, MR6, minFDE1 and brier-minFDE6 of both next to
 constant velocity and next to the anchors alone (benchmarks/anchors_alone.py: what the six anchors give
 with nothing learned), their ratios to constant velocity and the targets of issue 16
@@ -21,8 +21,10 @@ wall and CPU time, the CPU and the load average.
 Why one after the other by default: a training run at this horizon and filter holds 10.9 GB (EMP-M) and
 16.7 GB (EMP-D) at its peak (batches of 32 scenes with up to ~500 lane tokens each), more than a 24 GB
 machine has for both. --side-by-side keeps both cores busy with one thread each where memory allows.
-Why 200 steps: measured on this 2-core AMD EPYC (AVX2), EMP-M's 200 steps cost 52.6 CPU-minutes and
-EMP-D's 74.5, so the two alone are about 64 minutes on 2 cores, over the 60-minute budget (docs/training.md).
+Why 160 steps: measured on this 2-core AMD EPYC (AVX2), EMP-M's 40-step epochs take about 7.3 minutes
+and EMP-D's 160 steps 24.2, so data, both models and the evaluations come to about 58 minutes, within the
+60-minute budget; 200 steps would be about 70 (docs/training.md, *Quality at AV2's horizon*). Both models
+were best after their first epoch in that run: what the steps add on top of the anchors is the scores.
 """
 
 from __future__ import annotations
@@ -39,13 +41,22 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from emp_cli.commands.demo import RECIPE  # noqa: E402  (EMP-D trains like the demo's EMP-M)
 
 TARGETS = {"minFDE6": 0.70, "MR6": 0.60, "minFDE1": 1.0}
-# the modes decode from constant velocity scaled by the training set's speed-change quantiles (docs/model.md)
+# the demo's RECIPE fits anchors for the modes on the training set (docs/training.md, *Anchors*)
 ANCHORS = ["--set", "fit_cv_anchors=true"]
 MODELS = {"emp-m": "mlp", "emp-d": "detr"}
 
 
 def emp_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "emp_cli.app", *args]
+
+
+def without_anchors(recipe: list[str]) -> list[str]:
+    """The recipe with its `--set fit_cv_anchors=true` taken out: every mode decodes from one prior."""
+    out = list(recipe)
+    for i in range(len(out) - 1):
+        if out[i:i + 2] == ANCHORS:
+            return out[:i] + out[i + 2:]
+    raise SystemExit("the demo's RECIPE no longer fits anchors: --anchors off has nothing to take out")
 
 
 def one_thread(recipe: list[str]) -> list[str]:
@@ -93,7 +104,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default="bench-out/quality")
     ap.add_argument("--minutes", type=float, default=8.0, help="simulated minutes (emp demo --minutes)")
-    ap.add_argument("--train-steps", type=int, default=200, help="optimizer steps of each model (batch 32)")
+    ap.add_argument("--train-steps", type=int, default=160, help="optimizer steps of each model (batch 32)")
     ap.add_argument("--epochs", type=int, default=4)
     ap.add_argument("--val-batches", type=int, default=8, help="validation batches per epoch")
     ap.add_argument("--seed", type=int, default=2333, help="training seed of both models")
@@ -102,7 +113,7 @@ def main() -> None:
                          "hold no sidewalks; default: every type")
     ap.add_argument("--models", default=",".join(MODELS), help="which of emp-m,emp-d to train and evaluate")
     ap.add_argument("--anchors", choices=("fit", "off"), default="fit",
-                    help="fit: anchors fitted on the training set (--set fit_cv_anchors=true, docs/model.md), "
+                    help="fit: the demo's recipe, anchors fitted on the training set (fit_cv_anchors, docs/model.md), "
                          "and a row for the anchors alone; off: every mode decodes from the same extrapolation")
     ap.add_argument("--side-by-side", action="store_true",
                     help="train and evaluate both models at once, one torch thread each (about 11 + 17 GB)")
@@ -127,8 +138,8 @@ def main() -> None:
     batches = max(1, min(args.train_steps // max(args.epochs, 1), scenarios // 32))
     print(f"{scenarios:,} training scenarios; each model: {args.epochs} epochs x {batches} steps of 32", flush=True)
     recipe = one_thread(RECIPE) if args.side_by_side else list(RECIPE)
-    if args.anchors == "fit":
-        recipe += ANCHORS
+    if args.anchors == "off":
+        recipe = without_anchors(recipe)
     threads = "1" if args.side_by_side else str(os.cpu_count() or 1)
     trains = {name: emp_cmd("train", "--dataset", "demo-train", "--val", "demo-val", "--decoder", decoder,
                             "--out", str(out / "runs" / name), "--epochs", str(args.epochs), "--seed", str(args.seed),

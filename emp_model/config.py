@@ -229,7 +229,7 @@ class TrainConfig(BaseModel):
         except ValueError as err:
             raise ValueError(str(err).replace("EMPConfig.", "")) from None
         if self.fit_cv_anchors and not self.residual_to_cv:
-            raise ValueError("fit_cv_anchors = True: speed anchors scale the constant-velocity prior; set "
+            raise ValueError("fit_cv_anchors = True: anchors scale and turn the constant-velocity prior; set "
                              "residual_to_cv = true too")
         if self.freeze and not self.init_from:
             raise ValueError(f"freeze = {self.freeze!r}: freezing needs trained weights: use emp finetune --from "
