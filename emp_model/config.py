@@ -55,6 +55,8 @@ ARCH_FIELDS = (
     "scores_see_modes", "cv_anchor_scales", "cv_anchor_lateral",
 )
 MODEL_FIELDS = (*ARCH_FIELDS, "drop_path")  # what EMPConfig is built from
+# the architecture fields that hold no weights: the modes' priors, which a fine-tune may refit on its data
+ANCHOR_FIELDS = ("cv_anchor_scales", "cv_anchor_lateral")
 # Fine-tuning starts from trained weights: a shorter, gentler schedule than training from scratch, per
 # step so that the warm-up is a warm-up (docs/training.md)
 FINETUNE_DEFAULTS = {"lr": 1e-4, "epochs": 10, "warmup_epochs": 1, "schedule": "step", "warmup_fraction": 0.1}

@@ -14,7 +14,15 @@ import os
 from typing import Any
 
 from emp_data.errors import ConfigError, InputError
-from emp_model.config import ARCH_FIELDS, FINETUNE_DEFAULTS, MODEL_FIELDS, TrainConfig, load_toml, resolve_config
+from emp_model.config import (
+    ANCHOR_FIELDS,
+    ARCH_FIELDS,
+    FINETUNE_DEFAULTS,
+    MODEL_FIELDS,
+    TrainConfig,
+    load_toml,
+    resolve_config,
+)
 from emp_model.training_data import DatasetInfo
 
 
@@ -29,6 +37,8 @@ def initial_weights(config: TrainConfig, data: DatasetInfo) -> tuple[Any, dict[s
     base_cfg, meta = checkpoint_info(ckpt, path)
     check_finetune_compatible(path, base_cfg, meta, data)
     for k in ARCH_FIELDS:  # finetune_config copied these from the checkpoint; a hand-made config may not have
+        if k in ANCHOR_FIELDS and config.fit_cv_anchors and base_cfg.cv_anchor_scales:
+            continue  # anchors hold no weights: a fine-tune with fit_cv_anchors refits them on its own data
         if getattr(config, k) != getattr(base_cfg, k):
             raise ConfigError(
                 f"{k} = {getattr(config, k)!r} differs from the checkpoint {path} ({getattr(base_cfg, k)!r}): the "

@@ -245,13 +245,20 @@ def fit(config: TrainConfig, *, resume: bool = False, overwrite: bool = False,
     notes: list[str] = []
     if config.fit_cv_anchors and not config.cv_anchor_scales and not config.init_from:
         # fitted once, then part of the architecture: config.toml and the checkpoint hold the numbers,
-        # so a resume or a fine-tune keeps them
+        # so a resume keeps them
         config, note = _fit_anchors(config, train_info)
         notes.append(note)
-    elif config.fit_cv_anchors and not config.cv_anchor_scales:
-        # a fine-tune's offsets are relative to its checkpoint's prior: new anchors would move every mode
-        notes.append("fit_cv_anchors: not fitted: a fine-tune keeps its checkpoint's architecture, which has no "
-                     "anchors (train from scratch with it to get them)")
+    elif config.fit_cv_anchors and config.init_from and ckpt_path is None:
+        if config.cv_anchor_scales:
+            # a fine-tune onto other data refits the priors there (anchors hold no weights): mode k stays the
+            # k-th slowest anchor, so what its score learnt still applies (docs/training.md, *Anchors*)
+            config, note = _fit_anchors(config, train_info)
+            notes.append(note.replace("anchors (fit_cv_anchors", "anchors refitted on the fine-tuning data "
+                                      "(fit_cv_anchors", 1))
+        else:
+            # without anchors the modes have no order to keep: anchors now would move every mode
+            notes.append("fit_cv_anchors: not fitted: a fine-tune keeps its checkpoint's architecture, which has "
+                         "no anchors (train from scratch with it to get them)")
     steps = planned_steps(config, train_info.scenes, world)
     drop_path = effective_drop_path(config, steps)
     model = None

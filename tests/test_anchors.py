@@ -4,6 +4,7 @@ real training run."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -166,3 +167,34 @@ def test_a_run_fits_its_anchors_once_and_keeps_them_in_config_and_checkpoint(tmp
         TrainConfig.from_dict({**options, "cv_anchor_scales": "0.5,fast"})
     with pytest.raises(ConfigError, match="residual_to_cv"):
         TrainConfig.from_dict({**options, "residual_to_cv": "false"})
+
+
+def test_a_fine_tune_with_fit_cv_anchors_refits_them_on_its_own_data_and_keeps_the_weights(tmp_path, capsys) -> None:
+    """Anchors hold no weights: fine-tuning onto a fleet whose agents bend refits them there (the turned
+    anchor appears), loads every weight of the checkpoint, and a plain fine-tune keeps the old ones."""
+    from emp_model.finetuning import finetune_config
+    from emp_model.training import finetune
+
+    straight = speed_change_store(tmp_path / "straight", RATIOS)
+    bend = speed_change_store(tmp_path / "bend", BEND_RATIOS, BEND_TURNS)
+    options = {**tiny_options(epochs=1), "residual_to_cv": "true", "fit_cv_anchors": "true"}
+    base = train(TrainConfig.from_dict({**options, "dataset": str(straight), "out": str(tmp_path / "base")})).last
+    base_model, base_cfg, _ = load_model(base)
+    assert not any(base_cfg.cv_anchor_lateral)  # straight agents: no turned anchor
+    capsys.readouterr()
+
+    def tune(name: str, **extra: str):
+        opts = {"init_from": str(base), "dataset": str(bend), "out": str(tmp_path / name), "epochs": "1",
+                "batch_size": "4", "threads": "1", "progress": "false", "accelerator": "cpu", **extra}
+        return finetune(finetune_config(opts, None))
+
+    refit = tune("refit", fit_cv_anchors="true")
+    printed = " ".join(capsys.readouterr().out.split())
+    assert "anchors refitted on the fine-tuning data (fit_cv_anchors, coverage)" in printed
+    fit = fit_cv_anchors(bend, 6)
+    model, cfg, _ = load_model(refit.last)
+    assert (cfg.cv_anchor_scales, cfg.cv_anchor_lateral) == (fit.scales, fit.lateral) and any(fit.lateral)
+    assert json.loads((refit.run_dir / "lineage.json").read_text())["init_from"]["reinitialised"] == []
+    kept = tune("kept")
+    _, kept_cfg, _ = load_model(kept.last)
+    assert (kept_cfg.cv_anchor_scales, kept_cfg.cv_anchor_lateral) == (base_cfg.cv_anchor_scales, ())
