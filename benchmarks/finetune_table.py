@@ -116,15 +116,16 @@ def scenes(store: Path) -> int:
 
 def train_once(command: str, small: Path, n: int, run: Path, steps: int, options: list[str]) -> None:
     """`emp train` or `emp finetune` for `steps` optimiser steps on the small set; a run already finished in
-    --out is reused (delete it to redo)."""
+    --out by the same command (checkpoint, recipe and steps included) is reused (delete it to redo)."""
+    epochs = max(1, math.ceil(steps / max(1, math.ceil(n / 32))))
+    args = [command, "--dataset", str(small), "--out", str(run), "--epochs", str(epochs), "--max-steps", str(steps),
+            "--no-progress", "--overwrite", *options]
     done = run / "finetune_table.done"  # last.ckpt alone is written after every epoch, also by a killed run
-    if done.is_file():
+    if done.is_file() and done.read_text() == " ".join(args) + "\n":
         print(f"reusing {run}", flush=True)
         return
-    epochs = max(1, math.ceil(steps / max(1, math.ceil(n / 32))))
-    emp(command, "--dataset", str(small), "--out", str(run), "--epochs", str(epochs), "--max-steps", str(steps),
-        "--no-progress", "--overwrite", *options)
-    done.write_text(f"{steps} steps\n")
+    emp(*args)
+    done.write_text(" ".join(args) + "\n")
 
 
 def evaluate(ckpt: Path, test: Path) -> dict:
