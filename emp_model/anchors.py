@@ -20,7 +20,7 @@ Two fits (`ANCHOR_FITS`, `TrainConfig.cv_anchor_fit`):
 - **quantiles**: s_k the (k + 1/2)/K quantile of `along`, l_k = 0: six speeds, no turn.
 
 On the quality benchmark's validation network, coverage's anchors alone reach 0.81x CV in minFDE6 and
-0.81x in MR6, quantiles' 0.85x and 0.89x (docs/training.md, *Anchors*).
+0.81x in MR6, quantiles' 0.85x and 0.90x (docs/training.md, *Anchors*).
 """
 
 from __future__ import annotations
