@@ -24,10 +24,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from emp_model.anchors import (  # noqa: E402
     ANCHOR_FITS,
     COVERAGE_RADIUS_M,
+    anchors_from_ends,
     coverage_anchors,
     end_errors,
-    fit_cv_anchors,
     focal_ends,
+    format_anchors,
 )
 from emp_model.metrics import MISS_THRESHOLD_M  # noqa: E402
 
@@ -55,15 +56,15 @@ def main() -> None:
     print(describe())
     train = focal_ends(open_store(args.train), max_scenes=args.max_scenes)
     fits: dict[str, np.ndarray] = {}
-    for method in ANCHOR_FITS:
-        fit = fit_cv_anchors(open_store(args.train), K, method, max_scenes=args.max_scenes)
+    for method in ANCHOR_FITS:  # from the ends read once
+        fit = anchors_from_ends(train, K, method)
         fits[f"{method} (default)" if method == ANCHOR_FITS[0] else method] = np.stack([fit.scales, fit.lateral], 1)
     for radius in (float(r) for r in args.radius.split(",") if r.strip()):
         if radius != COVERAGE_RADIUS_M:
             fits[f"coverage, cap {radius:g} m"] = coverage_anchors(train, K, radius)
     print(f"{len(train.travel):,} training focal agents of {train.read:,} scenes ({args.train})")
     for name, anchors in fits.items():
-        print(f"  {name}: " + ", ".join(f"{s:g}{c:+g}i" if c else f"{s:g}" for s, c in anchors))
+        print(f"  {name}: {format_anchors(anchors[:, 0], anchors[:, 1])}")
     stores = [s for s in args.eval.split(",") if s.strip()]
     print(f"{'fit':26s}" + "".join(f" {s + ' minFDE6':>24s} {'MR6':>13s}" for s in stores))
     ends = {s: focal_ends(open_store(s), max_scenes=args.max_scenes) for s in stores}

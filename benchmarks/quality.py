@@ -179,8 +179,9 @@ def main() -> None:
     cv = reports[first]["metrics"]["constant_velocity"]["overall"]
     columns = {n.upper(): reports[n]["metrics"]["model"]["overall"] for n in models}
     if alone:
-        lateral = alone["lateral"] or [0.0] * len(alone["scales"])
-        factors = ", ".join(f"{s:g}{c:+g}i" if c else f"{s:g}" for s, c in zip(alone["scales"], lateral, strict=True))
+        from emp_model.anchors import format_anchors
+
+        factors = format_anchors(alone["scales"], alone["lateral"] or [0.0] * len(alone["scales"]))
         print(f"anchors: constant velocity x {factors} (speed + i turn, fitted on the training set); 'anchors' = "
               "these six with equal scores, nothing learned")
         columns["anchors"] = alone["anchors_alone"]

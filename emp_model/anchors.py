@@ -137,15 +137,13 @@ def coverage_anchors(ends: FocalEnds, num_modes: int, radius: float = COVERAGE_R
     return anchors[np.lexsort((anchors[:, 1], anchors[:, 0]))]
 
 
-def fit_cv_anchors(store: Any, num_modes: int, method: str = "coverage", *, max_scenes: int = MAX_SCENES,
-                   seed: int = 0) -> AnchorFit:
-    """The K = `num_modes` anchors of a normalized training store by `method` (module doc), sorted by speed.
-    ConfigError, naming the store, when fewer usable focal agents than modes remain."""
+def anchors_from_ends(ends: FocalEnds, num_modes: int, method: str = "coverage") -> AnchorFit:
+    """The K = `num_modes` anchors of focal ends by `method` (module doc), sorted by speed. ConfigError,
+    naming the store, when fewer usable focal agents than modes remain."""
     from emp_model.model import MAX_ANCHOR_SCALE
 
     if method not in ANCHOR_FITS:
         raise ConfigError(f"anchor fit {method!r}: choose one of {', '.join(ANCHOR_FITS)}")
-    ends = focal_ends(store, max_scenes=max_scenes, seed=seed)
     used = len(ends.travel)
     if used < num_modes:
         raise ConfigError(f"{ends.source}: {used} focal agents with an observed end that constant velocity moves at "
@@ -158,6 +156,17 @@ def fit_cv_anchors(store: Any, num_modes: int, method: str = "coverage", *, max_
     scales_out = tuple(round(float(s), 3) for s in anchors[:, 0])
     lateral_out = tuple(round(float(c), 3) + 0.0 for c in anchors[:, 1])  # + 0.0: no -0.0 in config.toml
     return AnchorFit(scales_out, lateral_out, method, used, ends.read, ends.skipped_slow, ends.skipped_unobserved)
+
+
+def fit_cv_anchors(store: Any, num_modes: int, method: str = "coverage", *, max_scenes: int = MAX_SCENES,
+                   seed: int = 0) -> AnchorFit:
+    """The anchors of a normalized training store (`focal_ends`, then `anchors_from_ends`)."""
+    return anchors_from_ends(focal_ends(store, max_scenes=max_scenes, seed=seed), num_modes, method)
+
+
+def format_anchors(scales: Any, lateral: Any) -> str:
+    """'0.8, 0.98-0.01i, ...': each anchor as speed + i turn, the turn left out where it is zero."""
+    return ", ".join(f"{s:g}{c:+g}i" if c else f"{s:g}" for s, c in zip(scales, lateral, strict=True))
 
 
 def anchors_alone(model: Any) -> Any:

@@ -346,11 +346,11 @@ def fit(config: TrainConfig, *, resume: bool = False, overwrite: bool = False,
 def _fit_anchors(config: TrainConfig, train_info: Any) -> tuple[TrainConfig, str]:
     """The config with cv_anchor_scales and cv_anchor_lateral fitted on the training store, and a line
     saying so."""
-    from emp_model.anchors import MIN_TRAVEL_M, fit_cv_anchors
+    from emp_model.anchors import MIN_TRAVEL_M, fit_cv_anchors, format_anchors
 
     fit = fit_cv_anchors(train_info.store, config.num_modes, config.cv_anchor_fit, seed=config.seed)
-    anchors = ", ".join(f"{s:g}{c:+g}i" if c else f"{s:g}" for s, c in zip(fit.scales, fit.lateral, strict=True))
-    note = (f"anchors (fit_cv_anchors, {fit.method}): constant velocity x {anchors} (speed + i turn), from "
+    note = (f"anchors (fit_cv_anchors, {fit.method}): constant velocity x {format_anchors(fit.scales, fit.lateral)} "
+            "(speed + i turn), from "
             f"{fit.used:,} focal agents of {fit.read:,} scenes ({fit.skipped_slow:,} moved less than "
             f"{MIN_TRAVEL_M:g} m, {fit.skipped_unobserved:,} without an observed end, left out)")
     lateral = fit.lateral if any(fit.lateral) else ()
