@@ -4,7 +4,8 @@ Usage: python benchmarks/anchor_fits.py --train demo-train --eval demo-val,demo-
                                         [--max-scenes 4096]
 
 Fits six anchors on the training store by each of `emp_model.anchors.ANCHOR_FITS` (`coverage` also at every
-cap in `--radius`), then scores them on each evaluation store as the anchors alone would predict
+cap in `--radius`, and along the lane ahead: `--set lane_anchors=true`, emp_model/lane_paths.py), then
+scores them on each evaluation store as the anchors alone would predict
 (`anchors_alone`: mode k's end is its anchor's, equal scores): minFDE6 and MR6 (a miss: no anchor's end
 within 2 m), next to constant velocity's, and their ratios. Only the focal agents' final positions are
 needed, so this takes seconds, not a training run. The training set is where the anchors come from; pick
@@ -15,6 +16,7 @@ quality benchmark's `bench-out/quality/emp_home`).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -22,6 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from emp_model.anchors import (  # noqa: E402
+    ALONG_GRID,
     ANCHOR_FITS,
     COVERAGE_RADIUS_M,
     anchors_from_ends,
@@ -33,11 +36,17 @@ from emp_model.anchors import (  # noqa: E402
 from emp_model.metrics import MISS_THRESHOLD_M  # noqa: E402
 
 K = 6
+LANE = "coverage along the lane"
 
 
-def score(ends, anchors: np.ndarray) -> tuple[float, float]:
-    """(minFDE6, MR6) of the anchors alone over the agents of `ends`."""
-    nearest = end_errors(ends, anchors[:, 0], anchors[:, 1]).min(1)
+def score(ends, anchors: np.ndarray, lane: bool = False) -> tuple[float, float]:
+    """(minFDE6, MR6) of the anchors alone over the agents of `ends`; with `lane`, the anchors' speeds
+    along the lane path."""
+    if lane:
+        columns = np.abs(ALONG_GRID[None, :] - anchors[:, :1]).argmin(1)
+        nearest = ends.lane_errors[:, columns].min(1)
+    else:
+        nearest = end_errors(ends, anchors[:, 0], anchors[:, 1]).min(1)
     return float(nearest.mean()), float((nearest > MISS_THRESHOLD_M).mean())
 
 
@@ -54,26 +63,29 @@ def main() -> None:
     from emp_data.datasets import open_store
 
     print(describe())
-    train = focal_ends(open_store(args.train), max_scenes=args.max_scenes)
+    train = focal_ends(open_store(args.train), max_scenes=args.max_scenes, lane=True)
+    straight = dataclasses.replace(train, lane_errors=None)  # the same ends, fitted on the extrapolation
     fits: dict[str, np.ndarray] = {}
     for method in ANCHOR_FITS:  # from the ends read once
-        fit = anchors_from_ends(train, K, method)
+        fit = anchors_from_ends(straight, K, method)
         fits[f"{method} (default)" if method == ANCHOR_FITS[0] else method] = np.stack([fit.scales, fit.lateral], 1)
     for radius in (float(r) for r in args.radius.split(",") if r.strip()):
         if radius != COVERAGE_RADIUS_M:
-            fits[f"coverage, cap {radius:g} m"] = coverage_anchors(train, K, radius)
+            fits[f"coverage, cap {radius:g} m"] = coverage_anchors(straight, K, radius)
+    lane_fit = anchors_from_ends(train, K, "coverage")
+    fits[LANE] = np.stack([lane_fit.scales, lane_fit.lateral], 1)
     print(f"{len(train.travel):,} training focal agents of {train.read:,} scenes ({args.train})")
     for name, anchors in fits.items():
         print(f"  {name}: {format_anchors(anchors[:, 0], anchors[:, 1])}")
     stores = [s for s in args.eval.split(",") if s.strip()]
     print(f"{'fit':26s}" + "".join(f" {s + ' minFDE6':>24s} {'MR6':>13s}" for s in stores))
-    ends = {s: focal_ends(open_store(s), max_scenes=args.max_scenes) for s in stores}
+    ends = {s: focal_ends(open_store(s), max_scenes=args.max_scenes, lane=True) for s in stores}
     rows = {"constant velocity": np.array([[1.0, 0.0]]), **fits}
     base = {s: score(ends[s], rows["constant velocity"]) for s in stores}
     for name, anchors in rows.items():
         cells = ""
         for s in stores:
-            fde, mr = score(ends[s], anchors)
+            fde, mr = score(ends[s], anchors, lane=name == LANE)
             cells += f" {fde:16.3f} ({fde / base[s][0]:.2f}x) {mr:6.3f} ({mr / base[s][1]:.2f}x)"
         print(f"{name:26s}{cells}")
 

@@ -2,7 +2,8 @@
 
 Usage: python benchmarks/quality.py [--out bench-out/quality] [--minutes 8] [--train-steps 160] [--epochs 4]
                                     [--val-batches 8] [--seed 2333] [--side-by-side]
-                                    [--lane-types vehicle,bike,bus] [--models emp-m,emp-d] [--anchors fit|off]
+                                    [--lane-types vehicle,bike,bus] [--models emp-m,emp-d]
+                                    [--anchors lane|straight|off]
 
 Makes the demo's data at AV2's horizon (`emp demo --data-only --history 5 --future 6 --radius 150`: 5 s
 history, 6 s future at 10 Hz, the published 150 m filter with the segment lane test, lanes split into
@@ -10,8 +11,9 @@ pieces of at most 30 m, the default perception noise), then trains EMP-M and EMP
 other on all cores (or with --side-by-side both at once, one torch thread each), with the demo's recipe
 (cli/commands/demo.py RECIPE: per-step warm-up + cosine, drop path scaled to the run, best checkpoint by
 brier-minFDE6, moving average of the weights, decoding from constant velocity, anchors fitted on the
-training set by coverage: `--set fit_cv_anchors=true`, docs/training.md *Anchors*; `--anchors off` takes
-them out), and the same step budget. Both are evaluated on the held-out real city (braunschweig),
+training set by coverage along the lane ahead: `--set fit_cv_anchors=true --set lane_anchors=true`,
+docs/training.md *Anchors*; `--anchors straight` fits them on the straight extrapolation instead, `--anchors
+off` takes them out), and the same step budget. Both are evaluated on the held-out real city (braunschweig),
 which no training scene comes from. Prints minFDE6, MR6, minFDE1 and brier-minFDE6 of both next to
 constant velocity and next to the anchors alone (benchmarks/anchors_alone.py: what the six anchors give
 with nothing learned), their ratios to constant velocity and the targets of issue 16
@@ -43,6 +45,7 @@ from emp_cli.commands.demo import RECIPE  # noqa: E402  (EMP-D trains like the d
 TARGETS = {"minFDE6": 0.70, "MR6": 0.60, "minFDE1": 1.0}
 # the demo's RECIPE fits anchors for the modes on the training set (docs/training.md, *Anchors*)
 ANCHORS = ["--set", "fit_cv_anchors=true"]
+LANE_ANCHORS = ["--set", "lane_anchors=true"]  # ... along the lane ahead (emp_model/lane_paths.py)
 MODELS = {"emp-m": "mlp", "emp-d": "detr"}
 
 
@@ -50,13 +53,13 @@ def emp_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "emp_cli.app", *args]
 
 
-def without_anchors(recipe: list[str]) -> list[str]:
-    """The recipe with its `--set fit_cv_anchors=true` taken out: every mode decodes from one prior."""
+def without(recipe: list[str], option: list[str]) -> list[str]:
+    """The recipe with `option` (e.g. `--set fit_cv_anchors=true`) taken out."""
     out = list(recipe)
     for i in range(len(out) - 1):
-        if out[i:i + 2] == ANCHORS:
+        if out[i:i + 2] == option:
             return out[:i] + out[i + 2:]
-    raise SystemExit("the demo's RECIPE no longer fits anchors: --anchors off has nothing to take out")
+    raise SystemExit(f"the demo's RECIPE no longer has {' '.join(option)}: --anchors has nothing to take out")
 
 
 def one_thread(recipe: list[str]) -> list[str]:
@@ -112,9 +115,10 @@ def main() -> None:
                     help="keep only these lane types (emp demo --lane-types), e.g. vehicle,bike,bus: AV2's maps "
                          "hold no sidewalks; default: every type")
     ap.add_argument("--models", default=",".join(MODELS), help="which of emp-m,emp-d to train and evaluate")
-    ap.add_argument("--anchors", choices=("fit", "off"), default="fit",
-                    help="fit: the demo's recipe, anchors fitted on the training set (fit_cv_anchors, docs/model.md), "
-                         "and a row for the anchors alone; off: every mode decodes from the same extrapolation")
+    ap.add_argument("--anchors", choices=("lane", "straight", "off"), default="lane",
+                    help="lane: the demo's recipe, anchors along the lane ahead fitted on the training set "
+                         "(fit_cv_anchors, lane_anchors, docs/training.md), and a row for the anchors alone; straight: "
+                         "anchors on the straight extrapolation; off: every mode decodes from the same extrapolation")
     ap.add_argument("--side-by-side", action="store_true",
                     help="train and evaluate both models at once, one torch thread each (about 11 + 17 GB)")
     args = ap.parse_args()
@@ -138,8 +142,10 @@ def main() -> None:
     batches = max(1, min(args.train_steps // max(args.epochs, 1), scenarios // 32))
     print(f"{scenarios:,} training scenarios; each model: {args.epochs} epochs x {batches} steps of 32", flush=True)
     recipe = one_thread(RECIPE) if args.side_by_side else list(RECIPE)
+    if args.anchors != "lane":
+        recipe = without(recipe, LANE_ANCHORS)
     if args.anchors == "off":
-        recipe = without_anchors(recipe)
+        recipe = without(recipe, ANCHORS)
     threads = "1" if args.side_by_side else str(os.cpu_count() or 1)
     trains = {name: emp_cmd("train", "--dataset", "demo-train", "--val", "demo-val", "--decoder", decoder,
                             "--out", str(out / "runs" / name), "--epochs", str(args.epochs), "--seed", str(args.seed),
@@ -158,7 +164,7 @@ def main() -> None:
         reports[name] = json.loads((out / "logs" / f"eval-{name}.log").read_text())
         (out / f"eval_test_{name}.json").write_text(json.dumps(reports[name], indent=1))
     alone = None  # what the anchors give without training: one training set, so the same scales for both models
-    if args.anchors == "fit":
+    if args.anchors != "off":
         first_run = out / "runs" / next(iter(models)) / "checkpoints" / "best.ckpt"
         alone = json.loads(subprocess.run(
             [sys.executable, str(Path(__file__).with_name("anchors_alone.py")), "--checkpoint", str(first_run),
@@ -182,7 +188,9 @@ def main() -> None:
         from emp_model.anchors import format_anchors
 
         factors = format_anchors(alone["scales"], alone["lateral"] or [0.0] * len(alone["scales"]))
-        print(f"anchors: constant velocity x {factors} (speed + i turn, fitted on the training set); 'anchors' = "
+        lane = args.anchors == "lane"
+        prior = "along the lane ahead, constant velocity's travel x" if lane else "constant velocity x"
+        print(f"anchors: {prior} {factors} (speed + i turn, fitted on the training set); 'anchors' = "
               "these six with equal scores, nothing learned")
         columns["anchors"] = alone["anchors_alone"]
     print(f"{'metric':16s} {'const. vel.':>12s}" + "".join(f" {c:>10s} {'x CV':>6s}" for c in columns) + " target")

@@ -67,22 +67,29 @@ class FocalEnds:
     read: int
     skipped_slow: int
     skipped_unobserved: int
+    # [agents, len(ALONG_GRID)]: metres from each end to the lane path at each speed of the grid
+    # (emp_model/lane_paths.py), when read for lane anchors; None otherwise
+    lane_errors: np.ndarray | None = None
 
 
-def focal_ends(store: Any, *, max_scenes: int = MAX_SCENES, seed: int = 0, batch_size: int = 256) -> FocalEnds:
+def focal_ends(store: Any, *, max_scenes: int = MAX_SCENES, seed: int = 0, batch_size: int = 256,
+               lane: bool = False) -> FocalEnds:
     """The focal agents' ends of at most `max_scenes` scenes of a normalized store with futures, drawn
-    without replacement with `seed`. ConfigError naming the store when it holds no futures."""
+    without replacement with `seed`; with `lane`, also their distances to the lane path at each speed
+    (`FocalEnds.lane_errors`). ConfigError naming the store when it holds no futures."""
     import torch
 
     from emp_model.baseline import constant_velocity
     from emp_model.dataset import EMPDataset, collate
+    from emp_model.lane_paths import along_path, lane_path
 
     ds = EMPDataset(store)
     n = len(ds)
     rows = np.arange(n)
     if n > max_scenes:
         rows = np.sort(np.random.default_rng(seed).choice(n, max_scenes, replace=False))
-    parts, slow, unobserved = [], 0, 0
+    parts, lane_parts, slow, unobserved = [], [], 0, 0
+    speeds = torch.tensor(ALONG_GRID)
     for start in range(0, len(rows), batch_size):
         batch = collate(ds.__getitems__(rows[start:start + batch_size].tolist()))
         if "y" not in batch:
@@ -100,8 +107,17 @@ def focal_ends(store: Any, *, max_scenes: int = MAX_SCENES, seed: int = 0, batch
         along = (truth * unit).sum(-1)
         across = unit[:, 0] * truth[:, 1] - unit[:, 1] * truth[:, 0]  # left of the direction is positive
         parts.append(torch.stack([along, across, dist], -1)[keep].double().numpy())
+        if lane:
+            with torch.no_grad():
+                on_lane = along_path(lane_path(batch, prior), speeds.to(prior.dtype))  # [B, S, 2]
+            miss = torch.linalg.vector_norm(on_lane - (truth + batch["x_centers"][:, 0])[:, None], dim=-1)
+            lane_parts.append(miss[keep].double().numpy())
     ends = np.concatenate(parts) if parts else np.zeros((0, 3))
-    return FocalEnds(ends[:, 0], ends[:, 1], ends[:, 2], str(ds.store.path), len(rows), slow, unobserved)
+    lane_errors = None
+    if lane:
+        lane_errors = np.concatenate(lane_parts) if lane_parts else np.zeros((0, len(ALONG_GRID)))
+    return FocalEnds(ends[:, 0], ends[:, 1], ends[:, 2], str(ds.store.path), len(rows), slow, unobserved,
+                     lane_errors)
 
 
 def end_errors(ends: FocalEnds, scales: np.ndarray, lateral: np.ndarray) -> np.ndarray:
@@ -112,9 +128,15 @@ def end_errors(ends: FocalEnds, scales: np.ndarray, lateral: np.ndarray) -> np.n
 
 
 def coverage_anchors(ends: FocalEnds, num_modes: int, radius: float = COVERAGE_RADIUS_M) -> np.ndarray:
-    """[K, 2] (scale, lateral): the grid's K anchors of least mean capped end distance (module doc)."""
-    grid = np.array([(a, c) for a in ALONG_GRID for c in ACROSS_GRID])
-    capped = np.minimum(end_errors(ends, grid[:, 0], grid[:, 1]), radius).astype(np.float32)  # [S, G]
+    """[K, 2] (scale, lateral): the grid's K anchors of least mean capped end distance (module doc). With
+    the ends' `lane_errors` the grid is the lane path's speeds, without turns."""
+    if ends.lane_errors is not None:
+        grid = np.stack([ALONG_GRID, np.zeros_like(ALONG_GRID)], 1)
+        errors = ends.lane_errors
+    else:
+        grid = np.array([(a, c) for a in ALONG_GRID for c in ACROSS_GRID])
+        errors = end_errors(ends, grid[:, 0], grid[:, 1])
+    capped = np.minimum(errors, radius).astype(np.float32)  # [S, G]
 
     def best_addition(nearest: np.ndarray) -> int:  # the grid point that lowers the capped mean the most
         return int(np.minimum(nearest[:, None], capped).sum(0).argmin())
@@ -159,9 +181,11 @@ def anchors_from_ends(ends: FocalEnds, num_modes: int, method: str = "coverage")
 
 
 def fit_cv_anchors(store: Any, num_modes: int, method: str = "coverage", *, max_scenes: int = MAX_SCENES,
-                   seed: int = 0) -> AnchorFit:
-    """The anchors of a normalized training store (`focal_ends`, then `anchors_from_ends`)."""
-    return anchors_from_ends(focal_ends(store, max_scenes=max_scenes, seed=seed), num_modes, method)
+                   seed: int = 0, lane: bool = False) -> AnchorFit:
+    """The anchors of a normalized training store (`focal_ends`, then `anchors_from_ends`); with `lane`,
+    speeds along the lane path (`EMPConfig.lane_anchors`)."""
+    ends = focal_ends(store, max_scenes=max_scenes, seed=seed, lane=lane and method == "coverage")
+    return anchors_from_ends(ends, num_modes, method)
 
 
 def format_anchors(scales: Any, lateral: Any) -> str:

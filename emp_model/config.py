@@ -52,7 +52,7 @@ RESUME_CHANGEABLE = frozenset(
 ARCH_FIELDS = (
     "decoder", "dim", "encoder_depth", "num_heads", "mlp_ratio", "decoder_depth", "num_modes",
     "decoder_residual_from_input", "lane_bn_real_only", "normalized_time", "autocast_bf16", "residual_to_cv",
-    "scores_see_modes", "cv_anchor_scales", "cv_anchor_lateral",
+    "scores_see_modes", "cv_anchor_scales", "cv_anchor_lateral", "lane_anchors",
 )
 MODEL_FIELDS = (*ARCH_FIELDS, "drop_path")  # what EMPConfig is built from
 # the architecture fields that hold no weights: the modes' priors, which a fine-tune may refit on its data
@@ -93,6 +93,8 @@ class TrainConfig(BaseModel):
     cv_anchor_scales: tuple[float, ...] = ()
     # mode k's anchor also turns by cv_anchor_lateral[k] x the extrapolation turned left (needs the scales)
     cv_anchor_lateral: tuple[float, ...] = ()
+    # the anchors follow the lane ahead instead of the straight extrapolation (emp_model/lane_paths.py)
+    lane_anchors: bool = False
     # fill cv_anchor_scales (and cv_anchor_lateral) from the training set at the start of the run, by
     # cv_anchor_fit (emp_model/anchors.py)
     fit_cv_anchors: bool = False

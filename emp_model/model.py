@@ -16,6 +16,7 @@ from torch import Tensor, nn
 
 from .baseline import constant_velocity
 from .cpu import plain_cpu_fp32
+from .lane_paths import MAX_PATH_SCALE, along_path, lane_path
 from .layers import AttnMask, Block, LaneEncoder, MLPHead, PointwiseLinear, max_over
 
 DECODERS = ("mlp", "detr")
@@ -67,6 +68,9 @@ class EMPConfig:
     # displacement rotated 90 degrees left (so scale + i lateral is one complex factor on the displacement:
     # a faster or slower extrapolation in a slightly rotated direction); () = no turn for any mode
     cv_anchor_lateral: tuple[float, ...] = ()
+    # with cv_anchor_scales: the anchors follow the lane ahead (emp_model/lane_paths.py) instead of the
+    # straight extrapolation: mode k travels cv_anchor_scales[k] x its distance, along the lanes; no turns
+    lane_anchors: bool = False
 
     def __post_init__(self) -> None:
         self.cv_anchor_scales = tuple(float(s) for s in self.cv_anchor_scales)  # a list after a JSON round trip
@@ -87,6 +91,16 @@ class EMPConfig:
             if not all(0.0 <= s <= MAX_ANCHOR_SCALE for s in self.cv_anchor_scales):
                 raise ValueError(f"EMPConfig.cv_anchor_scales {self.cv_anchor_scales} must lie in "
                                  f"[0, {MAX_ANCHOR_SCALE:g}]")
+        if self.lane_anchors:
+            if not self.residual_to_cv:
+                raise ValueError("EMPConfig.lane_anchors needs residual_to_cv (the anchors are its prior, along "
+                                 "the lane)")
+            if any(self.cv_anchor_lateral):
+                raise ValueError("EMPConfig.lane_anchors follow the lane, which turns for them: "
+                                 f"cv_anchor_lateral {self.cv_anchor_lateral} must be empty or zero")
+            if not all(s <= MAX_PATH_SCALE for s in self.cv_anchor_scales):
+                raise ValueError(f"EMPConfig.cv_anchor_scales {self.cv_anchor_scales} must lie in "
+                                 f"[0, {MAX_PATH_SCALE:g}] with lane_anchors (the lane path's reach)")
         if self.decoder not in DECODERS:
             raise ValueError(f"EMPConfig.decoder must be one of {DECODERS}, got {self.decoder!r}")
         for name, (low, high) in SIZE_BOUNDS.items():
@@ -404,7 +418,12 @@ class EMP(nn.Module):
         if self.cfg.residual_to_cv:
             prior = constant_velocity(batch, num_modes=1, future_steps=f, speed_fallback=False)
             focal_prior = prior["y_hat"]  # [B,1,F,2]: the same prior under every mode
-            if self.cfg.cv_anchor_scales:  # [B,K,F,2]: mode k travels cv_anchor_scales[k] times as far
+            if self.cfg.cv_anchor_scales and self.cfg.lane_anchors:  # [B,K,F,2]: as far, along the lane
+                path = lane_path(batch, focal_prior[:, 0, -1])
+                ahead = torch.arange(1, f + 1, dtype=path.dtype, device=path.device) / f
+                fraction = path.new_tensor(self.cfg.cv_anchor_scales)[:, None] * ahead  # [K, F]
+                focal_prior = along_path(path, fraction)
+            elif self.cfg.cv_anchor_scales:  # [B,K,F,2]: mode k travels cv_anchor_scales[k] times as far
                 center = batch["x_centers"][:, :1, None]
                 rel = focal_prior - center
                 scales = focal_prior.new_tensor(self.cfg.cv_anchor_scales).view(1, -1, 1, 1)

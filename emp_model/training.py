@@ -348,8 +348,10 @@ def _fit_anchors(config: TrainConfig, train_info: Any) -> tuple[TrainConfig, str
     saying so."""
     from emp_model.anchors import MIN_TRAVEL_M, fit_cv_anchors, format_anchors
 
-    fit = fit_cv_anchors(train_info.store, config.num_modes, config.cv_anchor_fit, seed=config.seed)
-    note = (f"anchors (fit_cv_anchors, {fit.method}): constant velocity x {format_anchors(fit.scales, fit.lateral)} "
+    fit = fit_cv_anchors(train_info.store, config.num_modes, config.cv_anchor_fit, seed=config.seed,
+                         lane=config.lane_anchors)
+    prior = "along the lane ahead, constant velocity's travel" if config.lane_anchors else "constant velocity"
+    note = (f"anchors (fit_cv_anchors, {fit.method}): {prior} x {format_anchors(fit.scales, fit.lateral)} "
             "(speed + i turn), from "
             f"{fit.used:,} focal agents of {fit.read:,} scenes ({fit.skipped_slow:,} moved less than "
             f"{MIN_TRAVEL_M:g} m, {fit.skipped_unobserved:,} without an observed end, left out)")

@@ -88,11 +88,14 @@ DEMO_OPTIONS = {"residual_to_cv": True, "scores_see_modes": True}
 # anchors: a speed and a turn per mode, constants in the graph
 ANCHORED = {**DEMO_OPTIONS, "cv_anchor_scales": (0.7, 0.9, 1.0, 1.0, 1.1, 1.3),
             "cv_anchor_lateral": (0.0, 0.0, -0.05, 0.05, 0.0, 0.1)}
+# the anchors along the lane ahead (emp_model/lane_paths.py): the path's loop and gathers are in the graph
+LANE_ANCHORED = {**DEMO_OPTIONS, "cv_anchor_scales": (0.5, 0.8, 0.95, 1.0, 1.1, 1.4), "lane_anchors": True}
 
 
 @pytest.mark.parametrize(("decoder", "options"),
-                         [("mlp", {}), ("detr", {}), ("mlp", DEMO_OPTIONS), ("detr", ANCHORED)],
-                         ids=["mlp", "detr", "mlp-demo-options", "detr-anchors"])
+                         [("mlp", {}), ("detr", {}), ("mlp", DEMO_OPTIONS), ("detr", ANCHORED),
+                          ("mlp", LANE_ANCHORED)],
+                         ids=["mlp", "detr", "mlp-demo-options", "detr-anchors", "mlp-lane-anchors"])
 def test_onnx_matches_pytorch_on_the_real_sample_with_padded_agents(av2_sample_dir, tmp_path, decoder,
                                                                      options) -> None:
     scene = real_scene(av2_sample_dir)

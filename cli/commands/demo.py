@@ -76,6 +76,9 @@ RECIPE = [
     # each mode decodes from its own anchor (a speed and a slight turn of constant velocity) fitted on the
     # training set by coverage: the modes start spread instead of all on one line (docs/training.md, *Anchors*)
     "--set", "fit_cv_anchors=true",
+    # ... along the lane ahead instead of the straight extrapolation: the anchors alone then miss 0.42x as
+    # often as constant velocity on the quality benchmark's test city, against 0.72x (emp_model/lane_paths.py)
+    "--set", "lane_anchors=true",
 ]
 
 
