@@ -350,9 +350,9 @@ def _fit_anchors(config: TrainConfig, train_info: Any) -> tuple[TrainConfig, str
 
     fit = fit_cv_anchors(train_info.store, config.num_modes, config.cv_anchor_fit, seed=config.seed,
                          lane=config.lane_anchors)
-    prior = "along the lane ahead, constant velocity's travel" if config.lane_anchors else "constant velocity"
-    note = (f"anchors (fit_cv_anchors, {fit.method}): {prior} x {format_anchors(fit.scales, fit.lateral)} "
-            "(speed + i turn), from "
+    prior = ("along the lane ahead, constant velocity's travel x {} (speeds)" if config.lane_anchors
+             else "constant velocity x {} (speed + i turn)").format(format_anchors(fit.scales, fit.lateral))
+    note = (f"anchors (fit_cv_anchors, {fit.method}): {prior}, from "
             f"{fit.used:,} focal agents of {fit.read:,} scenes ({fit.skipped_slow:,} moved less than "
             f"{MIN_TRAVEL_M:g} m, {fit.skipped_unobserved:,} without an observed end, left out)")
     lateral = fit.lateral if any(fit.lateral) else ()
