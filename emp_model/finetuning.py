@@ -107,9 +107,11 @@ def finetune_config(options: dict[str, Any], config_file: str | os.PathLike | No
         raise ConfigError("emp finetune needs --from CHECKPOINT")
     cfg, meta = checkpoint_info(read_checkpoint(src), src)
     model_values = {k: getattr(cfg, k) for k in MODEL_FIELDS}
-    # a training recipe may be passed on as it is: only a change of the architecture is an error
-    arch = sorted(k for k in ARCH_FIELDS if k in given and TrainConfig.from_dict({k: given[k]}, "option")
-                  .to_dict()[k] != model_values[k])
+    # a training recipe may be passed on as it is: only a change of the architecture is an error. Each
+    # given field is read beside the checkpoint's others, since some only hold together (lane_anchors
+    # needs residual_to_cv)
+    arch = sorted(k for k in ARCH_FIELDS if k in given and TrainConfig.from_dict(
+        {**model_values, k: given[k]}, "option").to_dict()[k] != model_values[k])
     if arch:
         raise ConfigError(f"fine-tuning keeps the checkpoint's architecture: do not change {', '.join(arch)} "
                           f"(the checkpoint has {', '.join(f'{k} = {model_values[k]!r}' for k in arch)})")

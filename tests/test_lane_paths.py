@@ -10,16 +10,22 @@ import numpy as np
 import pytest
 import torch
 from conftest import store_attrs
+from train_fixtures import tiny_options
+from typer.testing import CliRunner
 
+from emp_cli.app import app
 from emp_data.scene import MapData, Scene
 from emp_data.store import StoreWriter
 from emp_data.transforms.normalize import normalize_scene
 from emp_model.anchors import anchors_alone, fit_cv_anchors
 from emp_model.baseline import constant_velocity
+from emp_model.checkpoint import load_model
+from emp_model.config import TrainConfig
 from emp_model.dataset import collate
 from emp_model.features import scene_features
 from emp_model.lane_paths import MAX_PATH_SCALE, PATH_STEPS, along_path, lane_path
 from emp_model.model import EMP, EMPConfig
+from emp_model.training import train
 
 H, F = 11, 30  # 1 s of history, 3 s of future at 10 Hz
 RADIUS_M = 25.0  # the curve's radius: 30 m of future at 10 m/s turn the agent by 69 degrees
@@ -138,3 +144,21 @@ def test_lane_anchors_refuse_turns_and_speeds_beyond_the_path() -> None:
         EMPConfig(residual_to_cv=True, cv_anchor_scales=(*scales[:5], 2.5), lane_anchors=True)
     with pytest.raises(ValueError, match="needs residual_to_cv"):
         EMPConfig(lane_anchors=True)
+
+
+def test_a_fine_tune_given_the_demos_recipe_keeps_lane_anchors_and_refits_them_along_the_lane(tmp_path) -> None:
+    """The recipe passes `--set lane_anchors=true` on to `emp finetune`: it agrees with the checkpoint, so it
+    is no change of architecture (it is only valid beside residual_to_cv, which the checkpoint holds)."""
+    base_store = curve_store(tmp_path / "base", [8.0, 10.0, 12.0] * 4, [True, False] * 6)
+    options = {**tiny_options(epochs=1), "residual_to_cv": "true", "fit_cv_anchors": "true", "lane_anchors": "true"}
+    base = train(TrainConfig.from_dict({**options, "dataset": str(base_store), "out": str(tmp_path / "b")})).last
+    fleet = curve_store(tmp_path / "fleet", [6.0, 7.0, 9.0, 11.0, 13.0, 14.0] * 2, [False, True] * 6)
+    res = CliRunner().invoke(app, ["finetune", "--from", str(base), "--dataset", str(fleet), "--epochs", "1",
+                                   "--set", "lane_anchors=true", "--set", "residual_to_cv=true",
+                                   "--set", "fit_cv_anchors=true", "--out", str(tmp_path / "ft"),
+                                   "--accelerator", "cpu", "--devices", "1", "--threads", "1", "--no-progress",
+                                   "--batch-size", "4"])
+    assert res.exit_code == 0, res.output
+    assert "refitted on the fine-tuning data" in " ".join(res.output.split())
+    _, cfg, _ = load_model(tmp_path / "ft" / "checkpoints" / "last.ckpt")
+    assert cfg.lane_anchors and len(cfg.cv_anchor_scales) == 6 and not any(cfg.cv_anchor_lateral)
