@@ -9,6 +9,10 @@ anchors from their training trajectories. Each focal agent whose extrapolation m
 `MIN_TRAVEL_M` gives its true final position in the extrapolation's frame, in units of the extrapolation's
 travel: (along, across), so (1, 0) is an agent that kept its speed and direction.
 
+With `EMPConfig.lane_anchors` the anchors lie on the lane ahead instead (emp_model/lane_paths.py): mode k
+is s_k times the extrapolation's travel along that path, with no turn, and the coverage fit measures each
+end against the path at every speed of the grid (`FocalEnds.lane_errors`).
+
 Two fits (`ANCHOR_FITS`, `TrainConfig.cv_anchor_fit`):
 
 - **coverage** (the default): the K anchors on a grid of (s, l) that minimise the training set's mean
@@ -20,7 +24,8 @@ Two fits (`ANCHOR_FITS`, `TrainConfig.cv_anchor_fit`):
 - **quantiles**: s_k the (k + 1/2)/K quantile of `along`, l_k = 0: six speeds, no turn.
 
 On the quality benchmark's validation network, coverage's anchors alone reach 0.81x CV in minFDE6 and
-0.81x in MR6, quantiles' 0.85x and 0.90x (docs/training.md, *Anchors*).
+0.81x in MR6, quantiles' 0.85x and 0.90x, coverage along the lane 0.28x and 0.28x (docs/training.md,
+*Anchors*).
 """
 
 from __future__ import annotations
