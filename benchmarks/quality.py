@@ -23,10 +23,10 @@ wall and CPU time, the CPU and the load average.
 Why one after the other by default: a training run at this horizon and filter holds 10.9 GB (EMP-M) and
 16.7 GB (EMP-D) at its peak (batches of 32 scenes with up to ~500 lane tokens each), more than a 24 GB
 machine has for both. --side-by-side keeps both cores busy with one thread each where memory allows.
-Why 160 steps: measured on this 2-core AMD EPYC (AVX2), EMP-M's 40-step epochs take about 7.3 minutes
-and EMP-D's 160 steps 24.2, so data, both models and the evaluations come to about 58 minutes, within the
-60-minute budget; 200 steps would be about 70 (docs/training.md, *Quality at AV2's horizon*). Both models
-were best after their first epoch in that run: what the steps add on top of the anchors is the scores.
+Why 160 steps: measured on this 2-core AMD EPYC (AVX2) with nothing beside it, data, both models and the
+evaluations took 51.9 minutes (EMP-M 24.3, EMP-D 23.4), within the 60-minute budget; 200 steps would be
+about 64 (docs/training.md, *Quality at AV2's horizon*). Both models were best after their first epoch in
+that run: what the steps add on top of the anchors is the scores.
 """
 
 from __future__ import annotations
