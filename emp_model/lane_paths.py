@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import torch
 
-PATH_STEPS = 60  # 30 steps cost 0.03 in MR6 on the test city; 100 gain 0.02 at 1.7x the time
+PATH_STEPS = 60  # on the quality test city 30 steps lose 0.03x CV in MR6, 100 gain about 0.02x
 MAX_PATH_SCALE = 2.0  # the path reaches twice the extrapolation's travel: the anchors' speeds lie in [0, 2]
 SNAP_RADIUS_M = 2.5  # a lane's half width plus a tracker's error: the next lane over is ~3.2 m away
 MIN_ALIGNMENT = 0.5  # cos 60 degrees: no oncoming lanes, no cross streets
