@@ -185,13 +185,12 @@ def main() -> None:
     cv = reports[first]["metrics"]["constant_velocity"]["overall"]
     columns = {n.upper(): reports[n]["metrics"]["model"]["overall"] for n in models}
     if alone:
-        from emp_model.anchors import format_anchors
+        from emp_model.anchors import describe_anchors
 
-        factors = format_anchors(alone["scales"], alone["lateral"] or [0.0] * len(alone["scales"]))
-        lane = args.anchors == "lane"
-        prior = "along the lane ahead, constant velocity's travel x" if lane else "constant velocity x"
-        print(f"anchors: {prior} {factors} (speed + i turn, fitted on the training set); 'anchors' = "
-              "these six with equal scores, nothing learned")
+        prior = describe_anchors(alone["scales"], alone["lateral"] or [0.0] * len(alone["scales"]),
+                                 lane=args.anchors == "lane")
+        print(f"anchors: {prior}, fitted on the training set; 'anchors' = these six with equal scores, nothing "
+              "learned")
         columns["anchors"] = alone["anchors_alone"]
     print(f"{'metric':16s} {'const. vel.':>12s}" + "".join(f" {c:>10s} {'x CV':>6s}" for c in columns) + " target")
     for key in ("minADE6", "minFDE6", "MR6", "brier-minFDE6", "minFDE1"):

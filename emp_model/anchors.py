@@ -36,10 +36,10 @@ from typing import Any
 import numpy as np
 
 from emp_data.errors import ConfigError
+from emp_model.lane_paths import MIN_TRAVEL_M  # one threshold: the lane path and the fit skip the same agents
 
 ANCHOR_FITS = ("coverage", "quantiles")
 MAX_SCENES = 4096  # enough for six anchors to two decimals; the rest of a large store adds nothing
-MIN_TRAVEL_M = 1.0  # an agent the extrapolation barely moves has no meaningful direction or ratio
 # twice AV2's miss threshold: ends within it count by how near they are, ends beyond it the same
 COVERAGE_RADIUS_M = 4.0
 # the coverage fit's grid, in units of the extrapolation's travel: speeds 0..2x, turns up to 0.3 to a side
@@ -196,6 +196,14 @@ def fit_cv_anchors(store: Any, num_modes: int, method: str = "coverage", *, max_
 def format_anchors(scales: Any, lateral: Any) -> str:
     """'0.8, 0.98-0.01i, ...': each anchor as speed + i turn, the turn left out where it is zero."""
     return ", ".join(f"{s:g}{c:+g}i" if c else f"{s:g}" for s, c in zip(scales, lateral, strict=True))
+
+
+def describe_anchors(scales: Any, lateral: Any, lane: bool) -> str:
+    """The anchors in words, for a run's note and a benchmark's report: on the lane ahead (speeds) or on
+    the straight extrapolation (speed + i turn)."""
+    if lane:
+        return f"along the lane ahead, constant velocity's travel x {format_anchors(scales, lateral)} (speeds)"
+    return f"constant velocity x {format_anchors(scales, lateral)} (speed + i turn)"
 
 
 def anchors_alone(model: Any) -> Any:

@@ -31,7 +31,8 @@ MAX_PATH_SCALE = 2.0  # the path reaches twice the extrapolation's travel: the a
 SNAP_RADIUS_M = 2.5  # a lane's half width plus a tracker's error: the next lane over is ~3.2 m away
 MIN_ALIGNMENT = 0.5  # cos 60 degrees: no oncoming lanes, no cross streets
 PULL = 0.3  # of the way onto the lane per step: back on the centre line within a few metres
-MIN_TRAVEL_M = 1.0  # as emp_model/anchors.py: a standing agent has no direction to follow
+# an agent the extrapolation barely moves has no meaningful direction or ratio (the anchor fit's too)
+MIN_TRAVEL_M = 1.0
 
 
 def lane_path(batch: dict, prior_end: torch.Tensor) -> torch.Tensor:

@@ -346,12 +346,11 @@ def fit(config: TrainConfig, *, resume: bool = False, overwrite: bool = False,
 def _fit_anchors(config: TrainConfig, train_info: Any) -> tuple[TrainConfig, str]:
     """The config with cv_anchor_scales and cv_anchor_lateral fitted on the training store, and a line
     saying so."""
-    from emp_model.anchors import MIN_TRAVEL_M, fit_cv_anchors, format_anchors
+    from emp_model.anchors import MIN_TRAVEL_M, describe_anchors, fit_cv_anchors
 
     fit = fit_cv_anchors(train_info.store, config.num_modes, config.cv_anchor_fit, seed=config.seed,
                          lane=config.lane_anchors)
-    prior = ("along the lane ahead, constant velocity's travel x {} (speeds)" if config.lane_anchors
-             else "constant velocity x {} (speed + i turn)").format(format_anchors(fit.scales, fit.lateral))
+    prior = describe_anchors(fit.scales, fit.lateral, config.lane_anchors)
     note = (f"anchors (fit_cv_anchors, {fit.method}): {prior}, from "
             f"{fit.used:,} focal agents of {fit.read:,} scenes ({fit.skipped_slow:,} moved less than "
             f"{MIN_TRAVEL_M:g} m, {fit.skipped_unobserved:,} without an observed end, left out)")
