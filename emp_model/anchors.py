@@ -213,13 +213,11 @@ def anchors_alone(model: Any) -> Any:
     is measured against (benchmarks/quality.py)."""
     import copy
 
-    import torch
+    from emp_model.model import zero_output_layer
 
     if not model.cfg.cv_anchor_scales:
         raise ConfigError("the model has no anchors (cv_anchor_scales): nothing to predict alone")
     plain = copy.deepcopy(model).eval()
-    with torch.no_grad():
-        for head in (plain.decoder.loc, plain.decoder.pi):
-            head[-1].weight.zero_()
-            head[-1].bias.zero_()
+    plain.zero_trajectory_outputs()
+    zero_output_layer(plain.decoder.pi)
     return plain

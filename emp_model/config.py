@@ -54,7 +54,8 @@ ARCH_FIELDS = (
     "decoder_residual_from_input", "lane_bn_real_only", "normalized_time", "autocast_bf16", "residual_to_cv",
     "scores_see_modes", "cv_anchor_scales", "cv_anchor_lateral", "lane_anchors",
 )
-MODEL_FIELDS = (*ARCH_FIELDS, "drop_path")  # what EMPConfig is built from
+# what EMPConfig is built from: the architecture and what only shapes the start (regularisation, init)
+MODEL_FIELDS = (*ARCH_FIELDS, "drop_path", "start_at_anchors")
 # the architecture fields that hold no weights: the modes' priors, which a fine-tune may refit on its data
 ANCHOR_FIELDS = ("cv_anchor_scales", "cv_anchor_lateral")
 # Fine-tuning starts from trained weights: a shorter, gentler schedule than training from scratch, per
@@ -95,6 +96,9 @@ class TrainConfig(BaseModel):
     cv_anchor_lateral: tuple[float, ...] = ()
     # the anchors follow the lane ahead instead of the straight extrapolation (emp_model/lane_paths.py)
     lane_anchors: bool = False
+    # the trajectory heads' output layers start at zero: an untrained model predicts its anchors (needs
+    # residual_to_cv; initialisation only, so a fine-tune may set it)
+    start_at_anchors: bool = False
     # fill cv_anchor_scales (and cv_anchor_lateral) from the training set at the start of the run, by
     # cv_anchor_fit (emp_model/anchors.py)
     fit_cv_anchors: bool = False

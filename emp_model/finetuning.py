@@ -63,8 +63,18 @@ def initial_weights(config: TrainConfig, data: DatasetInfo) -> tuple[Any, dict[s
             f"{data.future_steps}: re-initialising the output heads ({', '.join(layers)}); everything else is "
             "loaded from the checkpoint"
         )
+    restarted = False
+    if config.start_at_anchors and config.cv_anchor_scales != base_cfg.cv_anchor_scales:
+        # the checkpoint's offsets were learnt against its own anchors: on the refitted ones they would move
+        # every mode by what other roads needed. Starting the trajectories at the new anchors keeps the
+        # encoders and the scores, which is what the checkpoint knows that a run from scratch does not
+        model.zero_trajectory_outputs()
+        restarted = True
+        notes.append("start_at_anchors: the anchors were refitted, so the trajectory heads' output layers start at "
+                     "zero again (the fine-tune starts at its new anchors; encoders and scores are loaded)")
     base = {"checkpoint": str(path), "epoch": int(meta.get("epoch", -1)), "lineage": meta.get("lineage", {}),
-            "reinitialised": reinit, "future_steps": int(base_cfg.future_steps)}
+            "reinitialised": reinit, "future_steps": int(base_cfg.future_steps),
+            "trajectory_outputs_zeroed": restarted}
     return model, base, notes
 
 

@@ -71,6 +71,10 @@ class EMPConfig:
     # with cv_anchor_scales: the anchors follow the lane ahead (emp_model/lane_paths.py) instead of the
     # straight extrapolation: mode k travels cv_anchor_scales[k] x its distance, along the lanes; no turns
     lane_anchors: bool = False
+    # with residual_to_cv: the trajectory heads' output layers start at zero, so an untrained model predicts
+    # exactly its anchors (and constant velocity for the other agents) instead of anchors plus random
+    # offsets of about a metre that a short run first has to unlearn. Initialisation only: no weights change
+    start_at_anchors: bool = False
 
     def __post_init__(self) -> None:
         self.cv_anchor_scales = tuple(float(s) for s in self.cv_anchor_scales)  # a list after a JSON round trip
@@ -101,6 +105,9 @@ class EMPConfig:
             if not all(s <= MAX_PATH_SCALE for s in self.cv_anchor_scales):
                 raise ValueError(f"EMPConfig.cv_anchor_scales {self.cv_anchor_scales} must lie in "
                                  f"[0, {MAX_PATH_SCALE:g}] with lane_anchors (the lane path's reach)")
+        if self.start_at_anchors and not self.residual_to_cv:
+            raise ValueError("EMPConfig.start_at_anchors needs residual_to_cv (without it a zero offset is the "
+                             "frame's origin, not an anchor)")
         if self.decoder not in DECODERS:
             raise ValueError(f"EMPConfig.decoder must be one of {DECODERS}, got {self.decoder!r}")
         for name, (low, high) in SIZE_BOUNDS.items():
@@ -147,6 +154,13 @@ class EMPConfig:
 
 def _drop_path_rates(rate: float, depth: int) -> list[float]:
     return [float(r) for r in torch.linspace(0, rate, depth)]
+
+
+def zero_output_layer(head: nn.Sequential) -> None:
+    """A head's last Linear to zero (weight and bias): the head then outputs zeros."""
+    with torch.no_grad():
+        head[-1].weight.zero_()
+        head[-1].bias.zero_()
 
 
 class ModeShape(nn.Module):
@@ -273,6 +287,15 @@ class EMP(nn.Module):
             nn.init.orthogonal_(self.decoder.mode_embed.weight)
         else:
             nn.init.normal_(self.decoder.query_embed, std=0.02)
+        if self.cfg.start_at_anchors:
+            self.zero_trajectory_outputs()
+
+    def zero_trajectory_outputs(self) -> None:
+        """The output layers of the trajectory heads (the focal modes' and the other agents') to zero: with
+        residual_to_cv the model then predicts its anchors. Their inputs still get gradients after the
+        first step, so training moves away from the anchors only where the loss asks it to."""
+        for head in (self.decoder.loc, self.dense_predictor):
+            zero_output_layer(head)
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
