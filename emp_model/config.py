@@ -114,6 +114,8 @@ class TrainConfig(BaseModel):
     # off = the published uniformly random batches
     bucket_by_size: bool = False
     lr: float = Field(1e-3, gt=0, allow_inf_nan=False)
+    # the trajectory heads (emp_model/optim.py) learn at lr x this; 1 = the published single rate
+    trajectory_lr_scale: float = Field(1.0, gt=0, le=10, allow_inf_nan=False)
     min_lr: float = Field(1e-6, ge=0, allow_inf_nan=False)  # the published code decays to 1e-6 (paper: 1e-4)
     weight_decay: float = Field(1e-4, ge=0, allow_inf_nan=False)  # none on biases, norms, embeddings
     schedule: str = "epoch"
@@ -335,10 +337,10 @@ def load_toml(path: str | os.PathLike) -> dict[str, Any]:
 SECTIONS = {
     "data": ("dataset", "val", "out"),
     "model": MODEL_FIELDS + ("scale_drop_path", "fit_cv_anchors", "cv_anchor_fit"),
-    "optimisation": ("epochs", "max_steps", "batch_size", "val_batch_size", "bucket_by_size", "lr", "min_lr",
-                     "weight_decay", "schedule", "warmup_epochs", "warmup_fraction", "grad_clip",
-                     "grad_clip_algorithm", "seed", "mask_missing_focal", "ema_decay", "cls_target",
-                     "cls_temperature", "best_by"),
+    "optimisation": ("epochs", "max_steps", "batch_size", "val_batch_size", "bucket_by_size", "lr",
+                     "trajectory_lr_scale", "min_lr", "weight_decay", "schedule", "warmup_epochs",
+                     "warmup_fraction", "grad_clip", "grad_clip_algorithm", "seed", "mask_missing_focal",
+                     "ema_decay", "cls_target", "cls_temperature", "best_by"),
     "finetune": ("init_from", "freeze"),
     "hardware": ("accelerator", "devices", "num_nodes", "strategy", "precision", "sync_batchnorm", "num_workers",
                  "threads", "deterministic", "keep_freed_memory"),

@@ -69,11 +69,13 @@ class EMPModule(pl.LightningModule):
         cls_temperature: float = 1.0,
         freeze: tuple[str, ...] = (),
         model: EMP | None = None,
+        trajectory_lr_scale: float = 1.0,
     ) -> None:
         super().__init__()
         self.model = model if model is not None else EMP(model_config)
         self.meta = dict(meta)
         self.lr, self.min_lr, self.weight_decay = lr, min_lr, weight_decay
+        self.trajectory_lr_scale = trajectory_lr_scale
         self.warmup_epochs, self.epochs, self.seed = warmup_epochs, epochs, seed
         self.mask_missing_focal = mask_missing_focal
         if schedule not in ("epoch", "step"):
@@ -116,7 +118,7 @@ class EMPModule(pl.LightningModule):
     # --- optimisation -----------------------------------------------------------------------------------
     def configure_optimizers(self) -> dict[str, Any]:
         groups = []
-        for g in parameter_groups(self.model, self.weight_decay):
+        for g in parameter_groups(self.model, self.weight_decay, self.trajectory_lr_scale):
             params = [p for p in g["params"] if p.requires_grad]
             if params:
                 groups.append({**g, "params": params})
@@ -144,7 +146,7 @@ class EMPModule(pl.LightningModule):
             lr = step_warmup_cosine_lr(self.global_step, lr=self.lr, min_lr=self.min_lr,
                                        total_steps=self.total_steps, warmup_fraction=self.warmup_fraction)
             for group in self.trainer.optimizers[0].param_groups:
-                group["lr"] = lr
+                group["lr"] = lr * group.get("lr_scale", 1.0)
 
     # --- training ---------------------------------------------------------------------------------------
     def on_train_epoch_start(self) -> None:

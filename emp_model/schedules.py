@@ -48,9 +48,10 @@ def step_warmup_cosine_lr(step: int, *, lr: float, min_lr: float, total_steps: i
 
 
 def _lambda_scheduler(optimizer: torch.optim.Optimizer, lr: float, fn) -> torch.optim.lr_scheduler.LambdaLR:
+    # a group's lr_scale (emp_model/optim.py, trajectory_lr_scale) multiplies the schedule in that group
     for group in optimizer.param_groups:
-        group["lr"] = lr
-        group["initial_lr"] = lr
+        group["lr"] = lr * group.get("lr_scale", 1.0)
+        group["initial_lr"] = group["lr"]
     return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda i: fn(i) / lr)
 
 

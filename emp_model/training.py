@@ -291,6 +291,7 @@ def fit(config: TrainConfig, *, resume: bool = False, overwrite: bool = False,
         mask_missing_focal=config.mask_missing_focal, schedule=config.schedule,
         warmup_fraction=config.warmup_fraction, cls_target=config.cls_target,
         cls_temperature=config.cls_temperature, freeze=(config.freeze,) if config.freeze else (), model=model,
+        trajectory_lr_scale=config.trajectory_lr_scale,
     )
 
     if config.keep_freed_memory and not on_gpu:

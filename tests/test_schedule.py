@@ -113,3 +113,34 @@ def test_soft_fde_target_is_the_cross_entropy_against_softmax_of_minus_fde() -> 
     assert float(soft["cls_loss"]) != pytest.approx(float(published["cls_loss"]))
     with pytest.raises(ValueError, match="cls_target"):
         emp_loss(out, batch, cls_target="ranking")
+
+
+def test_trajectory_heads_learn_at_their_own_scale_of_the_schedule_also_after_resume(stores, tmp_path) -> None:
+    """trajectory_lr_scale 0.1: the heads' groups run at a tenth of the schedule at every step (the
+    checkpoints' optimiser states, before and after a resume), and their weights move about a tenth as far
+    as in the same run at scale 1, while the encoders move about as far."""
+    opts = dict(epochs=2, limit_train_batches=2, schedule="step", warmup_fraction=0.25, lr=LR, min_lr=MIN_LR,
+                seed=7)
+    start = load_model(train(config(stores, tmp_path / "zero", **{**opts, "lr": 1e-12}, max_steps=1)).last)[0]
+
+    def moved(run: Path, name: str) -> float:
+        model = load_model(run / "checkpoints" / "last.ckpt")[0]
+        return (model.get_submodule(name).weight - start.get_submodule(name).weight).abs().mean().item()
+
+    def group_lrs(ckpt: Path) -> list[tuple[float, float]]:
+        state = torch.load(ckpt, map_location="cpu", weights_only=False)["optimizer_states"][0]
+        return [(g["lr"], g.get("lr_scale", 1.0)) for g in state["param_groups"]]
+
+    plain = train(config(stores, tmp_path / "plain", **opts)).run_dir
+    part = tmp_path / "scaled"
+    train(config(stores, part, **opts, max_steps=2, trajectory_lr_scale=0.1))
+    lrs = group_lrs(part / "checkpoints" / "last.ckpt")
+    assert len(lrs) == 4 and [s for _, s in lrs] == [1.0, 1.0, 0.1, 0.1]
+    assert lrs[2][0] == pytest.approx(0.1 * lrs[0][0]) and lrs[3][0] == pytest.approx(0.1 * lrs[1][0])
+    train(resolve_config({"out": str(part), "max_steps": -1}, resume=True), resume=True)
+    assert len(step_lrs(part)) == 4  # the resumed run made the other two steps
+    lrs = group_lrs(part / "checkpoints" / "last.ckpt")
+    assert lrs[2][0] == pytest.approx(0.1 * lrs[0][0]) and lrs[3][0] == pytest.approx(0.1 * lrs[1][0])
+    head = moved(part, "decoder.loc.4") / moved(plain, "decoder.loc.4")
+    encoder = moved(part, "h_proj") / moved(plain, "h_proj")
+    assert head < 0.3 and 0.5 < encoder < 2.0
