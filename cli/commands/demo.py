@@ -83,9 +83,6 @@ RECIPE = [
     # steps go to corrections, not to unlearning random offsets; a fine-tune whose anchors are refitted
     # restarts its trajectories at the new ones (docs/training.md, *Anchors*)
     "--set", "start_at_anchors=true",
-    # ... and the trajectory heads learn at a tenth of the rate: offsets learnt on the training roads did not
-    # carry over to the test city (the anchors alone were as good), while the scores do (docs/training.md)
-    "--set", "trajectory_lr_scale=0.1",
 ]
 
 
