@@ -79,10 +79,6 @@ RECIPE = [
     # ... along the lane ahead instead of the straight extrapolation: the anchors alone then miss 0.42x as
     # often as constant velocity on the quality benchmark's test city, against 0.72x (emp_model/lane_paths.py)
     "--set", "lane_anchors=true",
-    # an untrained model predicts its anchors (the trajectory heads' output layers start at zero): the
-    # steps go to corrections, not to unlearning random offsets; a fine-tune whose anchors are refitted
-    # restarts its trajectories at the new ones (docs/training.md, *Anchors*)
-    "--set", "start_at_anchors=true",
 ]
 
 
