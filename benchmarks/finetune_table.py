@@ -154,13 +154,16 @@ def main() -> None:
     ap.add_argument("--freeze", default=None, help="'encoders': fine-tune only the heads")
     ap.add_argument("--threads", type=int, default=0,
                     help="torch threads of every run (0: the demo's, all cores; 1 on a machine others load)")
+    ap.add_argument("--set", dest="extra", action="append", default=[], metavar="KEY=VALUE",
+                    help="one more training option for the scratch and fine-tuning runs, on top of the recipe "
+                         "(repeatable; e.g. --set start_at_anchors=true)")
     ap.add_argument("--phase", choices=("data", "scratch", "all"), default="all",
                     help="stop after simulating and shaping (data) or after the scratch runs (scratch)")
     args = ap.parse_args()
     from machine import describe  # benchmarks/machine.py: the CPU these figures come from
 
     sizes = [float(s) for s in args.sizes.split(",")]
-    recipe = list(RECIPE)
+    recipe = list(RECIPE) + [a for kv in args.extra for a in ("--set", kv)]
     if args.threads:
         recipe[recipe.index("--threads") + 1] = str(args.threads)
     out = Path(args.out).absolute()

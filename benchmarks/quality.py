@@ -119,6 +119,9 @@ def main() -> None:
                     help="lane: the demo's recipe, anchors along the lane ahead fitted on the training set "
                          "(fit_cv_anchors, lane_anchors, docs/training.md), and a row for the anchors alone; straight: "
                          "anchors on the straight extrapolation; off: every mode decodes from the same extrapolation")
+    ap.add_argument("--set", dest="extra", action="append", default=[], metavar="KEY=VALUE",
+                    help="one more training option for both models, on top of the recipe (repeatable; e.g. "
+                         "--set start_at_anchors=true)")
     ap.add_argument("--side-by-side", action="store_true",
                     help="train and evaluate both models at once, one torch thread each (about 11 + 17 GB)")
     args = ap.parse_args()
@@ -146,6 +149,7 @@ def main() -> None:
         recipe = without(recipe, LANE_ANCHORS)
     if args.anchors == "off":
         recipe = without(recipe, ANCHORS)
+    recipe += [a for kv in args.extra for a in ("--set", kv)]
     threads = "1" if args.side_by_side else str(os.cpu_count() or 1)
     trains = {name: emp_cmd("train", "--dataset", "demo-train", "--val", "demo-val", "--decoder", decoder,
                             "--out", str(out / "runs" / name), "--epochs", str(args.epochs), "--seed", str(args.seed),
