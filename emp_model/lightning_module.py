@@ -28,7 +28,12 @@ from emp_model.loss import emp_loss
 from emp_model.metrics import MetricAccumulator
 from emp_model.model import EMP, EMPConfig
 from emp_model.optim import parameter_groups
-from emp_model.schedules import step_warmup_cosine_lr, step_warmup_cosine_scheduler, warmup_cosine_scheduler
+from emp_model.schedules import (
+    set_lr,
+    step_warmup_cosine_lr,
+    step_warmup_cosine_scheduler,
+    warmup_cosine_scheduler,
+)
 
 # What `--freeze encoders` freezes: the temporal agent encoder, the lane encoder, the scene encoder
 # (positional embedding, blocks, final norm) and the type embeddings. The heads (dense predictor and
@@ -145,8 +150,7 @@ class EMPModule(pl.LightningModule):
             # may change epochs or max_steps, so the next step takes its lr from this run's schedule.
             lr = step_warmup_cosine_lr(self.global_step, lr=self.lr, min_lr=self.min_lr,
                                        total_steps=self.total_steps, warmup_fraction=self.warmup_fraction)
-            for group in self.trainer.optimizers[0].param_groups:
-                group["lr"] = lr * group.get("lr_scale", 1.0)
+            set_lr(self.trainer.optimizers[0], lr)
 
     # --- training ---------------------------------------------------------------------------------------
     def on_train_epoch_start(self) -> None:

@@ -156,6 +156,11 @@ def _drop_path_rates(rate: float, depth: int) -> list[float]:
     return [float(r) for r in torch.linspace(0, rate, depth)]
 
 
+# EMP's modules that decode trajectories (the focal modes', the other agents'): what start_at_anchors zeroes
+# and trajectory_lr_scale slows (emp_model/optim.py)
+TRAJECTORY_HEADS = ("decoder.loc", "dense_predictor")
+
+
 def zero_output_layer(head: nn.Sequential) -> None:
     """A head's last Linear to zero (weight and bias): the head then outputs zeros."""
     with torch.no_grad():
@@ -294,8 +299,8 @@ class EMP(nn.Module):
         """The output layers of the trajectory heads (the focal modes' and the other agents') to zero: with
         residual_to_cv the model then predicts its anchors. Their inputs still get gradients after the
         first step, so training moves away from the anchors only where the loss asks it to."""
-        for head in (self.decoder.loc, self.dense_predictor):
-            zero_output_layer(head)
+        for name in TRAJECTORY_HEADS:
+            zero_output_layer(self.get_submodule(name))
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())

@@ -15,8 +15,7 @@ import torch
 from torch import nn
 
 from .layers import Attention
-
-TRAJECTORY_HEADS = ("decoder.loc", "dense_predictor")  # EMP's modules that decode trajectories
+from .model import TRAJECTORY_HEADS
 
 
 def parameter_groups(model: nn.Module, weight_decay: float = 1e-4, trajectory_lr_scale: float = 1.0) -> list[dict]:

@@ -47,10 +47,15 @@ def step_warmup_cosine_lr(step: int, *, lr: float, min_lr: float, total_steps: i
     return min_lr + 0.5 * (lr - min_lr) * (1.0 + math.cos(math.pi * progress))
 
 
-def _lambda_scheduler(optimizer: torch.optim.Optimizer, lr: float, fn) -> torch.optim.lr_scheduler.LambdaLR:
-    # a group's lr_scale (emp_model/optim.py, trajectory_lr_scale) multiplies the schedule in that group
+def set_lr(optimizer: torch.optim.Optimizer, lr: float) -> None:
+    """Every group's lr to `lr`, times the group's lr_scale (emp_model/optim.py, trajectory_lr_scale)."""
     for group in optimizer.param_groups:
         group["lr"] = lr * group.get("lr_scale", 1.0)
+
+
+def _lambda_scheduler(optimizer: torch.optim.Optimizer, lr: float, fn) -> torch.optim.lr_scheduler.LambdaLR:
+    set_lr(optimizer, lr)
+    for group in optimizer.param_groups:
         group["initial_lr"] = group["lr"]
     return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda i: fn(i) / lr)
 
