@@ -64,7 +64,7 @@ def initial_weights(config: TrainConfig, data: DatasetInfo) -> tuple[Any, dict[s
             "loaded from the checkpoint"
         )
     restarted = False
-    if config.start_at_anchors and config.cv_anchor_scales != base_cfg.cv_anchor_scales:
+    if config.start_at_anchors and any(getattr(config, k) != getattr(base_cfg, k) for k in ANCHOR_FIELDS):
         # the checkpoint's offsets were learnt against its own anchors: on the refitted ones they would move
         # every mode by what other roads needed. Starting the trajectories at the new anchors keeps the
         # encoders and the scores, which is what the checkpoint knows that a run from scratch does not
